@@ -1,0 +1,17 @@
+"""lqr-safety-filter: an LQR-barrier safety filter between a learned policy and a robot."""
+
+from .config import ConfigError, FilterConfig, load_config
+from .design import Design, design
+from .safety_filter import Decision, Mode, Reason, SafetyFilter
+
+__all__ = [
+    "ConfigError",
+    "Decision",
+    "Design",
+    "FilterConfig",
+    "Mode",
+    "Reason",
+    "SafetyFilter",
+    "design",
+    "load_config",
+]

@@ -1,0 +1,133 @@
+"""The LQR barrier: ``h(x) = c − x̃ᵀPx̃`` and its exact discrete-time condition.
+
+**Level.** ``max_{x̃ᵀPx̃ ≤ c} aᵀx̃ = √(c · aᵀP⁻¹a)``, so the whole ellipsoid respects every linear limit
+``|aᵢᵀx̃| ≤ bᵢ`` iff ``c ≤ minᵢ bᵢ² / (aᵢᵀP⁻¹aᵢ)``. Rows: the state box (``a = eᵢ``) and, because the
+LQR law must stay admissible, the input box (``a = Kⱼᵀ``, ``b`` = distance from ``u*`` to the nearer
+input limit). Inside S the LQR law is unsaturated and ``V`` decreases on the model, so S is invariant.
+
+**Condition.** With ``x̃⁺ = A_d x̃ + B_d ũ`` the discrete CBF condition ``h(x⁺) ≥ (1 − γ) h(x)`` reads
+
+    q(ũ) = ũᵀGũ + 2gᵀũ + s − ρ ≤ 0,   G = B_dᵀPB_d,  g = B_dᵀP A_d x̃,  s = x̃ᵀA_dᵀPA_d x̃,
+                                       ρ = γc + (1 − γ) V(x̃),
+
+a convex quadratic in ``ũ`` (an ellipsoid). The LQR command satisfies it strictly anywhere in S
+(``V(x̃⁺) = V(x̃) − x̃ᵀ(Q + KᵀRK)x̃ < ρ`` for ``0 < V ≤ c``), which makes the blend below exact.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Barrier", "Condition", "Level", "admissible_level"]
+
+
+@dataclass(frozen=True)
+class Level:
+    """The barrier level ``c = margin · c_max`` and the limit row that binds ``c_max``."""
+
+    c: float
+    c_max: float
+    margin: float
+    binding: str
+
+
+def admissible_level(
+    P: np.ndarray,
+    K: np.ndarray,
+    *,
+    x_goal: np.ndarray,
+    u_goal: np.ndarray,
+    x_limits: tuple[np.ndarray, np.ndarray],
+    u_limits: tuple[np.ndarray, np.ndarray],
+    margin: float,
+    state_names: list[str],
+    input_names: list[str],
+) -> Level:
+    """The largest level whose ellipsoid respects every state and input limit, times ``margin``."""
+    P_inv = np.linalg.inv(P)
+    rows: list[tuple[float, str]] = []
+    x_lo, x_hi = x_limits
+    for i, name in enumerate(state_names):
+        b = min(x_hi[i] - x_goal[i], x_goal[i] - x_lo[i])
+        if np.isfinite(b):
+            rows.append((b**2 / P_inv[i, i], f"state {name}"))
+    u_lo, u_hi = u_limits
+    for j, name in enumerate(input_names):
+        b = min(u_hi[j] - u_goal[j], u_goal[j] - u_lo[j])
+        a = K[j]
+        rows.append((b**2 / float(a @ P_inv @ a), f"input {name} (through K)"))
+    c_max, binding = min(rows)
+    return Level(c=float(margin * c_max), c_max=float(c_max), margin=margin, binding=binding)
+
+
+class Barrier:
+    """``h = c − x̃ᵀPx̃`` with the matrices of its discrete condition precomputed."""
+
+    __slots__ = ("AtPA", "BtPA", "G", "P", "c", "gamma")
+
+    def __init__(self, P: np.ndarray, A_d: np.ndarray, B_d: np.ndarray, c: float, gamma: float):
+        self.P, self.c, self.gamma = P, c, gamma
+        self.G = B_d.T @ P @ B_d
+        self.BtPA = B_d.T @ P @ A_d
+        self.AtPA = A_d.T @ P @ A_d
+
+    def h(self, e: np.ndarray) -> float:
+        """Barrier value at the deviation state ``e = x − x*``."""
+        return self.c - float(e @ (self.P @ e))
+
+    def condition(self, e: np.ndarray, h: float) -> Condition:
+        """The condition at deviation state ``e`` whose barrier value is ``h``."""
+        rho = self.c - (1.0 - self.gamma) * h  # = γc + (1 − γ)V
+        return Condition(self.G, self.BtPA @ e, float(e @ (self.AtPA @ e)) - rho)
+
+
+class Condition:
+    """The exact discrete condition ``q(ũ) = ũᵀGũ + 2gᵀũ + offset ≤ 0`` at one state.
+
+    The predicted barrier after applying ``ũ`` is ``h(x⁺) = (1 − γ) h(x) − q(ũ)``.
+    """
+
+    __slots__ = ("G", "g", "offset")
+
+    def __init__(self, G: np.ndarray, g: np.ndarray, offset: float):
+        self.G, self.g, self.offset = G, g, offset
+
+    def q(self, du: np.ndarray) -> float:
+        """Constraint value: ``≤ 0`` iff ``du`` keeps ``h(x⁺) ≥ (1 − γ) h(x)``."""
+        return float(du @ (self.G @ du) + 2.0 * (self.g @ du) + self.offset)
+
+    def tangent(self, p: np.ndarray) -> tuple[np.ndarray, float]:
+        """Half-space ``aᵀũ ≤ b`` tangent at ``p`` (unit ``a``): it contains the condition's set."""
+        grad = 2.0 * (self.G @ p + self.g)
+        norm = float(np.linalg.norm(grad))
+        if norm == 0.0:  # p is the centre of the ellipsoid: every direction is admissible
+            return np.zeros_like(p), math.inf
+        return grad / norm, float(grad @ p - self.q(p)) / norm
+
+    def blend(self, inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
+        """The point of segment ``[inside, outside]`` furthest from ``inside`` that satisfies q ≤ 0.
+
+        ``inside`` must satisfy the condition. Along ``ũ(t) = inside + t d`` the condition is the
+        scalar quadratic ``a t² + b t + q₀ ≤ 0`` with ``q₀ ≤ 0``; its larger root, in closed form.
+        """
+        d = outside - inside
+        q0 = self.q(inside)
+        if self.q(outside) <= 0.0:
+            return outside
+        Gd = self.G @ d
+        a = float(d @ Gd)
+        b = 2.0 * float(inside @ Gd + self.g @ d)
+        if a <= 0.0:
+            t = -q0 / b if b > 0 else 1.0
+        else:
+            disc = math.sqrt(max(b * b - 4.0 * a * q0, 0.0))
+            t = (-2.0 * q0) / (b + disc) if b > 0 else (disc - b) / (2.0 * a)
+        t = min(max(t, 0.0), 1.0)
+        u = inside + t * d
+        while t > 0.0 and self.q(u) > 0.0:  # rounding at the root: step back inside
+            t *= 1.0 - 1e-9
+            u = inside + t * d
+        return u

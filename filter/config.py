@@ -1,0 +1,289 @@
+"""The filter configuration: one YAML file per plant, validated by pydantic at load.
+
+A bad file is refused with :class:`ConfigError`, whose message names the field, the value and
+the reason. Units: ``dt`` in seconds; every state and input channel declares its own unit, and
+limits, goals and weights are in those units.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+__all__ = [
+    "BarrierConfig",
+    "Channel",
+    "ConfigError",
+    "FallbackConfig",
+    "FilterConfig",
+    "ServiceConfig",
+    "load_config",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration file that cannot be used; the message names the field."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Channel(_Strict):
+    """One state or input channel: its name and physical unit (e.g. ``rad/s``)."""
+
+    name: str = Field(min_length=1)
+    unit: str = Field(min_length=1)
+
+
+class CartPoleModel(_Strict):
+    """Analytic cart-pole about the upright (rigid pole with inertia, force on the cart).
+
+    ``D = (M + m)(I + m l²) − (m l)²``; ``A[1,2] = −(m l)² g / D``, ``A[3,2] = (M + m) m g l / D``,
+    ``B[1] = (I + m l²) / D``, ``B[3] = −m l / D`` for the state ``[x, ẋ, θ, θ̇]`` with θ = 0 upright
+    and positive θ tipping the pole toward +x.
+    """
+
+    kind: Literal["cartpole"]
+    cart_mass: float = Field(gt=0, description="kg")
+    pole_mass: float = Field(gt=0, description="kg")
+    pole_com: float = Field(gt=0, description="hinge to pole centre of mass, m")
+    pole_inertia: float = Field(ge=0, description="pole inertia about its centre of mass, kg·m²")
+    gravity: float = Field(default=9.81, gt=0, description="m/s²")
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        M, m, l, I, g = self.cart_mass, self.pole_mass, self.pole_com, self.pole_inertia, self.gravity
+        D = (M + m) * (I + m * l**2) - (m * l) ** 2
+        A = np.zeros((4, 4))
+        A[0, 1] = A[2, 3] = 1.0
+        A[1, 2] = -((m * l) ** 2) * g / D
+        A[3, 2] = (M + m) * m * g * l / D
+        B = np.array([[0.0], [(I + m * l**2) / D], [0.0], [-m * l / D]])
+        return A, B
+
+
+class MatrixModel(_Strict):
+    """Explicit continuous-time linearization ``ẋ̃ = A x̃ + B ũ``."""
+
+    kind: Literal["matrices"]
+    A: list[list[float]]
+    B: list[list[float]]
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.array(self.A, dtype=float), np.array(self.B, dtype=float)
+
+
+class FileModel(_Strict):
+    """A model artifact written by another tool (e.g. ``sim.linearize``): JSON with continuous
+    ``A``, ``B`` and optionally ``x_goal``, ``u_goal``. The path is relative to the YAML file."""
+
+    kind: Literal["file"]
+    path: str
+    data: dict[str, Any] = Field(default_factory=dict, exclude=True)
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.array(self.data["A"], dtype=float), np.array(self.data["B"], dtype=float)
+
+
+Model = Annotated[CartPoleModel | MatrixModel | FileModel, Field(discriminator="kind")]
+
+
+class Bryson(_Strict):
+    """Bryson's rule: weight ``1 / max²`` per channel, from the largest acceptable deviation."""
+
+    bryson: list[Annotated[float, Field(gt=0)]]
+
+    def matrix(self) -> np.ndarray:
+        return np.diag(1.0 / np.square(self.bryson))
+
+
+Weight = Bryson | list[list[float]] | list[float]
+
+
+def _weight_matrix(w: Weight) -> np.ndarray:
+    if isinstance(w, Bryson):
+        return w.matrix()
+    a = np.array(w, dtype=float)
+    return np.diag(a) if a.ndim == 1 else a
+
+
+class Limits(_Strict):
+    """Box limits ``lower ≤ v ≤ upper`` per channel; ``null`` means unbounded on that side."""
+
+    lower: list[float | None]
+    upper: list[float | None]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Limits:
+        if len(self.lower) != len(self.upper):
+            raise ValueError(f"lower has {len(self.lower)} entries but upper has {len(self.upper)}")
+        for i, (lo, hi) in enumerate(zip(self.lower, self.upper, strict=True)):
+            if lo is not None and hi is not None and not lo < hi:
+                raise ValueError(f"channel {i}: lower {lo} is not below upper {hi}")
+        return self
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.array([-np.inf if v is None else v for v in self.lower], dtype=float)
+        hi = np.array([np.inf if v is None else v for v in self.upper], dtype=float)
+        return lo, hi
+
+
+class BarrierConfig(_Strict):
+    """Discrete CBF ``h(x⁺) ≥ (1 − γ) h(x)`` on the level set ``{x̃ᵀPx̃ ≤ margin · c_max}``."""
+
+    gamma: float = Field(default=0.2, gt=0, le=1, description="decay rate per step, 0 < γ ≤ 1")
+    margin: float = Field(default=0.95, gt=0, le=1, description="fraction of the largest admissible level")
+    refinements: int = Field(default=4, ge=1, le=20, description="max QP solves per projected step")
+    rate_limit: list[Annotated[float, Field(gt=0)]] | None = Field(
+        default=None, description="optional |u_k − u_(k−1)| bound per input, input units per step"
+    )
+
+
+class FallbackConfig(_Strict):
+    """When the policy is not trusted: deviation threshold and hysteresis."""
+
+    threshold: float = Field(gt=0, description="max ||u_pi − u_lqr||_W (W = R unless weight is set)")
+    hysteresis: int = Field(default=10, ge=0, description="consecutive acceptable steps to leave fallback")
+
+
+class ServiceConfig(_Strict):
+    """The Zenoh sidecar: robot key, session mode and loopback endpoints, command deadline."""
+
+    robot: str = Field(pattern=r"^[A-Za-z0-9_\-]+$")
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] = Field(default_factory=list)
+    deadline: float = Field(default=0.02, gt=0, description="max command age, s")
+
+
+class FilterConfig(_Strict):
+    """A whole plant configuration (see ``configs/cartpole.yaml`` for a commented example)."""
+
+    plant: str = Field(min_length=1)
+    dt: float = Field(gt=0, description="control period, s")
+    states: list[Channel] = Field(min_length=1)
+    inputs: list[Channel] = Field(min_length=1)
+    model: Model
+    x_goal: list[float] | None = None
+    u_goal: list[float] | None = None
+    Q: Weight
+    R: Weight
+    weight: Weight | None = Field(default=None, description="QP metric W; defaults to R")
+    input_limits: Limits
+    state_limits: Limits | None = None
+    barrier: BarrierConfig = BarrierConfig()
+    fallback: FallbackConfig
+    service: ServiceConfig
+    source: str | None = Field(default=None, exclude=True, description="the file it was loaded from")
+
+    @field_validator("dt")
+    @classmethod
+    def _finite_dt(cls, v: float) -> float:
+        if not math.isfinite(v):
+            raise ValueError("must be finite")
+        return v
+
+    @model_validator(mode="after")
+    def _consistent(self) -> FilterConfig:
+        n, m = len(self.states), len(self.inputs)
+        A, B = self.model.matrices()
+        if A.shape != (n, n):
+            raise ValueError(f"model.A has shape {A.shape} but {n} states are declared")
+        if B.shape != (n, m):
+            raise ValueError(f"model.B has shape {B.shape} but ({n}, {m}) is expected")
+        for name, size in (("x_goal", n), ("u_goal", m)):
+            v = getattr(self, name)
+            if v is None:
+                raise ValueError(f"{name} is missing (and the model file does not give it)")
+            if len(v) != size or not np.all(np.isfinite(v)):
+                raise ValueError(f"{name} must be {size} finite numbers, got {v}")
+        for name, size in (("Q", n), ("R", m), ("weight", m)):
+            w = getattr(self, name)
+            if w is None:
+                continue
+            W = _weight_matrix(w)
+            if W.shape != (size, size):
+                raise ValueError(f"{name} must be {size}x{size} (or {size} diagonal entries), got {W.shape}")
+            if not np.all(np.isfinite(W)):
+                raise ValueError(f"{name} has non-finite entries")
+        lo, hi = self.input_limits.arrays()
+        if len(lo) != m or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)):
+            raise ValueError(f"input_limits must give {m} finite lower and upper bounds")
+        if not np.all((lo < self.u_goal) & (np.array(self.u_goal) < hi)):
+            raise ValueError(f"u_goal {self.u_goal} must lie strictly inside input_limits")
+        if self.state_limits is not None:
+            slo, shi = self.state_limits.arrays()
+            if len(slo) != n:
+                raise ValueError(f"state_limits must have {n} entries per side, got {len(slo)}")
+            if not np.all((slo < self.x_goal) & (np.array(self.x_goal) < shi)):
+                raise ValueError(f"x_goal {self.x_goal} must lie strictly inside state_limits")
+        rl = self.barrier.rate_limit
+        if rl is not None and len(rl) != m:
+            raise ValueError(f"barrier.rate_limit must have {m} entries, got {len(rl)}")
+        return self
+
+    # Matrices in the configured units -------------------------------------------------------
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """Continuous-time ``(A, B)`` of the deviation dynamics."""
+        return self.model.matrices()
+
+    def weights(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(Q, R, W)``: state and input weights and the QP metric."""
+        R = _weight_matrix(self.R)
+        return _weight_matrix(self.Q), R, R if self.weight is None else _weight_matrix(self.weight)
+
+
+def _field_path(loc: tuple) -> str:
+    return ".".join(str(p) for p in loc if not (isinstance(p, str) and p in _UNION_TAGS)) or "(file)"
+
+
+_UNION_TAGS = {"cartpole", "matrices", "file", "Bryson", "list[list[float]]", "list[float]"}
+
+
+def _load_model_file(raw: dict, base: Path) -> None:
+    """Read a ``model: {kind: file}`` artifact and fill goals the YAML leaves out."""
+    model = raw.get("model")
+    if not (isinstance(model, dict) and model.get("kind") == "file" and isinstance(model.get("path"), str)):
+        return
+    path = (base / model["path"]).resolve()
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"model.path: cannot read model file {path}: {e}") from e
+    for key in ("A", "B"):
+        if key not in data:
+            raise ConfigError(f"model.path: model file {path} has no '{key}'")
+    model["data"] = data
+    for key in ("x_goal", "u_goal"):
+        if raw.get(key) is None and key in data:
+            raw[key] = data[key]
+
+
+def load_config(path: str | Path) -> FilterConfig:
+    """Load and validate a YAML configuration; raise :class:`ConfigError` naming the bad field."""
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise ConfigError(f"cannot read config {path}: {e}") from e
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from e
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(raw).__name__}")
+    _load_model_file(raw, path.parent)
+    raw["source"] = str(path)
+    try:
+        return FilterConfig.model_validate(raw)
+    except ValidationError as e:
+        lines = []
+        for err in e.errors():
+            value = err.get("input")
+            shown = "" if isinstance(value, dict) else f" (value: {value!r})"
+            lines.append(f"{_field_path(err['loc'])}: {err['msg']}{shown}")
+        raise ConfigError(f"{path}: invalid configuration\n  " + "\n  ".join(lines)) from None

@@ -1,0 +1,153 @@
+"""The filter design of one plant: discrete model, LQR gain, barrier level.
+
+Deviation coordinates ``x̃ = x − x*``, ``ũ = u − u*``. The model ``(A, B)`` is discretized by ZOH
+at the control period, the LQR gain comes from the DARE, and the barrier is the LQR value
+function's largest admissible level set (see :mod:`filter.barrier`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .barrier import Level, admissible_level
+from .config import FilterConfig
+from .lqr import controllability_rank, discretize, dlqr, spectral_radius
+
+__all__ = ["Design", "design"]
+
+
+@dataclass(frozen=True, eq=False)
+class Design:
+    """Everything the filter needs, in the configured units (arrays are read-only)."""
+
+    plant: str
+    dt: float
+    A: np.ndarray
+    B: np.ndarray
+    A_d: np.ndarray
+    B_d: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    W: np.ndarray
+    K: np.ndarray
+    P: np.ndarray
+    eigenvalues: np.ndarray
+    ctrb_rank: int
+    x_goal: np.ndarray
+    u_goal: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    x_min: np.ndarray
+    x_max: np.ndarray
+    level: Level
+    state_names: tuple[str, ...]
+    state_units: tuple[str, ...]
+    input_names: tuple[str, ...]
+    input_units: tuple[str, ...]
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def spectral_radius(self) -> float:
+        return spectral_radius(self.eigenvalues)
+
+    def lqr(self, x: np.ndarray) -> np.ndarray:
+        """Saturated LQR command ``clip(u* − K (x − x*), u_min, u_max)`` in input units."""
+        return np.clip(self.u_goal - self.K @ (np.asarray(x, dtype=float) - self.x_goal), self.u_min, self.u_max)
+
+    def value(self, x: np.ndarray) -> float:
+        """``V(x) = x̃ᵀ P x̃``."""
+        e = np.asarray(x, dtype=float) - self.x_goal
+        return float(e @ self.P @ e)
+
+    def barrier(self, x: np.ndarray) -> float:
+        """``h(x) = c − V(x)``: non-negative inside the safe set S."""
+        return self.level.c - self.value(x)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One step of the discrete model: ``x*  + A_d x̃ + B_d ũ``."""
+        return self.x_goal + self.A_d @ (np.asarray(x, float) - self.x_goal) + self.B_d @ (
+            np.asarray(u, float) - self.u_goal
+        )
+
+    def to_dict(self) -> dict:
+        """The design as JSON-able data. ``eigenvalues`` are ``[re, im]`` pairs of ``A_d − B_d K``."""
+        return {
+            "plant": self.plant,
+            "dt": self.dt,
+            "states": [{"name": n, "unit": u} for n, u in zip(self.state_names, self.state_units, strict=True)],
+            "inputs": [{"name": n, "unit": u} for n, u in zip(self.input_names, self.input_units, strict=True)],
+            "x_goal": self.x_goal.tolist(),
+            "u_goal": self.u_goal.tolist(),
+            "u_min": self.u_min.tolist(),
+            "u_max": self.u_max.tolist(),
+            "A": self.A.tolist(),
+            "B": self.B.tolist(),
+            "A_d": self.A_d.tolist(),
+            "B_d": self.B_d.tolist(),
+            "Q": self.Q.tolist(),
+            "R": self.R.tolist(),
+            "K": self.K.tolist(),
+            "P": self.P.tolist(),
+            "eigenvalues": [[float(z.real), float(z.imag)] for z in self.eigenvalues],
+            "spectral_radius": self.spectral_radius,
+            "ctrb_rank": self.ctrb_rank,
+            "level": self.level.c,
+            "level_max": self.level.c_max,
+            "binding": self.level.binding,
+        }
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def design(cfg: FilterConfig) -> Design:
+    """Design the LQR barrier filter of ``cfg``; raise ``ValueError`` if the design is not sound."""
+    A, B = cfg.matrices()
+    Q, R, W = cfg.weights()
+    A_d, B_d = discretize(A, B, cfg.dt)
+    K, P, eig = dlqr(A_d, B_d, Q, R)
+    x_goal, u_goal = np.array(cfg.x_goal, float), np.array(cfg.u_goal, float)
+    u_min, u_max = cfg.input_limits.arrays()
+    n = len(x_goal)
+    x_min, x_max = cfg.state_limits.arrays() if cfg.state_limits else (np.full(n, -np.inf), np.full(n, np.inf))
+    level = admissible_level(
+        P,
+        K,
+        x_goal=x_goal,
+        u_goal=u_goal,
+        x_limits=(x_min, x_max),
+        u_limits=(u_min, u_max),
+        margin=cfg.barrier.margin,
+        state_names=[c.name for c in cfg.states],
+        input_names=[c.name for c in cfg.inputs],
+    )
+    return Design(
+        plant=cfg.plant,
+        dt=cfg.dt,
+        **{k: _frozen(v) for k, v in dict(A=A, B=B, A_d=A_d, B_d=B_d, Q=Q, R=R, W=W, K=K, P=(P + P.T) / 2).items()},
+        eigenvalues=eig,
+        ctrb_rank=controllability_rank(A_d, B_d),
+        x_goal=_frozen(x_goal),
+        u_goal=_frozen(u_goal),
+        u_min=_frozen(u_min),
+        u_max=_frozen(u_max),
+        x_min=_frozen(x_min),
+        x_max=_frozen(x_max),
+        level=level,
+        state_names=tuple(c.name for c in cfg.states),
+        state_units=tuple(c.unit for c in cfg.states),
+        input_names=tuple(c.name for c in cfg.inputs),
+        input_units=tuple(c.unit for c in cfg.inputs),
+    )

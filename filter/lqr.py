@@ -1,0 +1,159 @@
+"""LQR design: zero-order-hold discretization, continuous and discrete LQR, PBH checks.
+
+Names and shapes follow python-control / MATLAB: ``lqr(A, B, Q, R)`` and ``dlqr(A, B, Q, R)``
+return ``(K, P, eigenvalues)`` where ``K`` is (m, n), ``P`` (n, n) solves the Riccati equation and
+``eigenvalues`` are those of the closed loop ``A - B K``. The law is ``u = -K x`` in deviation
+coordinates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as la
+from scipy.signal import cont2discrete
+
+__all__ = [
+    "controllability_rank",
+    "discretize",
+    "dlqr",
+    "lqr",
+    "pbh_uncontrollable_modes",
+    "spectral_radius",
+]
+
+_TOL = 1e-9
+
+
+def _as_matrix(name: str, M: np.ndarray, shape: tuple[int, int] | None = None) -> np.ndarray:
+    M = np.atleast_2d(np.asarray(M, dtype=float))
+    if M.ndim != 2:
+        raise ValueError(f"{name} must be a matrix, got an array of {M.ndim} dimensions")
+    if shape is not None and M.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise ValueError(f"{name} has non-finite entries")
+    return M
+
+
+def _check_design(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray
+) -> tuple[np.ndarray, ...]:
+    A = _as_matrix("A", A)
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ValueError(f"A must be square, got {A.shape}")
+    B = _as_matrix("B", B)
+    if B.shape[0] != n:
+        B = B.T if B.shape[1] == n else B
+    B = _as_matrix("B", B, (n, B.shape[1]))
+    m = B.shape[1]
+    Q = _as_matrix("Q", Q, (n, n))
+    R = _as_matrix("R", R, (m, m))
+    if not np.allclose(Q, Q.T, atol=1e-12, rtol=1e-9):
+        raise ValueError("Q must be symmetric")
+    if np.min(la.eigvalsh(Q)) < -1e-10 * max(1.0, np.abs(Q).max()):
+        raise ValueError(f"Q must be positive semi-definite (smallest eigenvalue {np.min(la.eigvalsh(Q)):.3g})")
+    if not np.allclose(R, R.T, atol=1e-12, rtol=1e-9):
+        raise ValueError("R must be symmetric")
+    if np.min(la.eigvalsh(R)) <= 0:
+        raise ValueError(f"R must be positive definite (smallest eigenvalue {np.min(la.eigvalsh(R)):.3g})")
+    return A, B, (Q + Q.T) / 2, (R + R.T) / 2
+
+
+def pbh_uncontrollable_modes(A: np.ndarray, B: np.ndarray, *, discrete: bool) -> list[complex]:
+    """Eigenvalues of ``A`` that fail the PBH test ``rank [A - λI, B] = n`` and are not stable.
+
+    Stable means ``Re λ < 0`` (continuous) or ``|λ| < 1`` (discrete). An empty list means (A, B)
+    is stabilizable. Detectability of (A, C) is the same test on (Aᵀ, Cᵀ).
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    n = A.shape[0]
+    scale = max(1.0, np.abs(A).max(), np.abs(B).max())
+    bad = []
+    for lam in la.eigvals(A):
+        stable = abs(lam) < 1 - _TOL if discrete else lam.real < -_TOL
+        if stable:
+            continue
+        M = np.hstack([A - lam * np.eye(n), B])
+        if la.svdvals(M)[-1] < 1e-9 * scale:  # M is n x (n+m): n singular values
+            bad.append(complex(lam))
+    return bad
+
+
+def _mode_text(modes: list[complex]) -> str:
+    return ", ".join(f"{z.real:.6g}{z.imag:+.6g}j" if abs(z.imag) > 0 else f"{z.real:.6g}" for z in modes)
+
+
+def _check_stabilizable_detectable(A, B, Q, *, discrete: bool) -> None:
+    bad = pbh_uncontrollable_modes(A, B, discrete=discrete)
+    if bad:
+        raise ValueError(
+            f"(A, B) is not stabilizable: the mode(s) λ = {_mode_text(bad)} fail the PBH test "
+            "rank [A - λI, B] = n; no input reaches them"
+        )
+    w, V = la.eigh(Q)
+    Q_half = (V * np.sqrt(np.clip(w, 0, None))) @ V.T
+    bad = pbh_uncontrollable_modes(A.T, Q_half.T, discrete=discrete)
+    if bad:
+        raise ValueError(
+            f"(A, Q^½) is not detectable: the mode(s) λ = {_mode_text(bad)} are not weighted by Q "
+            "(PBH test); give them a positive weight"
+        )
+
+
+def controllability_rank(A: np.ndarray, B: np.ndarray) -> int:
+    """Rank of the controllability matrix ``[B, AB, …, A^{n-1}B]`` (relative tolerance 1e-10)."""
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float).reshape(A.shape[0], -1)
+    blocks, Ak_B = [], B
+    for _ in range(A.shape[0]):
+        blocks.append(Ak_B)
+        Ak_B = A @ Ak_B
+    C = np.hstack(blocks)
+    sv = la.svdvals(C)
+    return int(np.sum(sv > 1e-10 * sv[0])) if sv[0] > 0 else 0
+
+
+def spectral_radius(eigenvalues: np.ndarray) -> float:
+    """Largest eigenvalue magnitude."""
+    return float(np.max(np.abs(eigenvalues)))
+
+
+def discretize(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretization ``(A_d, B_d)`` of ``ẋ = A x + B u`` at period ``dt`` [s]."""
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive period in seconds, got {dt}")
+    A = _as_matrix("A", A)
+    B = _as_matrix("B", B).reshape(A.shape[0], -1)
+    n, m = B.shape
+    A_d, B_d, *_ = cont2discrete((A, B, np.eye(n), np.zeros((n, m))), dt, method="zoh")
+    return A_d, B_d
+
+
+def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):
+    """Continuous-time LQR: ``K = R⁻¹BᵀP`` with ``AᵀP + PA − PBR⁻¹BᵀP + Q = 0``.
+
+    Returns ``(K, P, eigenvalues of A − BK)``. Raises ``ValueError`` on malformed weights or a
+    pair that is not stabilizable / detectable, naming the offending mode.
+    """
+    A, B, Q, R = _check_design(A, B, Q, R)
+    _check_stabilizable_detectable(A, B, Q, discrete=False)
+    P = la.solve_continuous_are(A, B, Q, R)
+    K = la.solve(R, B.T @ P, assume_a="pos")
+    return K, P, la.eigvals(A - B @ K)
+
+
+def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):
+    """Discrete-time LQR: ``K = (R + BᵀPB)⁻¹BᵀPA`` with P the DARE solution.
+
+    Returns ``(K, P, eigenvalues of A − BK)``; all eigenvalues lie inside the unit circle.
+    """
+    A, B, Q, R = _check_design(A, B, Q, R)
+    _check_stabilizable_detectable(A, B, Q, discrete=True)
+    P = la.solve_discrete_are(A, B, Q, R)
+    K = la.solve(R + B.T @ P @ B, B.T @ P @ A, assume_a="pos")
+    eig = la.eigvals(A - B @ K)
+    if spectral_radius(eig) >= 1:
+        raise ValueError(f"discrete closed loop is not stable: spectral radius {spectral_radius(eig):.6f}")
+    return K, P, eig
