@@ -1,0 +1,162 @@
+"""The one builder of Zenoh configurations in this project: loopback-only unless explicitly opted out.
+
+Every session sets ``mode`` explicitly, disables multicast scouting and gossip, and listens/connects only on
+``tcp/`` or ``tls/`` endpoints whose host is a loopback IP literal (``127.0.0.1``, ``[::1]``). The Zenoh
+defaults (listen on ``tcp/[::]:0``, multicast scouting on) are never left in place: ``listen/endpoints`` is
+always written, even when empty.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import re
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from pydantic import BaseModel, ConfigDict
+
+MODES = ("peer", "client", "router")
+_ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9-]+)/(?P<host>\[[0-9A-Fa-f:.]+\]|[^:/\[\]]+):(?P<port>\d{1,5})$")
+_LOOPBACK_PROTOCOLS = ("tcp", "tls")
+
+
+class EndpointError(ValueError):
+    """An endpoint that is malformed, or not loopback while non-loopback endpoints are not allowed."""
+
+
+class TlsFiles(BaseModel):
+    """PEM files of one mTLS identity: the CA that signs every identity, and this identity's cert and key."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    ca: Path
+    cert: Path
+    key: Path
+
+    def relative_to(self, base: Path) -> TlsFiles:
+        """The same files with relative paths taken from ``base`` (e.g. the YAML file's directory)."""
+        return TlsFiles(**{name: Path(base) / getattr(self, name) for name in ("ca", "cert", "key")})
+
+    def check(self) -> None:
+        """Raise FileNotFoundError naming the first missing file."""
+        for name in ("ca", "cert", "key"):
+            path = Path(getattr(self, name))
+            if not path.is_file():
+                raise FileNotFoundError(
+                    f"TLS {name} file not found: {path} (generate with: python -m filter.tls)"
+                )
+
+
+def parse_endpoint(endpoint: str) -> tuple[str, str, int]:
+    """Split ``proto/host:port`` into (proto, unbracketed host, port); EndpointError if malformed."""
+    match = _ENDPOINT.match(endpoint)
+    if match is None:
+        raise EndpointError(
+            f"malformed Zenoh endpoint {endpoint!r}: expected proto/host:port, e.g. tcp/127.0.0.1:7447"
+        )
+    port = int(match["port"])
+    if port > 65535:
+        raise EndpointError(f"port out of range in endpoint {endpoint!r}")
+    return match["proto"], match["host"].strip("[]"), port
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True for ``tcp/`` or ``tls/`` endpoints on a loopback IP literal; host names do not count."""
+    try:
+        proto, host, _ = parse_endpoint(endpoint)
+        return proto in _LOOPBACK_PROTOCOLS and ipaddress.ip_address(host).is_loopback
+    except (EndpointError, ValueError):
+        return False
+
+
+def check_endpoints(endpoints: Iterable[str], *, allow_non_loopback: bool = False) -> list[str]:
+    """Return the endpoints as a list; raise EndpointError for a malformed one or a non-loopback one."""
+    checked = []
+    for endpoint in endpoints:
+        parse_endpoint(endpoint)
+        if not allow_non_loopback and not is_loopback_endpoint(endpoint):
+            raise EndpointError(
+                f"endpoint {endpoint!r} is not loopback (tcp/ or tls/ on 127.0.0.1 or [::1]); "
+                "set allow_non_loopback to use it"
+            )
+        checked.append(endpoint)
+    return checked
+
+
+def loopback_config(
+    listen: Iterable[str] = (),
+    connect: Iterable[str] = (),
+    mode: str = "peer",
+    *,
+    tls: TlsFiles | None = None,
+    access_control: Mapping[str, Any] | None = None,
+    lease_ms: int = 1000,
+    retry_ms: tuple[int, int] = (50, 500),
+    allow_non_loopback: bool = False,
+) -> zenoh.Config:
+    """Build a Zenoh config with explicit mode, no multicast scouting, no gossip, and checked endpoints.
+
+    ``tls`` turns on mutual TLS with one identity for both listening and connecting (endpoints must then be
+    ``tls/``). ``access_control`` is the Zenoh ``access_control`` object (see ``filter.service.build_acl``).
+    ``lease_ms`` bounds how long a hung peer goes unnoticed (both sides should use the same value);
+    ``retry_ms`` = (first, max) reconnect period in ms.
+    """
+    if mode not in MODES:
+        raise ValueError(f"Zenoh mode must be one of {MODES}, got {mode!r}")
+    listen = check_endpoints(listen, allow_non_loopback=allow_non_loopback)
+    connect = check_endpoints(connect, allow_non_loopback=allow_non_loopback)
+    if tls is not None:
+        tls.check()
+        plain = [ep for ep in listen + connect if not ep.startswith("tls/")]
+        if plain:
+            raise EndpointError(f"TLS is configured but these endpoints are not tls/: {plain}")
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    config.insert_json5("listen/endpoints", json.dumps(listen))
+    config.insert_json5("connect/endpoints", json.dumps(connect))
+    retry = {"period_init_ms": retry_ms[0], "period_max_ms": retry_ms[1], "period_increase_factor": 2}
+    config.insert_json5("connect/retry", json.dumps(retry))
+    config.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    if tls is not None:
+        ca, cert, key = (str(Path(p).resolve()) for p in (tls.ca, tls.cert, tls.key))
+        tls_json = {
+            "root_ca_certificate": ca,
+            "listen_certificate": cert,
+            "listen_private_key": key,
+            "connect_certificate": cert,
+            "connect_private_key": key,
+            "enable_mtls": True,
+            "verify_name_on_connect": True,
+        }
+        config.insert_json5("transport/link/tls", json.dumps(tls_json))
+    if access_control is not None:
+        config.insert_json5("access_control", json.dumps(dict(access_control)))
+    check_config(config, allow_non_loopback=allow_non_loopback)
+    return config
+
+
+def check_config(config: zenoh.Config, *, allow_non_loopback: bool = False) -> None:
+    """Raise EndpointError unless mode is explicit, scouting and gossip are off, and endpoints pass."""
+    mode = json.loads(config.get_json("mode"))
+    if mode not in MODES:
+        raise EndpointError(f"Zenoh config has no explicit mode (got {mode!r})")
+    for key in ("scouting/multicast/enabled", "scouting/gossip/enabled"):
+        if json.loads(config.get_json(key)) is not False:
+            raise EndpointError(f"Zenoh config must set {key} = false")
+    for key in ("listen/endpoints", "connect/endpoints"):
+        endpoints = json.loads(config.get_json(key))
+        if not isinstance(endpoints, list):
+            raise EndpointError(
+                f"Zenoh config must set {key} explicitly (the default listens on all interfaces)"
+            )
+        check_endpoints(endpoints, allow_non_loopback=allow_non_loopback)
+
+
+def open_session(config: zenoh.Config, *, allow_non_loopback: bool = False) -> zenoh.Session:
+    """Check the config and open a session; close it (``with``), or the process hangs at exit."""
+    check_config(config, allow_non_loopback=allow_non_loopback)
+    return zenoh.open(config)
