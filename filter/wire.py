@@ -11,8 +11,8 @@ measured on the sidecar's clock, at arrival).
 A reply (kind 2) has a 72-byte header, ``<BBBBHHIIQqddddd``: ``version, kind, mode, reason, m, status_len,
 solver_iterations, reserved, seq, t_ns, barrier, barrier_next, raw_barrier_next, correction, solve_time_us``,
 followed by ``float64[m]`` applied command, ``float64[m]`` LQR command and ``status_len`` bytes of ASCII
-solver status. ``seq``/``t_ns`` echo the request (request/reply) or the state sample (relay). ``mode`` and ``reason``
-are positions in :data:`MODES` and :data:`REASONS` (append-only lists).
+solver status. ``seq``/``t_ns`` echo the request (request/reply) or the state sample (relay). ``mode`` and
+``reason`` are positions in :data:`MODES` and :data:`REASONS` (append-only lists).
 
 Decoders never raise on bad input: they return a :class:`WireError` (code + message), which the service
 sends back as a JSON error reply (see :meth:`WireError.to_json`).
@@ -20,7 +20,9 @@ sends back as a JSON error reply (see :meth:`WireError.to_json`).
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
@@ -196,13 +198,17 @@ def decode_message(buf: bytes, kind: Kind, n: int, m: int) -> Message | WireErro
     expected = HEADER_SIZE + 8 * (n + m)
     if len(buf) != expected:
         return WireError(ErrorCode.LENGTH, f"{len(buf)} bytes, expected {expected} for n={n}, m={m}", seq)
-    values = np.frombuffer(buf, dtype=_F64, count=n + m, offset=HEADER_SIZE)
-    state, command = values[:n], values[n:]
-    if not np.isfinite(state).all():
+    values = _doubles(n + m).unpack_from(buf, HEADER_SIZE)
+    if not all(map(math.isfinite, values[:n])):
         return WireError(ErrorCode.NON_FINITE_STATE, "state contains NaN or infinity", seq)
-    if not np.isfinite(command).all():
+    if not all(map(math.isfinite, values[n:])):
         return WireError(ErrorCode.NON_FINITE_COMMAND, "command contains NaN or infinity", seq)
-    return Message(Kind(kind), seq, t_ns, state, command)
+    return Message(kind, seq, t_ns, np.array(values[:n]), np.array(values[n:]))
+
+
+@functools.cache
+def _doubles(count: int) -> struct.Struct:
+    return struct.Struct(f"<{count}d")
 
 
 def decode_reply(buf: bytes, m: int) -> Reply | WireError:
