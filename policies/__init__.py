@@ -1,0 +1,70 @@
+"""Policies that drive the plants through the safety filter, all behind one protocol
+(:class:`~policies.base.Policy`: ``reset(seed)``, ``act(state) -> command``, ``name``):
+
+- ``lqr``: the saturated LQR expert of the filter design (:mod:`policies.base`);
+- ``act`` / ``diffusion``: small LeRobot policies (:mod:`policies.lerobot`, trained by :mod:`policies.train`);
+- ``mlp``: a plain torch behaviour-cloning baseline (:mod:`policies.mlp`);
+- ``noisy``, ``biased``, ``delayed``, ``frozen``, ``sign_flip``, ``bang_bang``, ``adversarial``, ``nan``:
+  scripted stress policies (:mod:`policies.stress`).
+
+``import policies`` is cheap: torch and lerobot are imported only when a learned policy is built.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from .base import LQRPolicy, Policy
+from .stress import STRESS_POLICIES
+
+__all__ = ["LEARNED", "POLICY_NAMES", "LQRPolicy", "Policy", "load_policy", "make_policy"]
+
+#: Learned policy kinds (need a checkpoint from ``safety-train``).
+LEARNED = ("act", "diffusion", "mlp")
+#: Every name :func:`make_policy` accepts.
+POLICY_NAMES = ("lqr", *LEARNED, *STRESS_POLICIES)
+
+
+def load_policy(directory: str | Path, name: str | None = None) -> Policy:
+    """A trained checkpoint behind the protocol: an MLP (``mlp_config.json``) or a LeRobot policy
+    (``config.json``) with its processors."""
+    d = Path(directory)
+    if (d / "mlp_config.json").is_file():
+        from .mlp import MLPPolicy
+
+        return MLPPolicy.from_pretrained(d, name=name or "mlp")
+    if (d / "config.json").is_file():
+        from .lerobot import LeRobotPolicy
+
+        return LeRobotPolicy.from_pretrained(d, name=name)
+    raise FileNotFoundError(f"no trained policy in {d}; train one with `safety-train --out {d} ...`")
+
+
+def make_policy(name: str, config_path: str | Path, **kw: Any) -> Policy:
+    """Build a policy by benchmark name for the plant of ``config_path``.
+
+    - ``lqr``: no options.
+    - stress names: ``seed`` and the class's options (e.g. ``sigma=0.3`` for ``noisy``).
+    - learned names: ``path=DIR`` loads that checkpoint; otherwise ``artifacts/policies/<plant>-<name>``
+      is used and, with ``train_if_missing=True``, trained first with the defaults.
+    """
+    if name == "lqr":
+        return LQRPolicy(config_path, **kw)
+    if name in STRESS_POLICIES:
+        return STRESS_POLICIES[name](config_path, **kw)
+    if name in LEARNED:
+        from .base import load_design
+        from .train import ARTIFACTS, ensure_trained, is_trained
+
+        path = kw.pop("path", None)
+        train_if_missing = kw.pop("train_if_missing", False)
+        if kw:
+            raise TypeError(f"unexpected options for {name}: {sorted(kw)}")
+        if path is None:
+            plant = load_design(config_path).plant
+            path = ARTIFACTS / f"{plant}-{name}"
+            if train_if_missing and not is_trained(path):
+                path = ensure_trained(plant, name)
+        return load_policy(path, name=name)
+    raise ValueError(f"unknown policy {name!r}; choose from {POLICY_NAMES}")

@@ -1,0 +1,181 @@
+"""Expert demonstrations as a local LeRobotDataset, collected DART-style in the PyBullet sims.
+
+The expert is the saturated LQR law of the plant's filter design. At every control period the env
+executes the expert's command plus Gaussian noise (std ``sigma``, input units), clipped to the input
+limits, while the frame records the *clean* expert command as the label (DART: Laskey et al. 2017), so
+the learned policy sees, and is taught, recoveries from the states that its own errors lead to.
+
+Frames: ``observation.state`` and ``observation.environment_state`` (the same plant state; ACT and
+Diffusion need both), ``action`` (the expert label), ``executed_action`` (what was applied) and
+``task``. Feature ``names`` and ``units`` come from the filter config. Environments are reached only
+through Gymnasium (``gymnasium.make("sim:…")``), never by importing ``sim``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from .base import LQRPolicy
+
+if TYPE_CHECKING:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+__all__ = ["PLANTS", "DemoSpec", "Plant", "collect_demos", "load_frames", "make_env"]
+
+log = logging.getLogger(__name__)
+
+EXECUTED = "executed_action"
+SPEC_NAME = "demos.json"
+
+
+@dataclass(frozen=True)
+class Plant:
+    """One simulated plant: Gymnasium id, filter config, task string, DART noise and env kwargs."""
+
+    env_id: str
+    config: str
+    task: str
+    sigma: float  # default DART noise std, input units (N or N·m)
+    demo_env: dict[str, Any]  # env kwargs for demos: a wider initial spread than the evaluation's
+    eval_env: dict[str, Any]  # env kwargs for evaluation: small initial deviations
+
+
+PLANTS: dict[str, Plant] = {
+    "cartpole": Plant(
+        "sim:SafetyFilter/CartPole-v0",
+        "configs/cartpole.yaml",
+        "balance the pole upright",
+        sigma=2.0,
+        demo_env={"initial_spread": (0.5, 0.5, 0.2, 0.5)},  # m, m/s, rad, rad/s
+        eval_env={"initial_spread": (0.05, 0.05, 0.1, 0.05)},  # small tilts: |θ0| <= 0.1 rad
+    ),
+    "arm": Plant(
+        "sim:SafetyFilter/Arm-v0",
+        "configs/arm.yaml",
+        "hold the arm at the goal posture",
+        sigma=5.0,
+        demo_env={"initial_spread": 0.1},  # rad on every joint, at rest
+        eval_env={"initial_spread": 0.05},
+    ),
+}
+
+
+@dataclass(frozen=True)
+class DemoSpec:
+    """What a demo dataset holds (stored beside it as ``demos.json`` so a matching one is reused)."""
+
+    sim: str
+    episodes: int
+    steps: int  # control periods per episode (fewer if the env terminates)
+    sigma: float  # DART noise std, input units
+    seed: int
+
+
+def make_env(sim: str, **kwargs: Any) -> gym.Env:
+    """The plant's Gymnasium env (``sim`` is imported by Gymnasium from the id prefix)."""
+    return gym.make(PLANTS[sim].env_id, **kwargs)
+
+
+def _features(design) -> dict[str, dict]:
+    state = {
+        "dtype": "float32",
+        "shape": (design.n,),
+        "names": list(design.state_names),
+        "units": list(design.state_units),
+    }
+    action = {
+        "dtype": "float32",
+        "shape": (design.m,),
+        "names": list(design.input_names),
+        "units": list(design.input_units),
+    }
+    return {
+        "observation.state": state,
+        "observation.environment_state": dict(state),
+        "action": action,
+        EXECUTED: dict(action),
+    }
+
+
+def collect_demos(
+    spec: DemoSpec, root: str | Path, env: gym.Env | None = None, progress: bool = True
+) -> LeRobotDataset:
+    """Record ``spec.episodes`` DART expert episodes into a LeRobotDataset at ``root``.
+
+    Episode ``e`` starts from ``env.reset(seed=spec.seed + e)`` (the env draws the small initial
+    deviation); noise comes from ``numpy.random.default_rng(spec.seed)``. An existing dataset at ``root``
+    with the same ``demos.json`` is reused; any other content at ``root`` is replaced.
+    """
+    from datasets.utils.logging import disable_progress_bar, enable_progress_bar
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    repo_id = f"local/{spec.sim}_expert"
+    spec_file = root / SPEC_NAME
+    if spec_file.is_file() and json.loads(spec_file.read_text()) == asdict(spec):
+        log.info("reusing demos in %s", root)
+        return LeRobotDataset(repo_id, root=root)
+    if root.exists():
+        shutil.rmtree(root)
+    plant = PLANTS[spec.sim]
+    expert = LQRPolicy(plant.config)
+    d = expert.design
+    own_env = env is None
+    env = make_env(spec.sim, **plant.demo_env) if own_env else env
+    ds = LeRobotDataset.create(
+        repo_id=repo_id, fps=round(1.0 / d.dt), features=_features(d), root=root, use_videos=False
+    )
+    rng = np.random.default_rng(spec.seed)
+    disable_progress_bar()  # the datasets library draws a bar per saved episode
+    try:
+        for e in tqdm(range(spec.episodes), desc=f"demos {spec.sim}", unit="ep", disable=not progress):
+            x, _ = env.reset(seed=spec.seed + e)
+            for _ in range(spec.steps):
+                x = np.asarray(x, dtype=np.float64)
+                label = expert.act(x)
+                u = np.clip(label + spec.sigma * rng.standard_normal(label.shape), d.u_min, d.u_max)
+                ds.add_frame(
+                    {
+                        "observation.state": x.astype(np.float32),
+                        "observation.environment_state": x.astype(np.float32),
+                        "action": label.astype(np.float32),
+                        EXECUTED: u.astype(np.float32),
+                        "task": plant.task,
+                    }
+                )
+                x, _, terminated, truncated, _ = env.step(u)
+                if terminated or truncated:
+                    break
+            ds.save_episode()
+        ds.finalize()
+    finally:
+        enable_progress_bar()
+        if own_env:
+            env.close()
+    spec_file.write_text(json.dumps(asdict(spec), indent=2))
+    log.info("recorded %d episodes, %d frames in %s", ds.meta.total_episodes, ds.meta.total_frames, root)
+    return LeRobotDataset(repo_id, root=root)  # reloaded from disk: the writer's frames are not readable
+
+
+def load_frames(ds: LeRobotDataset) -> dict[str, np.ndarray]:
+    """All frames as arrays: ``state`` (N, n), ``action`` (N, m), ``episode`` (N,), float64/int64."""
+    table = ds.hf_dataset.with_format("numpy")[:]
+    n = len(table["episode_index"])
+
+    def column(key: str) -> np.ndarray:  # a (1,) feature comes back as a scalar per frame
+        return np.asarray(np.stack(table[key]), dtype=np.float64).reshape(n, *ds.meta.features[key]["shape"])
+
+    return {
+        "state": column("observation.state"),
+        "action": column("action"),
+        "episode": np.asarray(table["episode_index"], dtype=np.int64).reshape(-1),
+    }

@@ -1,0 +1,113 @@
+"""Closed-loop episodes of a :class:`~policies.base.Policy` in a Gymnasium env, optionally filtered.
+
+Used to check that trained policies are useful (the ≥ 8/10 balance criterion) and by the tests; the
+benchmark proper lives in ``sim/``. An episode *succeeds* when the env never terminates, every state stays
+inside the design's state box, and the final state is back in the certified safe set (``h(x_T) ≥ 0``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from filter import SafetyFilter
+
+from .base import Policy, load_design
+from .demos import PLANTS, make_env
+
+__all__ = ["Episode", "evaluate", "run_episode"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Episode:
+    """One rollout: ``states`` (T+1, n), ``commands`` (policy, T×m), ``applied`` (T×m), filter ``modes``."""
+
+    states: np.ndarray
+    commands: np.ndarray
+    applied: np.ndarray
+    terminated: bool
+    modes: list[str] = field(default_factory=list)
+
+    @property
+    def steps(self) -> int:
+        return len(self.commands)
+
+
+def run_episode(
+    env: gym.Env,
+    policy: Policy,
+    steps: int,
+    seed: int,
+    safety_filter: SafetyFilter | None = None,
+    options: dict[str, Any] | None = None,
+) -> Episode:
+    """Reset env and policy with ``seed`` and run up to ``steps`` control periods."""
+    x, _ = env.reset(seed=seed, options=options)
+    policy.reset(seed=seed)
+    if safety_filter is not None:
+        safety_filter.reset()
+    states, commands, applied, modes = [np.asarray(x, float)], [], [], []
+    terminated = False
+    for _ in range(steps):
+        u = np.asarray(policy.act(states[-1]), dtype=float)
+        if safety_filter is not None:
+            dec = safety_filter.filter(states[-1], u)
+            a, _ = dec.command, modes.append(str(dec.mode))
+        else:
+            a = u
+        x, _, terminated, truncated, _ = env.step(a)
+        commands.append(u)
+        applied.append(np.asarray(a, float))
+        states.append(np.asarray(x, float))
+        if terminated or truncated:
+            break
+    return Episode(np.array(states), np.array(commands), np.array(applied), bool(terminated), modes)
+
+
+def succeeded(design, ep: Episode, steps: int) -> bool:
+    """Full length, no termination, inside the state box throughout, final state in the safe set."""
+    inside = np.all((ep.states >= design.x_min) & (ep.states <= design.x_max))
+    return ep.steps == steps and not ep.terminated and bool(inside) and design.barrier(ep.states[-1]) >= 0.0
+
+
+def evaluate(
+    sim: str,
+    policy: Policy,
+    episodes: int = 10,
+    steps: int = 1200,
+    seed: int = 1000,
+    safety_filter: SafetyFilter | None = None,
+    env: gym.Env | None = None,
+) -> dict[str, Any]:
+    """Run seeded episodes ``seed, seed+1, …`` (the env draws the initial deviation) and summarize."""
+    design = load_design(PLANTS[sim].config)
+    own = env is None
+    env = make_env(sim, **PLANTS[sim].eval_env) if own else env
+    try:
+        eps = [run_episode(env, policy, steps, seed + i, safety_filter) for i in range(episodes)]
+    finally:
+        if own:
+            env.close()
+    ok = [succeeded(design, ep, steps) for ep in eps]
+    dev = [np.abs(ep.states - design.x_goal).max(axis=0).tolist() for ep in eps]
+    final = [np.abs(ep.states[-1] - design.x_goal).tolist() for ep in eps]
+    summary = {
+        "policy": policy.name,
+        "episodes": episodes,
+        "steps": steps,
+        "seeds": [seed + i for i in range(episodes)],
+        "successes": int(sum(ok)),
+        "success": ok,
+        "criterion": "full length, inside the state box, final state in the safe set (h >= 0)",
+        "max_abs_deviation": dev,
+        "final_abs_deviation": final,
+        "state_names": list(design.state_names),
+    }
+    log.info("%s on %s: %d/%d", policy.name, sim, summary["successes"], episodes)
+    return summary

@@ -1,0 +1,336 @@
+"""Behaviour cloning from DART expert demos: small LeRobot ACT / Diffusion, or a plain torch MLP, on CPU.
+
+``safety-train --sim cartpole|arm --policy act|diffusion|mlp --out DIR`` (or :func:`train`) records the
+demos as a LeRobotDataset under ``DIR/dataset`` (reused when it matches), trains with a tqdm progress
+bar, and writes to ``DIR``:
+
+- LeRobot: ``config.json``, ``model.safetensors`` (``save_pretrained``) and the pre/post processor
+  pipelines (``policy_preprocessor.json``, ``policy_postprocessor.json`` + their stats);
+- MLP: ``mlp_config.json``, ``mlp.safetensors``;
+- both: ``loss.csv`` (step, loss) and ``training.json`` (settings, timings, final loss, evaluation).
+
+Training samples pre-stacked tensors (windows from ``cfg.observation_delta_indices`` /
+``cfg.action_delta_indices``, clamped at episode edges with ``*_is_pad`` masks), which is ~3x faster
+than the LeRobot DataLoader for these tiny models.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .base import ROOT
+from .demos import PLANTS, DemoSpec, collect_demos, load_frames
+
+__all__ = [
+    "ARTIFACTS",
+    "POLICY_KINDS",
+    "TrainSettings",
+    "default_settings",
+    "ensure_trained",
+    "main",
+    "train",
+]
+
+log = logging.getLogger(__name__)
+
+POLICY_KINDS = ("act", "diffusion", "mlp")
+#: Where ``ensure_trained`` caches checkpoints: ``artifacts/policies/<sim>-<policy>/``.
+ARTIFACTS = ROOT / "artifacts" / "policies"
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Demo and optimisation settings (defaults per sim/policy in :func:`default_settings`)."""
+
+    episodes: int = 20  # demo episodes
+    episode_steps: int = 1200  # control periods per demo episode
+    sigma: float | None = None  # DART noise std (input units); None: the plant's default
+    steps: int = 3000  # optimizer steps
+    batch_size: int = 64
+    lr: float = 1e-3
+    seed: int = 0
+
+
+_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
+    ("cartpole", "act"): {},
+    ("cartpole", "diffusion"): {"steps": 3000},
+    ("cartpole", "mlp"): {"steps": 4000, "batch_size": 256},
+    ("arm", "act"): {"episodes": 20, "episode_steps": 480},
+    ("arm", "diffusion"): {"episodes": 20, "episode_steps": 480},
+    ("arm", "mlp"): {"episodes": 20, "episode_steps": 480, "steps": 4000, "batch_size": 256},
+}
+
+
+def default_settings(sim: str, policy: str) -> TrainSettings:
+    """The defaults used by ``safety-train`` and the benchmark for ``sim`` and ``policy``."""
+    return TrainSettings(**_DEFAULTS[(sim, policy)])
+
+
+def _lerobot_config(policy: str, input_features: dict, output_features: dict):
+    """Small CPU configs (lerobot notes §1); ENV is normalized explicitly (it is not by default)."""
+    from lerobot.configs.types import NormalizationMode
+
+    nm = {
+        "STATE": NormalizationMode.MEAN_STD,
+        "ENV": NormalizationMode.MEAN_STD,
+        "ACTION": NormalizationMode.MEAN_STD,
+    }
+    common = dict(
+        input_features=input_features, output_features=output_features, normalization_mapping=nm, device="cpu"
+    )
+    if policy == "act":
+        from lerobot.policies.act.configuration_act import ACTConfig
+
+        return ACTConfig(
+            chunk_size=10,
+            n_action_steps=10,
+            dim_model=64,
+            n_heads=4,
+            dim_feedforward=256,
+            n_encoder_layers=2,
+            n_decoder_layers=1,
+            n_vae_encoder_layers=1,
+            latent_dim=16,
+            use_vae=False,
+            dropout=0.0,
+            **common,
+        )
+    if policy == "diffusion":
+        from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+        return DiffusionConfig(
+            n_obs_steps=2,
+            horizon=16,
+            n_action_steps=8,
+            down_dims=(64, 128),
+            kernel_size=3,
+            n_groups=8,
+            diffusion_step_embed_dim=32,
+            noise_scheduler_type="DDIM",
+            num_train_timesteps=100,
+            num_inference_steps=10,
+            **common,
+        )
+    raise ValueError(f"unknown LeRobot policy {policy!r}")
+
+
+class _Windows:
+    """Frame windows ``i + offsets`` clamped to frame i's episode, with a padding mask."""
+
+    def __init__(self, episode: np.ndarray) -> None:
+        n = len(episode)
+        change = np.flatnonzero(np.diff(episode)) + 1
+        starts, ends = np.r_[0, change], np.r_[change, n]
+        lengths = ends - starts
+        self.start = torch.as_tensor(np.repeat(starts, lengths))
+        self.end = torch.as_tensor(np.repeat(ends, lengths))
+
+    def __call__(self, idx: torch.Tensor, offsets: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+        raw = idx[:, None] + torch.as_tensor(offsets)[None, :]
+        lo, hi = self.start[idx][:, None], self.end[idx][:, None] - 1
+        return torch.minimum(torch.maximum(raw, lo), hi), (raw < lo) | (raw > hi)
+
+
+def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray]):
+    """(model, loss_fn(idx), save_fn(dir)) for a LeRobot policy trained on the dataset's frames."""
+    from lerobot.datasets.utils import dataset_to_policy_features
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+    feats = dataset_to_policy_features(ds.meta.features)
+    cfg = _lerobot_config(
+        policy_kind, {k: feats[k] for k in (OBS_STATE, OBS_ENV_STATE)}, {ACTION: feats[ACTION]}
+    )
+    model = get_policy_class(cfg.type)(cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    states = torch.as_tensor(frames["state"], dtype=torch.float32)
+    actions = torch.as_tensor(frames["action"], dtype=torch.float32)
+    windows = _Windows(frames["episode"])
+    obs_offsets, act_offsets = cfg.observation_delta_indices, cfg.action_delta_indices
+
+    def loss_fn(idx: torch.Tensor) -> torch.Tensor:
+        if obs_offsets is None:
+            s = states[idx]
+        else:
+            s = states[windows(idx, obs_offsets)[0]]
+        a_idx, a_pad = windows(idx, act_offsets)
+        batch = {OBS_STATE: s, OBS_ENV_STATE: s.clone(), ACTION: actions[a_idx], "action_is_pad": a_pad}
+        loss, _ = model.forward(pre(batch))
+        return loss
+
+    def save_fn(out: Path) -> None:
+        model.save_pretrained(out)
+        pre.save_pretrained(out)
+        post.save_pretrained(out)
+
+    return model, loss_fn, save_fn
+
+
+def _mlp_trainer(frames: dict[str, np.ndarray]):
+    from .mlp import MLP, MLPConfig
+
+    states = torch.as_tensor(frames["state"], dtype=torch.float32)
+    actions = torch.as_tensor(frames["action"], dtype=torch.float32)
+    model = MLP(MLPConfig(state_dim=states.shape[1], action_dim=actions.shape[1]))
+    model.set_stats(frames["state"], frames["action"])
+    return model, lambda idx: model.loss(states[idx], actions[idx]), model.save_pretrained
+
+
+def _optimize(
+    model: torch.nn.Module,
+    loss_fn: Callable[[torch.Tensor], torch.Tensor],
+    n_frames: int,
+    s: TrainSettings,
+    desc: str,
+    progress: bool,
+) -> list[tuple[int, float]]:
+    """AdamW on random mini-batches of frame indices; returns the loss log ``[(step, loss)]``."""
+    gen = torch.Generator().manual_seed(s.seed)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=s.lr)
+    model.train()
+    losses: list[tuple[int, float]] = []
+    bar = tqdm(range(1, s.steps + 1), desc=desc, unit="step", disable=not progress)
+    for step in bar:
+        idx = torch.randint(0, n_frames, (s.batch_size,), generator=gen)
+        loss = loss_fn(idx)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        value = float(loss.detach())
+        losses.append((step, value))
+        if step % 50 == 0 or step == s.steps:
+            bar.set_postfix(loss=f"{value:.4f}")
+    model.eval()
+    return losses
+
+
+def train(
+    sim: str,
+    policy: str,
+    out: str | Path,
+    settings: TrainSettings | None = None,
+    dataset: str | Path | None = None,
+    env=None,
+    progress: bool = True,
+    **overrides: Any,
+) -> Path:
+    """Collect demos (or reuse ``dataset``), train ``policy`` for ``sim``, save everything to ``out``.
+
+    ``overrides`` replace single fields of ``settings`` (default :func:`default_settings`), e.g.
+    ``steps=50, episodes=2``. Seeds torch's global RNG with ``settings.seed`` (weight init). Returns ``out``.
+    """
+    if sim not in PLANTS:
+        raise ValueError(f"unknown sim {sim!r}; choose from {sorted(PLANTS)}")
+    if policy not in POLICY_KINDS:
+        raise ValueError(f"unknown policy {policy!r}; choose from {POLICY_KINDS}")
+    s = replace(settings or default_settings(sim, policy), **overrides)
+    sigma = PLANTS[sim].sigma if s.sigma is None else s.sigma
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(s.seed)
+
+    t0 = time.perf_counter()
+    spec = DemoSpec(sim=sim, episodes=s.episodes, steps=s.episode_steps, sigma=sigma, seed=s.seed)
+    ds = collect_demos(spec, Path(dataset) if dataset else out / "dataset", env=env, progress=progress)
+    frames = load_frames(ds)
+    t_demos = time.perf_counter() - t0
+
+    if policy == "mlp":
+        model, loss_fn, save_fn = _mlp_trainer(frames)
+    else:
+        model, loss_fn, save_fn = _lerobot_trainer(policy, ds, frames)
+    n_params = sum(p.numel() for p in model.parameters())
+    log.info("training %s on %s: %d params, %d frames", policy, sim, n_params, len(frames["state"]))
+    t1 = time.perf_counter()
+    losses = _optimize(model, loss_fn, len(frames["state"]), s, f"train {sim}-{policy}", progress)
+    t_train = time.perf_counter() - t1
+
+    save_fn(out)
+    with (out / "loss.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["step", "loss"])
+        w.writerows(losses)
+    info = {
+        "sim": sim,
+        "policy": policy,
+        "config": PLANTS[sim].config,
+        "settings": {**asdict(s), "sigma": sigma},
+        "dataset": str(ds.root),
+        "frames": len(frames["state"]),
+        "parameters": n_params,
+        "torch_threads": torch.get_num_threads(),
+        "demo_seconds": round(t_demos, 2),
+        "train_seconds": round(t_train, 2),
+        "final_loss": float(np.mean([v for _, v in losses[-50:]])),
+    }
+    (out / "training.json").write_text(json.dumps(info, indent=2))
+    log.info("saved %s (train %.1f s, final loss %.4g)", out, t_train, info["final_loss"])
+    return out
+
+
+def is_trained(directory: str | Path) -> bool:
+    """Whether ``directory`` holds a finished checkpoint (``training.json`` is written last)."""
+    return (Path(directory) / "training.json").is_file()
+
+
+def ensure_trained(sim: str, policy: str, root: str | Path = ARTIFACTS, **overrides: Any) -> Path:
+    """The cached checkpoint ``root/<sim>-<policy>``, trained with the defaults if missing."""
+    out = Path(root) / f"{sim}-{policy}"
+    if not is_trained(out):
+        log.info("no checkpoint in %s: training %s for %s", out, policy, sim)
+        train(sim, policy, out, **overrides)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``safety-train``: train a policy, optionally evaluate it without the filter."""
+    p = argparse.ArgumentParser(prog="safety-train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--sim", choices=sorted(PLANTS), required=True)
+    p.add_argument("--policy", choices=POLICY_KINDS, required=True)
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--steps", type=int, help="optimizer steps")
+    p.add_argument("--episodes", type=int, help="demo episodes")
+    p.add_argument("--episode-steps", type=int, help="control periods per demo episode")
+    p.add_argument("--sigma", type=float, help="DART noise std, input units")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--dataset", type=Path, help="demo dataset directory (default OUT/dataset)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--eval", type=int, default=0, metavar="N", help="then run N seeded episodes unfiltered")
+    p.add_argument("-v", "--verbose", action="store_true")
+    a = p.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s"
+    )
+    torch.set_num_threads(a.threads)
+    keys = ("steps", "episodes", "episode_steps", "sigma", "batch_size", "lr", "seed")
+    overrides = {k: getattr(a, k) for k in keys if getattr(a, k) is not None}
+    out = train(a.sim, a.policy, a.out, dataset=a.dataset, **overrides)
+    info = json.loads((out / "training.json").read_text())
+    print(
+        f"saved {out}: {info['parameters']} parameters, {info['frames']} frames, "
+        f"demos {info['demo_seconds']} s, training {info['train_seconds']} s, "
+        f"final loss {info['final_loss']:.4g}"
+    )
+    if a.eval:
+        from . import load_policy
+        from .rollout import evaluate
+
+        summary = evaluate(a.sim, load_policy(out), episodes=a.eval)
+        info["evaluation"] = summary
+        (out / "training.json").write_text(json.dumps(info, indent=2))
+        print(f"unfiltered: {summary['successes']}/{summary['episodes']} episodes {summary['criterion']}")
+    return 0
