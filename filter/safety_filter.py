@@ -24,6 +24,7 @@ exact condition — never an unverified QP output.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -81,14 +82,14 @@ _REASONS = list(Reason)
 _REASON_CODES = {r: i for i, r in enumerate(_REASONS)}
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Decision:
     """One control period's outcome. Commands in input units; barrier values in units of ``V``.
 
     ``barrier`` is h(x); ``barrier_next`` the predicted h(x⁺) under ``command`` on the discrete
     model, ``raw_barrier_next`` the same under the raw command (nan if malformed or if the state
     is); ``correction = ‖command − u_π‖₂`` (nan for a malformed command); ``solve_time_us`` is the
-    whole decision's wall time in µs.
+    whole decision's wall time in µs. Treat it as read-only (not frozen only for speed).
     """
 
     command: np.ndarray
@@ -109,6 +110,7 @@ class Decision:
 
 
 _NAN = float("nan")
+_PASS, _FALLBACK, _OK = Mode.PASS, Mode.FALLBACK, Reason.OK  # enum attribute access is slow in 3.11
 
 
 class SafetyFilter:
@@ -120,14 +122,14 @@ class SafetyFilter:
         d = self.design
         self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma)
         self._qp = Projection(d.W)
-        self._du_lo = d.u_min - d.u_goal
-        self._du_hi = d.u_max - d.u_goal
+        self._bounds = (d.u_min.tolist(), d.u_max.tolist())
         self._safe_state_command = np.clip(d.u_goal, d.u_min, d.u_max)
         rl = config.barrier.rate_limit
         self._rate = None if rl is None else np.array(rl, dtype=float)
         self._threshold = config.fallback.threshold
         self._hysteresis = config.fallback.hysteresis
         self._refinements = config.barrier.refinements
+        self._forms = _StepForms(d)
         self.reset()
 
     @classmethod
@@ -140,62 +142,73 @@ class SafetyFilter:
         self._latched = False
         self._acceptable_streak = 0
         self._last_command: np.ndarray | None = None
-        self.counters = {"mode": Counter(), "reason": Counter()}
+        self._mode_counts: Counter[Mode] = Counter()
+        self._reason_counts: Counter[Reason] = Counter()
+
+    @property
+    def counters(self) -> dict[str, dict[str, int]]:
+        """Decisions since the last reset, per mode and per reason."""
+        return {
+            "mode": {m.value: n for m, n in self._mode_counts.items()},
+            "reason": {r.value: n for r, n in self._reason_counts.items()},
+        }
 
     # ------------------------------------------------------------------------------------------
     def filter(self, state, command) -> Decision:
         """Decide the command to apply at ``state`` for the policy's ``command`` (absolute units)."""
         t0 = time.perf_counter_ns()
         d = self.design
-        x = _vector(state, d.n)
+        x, u_pi = _vector(state, d.n), _vector(command, d.m)
         if x is None:
             return self._finish(t0, self._safe_state_command, Mode.FALLBACK, Reason.BAD_STATE)
-        e = x - d.x_goal
-        h = self._barrier.h(e)
-        u_lqr = np.clip(d.u_goal - d.K @ e, d.u_min, d.u_max)
-        u_pi = _vector(command, d.m)
-        if u_pi is None:
-            return self._fallback(t0, u_lqr, Reason.BAD_COMMAND, h, e)
-        cond = self._barrier.condition(e, h)
-        du_pi = u_pi - d.u_goal
-        q_pi = cond.q(du_pi)
-        raw_next = (1.0 - self._barrier.gamma) * h - q_pi
+        h, raw_next, dev2, Ke = self._forms.evaluate(x, u_pi)
+        if not math.isfinite(h):
+            return self._finish(t0, self._safe_state_command, _FALLBACK, Reason.BAD_STATE)
+        u_lqr = d.u_goal - Ke  # unsaturated inside S by construction of the level
         if h < 0.0:
-            return self._fallback(t0, u_lqr, Reason.OUTSIDE_SET, h, e, u_pi, raw_next)
-        diff = u_pi - u_lqr
-        if float(diff @ (d.W @ diff)) > self._threshold**2:
-            return self._fallback(t0, u_lqr, Reason.DEVIATION, h, e, u_pi, raw_next)
+            u_lqr = np.minimum(np.maximum(u_lqr, d.u_min), d.u_max)
+        if not math.isfinite(raw_next):
+            return self._fallback(t0, x, u_lqr, Reason.BAD_COMMAND, h)
+        if h < 0.0:
+            return self._fallback(t0, x, u_lqr, Reason.OUTSIDE_SET, h, u_pi, raw_next)
+        if dev2 > self._threshold**2:
+            return self._fallback(t0, x, u_lqr, Reason.DEVIATION, h, u_pi, raw_next)
         if self._latched:
             self._acceptable_streak += 1
             if self._acceptable_streak <= self._hysteresis:
-                return self._fallback(t0, u_lqr, Reason.HYSTERESIS, h, e, u_pi, raw_next)
+                return self._fallback(t0, x, u_lqr, Reason.HYSTERESIS, h, u_pi, raw_next)
             self._latched = False
         lo, hi = self._box()
-        if q_pi <= 0.0 and (du_pi >= lo).all() and (du_pi <= hi).all():
-            return self._finish(t0, u_pi, Mode.PASS, Reason.OK, h, raw_next, raw_next, u_pi, u_lqr)
-        du, status, iters = self._project(cond, du_pi, u_lqr - d.u_goal, lo, hi)
+        if raw_next >= (1.0 - self._barrier.gamma) * h and _inside(u_pi.tolist(), lo, hi):
+            return self._finish(t0, u_pi, _PASS, _OK, h, raw_next, raw_next, u_pi, u_lqr)
+        cond = self._barrier.condition(x - d.x_goal, h)
+        du_lo, du_hi = np.array(lo) - d.u_goal, np.array(hi) - d.u_goal
+        du, status, iters = self._project(cond, u_pi - d.u_goal, u_lqr - d.u_goal, du_lo, du_hi)
         if du is None:
-            return self._fallback(t0, u_lqr, Reason.SOLVER_FAILURE, h, e, u_pi, raw_next, status, iters)
-        u = du + d.u_goal
+            return self._fallback(t0, x, u_lqr, Reason.SOLVER_FAILURE, h, u_pi, raw_next, status, iters)
         nxt = (1.0 - self._barrier.gamma) * h - cond.q(du)
-        return self._finish(t0, u, Mode.PROJECT, Reason.PROJECTED, h, nxt, raw_next, u_pi, u_lqr, status, iters)
+        return self._finish(
+            t0, du + d.u_goal, Mode.PROJECT, Reason.PROJECTED, h, nxt, raw_next, u_pi, u_lqr, status, iters
+        )
 
     def fallback(self, state, reason: Reason) -> Decision:
         """The saturated LQR decision at ``state`` for an external ``reason`` (e.g. a stale command)."""
         t0 = time.perf_counter_ns()
         x = _vector(state, self.design.n)
-        if x is None:
+        h = _NAN if x is None else self._barrier.h(x - self.design.x_goal)
+        if not math.isfinite(h):
             return self._finish(t0, self._safe_state_command, Mode.FALLBACK, Reason.BAD_STATE)
-        e = x - self.design.x_goal
-        u_lqr = self.design.lqr(x)
-        return self._fallback(t0, u_lqr, reason, self._barrier.h(e), e)
+        return self._fallback(t0, x, self.design.lqr(x), reason, h)
 
     # ------------------------------------------------------------------------------------------
-    def _box(self) -> tuple[np.ndarray, np.ndarray]:
+    def _box(self) -> tuple[list[float], list[float]]:
+        """Input bounds this step (absolute units): the limits, tightened by the rate limit."""
         if self._rate is None or self._last_command is None:
-            return self._du_lo, self._du_hi
-        prev = self._last_command - self.design.u_goal
-        return np.maximum(self._du_lo, prev - self._rate), np.minimum(self._du_hi, prev + self._rate)
+            return self._bounds
+        d = self.design
+        lo = np.maximum(d.u_min, self._last_command - self._rate)
+        hi = np.minimum(d.u_max, self._last_command + self._rate)
+        return lo.tolist(), hi.tolist()
 
     def _project(self, cond, du_pi, du_lqr, lo, hi):
         """Tangent-QP refinements made exact by the closed-form blend (module docstring)."""
@@ -219,9 +232,9 @@ class SafetyFilter:
                 break
         return best, status, iters
 
-    def _fallback(self, t0, u_lqr, reason, h, e, u_pi=None, raw_next=_NAN, status="not_run", iters=0):
-        du = u_lqr - self.design.u_goal
-        nxt = (1.0 - self._barrier.gamma) * h - self._barrier.condition(e, h).q(du)
+    def _fallback(self, t0, x, u_lqr, reason, h, u_pi=None, raw_next=_NAN, status="not_run", iters=0):
+        d = self.design
+        nxt = d.barrier(d.step(x, u_lqr))
         return self._finish(t0, u_lqr, Mode.FALLBACK, reason, h, nxt, raw_next, u_pi, u_lqr, status, iters)
 
     def _finish(
@@ -239,32 +252,74 @@ class SafetyFilter:
         iters: int = 0,
     ) -> Decision:
         self._last_command = u
-        if mode is Mode.FALLBACK and reason is not Reason.HYSTERESIS:
+        if mode is _FALLBACK and reason is not Reason.HYSTERESIS:
             self._latched, self._acceptable_streak = True, 0
-        self.counters["mode"][mode.value] += 1
-        self.counters["reason"][reason.value] += 1
-        correction = _NAN if u_pi is None else float(np.linalg.norm(u - u_pi))
-        return Decision(
-            command=u,
-            mode=mode,
-            reason=reason,
-            barrier=h,
-            barrier_next=nxt,
-            raw_barrier_next=raw_next,
-            correction=correction,
-            lqr_command=u if u_lqr is None else u_lqr,
-            solver_status=status,
-            solver_iterations=iters,
-            solve_time_us=(time.perf_counter_ns() - t0) / 1e3,
+        self._mode_counts[mode] += 1
+        self._reason_counts[reason] += 1
+        if u_pi is None:
+            correction = _NAN
+        elif mode is _PASS:
+            correction = 0.0
+        else:
+            r = u - u_pi
+            correction = math.sqrt(float(r.dot(r)))
+        return Decision(  # positional: keyword construction costs microseconds here
+            u,
+            mode,
+            reason,
+            h,
+            nxt,
+            raw_next,
+            correction,
+            u if u_lqr is None else u_lqr,
+            status,
+            iters,
+            (time.perf_counter_ns() - t0) / 1e3,
         )
 
 
+class _StepForms:
+    """The per-step quadratic forms of the fast path, stacked so that one product gives them all.
+
+    With ``z = [x̃; ũ_π]``: ``V(x̃)``, the predicted ``V(x̃⁺) = zᵀHz`` (H from ``[A_d B_d]ᵀP[A_d B_d]``),
+    the squared deviation ``‖ũ_π + Kx̃‖²_W`` from the unsaturated LQR command, and ``Kx̃``.
+    Inside S the LQR command is unsaturated by construction of the level, so there the
+    deviation from the saturated command is exactly this one.
+    """
+
+    def __init__(self, d: Design):
+        n, m = d.n, d.m
+        AB = np.hstack([d.A_d, d.B_d])
+        KI = np.hstack([d.K, np.eye(m)])
+        self._n, self._N = n, n + m
+        self._M = np.vstack(
+            [AB.T @ d.P @ AB, np.hstack([d.P, np.zeros((n, m))]), KI.T @ d.W @ KI, np.hstack([d.K, np.zeros((m, m))])]
+        )
+        self._z = np.empty(n + m)
+        self._z_goal = np.concatenate([d.x_goal, d.u_goal])
+        self._d = d
+
+    def evaluate(self, x: np.ndarray, u_pi: np.ndarray | None) -> tuple[float, float, float, np.ndarray]:
+        """``(h, h⁺ under u_π, ‖u_π − u_lqr‖²_W, Kx̃)``; the middle two are nan if u_π is None."""
+        n, N, z, d = self._n, self._N, self._z, self._d
+        z[:n] = x
+        z[n:] = _NAN if u_pi is None else u_pi
+        z -= self._z_goal
+        y = self._M.dot(z)
+        c = d.level.c
+        h = c - float(z[:n].dot(y[N : N + n]))
+        return h, c - float(z.dot(y[:N])), float(z.dot(y[N + n : 2 * N + n])), y[2 * N + n :]
+
+
+def _inside(v: list[float], lo: list[float], hi: list[float]) -> bool:
+    """``lo ≤ v ≤ hi`` element-wise (Python floats: faster than numpy for a handful of inputs)."""
+    return all(a <= b <= c for a, b, c in zip(lo, v, hi, strict=True))
+
+
 def _vector(v, size: int) -> np.ndarray | None:
-    """``v`` as a finite float vector of ``size`` entries, or None."""
+    """``v`` copied as a float vector of ``size`` entries, or None (finiteness is checked by the caller)."""
     try:
         a = np.array(v, dtype=float).reshape(-1)
     except (TypeError, ValueError):
         return None
-    if a.shape[0] != size or not np.isfinite(a).all():
-        return None
-    return a
+    return a if a.shape[0] == size else None
