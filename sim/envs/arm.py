@@ -46,7 +46,9 @@ class ArmEnv(SafetyEnv):
     the table; the base resting on it does not count). By default ``joint_position`` and
     ``table_contact`` terminate the episode. Truncation after ``max_episode_steps`` (default 5 s).
     Initial state: ``initial_state`` kwarg, else q* plus uniform noise of ±``initial_spread`` rad
-    on every joint, at rest. ``info`` adds ``cube_position`` (m, world), ``cube_orientation``
+    on every joint, at rest (the default 0.01 rad keeps it inside the safe set of ``configs/arm.yaml``,
+    whose position extent at rest is 0.016 rad or more in every direction). ``info`` adds
+    ``cube_position`` (m, world), ``cube_orientation``
     (quaternion xyzw, world), ``position_margin`` (rad, min distance to a joint limit) and
     ``velocity_ratio`` (max |q̇_j| / limit_j).
     """
@@ -71,7 +73,7 @@ class ArmEnv(SafetyEnv):
         physics_substeps: int = 1,
         max_episode_steps: int = 1200,
         initial_state: ArrayLike | None = None,
-        initial_spread: float = 0.05,
+        initial_spread: float = 0.01,
         perturbations: Sequence[Perturbation] = (),
         terminate_on: Sequence[str] | None = None,
         render_mode: str | None = "rgb_array",
@@ -111,11 +113,6 @@ class ArmEnv(SafetyEnv):
     @property
     def x_goal(self) -> np.ndarray:
         return np.r_[self.q_goal, np.zeros(7)]
-
-    @property
-    def u_goal(self) -> np.ndarray:
-        """Gravity compensation g(q*) (N·m), the equilibrium torque."""
-        return self.bias_torque(self.q_goal, np.zeros(7))
 
     def _pack(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         return np.concatenate([q, qd])

@@ -158,6 +158,13 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         """The goal (equilibrium) state x*, the centre of the initial distribution."""
         raise NotImplementedError
 
+    @property
+    def u_goal(self) -> np.ndarray:
+        """The equilibrium input u* at ``x_goal``: the actuated part of the gravity torque g(q*)
+        (gravity compensation; 0 for the upright cart-pole)."""
+        q, _ = self._unpack(self.x_goal)
+        return self._selection.T @ self.bias_torque(q, np.zeros(len(self.joints)))
+
     # -- perturbation interface ---------------------------------------------------------------------
     @property
     def time(self) -> float:
