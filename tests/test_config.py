@@ -1,0 +1,118 @@
+"""Configuration: the cart-pole file, Bryson weights, refusal of bad files by field, the design CLI."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from filter import ConfigError, load_config
+from filter.cli import main as cli_main
+from filter.design import design
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CARTPOLE = CONFIGS / "cartpole.yaml"
+
+
+def test_cartpole_analytic_model_includes_pole_inertia():
+    """Matches PyBullet's own central-difference linearization (numbers in notes/pybullet.md)."""
+    A, B = load_config(CARTPOLE).matrices()
+    np.testing.assert_allclose(A[1, 2], -0.71732, atol=1e-5)
+    np.testing.assert_allclose(A[3, 2], 15.78112, atol=5e-5)
+    np.testing.assert_allclose(B.ravel(), [0, 0.97557, 0, -1.46243], atol=1e-5)
+
+
+def test_bryson_weights():
+    Q, R, W = load_config(CARTPOLE).weights()
+    np.testing.assert_allclose(np.diag(Q), 1 / np.array([1.0, 1.0, 0.3, 1.0]) ** 2)
+    np.testing.assert_allclose(R, [[1 / 9]])
+    np.testing.assert_allclose(W, R)
+
+
+def test_cartpole_design_is_stable_and_bounded_by_a_limit():
+    d = design(load_config(CARTPOLE))
+    assert d.spectral_radius < 1
+    assert d.ctrb_rank == 4
+    assert d.level.c > 0 and d.level.c == pytest.approx(0.95 * d.level.c_max)
+    # every point of the ellipsoid respects the force limit through the LQR law
+    extent = np.sqrt(d.level.c * (d.K @ np.linalg.inv(d.P) @ d.K.T))
+    assert extent.item() <= 10.0 + 1e-9
+
+
+def _write(tmp_path, **changes) -> Path:
+    raw = yaml.safe_load(CARTPOLE.read_text())
+    for dotted, value in changes.items():
+        node = raw
+        *parents, leaf = dotted.split("__")
+        for key in parents:
+            node = node[key]
+        if value is ...:
+            del node[leaf]
+        else:
+            node[leaf] = value
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("changes", "field", "fragment"),
+    [
+        ({"dt": -0.01}, "dt", "greater than 0"),
+        ({"Q": [1.0, 2.0]}, "Q", "4x4"),
+        ({"R": {"bryson": [-1.0]}}, "R.bryson.0", "greater than 0"),
+        ({"fallback": ...}, "fallback", "required"),
+        ({"u_goal": [20.0]}, "u_goal", "inside input_limits"),
+        ({"model__cart_mass": 0}, "model.cart_mass", "greater than 0"),
+        ({"model__kind": "magic"}, "model", "kind"),
+        ({"barrier__gamma": 1.5}, "barrier.gamma", "less than or equal to 1"),
+        ({"state_limits__lower": [-2.4, None, -0.8]}, "state_limits", "lower has 3 entries but upper has 4"),
+        ({"input_limits__lower": [11.0]}, "input_limits", "not below upper"),
+        ({"colour": "blue"}, "colour", "Extra inputs"),
+        ({"service__robot": "a/b"}, "service.robot", "pattern"),
+    ],
+)
+def test_bad_config_names_its_field(tmp_path, changes, field, fragment):
+    with pytest.raises(ConfigError) as info:
+        load_config(_write(tmp_path, **changes))
+    text = str(info.value)
+    assert field in text and fragment in text, text
+
+
+def test_not_yaml_and_missing_file(tmp_path):
+    bad = tmp_path / "x.yaml"
+    bad.write_text("plant: [unclosed")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "missing.yaml")
+
+
+def test_matrix_model_and_model_file(tmp_path):
+    A, B = load_config(CARTPOLE).matrices()
+    (tmp_path / "model.json").write_text(json.dumps({"A": A.tolist(), "B": B.tolist(), "x_goal": [0, 0, 0, 0]}))
+    by_file = load_config(_write(tmp_path, model={"kind": "file", "path": "model.json"}, x_goal=None))
+    np.testing.assert_allclose(by_file.matrices()[0], A)
+    assert by_file.x_goal == [0, 0, 0, 0]
+    by_matrix = load_config(_write(tmp_path, model={"kind": "matrices", "A": A.tolist(), "B": B.tolist()}))
+    np.testing.assert_allclose(design(by_matrix).K, design(load_config(CARTPOLE)).K)
+    with pytest.raises(ConfigError, match="model.path"):
+        load_config(_write(tmp_path, model={"kind": "file", "path": "nowhere.json"}))
+
+
+def test_design_cli_text_and_json(capsys):
+    assert cli_main(["design", str(CARTPOLE)]) == 0
+    text = capsys.readouterr().out
+    assert "spectral radius" in text and "(stable)" in text and "barrier level" in text
+    assert cli_main(["design", str(CARTPOLE), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    for key in ("dt", "x_goal", "u_goal", "A_d", "B_d", "K", "P", "eigenvalues", "level", "binding"):
+        assert key in data
+    assert all(np.hypot(re, im) < 1 for re, im in data["eigenvalues"])
+    assert data["dt"] == pytest.approx(1 / 240)
+
+
+def test_design_cli_refuses_bad_config(tmp_path, capsys):
+    assert cli_main(["design", str(_write(tmp_path, dt=0))]) == 2
+    assert "dt" in capsys.readouterr().err
