@@ -1,0 +1,263 @@
+"""Sidecar clients over Zenoh: the policy's :class:`SafetyFilterClient`, the robot's :class:`RobotLink`.
+
+Both open their own loopback session that connects to the sidecar's endpoint (they listen nowhere) and
+must be closed (``with``), or the interpreter hangs at exit.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import time
+from pathlib import Path
+
+import zenoh
+from zenoh import handlers
+
+from .config import FilterConfig, ServiceConfig, load_config
+from .safety_filter import Decision
+from .wire import (
+    ErrorCode,
+    Keys,
+    Reply,
+    WireError,
+    decode_reply,
+    encode_command,
+    encode_request,
+    encode_state,
+)
+from .zenoh_config import TlsFiles, loopback_config, open_session
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_TIMEOUT = 0.1  # s
+
+
+class SidecarUnavailable(ConnectionError):
+    """No sidecar answered (none reachable, or no reply within the timeout)."""
+
+
+class RequestRefused(RuntimeError):
+    """The sidecar refused a request; ``error`` is its :class:`~filter.wire.WireError` (code + message)."""
+
+    def __init__(self, error: WireError):
+        super().__init__(
+            f"sidecar refused the request: {error.code.name.lower()} ({error.code}): {error.message}"
+        )
+        self.error = error
+
+
+class _Link:
+    """A session connected to one robot's sidecar. ``config_or_robot``: a FilterConfig, a YAML path, or a
+    robot name (then the sizes come from the sidecar's ``…/design`` and the endpoint defaults to
+    :data:`DEFAULT_ENDPOINT`). ``endpoint`` overrides the config's first listen endpoint; ``tls`` is this
+    client's own mTLS identity (required for a ``tls/`` endpoint); ``timeout`` bounds each reply, s."""
+
+    def __init__(
+        self,
+        config_or_robot: FilterConfig | str | Path,
+        endpoint: str | None = None,
+        *,
+        tls: TlsFiles | None = None,
+        timeout: float = DEFAULT_TIMEOUT,
+    ):
+        service, self._sizes = _resolve(config_or_robot)
+        self.endpoint = endpoint or (service.listen or service.connect or [DEFAULT_ENDPOINT])[0]
+        if self.endpoint.startswith("tls/") and tls is None:
+            raise ValueError(
+                f"{self.endpoint} is a TLS endpoint: pass tls=TlsFiles(ca, cert, key) (this client's)"
+            )
+        self.keys = Keys(service.robot)
+        self.timeout = timeout
+        self._seq = itertools.count(1)
+        config = loopback_config(
+            (),
+            [self.endpoint],
+            "peer",
+            tls=tls,
+            lease_ms=int(service.lease * 1000),
+            allow_non_loopback=service.allow_non_loopback,
+        )
+        self.session = open_session(config, allow_non_loopback=service.allow_non_loopback)
+
+    # sizes --------------------------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return self._load_sizes()[0]
+
+    @property
+    def m(self) -> int:
+        return self._load_sizes()[1]
+
+    def _load_sizes(self) -> tuple[int, int]:
+        if self._sizes is None:
+            d = self.design()
+            self._sizes = (len(d["states"]), len(d["inputs"]))
+        return self._sizes
+
+    # control plane ---------------------------------------------------------------------------
+    def wait(self, timeout: float = 10.0) -> None:
+        """Block until the sidecar's liveliness token is visible; SidecarUnavailable after ``timeout`` s."""
+        end = time.monotonic() + timeout
+        while True:
+            replies = self.session.liveliness().get(self.keys.sidecar_token, timeout=min(1.0, timeout))
+            if any(r.ok is not None for r in replies):
+                return
+            if time.monotonic() >= end:
+                raise SidecarUnavailable(self._unreachable(f"within {timeout:g} s"))
+            time.sleep(0.05)
+
+    def design(self) -> dict:
+        """The filter design as JSON (``Design.to_dict()``)."""
+        return json.loads(self._get(self.keys.design, None))
+
+    def status(self) -> dict:
+        """The sidecar's telemetry now (the same JSON as on ``…/status``)."""
+        return json.loads(self._get(self.keys.status, None))
+
+    def _get(self, key: str, payload: bytes | None) -> bytes:
+        replies = self.session.get(
+            key, payload=payload, timeout=self.timeout, consolidation=zenoh.ConsolidationMode.NONE
+        )
+        return _first_ok(replies, self._unreachable)
+
+    def _unreachable(self, detail: str) -> str:
+        return (
+            f"no sidecar for robot {self.keys.robot!r} answered {detail} via {self.endpoint} "
+            "(is `safety-filter serve` running with this robot and endpoint, and is this identity allowed?)"
+        )
+
+    def _stamp(self) -> tuple[int, int]:
+        return next(self._seq), time.monotonic_ns()
+
+    # lifetime ------------------------------------------------------------------------------------
+    def close(self) -> None:
+        if not self.session.is_closed():
+            self.session.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.close()
+
+
+class SafetyFilterClient(_Link):
+    """The policy's side. Request/reply: :meth:`filter`. Relay: :meth:`send_command` (the robot sends the
+    state); while the client is open it holds the policy liveliness token the relay watches."""
+
+    def __init__(self, config_or_robot, endpoint=None, *, tls=None, timeout=DEFAULT_TIMEOUT):
+        super().__init__(config_or_robot, endpoint, tls=tls, timeout=timeout)
+        s = self.session
+        self._querier = s.declare_querier(
+            self.keys.filter,
+            timeout=timeout,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
+        self._cmd_pub = s.declare_publisher(
+            self.keys.cmd_raw, express=True, priority=zenoh.Priority.REAL_TIME
+        )
+        self._token = s.liveliness().declare_token(f"{self.keys.prefix}/alive/policy/{s.zid()}")
+
+    def filter(self, state, command) -> Decision:
+        """The applied command for ``state`` and the policy's ``command`` (absolute units), decided remotely.
+
+        Raises SidecarUnavailable (no sidecar, or no reply within the timeout) or RequestRefused (the sidecar
+        refused the message, e.g. a NaN or a size mismatch). Never returns an unchecked command."""
+        return self.request(state, command).decision
+
+    def request(self, state, command) -> Reply:
+        """Like :meth:`filter`, with the echoed sequence number and timestamp."""
+        seq, t_ns = self._stamp()
+        payload = encode_request(seq, t_ns, state, command)
+        if not self._querier.matching_status.matching:
+            raise SidecarUnavailable(self._unreachable("(no queryable on " + self.keys.filter + ")"))
+        body = _first_ok(self._querier.get(payload=payload), self._unreachable)
+        reply = decode_reply(body, self.m)
+        if isinstance(reply, WireError):
+            raise RequestRefused(reply)
+        if reply.seq != seq:
+            raise RequestRefused(
+                WireError(ErrorCode.CODE, f"reply for seq {reply.seq}, sent {seq}", reply.seq)
+            )
+        return reply
+
+    def send_command(self, command) -> int:
+        """Relay: publish the policy's command on ``…/cmd/raw``; returns its sequence number."""
+        seq, t_ns = self._stamp()
+        self._cmd_pub.put(encode_command(seq, t_ns, command))
+        return seq
+
+
+class RobotLink(_Link):
+    """The robot's side of the relay: publish state on ``…/state``, receive safe commands on ``…/cmd/safe``.
+
+    A deployment's driver also enforces, in its own Zenoh config, that only the sidecar's identity may put
+    on ``…/cmd/safe`` (see :func:`filter.service.access_control` for the sidecar's side)."""
+
+    def __init__(self, config_or_robot, endpoint=None, *, tls=None, timeout=DEFAULT_TIMEOUT):
+        super().__init__(config_or_robot, endpoint, tls=tls, timeout=timeout)
+        s = self.session
+        self._state_pub = s.declare_publisher(
+            self.keys.state, express=True, priority=zenoh.Priority.REAL_TIME
+        )
+        self._safe_sub = s.declare_subscriber(self.keys.cmd_safe, handlers.RingChannel(16))
+
+    @property
+    def matching(self) -> bool:
+        """True once the sidecar's state subscriber is known to this session."""
+        return self._state_pub.matching_status.matching
+
+    def send_state(self, state) -> int:
+        """Publish a state sample; returns its sequence number (echoed in the safe command)."""
+        seq, t_ns = self._stamp()
+        self._state_pub.put(encode_state(seq, t_ns, state))
+        return seq
+
+    def recv(self, seq: int | None = None, timeout: float | None = None) -> Reply | None:
+        """The next safe command (for ``seq`` if given, skipping older ones), or None after ``timeout`` s.
+
+        A malformed message raises RequestRefused (it is never returned as a command)."""
+        end = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while True:
+            sample = self._safe_sub.try_recv()
+            if sample is None:
+                if time.monotonic() >= end:
+                    return None
+                time.sleep(0.0001)
+                continue
+            reply = decode_reply(sample.payload.to_bytes(), self.m)
+            if isinstance(reply, WireError):
+                raise RequestRefused(reply)
+            if seq is None or reply.seq >= seq:
+                return reply
+
+
+def _resolve(config_or_robot: FilterConfig | str | Path) -> tuple[ServiceConfig, tuple[int, int] | None]:
+    if isinstance(config_or_robot, FilterConfig):
+        cfg = config_or_robot
+    elif isinstance(config_or_robot, Path) or str(config_or_robot).endswith((".yaml", ".yml")):
+        cfg = load_config(config_or_robot)
+    else:
+        return ServiceConfig(robot=str(config_or_robot), listen=[DEFAULT_ENDPOINT]), None
+    return cfg.service, (len(cfg.states), len(cfg.inputs))
+
+
+def _first_ok(replies, unreachable) -> bytes:
+    """The payload of the first reply; SidecarUnavailable on none or a timeout, RequestRefused on an error."""
+    for reply in replies:
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+        body = reply.err.payload.to_bytes()
+        if body == b"Timeout":
+            raise SidecarUnavailable(unreachable("before the timeout"))
+        raise RequestRefused(WireError.from_json(body))
+    raise SidecarUnavailable(unreachable("(no reply)"))
+
+
+__all__ = ["RequestRefused", "RobotLink", "SafetyFilterClient", "SidecarUnavailable"]

@@ -1,0 +1,521 @@
+"""The Zenoh sidecar (``safety-filter serve CONFIG``): the safety filter as a service, one robot per process.
+
+Key expressions (:class:`filter.wire.Keys`), all under ``safety/<robot>/``:
+
+- ``filter`` — queryable, request/reply: a binary request in, a binary reply (or a JSON error reply) out;
+- ``state`` / ``cmd/raw`` — relay inputs (binary state and command messages); ``cmd/safe`` — relay output,
+  one binary reply per fresh state sample (the state stream is the control clock). The command used is
+  the latest valid one no older than ``deadline`` (measured at arrival on the sidecar's monotonic clock);
+  otherwise the saturated LQR command (``stale_command``, ``bad_command``, or ``policy_lost`` when the
+  policy's liveliness token is gone). Without fresh state nothing is published and ``no_state`` is raised;
+- ``status`` — JSON telemetry at ``status_rate`` (and at once when an alarm is raised); also a queryable;
+- ``design`` — queryable, the design as JSON;
+- ``alive/sidecar`` — the sidecar's liveliness token; ``alive/policy/**`` — the policy's tokens (watched).
+
+``receive: callback`` (default) handles every message in a direct Zenoh callback (``indirect=False``: no
+thread hop, ~20–70 µs of filter work on the network thread). ``receive: poll`` is the low-latency option: one
+loop busy-polls ring channels (it burns one core; run at most one busy-polling process per two cores).
+Malformed input never stops the service: request/reply answers with an error reply, the relay raises an
+alarm, and neither ever applies an unfiltered command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import yaml
+import zenoh
+from zenoh import handlers
+
+from .config import FilterConfig, ServiceConfig, load_config
+from .safety_filter import Decision, Reason, SafetyFilter
+from .wire import VERSION, ErrorCode, Keys, Kind, WireError, decode_message, encode_reply
+from .zenoh_config import loopback_config, open_session
+
+log = logging.getLogger(__name__)
+
+_IDLE_SPIN_NS = 50_000_000  # poll loop: spin this long after the last message, then nap
+_IDLE_NAP_S = 0.0002
+
+
+class LatencyWindow:
+    """The most recent ``size`` durations in µs, summarised as percentiles."""
+
+    def __init__(self, size: int = 4096):
+        self._values = np.zeros(size)
+        self._count = 0
+
+    def add(self, us: float) -> None:
+        self._values[self._count % self._values.size] = us
+        self._count += 1
+
+    def summary(self) -> dict:
+        """``{"count", "p50", "p90", "p99", "max"}`` (µs) over the window; count is the total seen."""
+        window = self._values[: min(self._count, self._values.size)]
+        if window.size == 0:
+            return {"count": 0}
+        p50, p90, p99 = np.percentile(window, [50, 90, 99])
+        return {"count": self._count, "p50": p50, "p90": p90, "p99": p99, "max": float(window.max())}
+
+
+class SidecarCore:
+    """What the sidecar decides, without Zenoh: thread-safe; ``clock`` returns monotonic ns."""
+
+    def __init__(
+        self,
+        safety_filter: SafetyFilter,
+        service: ServiceConfig,
+        clock: Callable[[], int] = time.monotonic_ns,
+    ):
+        self.filter = safety_filter
+        self.service = service
+        self.keys = Keys(service.robot)
+        self.n, self.m = safety_filter.design.n, safety_filter.design.m
+        self._deadline_ns = int(service.deadline * 1e9)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._started_ns = clock()
+        self._command: np.ndarray | None = None
+        self._command_ns = 0
+        self._command_bad = False
+        self._policy_tokens: set[str] = set()
+        self._policy_seen = False
+        self._last_state_ns: int | None = None
+        self._alarms: dict[str, dict] = {}
+        self._errors: Counter[str] = Counter()
+        self._last_error: dict | None = None
+        self._latency = {"filter": LatencyWindow(), "relay": LatencyWindow()}
+        self.alarm_raised = threading.Event()  # set when a new alarm is raised: publish status now
+
+    # -- inputs --------------------------------------------------------------------------------
+    def on_request(self, payload: bytes) -> tuple[bool, bytes]:
+        """Request/reply: ``(True, reply)`` or ``(False, JSON error)`` for ``payload``."""
+        msg = decode_message(payload, Kind.REQUEST, self.n, self.m)
+        with self._lock:
+            if isinstance(msg, WireError):
+                self._refused("filter", msg)
+                return False, msg.to_json()
+            d = self._decide(msg.state, msg.command, None)
+            if d is None:
+                return False, WireError(
+                    ErrorCode.INTERNAL, "the filter failed; see the sidecar log", msg.seq
+                ).to_json()
+            return True, encode_reply(msg.seq, msg.t_ns, d)
+
+    def on_command(self, payload: bytes) -> None:
+        """Relay: remember the latest command (a malformed one forces LQR until the next valid one)."""
+        now = self._clock()
+        msg = decode_message(payload, Kind.COMMAND, 0, self.m)
+        with self._lock:
+            if isinstance(msg, WireError):
+                self._refused("cmd/raw", msg)
+                self._command_bad = True
+                self._raise("bad_command", f"malformed command: {msg.message}")
+                return
+            self._command, self._command_ns, self._command_bad = msg.command, now, False
+            self._clear("bad_command")
+
+    def on_state(self, payload: bytes) -> bytes | None:
+        """Relay: the safe-command message for a state sample, or None (malformed state: alarm)."""
+        now = self._clock()
+        msg = decode_message(payload, Kind.STATE, self.n, 0)
+        with self._lock:
+            if isinstance(msg, WireError):
+                self._refused("state", msg)
+                self._raise("bad_state", f"malformed state: {msg.message}")
+                return None
+            self._last_state_ns = now
+            self._clear("bad_state")
+            self._clear("no_state")
+            reason = self._command_problem(now)
+            d = self._decide(msg.state, self._command, reason)
+            return None if d is None else encode_reply(msg.seq, msg.t_ns, d)
+
+    def on_policy_token(self, key: str, alive: bool) -> None:
+        """Relay: a policy liveliness token appeared (``alive``) or disappeared."""
+        with self._lock:
+            if alive:
+                self._policy_tokens.add(key)
+                self._policy_seen = True
+                self._clear("policy_lost")
+                log.info("policy token %s: alive", key)
+                return
+            self._policy_tokens.discard(key)
+            if not self._policy_tokens:
+                self._command = None  # a returning policy must send a fresh command
+                self._raise("policy_lost", f"policy token {key} disappeared")
+            log.warning("policy token %s: gone (%d left)", key, len(self._policy_tokens))
+
+    def tick(self) -> None:
+        """Watchdog: raise ``no_state`` when the relay's state stream stopped for longer than the deadline."""
+        now = self._clock()
+        with self._lock:
+            if self._last_state_ns is not None and now - self._last_state_ns > self._deadline_ns:
+                self._raise("no_state", f"no state sample for more than {self.service.deadline * 1e3:.1f} ms")
+
+    def record_latency(self, path: str, us: float) -> None:
+        """Handler time (arrival to reply sent) of one ``path`` ("filter" or "relay") message, µs."""
+        with self._lock:
+            self._latency[path].add(us)
+
+    # -- telemetry ----------------------------------------------------------------------------
+    def status(self) -> dict:
+        """The JSON telemetry published on ``…/status`` (ages in ms, latencies in µs)."""
+        now = self._clock()
+        with self._lock:
+
+            def age_ms(t_ns: int | None) -> float | None:
+                return None if t_ns is None else (now - t_ns) / 1e6
+
+            return {
+                "robot": self.service.robot,
+                "wire_version": VERSION,
+                "uptime_s": (now - self._started_ns) / 1e9,
+                "receive": self.service.receive,
+                "counters": {k: dict(v) for k, v in self.filter.counters.items()},
+                "errors": dict(self._errors),
+                "last_error": self._last_error,
+                "latency_us": {k: v.summary() for k, v in self._latency.items()},
+                "alarms": {k: {**v, "age_s": (now - v["since_ns"]) / 1e9} for k, v in self._alarms.items()},
+                "policy_alive": bool(self._policy_tokens),
+                "command_age_ms": age_ms(self._command_ns if self._command is not None else None),
+                "state_age_ms": age_ms(self._last_state_ns),
+            }
+
+    # -- internals (lock held) ----------------------------------------------------------------
+    def _command_problem(self, now: int) -> Reason | None:
+        if not self._policy_tokens and (self.service.require_policy_token or self._policy_seen):
+            return Reason.POLICY_LOST
+        if self._command_bad:
+            return Reason.BAD_COMMAND
+        if self._command is None or now - self._command_ns > self._deadline_ns:
+            self._raise("stale_command", f"no command younger than {self.service.deadline * 1e3:.1f} ms")
+            return Reason.STALE_COMMAND
+        self._clear("stale_command")
+        return None
+
+    def _decide(
+        self, state: np.ndarray, command: np.ndarray | None, reason: Reason | None
+    ) -> Decision | None:
+        """The filter's decision (or its LQR fallback for ``reason``); None if the filter itself failed."""
+        try:
+            if reason is None:
+                return self.filter.filter(state, command)
+            return self.filter.fallback(state, reason)
+        except Exception:  # a bug in the filter must not stop the service; nothing is applied
+            log.exception("the filter raised; no command issued")
+            self._raise("internal", "the filter raised an exception; see the sidecar log")
+            return None
+
+    def _refused(self, channel: str, error: WireError) -> None:
+        self._errors[f"{channel}/{error.code.name.lower()}"] += 1
+        self._last_error = {"channel": channel, "code": int(error.code), "message": error.message}
+        log.debug("refused %s message: %s", channel, error.message)
+
+    def _raise(self, name: str, message: str) -> None:
+        if name not in self._alarms:
+            self._alarms[name] = {"message": message, "since_ns": self._clock()}
+            log.warning("alarm %s: %s", name, message)
+            self.alarm_raised.set()
+
+    def _clear(self, name: str) -> None:
+        if self._alarms.pop(name, None) is not None:
+            log.info("alarm %s cleared", name)
+
+
+# -- access control ---------------------------------------------------------------------------------
+
+_ROLE_RULES: dict[str, list[tuple[str, list[str], list[str]]]] = {
+    # role: (flow, messages, key suffixes) as seen by the sidecar
+    "policy": [
+        ("ingress", ["put"], ["cmd/raw"]),
+        ("ingress", ["query"], ["filter", "design", "status"]),
+        ("ingress", ["liveliness_token"], ["alive/policy/**"]),
+        ("ingress", ["declare_subscriber"], ["status"]),
+        ("egress", ["declare_subscriber"], ["cmd/raw"]),
+        ("egress", ["declare_queryable", "reply"], ["filter", "design", "status"]),
+        ("egress", ["put"], ["status"]),
+        ("egress", ["declare_liveliness_subscriber"], ["alive/policy/**"]),
+    ],
+    "robot": [
+        ("ingress", ["put"], ["state"]),
+        ("ingress", ["declare_subscriber"], ["cmd/safe", "status"]),
+        ("ingress", ["query"], ["design", "status"]),
+        ("egress", ["declare_subscriber"], ["state"]),
+        ("egress", ["put"], ["cmd/safe", "status"]),
+        ("egress", ["declare_queryable", "reply"], ["design", "status"]),
+    ],
+    "monitor": [
+        ("ingress", ["declare_subscriber"], ["status"]),
+        ("ingress", ["query"], ["design", "status"]),
+        ("egress", ["put"], ["status"]),
+        ("egress", ["declare_queryable", "reply"], ["design", "status"]),
+    ],
+}
+# every authenticated role may see whether the sidecar is alive
+_LIVELINESS_RULES = [
+    ("ingress", ["liveliness_query", "declare_liveliness_subscriber"], ["alive/sidecar"]),
+    ("egress", ["liveliness_token", "reply"], ["alive/sidecar"]),
+]
+
+
+def access_control(service: ServiceConfig) -> dict:
+    """The sidecar's Zenoh ``access_control`` (default deny) for the CNs of each role in ``service``.
+
+    Only ``policy_identities`` may put on ``cmd/raw`` and query ``filter``; only ``robot_identities`` may put
+    on ``state`` and subscribe to ``cmd/safe``; nobody may put on ``cmd/safe`` (only the sidecar publishes).
+    """
+    prefix = Keys(service.robot).prefix
+    identities = {
+        "policy": service.policy_identities,
+        "robot": service.robot_identities,
+        "monitor": service.monitor_identities,
+    }
+    rules, subjects, policies = [], [], []
+    for role, names in identities.items():
+        if not names:
+            continue
+        rule_ids = []
+        for i, (flow, messages, suffixes) in enumerate(_ROLE_RULES[role] + _LIVELINESS_RULES):
+            rule_id = f"{role}_{i}"
+            rules.append(
+                {
+                    "id": rule_id,
+                    "permission": "allow",
+                    "flows": [flow],
+                    "messages": messages,
+                    "key_exprs": [f"{prefix}/{s}" for s in suffixes],
+                }
+            )
+            rule_ids.append(rule_id)
+        subjects.append({"id": role, "cert_common_names": list(names)})
+        policies.append({"id": f"{role}_policy", "rules": rule_ids, "subjects": [role]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def session_config(service: ServiceConfig, base_dir: Path | None = None) -> zenoh.Config:
+    """The sidecar's Zenoh config: loopback endpoints, lease, and mTLS + ACL when ``tls`` is set."""
+    tls = None if service.tls is None else service.tls.relative_to(base_dir or Path.cwd())
+    return loopback_config(
+        service.listen,
+        service.connect,
+        service.mode,
+        tls=tls,
+        access_control=None if tls is None else access_control(service),
+        lease_ms=int(service.lease * 1000),
+        allow_non_loopback=service.allow_non_loopback,
+    )
+
+
+# -- the Zenoh side -------------------------------------------------------------------------------
+
+
+class Sidecar:
+    """One robot's sidecar: a Zenoh session around a :class:`SidecarCore`; :meth:`run` serves."""
+
+    def __init__(self, config: FilterConfig, safety_filter: SafetyFilter | None = None):
+        self.config = config
+        self.service = config.service
+        self.core = SidecarCore(safety_filter or SafetyFilter(config), config.service)
+        self.keys = self.core.keys
+        self._design_json = json.dumps(self.core.filter.design.to_dict()).encode()
+        self._safe_pub: zenoh.Publisher | None = None
+
+    def run(self, stop: threading.Event) -> None:
+        """Open the session, declare everything, serve until ``stop`` is set, then close cleanly."""
+        base_dir = Path(self.config.source).parent if self.config.source else None
+        poll = self.service.receive == "poll"
+
+        def handler(fn: Callable) -> handlers.RingChannel | handlers.Callback:
+            return handlers.RingChannel(64) if poll else handlers.Callback(fn, indirect=False)
+
+        with open_session(
+            session_config(self.service, base_dir), allow_non_loopback=self.service.allow_non_loopback
+        ) as s:
+            k = self.keys
+            self._safe_pub = s.declare_publisher(
+                k.cmd_safe,
+                express=True,
+                priority=zenoh.Priority.REAL_TIME,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+            status_pub = s.declare_publisher(k.status)
+            served = [
+                (s.declare_queryable(k.filter, handler(self._on_filter)), self._on_filter),
+                (s.declare_subscriber(k.state, handler(self._on_state)), self._on_state),
+                (s.declare_subscriber(k.cmd_raw, handler(self._on_command)), self._on_command),
+                (s.declare_queryable(k.design, handler(self._on_design)), self._on_design),
+                (s.declare_queryable(k.status, handler(self._on_status_query)), self._on_status_query),
+                (
+                    s.liveliness().declare_subscriber(
+                        f"{k.prefix}/alive/policy/**", handler(self._on_policy_token), history=True
+                    ),
+                    self._on_policy_token,
+                ),
+            ]
+            token = s.liveliness().declare_token(k.sidecar_token)  # held until the session closes
+            log.info(
+                "sidecar for %s serving %s/** on %s (receive=%s, tls=%s)",
+                self.service.robot,
+                k.prefix,
+                self.service.listen or self.service.connect,
+                self.service.receive,
+                self.service.tls is not None,
+            )
+            self._loop(stop, status_pub, served if poll else [])
+            token.undeclare()
+        log.info("sidecar for %s stopped", self.service.robot)
+
+    def _loop(self, stop: threading.Event, status_pub: zenoh.Publisher, polled: list) -> None:
+        """Watchdog and status publishing; with ``polled`` (poll mode) also the busy-polling receive loop."""
+        core = self.core
+        status_period_ns = int(1e9 / self.service.status_rate)
+        tick_ns = int(max(min(self.service.deadline, 1.0 / self.service.status_rate), 0.001) * 1e9)
+        next_status = next_tick = last_activity = time.monotonic_ns()
+        while not stop.is_set():
+            if polled:
+                active = False
+                for entity, fn in polled:
+                    item = entity.try_recv()
+                    while item is not None:
+                        fn(item)
+                        active = True
+                        item = entity.try_recv()
+                now = time.monotonic_ns()
+                if active:
+                    last_activity = now
+                elif now - last_activity > _IDLE_SPIN_NS:
+                    time.sleep(_IDLE_NAP_S)
+                else:
+                    os.sched_yield()
+            else:
+                core.alarm_raised.wait((next_tick - time.monotonic_ns()) / 1e9)
+                now = time.monotonic_ns()
+            if now >= next_tick:
+                core.tick()
+                next_tick = now + tick_ns
+            if core.alarm_raised.is_set() or now >= next_status:
+                core.alarm_raised.clear()
+                status_pub.put(json.dumps(core.status(), default=_json_default).encode())
+                next_status = now + status_period_ns
+
+    # Handlers: each runs on a Zenoh thread (callback mode) or in the poll loop. None of them raises.
+    def _on_filter(self, query: zenoh.Query) -> None:
+        t0 = time.perf_counter_ns()
+        payload = query.payload
+        ok, body = self.core.on_request(b"" if payload is None else payload.to_bytes())
+        if ok:
+            query.reply(self.keys.filter, body)
+        else:
+            query.reply_err(body)
+        query.drop()
+        self.core.record_latency("filter", (time.perf_counter_ns() - t0) / 1e3)
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        t0 = time.perf_counter_ns()
+        out = self.core.on_state(sample.payload.to_bytes())
+        if out is not None:
+            self._safe_pub.put(out)
+            self.core.record_latency("relay", (time.perf_counter_ns() - t0) / 1e3)
+
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        self.core.on_command(sample.payload.to_bytes())
+
+    def _on_policy_token(self, sample: zenoh.Sample) -> None:
+        self.core.on_policy_token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_design(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.design, self._design_json)
+        query.drop()
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.status, json.dumps(self.core.status(), default=_json_default).encode())
+        query.drop()
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON-serializable: {type(value).__name__}")
+
+
+# -- command line -----------------------------------------------------------------------------------
+
+
+def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``safety-filter serve``."""
+    parser.add_argument("config", type=Path, help="plant configuration (YAML)")
+    parser.add_argument("--service", type=Path, help="YAML whose 'service:' block replaces the config's")
+    parser.add_argument(
+        "--listen", action="append", help="listen endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)"
+    )
+    parser.add_argument(
+        "--connect", action="append", help="connect endpoint (repeatable), e.g. a fleet router"
+    )
+    parser.add_argument("--receive", choices=["callback", "poll"], help="receive loop (poll: low latency)")
+    parser.add_argument("--deadline", type=float, help="max command age, s")
+    parser.add_argument("--log-level", default="INFO", help="Python logging level (default INFO)")
+
+
+def configure(args: argparse.Namespace) -> FilterConfig:
+    """The config named by ``args`` with the service overrides applied (validated again)."""
+    cfg = load_config(args.config)
+    service = cfg.service.model_dump()
+    if getattr(args, "service", None) is not None:
+        service = load_service_profile(args.service).model_dump()
+    for name in ("listen", "connect", "receive", "deadline"):
+        value = getattr(args, name, None)
+        if value is not None:
+            service[name] = value
+    return cfg.model_copy(update={"service": ServiceConfig.model_validate(service)})
+
+
+def load_service_profile(path: Path) -> ServiceConfig:
+    """A ``service:`` block from its own YAML file; relative TLS paths start at that file's directory."""
+    raw = yaml.safe_load(Path(path).read_text())
+    block = raw.get("service", raw) if isinstance(raw, dict) else raw
+    service = ServiceConfig.model_validate(block)
+    if service.tls is not None:
+        service = service.model_copy(update={"tls": service.tls.relative_to(Path(path).resolve().parent)})
+    return service
+
+
+def serve_main(args: argparse.Namespace) -> int:
+    """``safety-filter serve``: run the sidecar until SIGINT/SIGTERM; 0 on a clean stop."""
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    cfg = configure(args)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    Sidecar(cfg).run(stop)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m filter.service", description="Run the safety-filter sidecar."
+    )
+    add_serve_arguments(parser)
+    return serve_main(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
