@@ -46,11 +46,9 @@ class ArmEnv(SafetyEnv):
     the table; the base resting on it does not count). By default ``joint_position`` and
     ``table_contact`` terminate the episode. Truncation after ``max_episode_steps`` (default 5 s).
     Initial state: ``initial_state`` kwarg, else q* plus uniform noise of ±``initial_spread`` rad
-    on every joint, at rest (the default 0.01 rad keeps it inside the safe set of ``configs/arm.yaml``,
-    whose position extent at rest is 0.016 rad or more in every direction). ``info`` adds
-    ``cube_position`` (m, world), ``cube_orientation``
-    (quaternion xyzw, world), ``position_margin`` (rad, min distance to a joint limit) and
-    ``velocity_ratio`` (max |q̇_j| / limit_j).
+    on every joint, at rest (the default 0.01 rad keeps it inside the safe set of ``configs/arm.yaml``).
+    ``info`` adds ``cube_position`` (m, world), ``cube_orientation`` (quaternion xyzw, world),
+    ``position_margin`` (rad, min distance to a joint limit) and ``velocity_ratio`` (max |q̇_j| / limit_j).
     """
 
     plant = "arm"

@@ -268,10 +268,11 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         u = commanded
         for pert in self.perturbations:
             u = pert.filter_action(u)
-        invalid = not np.all(np.isfinite(u))
-        u = np.clip(
-            np.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0), self.action_space.low, self.action_space.high
-        )
+        finite = np.isfinite(u)
+        invalid = not finite.all()
+        if invalid:
+            u = np.where(finite, u, 0.0)
+        u = np.minimum(np.maximum(u, self.action_space.low), self.action_space.high)
         tau = (self._selection @ u).tolist()
         for _ in range(self.physics_substeps):
             p.setJointMotorControlArray(
@@ -283,7 +284,7 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._steps += 1
         x = self._state = self._read_state()
         violations = self._violations(x)
-        terminated = not np.all(np.isfinite(x)) or any(violations[k] for k in self.terminate_on)
+        terminated = not np.isfinite(x).all() or any(violations[k] for k in self.terminate_on)
         truncated = self._steps >= self.max_episode_steps
         info = self._info(commanded, u, invalid, violations)
         return self._observe(), self._reward(x, u), bool(terminated), bool(truncated), info
