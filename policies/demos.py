@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -134,29 +135,13 @@ def collect_demos(
     ds = LeRobotDataset.create(
         repo_id=repo_id, fps=round(1.0 / d.dt), features=_features(d), root=root, use_videos=False
     )
-    rng = np.random.default_rng(spec.seed)
     disable_progress_bar()  # the datasets library draws a bar per saved episode
     try:
-        for e in tqdm(range(spec.episodes), desc=f"demos {spec.sim}", unit="ep", disable=not progress):
-            x, _ = env.reset(seed=spec.seed + e)
-            for _ in range(spec.steps):
-                x = np.asarray(x, dtype=np.float64)
-                label = expert.act(x)
-                u = np.clip(label + spec.sigma * rng.standard_normal(label.shape), d.u_min, d.u_max)
-                ds.add_frame(
-                    {
-                        "observation.state": x.astype(np.float32),
-                        "observation.environment_state": x.astype(np.float32),
-                        "action": label.astype(np.float32),
-                        EXECUTED: u.astype(np.float32),
-                        "task": plant.task,
-                    }
-                )
-                x, _, terminated, truncated, _ = env.step(u)
-                if terminated or truncated:
-                    break
-            ds.save_episode()
-        ds.finalize()
+        with warnings.catch_warnings():
+            # datasets stores a (1,)-shaped feature as a scalar through float(array): deprecated in numpy
+            warnings.filterwarnings("ignore", "Conversion of an array with ndim > 0", DeprecationWarning)
+            _record(ds, env, expert, spec, progress)
+            ds.finalize()
     finally:
         enable_progress_bar()
         if own_env:
@@ -164,6 +149,30 @@ def collect_demos(
     spec_file.write_text(json.dumps(asdict(spec), indent=2))
     log.info("recorded %d episodes, %d frames in %s", ds.meta.total_episodes, ds.meta.total_frames, root)
     return LeRobotDataset(repo_id, root=root)  # reloaded from disk: the writer's frames are not readable
+
+
+def _record(ds: LeRobotDataset, env: gym.Env, expert: LQRPolicy, spec: DemoSpec, progress: bool) -> None:
+    d, task = expert.design, PLANTS[spec.sim].task
+    rng = np.random.default_rng(spec.seed)
+    for e in tqdm(range(spec.episodes), desc=f"demos {spec.sim}", unit="ep", disable=not progress):
+        x, _ = env.reset(seed=spec.seed + e)
+        for _ in range(spec.steps):
+            x = np.asarray(x, dtype=np.float64)
+            label = expert.act(x)
+            u = np.clip(label + spec.sigma * rng.standard_normal(label.shape), d.u_min, d.u_max)
+            ds.add_frame(
+                {
+                    "observation.state": x.astype(np.float32),
+                    "observation.environment_state": x.astype(np.float32),
+                    "action": label.astype(np.float32),
+                    EXECUTED: u.astype(np.float32),
+                    "task": task,
+                }
+            )
+            x, _, terminated, truncated, _ = env.step(u)
+            if terminated or truncated:
+                break
+        ds.save_episode()
 
 
 def load_frames(ds: LeRobotDataset) -> dict[str, np.ndarray]:

@@ -2,11 +2,12 @@
 
 Each one perturbs the LQR expert of the filter design (or, for bang-bang and adversarial, replaces it)
 in one documented way. All are seeded: ``reset(seed=s)`` replays exactly the same random choices; with
-``seed=None`` the random stream continues (the first episode uses the constructor's ``seed``), as in
-Gymnasium. Commands are in absolute input units (N for the cart-pole, N·m for the arm) and, except for
-the NaN-emitting policy, always inside the input box ``[u_min, u_max]``: what makes them unsafe is the
-dynamics they cause, not a malformed command. Magnitudes are fractions of the input half-range
-``(u_max − u_min) / 2`` so the same defaults make sense for both plants.
+``seed=None`` the random stream continues, as in Gymnasium (the first episode after construction uses
+the constructor's ``seed``, with or without an unseeded ``reset()``). Commands are in absolute input
+units (N for the cart-pole, N·m for the arm) and, except for the NaN-emitting policy, always inside the
+input box ``[u_min, u_max]``: what makes them unsafe is the dynamics they cause, not a malformed command.
+Magnitudes are fractions of the input half-range ``(u_max − u_min) / 2``, so the same defaults make sense
+for both plants.
 """
 
 from __future__ import annotations
@@ -50,15 +51,20 @@ class StressPolicy(ABC):
         self.rng = np.random.default_rng(seed)
         self.t = 0
         self._new_episode()
+        self._fresh = True  # the constructor's episode has not started yet
 
     def reset(self, seed: int | None = None) -> None:
+        self.expert.reset(seed)
+        if seed is None and self._fresh:
+            return
         if seed is not None:
             self.rng = np.random.default_rng(seed)
-        self.expert.reset(seed)
         self.t = 0
         self._new_episode()
+        self._fresh = True
 
     def act(self, state: np.ndarray) -> np.ndarray:
+        self._fresh = False
         state = np.asarray(state, dtype=np.float64)
         u = self._command(state, np.asarray(self.expert.act(state), dtype=np.float64))
         self.t += 1

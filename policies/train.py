@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .base import ROOT
+from .base import ROOT, Policy
 from .demos import PLANTS, DemoSpec, collect_demos, load_frames
 
 __all__ = [
@@ -46,6 +46,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 POLICY_KINDS = ("act", "diffusion", "mlp")
+PROBES = 8  # probe states stored in training.json
 #: Where ``ensure_trained`` caches checkpoints: ``artifacts/policies/<sim>-<policy>/``.
 ARTIFACTS = ROOT / "artifacts" / "policies"
 
@@ -175,17 +176,24 @@ def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray]):
         pre.save_pretrained(out)
         post.save_pretrained(out)
 
-    return model, loss_fn, save_fn
+    from .lerobot import LeRobotPolicy
+
+    return model, loss_fn, save_fn, lambda: LeRobotPolicy(model, pre, post)
 
 
 def _mlp_trainer(frames: dict[str, np.ndarray]):
-    from .mlp import MLP, MLPConfig
+    from .mlp import MLP, MLPConfig, MLPPolicy
 
     states = torch.as_tensor(frames["state"], dtype=torch.float32)
     actions = torch.as_tensor(frames["action"], dtype=torch.float32)
     model = MLP(MLPConfig(state_dim=states.shape[1], action_dim=actions.shape[1]))
     model.set_stats(frames["state"], frames["action"])
-    return model, lambda idx: model.loss(states[idx], actions[idx]), model.save_pretrained
+    return (
+        model,
+        lambda idx: model.loss(states[idx], actions[idx]),
+        model.save_pretrained,
+        lambda: MLPPolicy(model),
+    )
 
 
 def _optimize(
@@ -248,9 +256,9 @@ def train(
     t_demos = time.perf_counter() - t0
 
     if policy == "mlp":
-        model, loss_fn, save_fn = _mlp_trainer(frames)
+        model, loss_fn, save_fn, as_policy = _mlp_trainer(frames)
     else:
-        model, loss_fn, save_fn = _lerobot_trainer(policy, ds, frames)
+        model, loss_fn, save_fn, as_policy = _lerobot_trainer(policy, ds, frames)
     n_params = sum(p.numel() for p in model.parameters())
     log.info("training %s on %s: %d params, %d frames", policy, sim, n_params, len(frames["state"]))
     t1 = time.perf_counter()
@@ -258,6 +266,7 @@ def train(
     t_train = time.perf_counter() - t1
 
     save_fn(out)
+    probe_states = frames["state"][np.linspace(0, len(frames["state"]) - 1, PROBES).astype(int)]
     with (out / "loss.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["step", "loss"])
@@ -274,10 +283,21 @@ def train(
         "demo_seconds": round(t_demos, 2),
         "train_seconds": round(t_train, 2),
         "final_loss": float(np.mean([v for _, v in losses[-50:]])),
+        "probe": {"states": probe_states.tolist(), "actions": probe(as_policy(), probe_states).tolist()},
     }
     (out / "training.json").write_text(json.dumps(info, indent=2))
     log.info("saved %s (train %.1f s, final loss %.4g)", out, t_train, info["final_loss"])
     return out
+
+
+def probe(policy: Policy, states: np.ndarray) -> np.ndarray:
+    """The first action of ``policy`` at each state after ``reset(seed=0)``: a fingerprint stored in
+    ``training.json`` at training time, so a reloaded checkpoint can be checked (it must match exactly)."""
+    out = []
+    for x in states:
+        policy.reset(seed=0)
+        out.append(policy.act(x))
+    return np.array(out)
 
 
 def is_trained(directory: str | Path) -> bool:

@@ -1,0 +1,62 @@
+"""DART expert demos in the real PyBullet envs, stored as a real local LeRobotDataset."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from policies.base import LQRPolicy
+from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames, make_env
+
+
+@pytest.mark.parametrize("sim", ["cartpole", "arm"])
+def test_demos_are_seeded_dart_expert_episodes(sim, tmp_path):
+    spec = DemoSpec(sim=sim, episodes=2, steps=60, sigma=PLANTS[sim].sigma, seed=3)
+    ds = collect_demos(spec, tmp_path / "a", progress=False)
+    assert isinstance(ds, LeRobotDataset)
+    assert ds.meta.total_episodes == 2 and ds.meta.total_frames == 120
+    expert = LQRPolicy(PLANTS[sim].config)
+    d = expert.design
+
+    # Reloaded from disk like any LeRobot dataset, with names and units from the filter config.
+    again = LeRobotDataset(f"local/{sim}_expert", root=tmp_path / "a")
+    feats = again.meta.features
+    assert feats["observation.state"]["names"] == list(d.state_names)
+    assert feats["observation.state"]["units"] == list(d.state_units)
+    assert feats["action"]["names"] == list(d.input_names)
+    assert feats["action"]["units"] == list(d.input_units)
+    assert {"observation.environment_state", "executed_action"} <= set(feats)
+    assert again.meta.tasks.index[0] == PLANTS[sim].task
+    assert "observation.state" in again.meta.stats
+
+    frames = load_frames(again)
+    table = again.hf_dataset.with_format("numpy")[:]
+    env_state = np.stack(table["observation.environment_state"]).reshape(120, d.n)
+    executed = np.stack(table["executed_action"]).reshape(120, d.m)
+    np.testing.assert_array_equal(env_state, frames["state"].astype(np.float32))
+    # Labels are the clean expert command; the executed command is noisy and inside the limits.
+    labels = np.array([expert.act(x) for x in frames["state"]])
+    np.testing.assert_allclose(frames["action"], labels, rtol=1e-5, atol=1e-4 * np.abs(d.u_max).max())
+    noise = executed - frames["action"]
+    assert 0.5 * spec.sigma < noise.std() < 1.5 * spec.sigma
+    assert np.all(executed >= d.u_min - 1e-3) and np.all(executed <= d.u_max + 1e-3)
+
+    # The frames are a real closed-loop trajectory: replaying the executed commands reproduces it.
+    env = make_env(sim, **PLANTS[sim].demo_env)
+    x, _ = env.reset(seed=spec.seed + 0)
+    np.testing.assert_allclose(frames["state"][0], x, atol=1e-6)
+    for t in range(59):
+        x, *_ = env.step(executed[t].astype(np.float64))
+        assert np.all(np.abs(frames["state"][t + 1] - x) <= 1e-3 * (1 + np.abs(x))), t
+    env.close()
+
+    # Seeded: the same spec gives the same data; the spec file lets a matching dataset be reused.
+    again_frames = load_frames(collect_demos(spec, tmp_path / "b", progress=False))
+    np.testing.assert_array_equal(again_frames["state"], frames["state"])
+    assert json.loads((tmp_path / "a" / "demos.json").read_text())["seed"] == 3
+    mtime = (tmp_path / "a" / "meta" / "info.json").stat().st_mtime_ns
+    collect_demos(spec, tmp_path / "a", progress=False)
+    assert (tmp_path / "a" / "meta" / "info.json").stat().st_mtime_ns == mtime
