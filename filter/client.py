@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import json
 import logging
+import queue
 import time
 from pathlib import Path
 
@@ -206,7 +207,11 @@ class RobotLink(_Link):
         self._state_pub = s.declare_publisher(
             self.keys.state, express=True, priority=zenoh.Priority.REAL_TIME
         )
-        self._safe_sub = s.declare_subscriber(self.keys.cmd_safe, handlers.RingChannel(16))
+        self._safe = queue.SimpleQueue()
+        self._safe_sub = s.declare_subscriber(
+            self.keys.cmd_safe,
+            handlers.Callback(lambda sample: self._safe.put(sample.payload.to_bytes()), indirect=False),
+        )
 
     @property
     def matching(self) -> bool:
@@ -225,13 +230,11 @@ class RobotLink(_Link):
         A malformed message raises RequestRefused (it is never returned as a command)."""
         end = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:
-            sample = self._safe_sub.try_recv()
-            if sample is None:
-                if time.monotonic() >= end:
-                    return None
-                time.sleep(0.0001)
-                continue
-            reply = decode_reply(sample.payload.to_bytes(), self.m)
+            try:
+                body = self._safe.get(timeout=max(0.0, end - time.monotonic()))
+            except queue.Empty:
+                return None
+            reply = decode_reply(body, self.m)
             if isinstance(reply, WireError):
                 raise RequestRefused(reply)
             if seq is None or reply.seq >= seq:

@@ -1,0 +1,304 @@
+"""``safety-filter ping``: round-trip latency against a running sidecar and a bare Zenoh echo, in one run.
+
+The echo (:class:`EchoSidecar`, started here as a subprocess on a free loopback port) has the sidecar's
+Zenoh entities, session config and receive loop (it copies the sidecar's ``receive`` mode) but does no work:
+it answers with a fixed reply carrying the request's sequence number and timestamp. Both targets are
+measured by the same client code, paced at ``--rate`` Hz, in interleaved blocks so that background load
+hits both alike; the difference is what the filter (decode, decide, encode) adds.
+
+- ``--mode request``: ``SafetyFilterClient.filter`` round trips (query ``…/filter``);
+- ``--mode relay``: the policy's command on ``…/cmd/raw``, then a state on ``…/state`` and the wait for its
+  ``…/cmd/safe`` (the robot's view: state out to safe command in).
+
+A lost reply (none within the timeout) counts as a deadline miss.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from .client import RobotLink, SafetyFilterClient, SidecarUnavailable
+from .config import FilterConfig, ServiceConfig
+from .service import Sidecar, add_serve_arguments, configure
+from .tls import identity
+from .wire import encode_reply
+
+log = logging.getLogger(__name__)
+
+ECHO_SUFFIX = "-echo"
+_WARMUP = 200
+
+
+class EchoSidecar(Sidecar):
+    """The sidecar without the filter: same session, entities and loop; replies are a fixed template."""
+
+    def __init__(self, config: FilterConfig):
+        super().__init__(config)
+        d = self.core.filter.design
+        self._template = encode_reply(0, 0, self.core.filter.filter(d.x_goal, d.u_goal))
+
+    def _echo(self, request: bytes) -> bytes:
+        """The template with the request's seq and t_ns (request bytes 8:24 -> reply bytes 16:32)."""
+        return self._template[:16] + request[8:24] + self._template[32:]
+
+    def _on_filter(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.filter, self._echo(query.payload.to_bytes()))
+        query.drop()
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        self._safe_pub.put(self._echo(sample.payload.to_bytes()))
+
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        pass
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stats(rtt_us: np.ndarray, deadline_us: float) -> dict:
+    """Percentiles (µs) of the received round trips; ``misses`` = lost + over the deadline."""
+    got = rtt_us[np.isfinite(rtt_us)]
+    out = {"count": int(rtt_us.size), "lost": int(rtt_us.size - got.size)}
+    if got.size:
+        p50, p90, p99, p999 = np.percentile(got, [50, 90, 99, 99.9])
+        out.update(p50=p50, p90=p90, p99=p99, p999=p999, max=float(got.max()))
+    misses = out["lost"] + int((got > deadline_us).sum())
+    out.update(misses=misses, miss_pct=100.0 * misses / max(1, rtt_us.size))
+    return out
+
+
+def paced(round_trip: Callable[[], bool], rate: float, seconds: float) -> np.ndarray:
+    """Call ``round_trip`` (True: answered) at ``rate`` Hz for ``seconds``; round trips in µs, NaN: lost."""
+    period = 1.0 / rate
+    count = max(1, int(rate * seconds))
+    out = np.full(count, np.nan)
+    next_t = time.perf_counter()
+    for i in range(count):
+        t0 = time.perf_counter_ns()
+        if round_trip():
+            out[i] = (time.perf_counter_ns() - t0) / 1e3
+        next_t += period
+        delay = next_t - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            next_t = time.perf_counter()  # overran: restart the schedule instead of bursting
+    return out
+
+
+class _Target:
+    """One measured endpoint: a policy client (and a robot link in relay mode) and its round trip."""
+
+    def __init__(self, cfg: FilterConfig, endpoint: str, mode: str, timeout: float, tls=None, robot_tls=None):
+        self.client = SafetyFilterClient(cfg, endpoint, tls=tls, timeout=timeout)
+        self.link = RobotLink(cfg, endpoint, tls=robot_tls, timeout=timeout) if mode == "relay" else None
+        self.mode, self.timeout = mode, timeout
+        d = cfg.x_goal
+        self.state = np.asarray(d, dtype=float) + 0.01
+        self.command = np.asarray(cfg.u_goal, dtype=float)
+
+    def wait(self, timeout: float) -> None:
+        self.client.wait(timeout)
+        end = time.monotonic() + timeout
+        while self.link is not None and not self.link.matching:
+            if time.monotonic() > end:
+                raise SidecarUnavailable(f"no state subscriber at {self.client.endpoint}")
+            time.sleep(0.05)
+
+    def round_trip(self) -> bool:
+        try:
+            if self.link is None:
+                self.client.filter(self.state, self.command)
+                return True
+            self.client.send_command(self.command)
+            return self.link.recv(self.link.send_state(self.state), self.timeout) is not None
+        except SidecarUnavailable:
+            return False
+
+    def close(self) -> None:
+        for c in (self.link, self.client):
+            if c is not None:
+                c.close()
+
+
+def measure(args: argparse.Namespace) -> dict:
+    """Interleaved sidecar/echo measurement; returns the summary (also printed by :func:`ping_main`)."""
+    cfg = configure(args)
+    service = cfg.service
+    endpoint = args.endpoint or (service.listen or service.connect)[0]
+    tls = robot_tls = None
+    if endpoint.startswith("tls/"):
+        cert_dir = args.tls_dir or Path(service.tls.ca).parent
+        tls, robot_tls = identity(cert_dir, args.identity), identity(cert_dir, args.robot_identity)
+    timeout = max(args.timeout, 2 * args.miss_deadline)
+    targets = {"sidecar": _Target(cfg, endpoint, args.mode, timeout, tls, robot_tls)}
+    echo_proc = None
+    try:
+        targets["sidecar"].wait(args.wait)
+        receive = targets["sidecar"].client.status()["receive"]
+        echo_ep = f"tcp/127.0.0.1:{free_port()}"
+        echo_cfg = cfg.model_copy(
+            update={
+                "service": ServiceConfig(
+                    robot=service.robot + ECHO_SUFFIX, listen=[echo_ep], receive=receive, lease=service.lease
+                )
+            }
+        )
+        echo_cmd = [sys.executable, "-m", "filter.ping", "--echo", str(args.config)]
+        echo_cmd += ["--listen", echo_ep, "--receive", receive, "--log-level", "WARNING"]
+        echo_proc = subprocess.Popen(echo_cmd)
+        targets["echo"] = _Target(echo_cfg, echo_ep, args.mode, timeout)
+        targets["echo"].wait(args.wait)
+        for t in targets.values():
+            for _ in range(_WARMUP):
+                t.round_trip()
+        blocks = max(1, round(args.seconds / args.block))
+        rtts: dict[str, list[np.ndarray]] = {name: [] for name in targets}
+        for _ in range(blocks):
+            for name, t in targets.items():
+                rtts[name].append(paced(t.round_trip, args.rate, args.seconds / blocks))
+        deadline_us = args.miss_deadline * 1e6
+        result = {name: stats(np.concatenate(v), deadline_us) for name, v in rtts.items()}
+        result["sidecar_handler_us"] = targets["sidecar"].client.status()["latency_us"]
+    finally:
+        for t in targets.values():
+            t.close()
+        if echo_proc is not None:
+            stop_process(echo_proc)
+    result["settings"] = {
+        "robot": service.robot,
+        "mode": args.mode,
+        "receive": receive,
+        "rate_hz": args.rate,
+        "seconds_per_target": args.seconds,
+        "deadline_ms": args.miss_deadline * 1e3,
+        "endpoint": endpoint,
+    }
+    return result
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
+    """Terminate ``proc`` (SIGTERM), wait up to ``timeout`` s, then kill it; returns its exit code."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            return proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            log.warning("pid %d ignored SIGTERM; killing it", proc.pid)
+            proc.kill()
+    return proc.wait(timeout)
+
+
+def format_result(result: dict) -> str:
+    """The human-readable table of :func:`measure`'s result."""
+    s = result["settings"]
+    lines = [
+        f"safety-filter ping: robot {s['robot']}, {s['mode']}, receive={s['receive']}, {s['rate_hz']:g} Hz, "
+        f"{s['seconds_per_target']:g} s per target, deadline {s['deadline_ms']:g} ms",
+        f"{'target':<8} {'count':>7} {'lost':>5} "
+        + " ".join(f"{k:>8}" for k in ("p50", "p90", "p99", "p99.9", "max"))
+        + "  misses (µs)",
+    ]
+    for name in ("sidecar", "echo"):
+        r = result[name]
+        cols = " ".join(f"{r.get(k, float('nan')):8.0f}" for k in ("p50", "p90", "p99", "p999", "max"))
+        lines.append(
+            f"{name:<8} {r['count']:>7} {r['lost']:>5} {cols}  {r['misses']} ({r['miss_pct']:.2f} %)"
+        )
+    a, b = result["sidecar"], result["echo"]
+    if "p50" in a and "p50" in b:
+        lines.append(
+            f"overhead of the filter (sidecar - echo), µs: p50 {a['p50'] - b['p50']:+.0f}, "
+            f"p99 {a['p99'] - b['p99']:+.0f}; sidecar/echo p50 ratio {a['p50'] / b['p50']:.2f}"
+        )
+    return "\n".join(lines)
+
+
+def add_ping_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``safety-filter ping``."""
+    parser.add_argument("config", type=Path, help="plant configuration (YAML) of the running sidecar")
+    parser.add_argument("--service", type=Path, help="YAML whose 'service:' block replaces the config's")
+    parser.add_argument("--endpoint", help="the sidecar's endpoint (default: its first listen endpoint)")
+    parser.add_argument("--mode", choices=["request", "relay"], default="request")
+    parser.add_argument("--rate", type=float, default=1000.0, help="requests per second, Hz (default 1000)")
+    parser.add_argument(
+        "--seconds", type=float, default=10.0, help="measured seconds per target (default 10)"
+    )
+    parser.add_argument("--block", type=float, default=2.0, help="interleaving block length, s (default 2)")
+    parser.add_argument(
+        "--deadline",
+        dest="miss_deadline",
+        type=float,
+        default=0.002,
+        help="deadline for misses, s (default 0.002)",
+    )
+    parser.add_argument("--timeout", type=float, default=0.1, help="reply timeout, s (default 0.1)")
+    parser.add_argument("--wait", type=float, default=10.0, help="how long to wait for the sidecar, s")
+    parser.add_argument(
+        "--tls-dir", type=Path, help="certificate directory (default: that of the service's CA)"
+    )
+    parser.add_argument(
+        "--identity", default="policy", help="policy certificate name for tls/ (default policy)"
+    )
+    parser.add_argument("--robot-identity", default="robot", help="robot certificate name (relay over tls/)")
+    parser.add_argument("--json", type=Path, help="also write the result as JSON here")
+
+
+def ping_main(args: argparse.Namespace) -> int:
+    """``safety-filter ping``: print the latency table; 1 if the sidecar cannot be reached."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        result = measure(args)
+    except SidecarUnavailable as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(format_result(result))
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2, default=float))
+    return 0
+
+
+def echo_main(args: argparse.Namespace) -> int:
+    """The echo process (``python -m filter.ping --echo CONFIG --listen EP --receive MODE``)."""
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    cfg = configure(args)
+    service = cfg.service.model_copy(update={"robot": cfg.service.robot + ECHO_SUFFIX})
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    EchoSidecar(cfg.model_copy(update={"service": service})).run(stop)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--echo"]:
+        parser = argparse.ArgumentParser(prog="python -m filter.ping --echo")
+        add_serve_arguments(parser)
+        return echo_main(parser.parse_args(argv[1:]))
+    parser = argparse.ArgumentParser(prog="python -m filter.ping", description=__doc__.splitlines()[0])
+    add_ping_arguments(parser)
+    return ping_main(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
