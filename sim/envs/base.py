@@ -261,7 +261,8 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             pert.reset(self, rng)
         self._state = self._read_state()
         nan = np.full(self.action_space.shape, np.nan)
-        return self._observe(), self._info(nan, nan, False, self._violations(self._state))
+        obs = self._observe()
+        return obs, self._info(nan, nan, False, self._violations(self._state))
 
     def step(self, action: ArrayLike) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         commanded = np.array(action, dtype=float).reshape(self.action_space.shape)
@@ -286,8 +287,9 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         violations = self._violations(x)
         terminated = not np.isfinite(x).all() or any(violations[k] for k in self.terminate_on)
         truncated = self._steps >= self.max_episode_steps
+        obs = self._observe()
         info = self._info(commanded, u, invalid, violations)
-        return self._observe(), self._reward(x, u), bool(terminated), bool(truncated), info
+        return obs, self._reward(x, u), bool(terminated), bool(truncated), info
 
     def render(self) -> np.ndarray | None:
         """An RGB image (uint8, height × width × 3) from the TinyRenderer (works headless)."""
