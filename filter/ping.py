@@ -18,11 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
-import socket
-import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -32,7 +28,7 @@ import zenoh
 
 from .client import RobotLink, SafetyFilterClient, SidecarUnavailable
 from .config import FilterConfig, ServiceConfig
-from .service import Sidecar, add_serve_arguments, configure
+from .service import Sidecar, add_serve_arguments, configure, free_port, run_until_signal, spawn, stop_process
 from .tls import identity
 from .wire import encode_reply
 
@@ -63,13 +59,6 @@ class EchoSidecar(Sidecar):
 
     def _on_command(self, sample: zenoh.Sample) -> None:
         pass
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def stats(rtt_us: np.ndarray, deadline_us: float) -> dict:
@@ -161,9 +150,8 @@ def measure(args: argparse.Namespace) -> dict:
                 )
             }
         )
-        echo_cmd = [sys.executable, "-m", "filter.ping", "--echo", str(args.config)]
-        echo_cmd += ["--listen", echo_ep, "--receive", receive, "--log-level", "WARNING"]
-        echo_proc = subprocess.Popen(echo_cmd)
+        echo_args = ["--listen", echo_ep, "--receive", receive, "--log-level", "ERROR"]
+        echo_proc = spawn("--echo", args.config, *echo_args, module="filter.ping")
         targets["echo"] = _Target(echo_cfg, echo_ep, args.mode, timeout)
         targets["echo"].wait(args.wait)
         for t in targets.values():
@@ -192,18 +180,6 @@ def measure(args: argparse.Namespace) -> dict:
         "endpoint": endpoint,
     }
     return result
-
-
-def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
-    """Terminate ``proc`` (SIGTERM), wait up to ``timeout`` s, then kill it; returns its exit code."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            return proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            log.warning("pid %d ignored SIGTERM; killing it", proc.pid)
-            proc.kill()
-    return proc.wait(timeout)
 
 
 def format_result(result: dict) -> str:
@@ -277,16 +253,9 @@ def ping_main(args: argparse.Namespace) -> int:
 
 def echo_main(args: argparse.Namespace) -> int:
     """The echo process (``python -m filter.ping --echo CONFIG --listen EP --receive MODE``)."""
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
     cfg = configure(args)
     service = cfg.service.model_copy(update={"robot": cfg.service.robot + ECHO_SUFFIX})
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    EchoSidecar(cfg.model_copy(update={"service": service})).run(stop)
-    return 0
+    return run_until_signal(EchoSidecar(cfg.model_copy(update={"service": service})), args.log_level)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,6 +26,9 @@ import json
 import logging
 import os
 import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
 from collections import Counter
@@ -154,7 +157,8 @@ class SidecarCore:
             if not self._policy_tokens:
                 self._command = None  # a returning policy must send a fresh command
                 self._raise("policy_lost", f"policy token {key} disappeared")
-            log.warning("policy token %s: gone (%d left)", key, len(self._policy_tokens))
+            level = logging.WARNING if self._last_state_ns is not None else logging.INFO  # relay in use?
+            log.log(level, "policy token %s: gone (%d left)", key, len(self._policy_tokens))
 
     def tick(self) -> None:
         """Watchdog: raise ``no_state`` when the relay's state stream stopped for longer than the deadline."""
@@ -225,7 +229,7 @@ class SidecarCore:
     def _raise(self, name: str, message: str) -> None:
         if name not in self._alarms:
             self._alarms[name] = {"message": message, "since_ns": self._clock()}
-            log.warning("alarm %s: %s", name, message)
+            log.info("alarm %s: %s", name, message)
             self.alarm_raised.set()
 
     def _clear(self, name: str) -> None:
@@ -496,17 +500,45 @@ def load_service_profile(path: Path) -> ServiceConfig:
     return service
 
 
-def serve_main(args: argparse.Namespace) -> int:
-    """``safety-filter serve``: run the sidecar until SIGINT/SIGTERM; 0 on a clean stop."""
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-    cfg = configure(args)
+def run_until_signal(sidecar: Sidecar, log_level: str) -> int:
+    """Serve ``sidecar`` in this (main) thread until SIGINT/SIGTERM; 0 on a clean stop."""
+    logging.basicConfig(format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(log_level.upper())
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    Sidecar(cfg).run(stop)
+    sidecar.run(stop)
     return 0
+
+
+def serve_main(args: argparse.Namespace) -> int:
+    """``safety-filter serve``: run the sidecar until SIGINT/SIGTERM; 0 on a clean stop."""
+    return run_until_signal(Sidecar(configure(args)), args.log_level)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def spawn(*args: str | Path, module: str = "filter.service") -> subprocess.Popen:
+    """Start ``python -m <module> ARGS…`` (a sidecar: ``spawn(CONFIG, "--listen", EP)``); stop it with
+    :func:`stop_process`."""
+    return subprocess.Popen([sys.executable, "-m", module, *map(str, args)])
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
+    """Terminate ``proc`` (SIGTERM), wait up to ``timeout`` s, then kill it; returns its exit code."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            return proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            log.warning("pid %d ignored SIGTERM; killing it", proc.pid)
+            proc.kill()
+    return proc.wait(timeout)
 
 
 def main(argv: list[str] | None = None) -> int:
