@@ -154,10 +154,10 @@ class SidecarCore:
                 log.info("policy token %s: alive", key)
                 return
             self._policy_tokens.discard(key)
+            level = logging.WARNING if self._last_state_ns is not None else logging.INFO  # relay in use?
             if not self._policy_tokens:
                 self._command = None  # a returning policy must send a fresh command
-                self._raise("policy_lost", f"policy token {key} disappeared")
-            level = logging.WARNING if self._last_state_ns is not None else logging.INFO  # relay in use?
+                self._raise("policy_lost", f"policy token {key} disappeared", level)
             log.log(level, "policy token %s: gone (%d left)", key, len(self._policy_tokens))
 
     def tick(self) -> None:
@@ -226,10 +226,10 @@ class SidecarCore:
         self._last_error = {"channel": channel, "code": int(error.code), "message": error.message}
         log.debug("refused %s message: %s", channel, error.message)
 
-    def _raise(self, name: str, message: str) -> None:
+    def _raise(self, name: str, message: str, level: int = logging.WARNING) -> None:
         if name not in self._alarms:
             self._alarms[name] = {"message": message, "since_ns": self._clock()}
-            log.info("alarm %s: %s", name, message)
+            log.log(level, "alarm %s: %s", name, message)
             self.alarm_raised.set()
 
     def _clear(self, name: str) -> None:
