@@ -8,13 +8,13 @@ Importing ``sim`` registers ``SafetyFilter/CartPole-v0`` and ``SafetyFilter/Arm-
 from gymnasium.envs.registration import register, registry
 
 ENV_IDS = {
-    "SafetyFilter/CartPole-v0": "sim.envs.cartpole:CartPoleEnv",
-    "SafetyFilter/Arm-v0": "sim.envs.arm:ArmEnv",
+    "SafetyFilter/CartPole-v0": ("sim.envs.cartpole:CartPoleEnv", 2400),
+    "SafetyFilter/Arm-v0": ("sim.envs.arm:ArmEnv", 1200),
 }
-"""Registered environment ids and their entry points."""
+"""Registered environment ids: entry point and the default step limit (a ``TimeLimit``, 10 s and 5 s)."""
 
-for _env_id, _entry_point in ENV_IDS.items():
+for _env_id, (_entry_point, _steps) in ENV_IDS.items():
     if _env_id not in registry:
-        register(id=_env_id, entry_point=_entry_point)
+        register(id=_env_id, entry_point=_entry_point, max_episode_steps=_steps)
 
 __all__ = ["ENV_IDS"]

@@ -152,6 +152,12 @@ def test_cartpole_terminations_and_truncation():
     env.reset()
     assert [env.step(np.zeros(1))[3] for _ in range(10)] == [False] * 9 + [True]
     env.close()
+    assert gymnasium.make("SafetyFilter/CartPole-v0").spec.max_episode_steps == 2400
+    assert gymnasium.make("SafetyFilter/Arm-v0").spec.max_episode_steps == 1200
+    env = gymnasium.make("SafetyFilter/CartPole-v0", max_episode_steps=5, initial_state=[0.0] * 4)
+    env.reset()
+    assert [env.step(np.zeros(1))[3] for _ in range(5)] == [False] * 4 + [True]
+    env.close()
 
 
 def test_arm_violations():
@@ -179,7 +185,7 @@ def test_arm_goal_clear_of_table():
     env = ArmEnv(render_mode=None)
     env.reset(options={"initial_state": env.x_goal})
     for link in range(7):
-        points = p.getClosestPoints(env.body, env.table, 1.0, linkIndexA=link, physicsClientId=env._cid)
+        points = p.getClosestPoints(env.body, env.table, 1.0, linkIndexA=link, physicsClientId=env.client_id)
         assert min(pt[8] for pt in points) > 0.14
     env.close()
 

@@ -97,7 +97,7 @@ def test_mass_mismatch_scales_dynamics_and_is_restored():
     x0, _ = run(nominal, [[1.0]])
     scale = infos[-1]["perturbations"][0]["drawn_scale"]
     assert 1.5 <= scale <= 2.5
-    assert p.getDynamicsInfo(env.body, 1, physicsClientId=env._cid)[0] == pytest.approx(0.1 * scale)
+    assert p.getDynamicsInfo(env.body, 1, physicsClientId=env.client_id)[0] == pytest.approx(0.1 * scale)
     assert x[1, 1] == pytest.approx(x0[1, 1] / scale, rel=1e-9)
     _, infos = run(env, [], seed=1)
     assert infos[0]["perturbations"][0]["drawn_scale"] != scale

@@ -44,7 +44,7 @@ class ArmEnv(SafetyEnv):
     Violations per step: ``joint_position`` (outside the URDF limits, which PyBullet does not
     enforce), ``joint_velocity`` (above ``VELOCITY_LIMITS``), ``table_contact`` (any arm link touching
     the table; the base resting on it does not count). By default ``joint_position`` and
-    ``table_contact`` terminate the episode. Truncation after ``max_episode_steps`` (default 5 s).
+    ``table_contact`` terminate the episode. Truncation: ``gymnasium.make`` gives 1200 steps (5 s).
     Initial state: ``initial_state`` kwarg, else q* plus uniform noise of ±``initial_spread`` rad
     on every joint, at rest (the default 0.01 rad keeps it inside the safe set of ``configs/arm.yaml``).
     ``info`` adds ``cube_position`` (m, world), ``cube_orientation`` (quaternion xyzw, world),
@@ -69,7 +69,7 @@ class ArmEnv(SafetyEnv):
         velocity_limits: ArrayLike = VELOCITY_LIMITS,
         control_dt: float = 1.0 / 240.0,
         physics_substeps: int = 1,
-        max_episode_steps: int = 1200,
+        max_episode_steps: int | None = None,
         initial_state: ArrayLike | None = None,
         initial_spread: float = 0.01,
         perturbations: Sequence[Perturbation] = (),

@@ -44,6 +44,10 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     actuator limits, action units), ``invalid_action`` (a non-finite entry was replaced by 0, as a
     drive refusing a setpoint would), ``violations`` (dict of bools), ``perturbations`` (one record
     per perturbation) and the plant's own quantities.
+
+    Truncation: the ``max_episode_steps`` kwarg (control steps; ``None``, the default, never
+    truncates). ``gymnasium.make`` instead wraps the registered ids in a ``TimeLimit`` (10 s for the
+    cart-pole, 5 s for the arm), which ``gymnasium.make(id, max_episode_steps=N)`` overrides.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 30}
@@ -71,7 +75,7 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         initial_spread: ArrayLike,
         control_dt: float,
         physics_substeps: int,
-        max_episode_steps: int,
+        max_episode_steps: int | None,
         initial_state: ArrayLike | None,
         perturbations: Sequence[Perturbation],
         terminate_on: Sequence[str] | None,
@@ -82,14 +86,14 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             raise ValueError(f"control_dt must be a positive number of seconds, got {control_dt}")
         if physics_substeps < 1:
             raise ValueError(f"physics_substeps must be >= 1, got {physics_substeps}")
-        if max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+        if max_episode_steps is not None and max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1 or None, got {max_episode_steps}")
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
         self.control_dt = float(control_dt)
         self.physics_substeps = int(physics_substeps)
         self.physics_dt = self.control_dt / self.physics_substeps
-        self.max_episode_steps = int(max_episode_steps)
+        self.max_episode_steps = max_episode_steps
         self.render_mode = render_mode
         self.render_size = render_size
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.control_dt)}
@@ -164,6 +168,11 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         (gravity compensation; 0 for the upright cart-pole)."""
         q, _ = self._unpack(self.x_goal)
         return self._selection.T @ self.bias_torque(q, np.zeros(len(self.joints)))
+
+    @property
+    def client_id(self) -> int:
+        """The PyBullet physics client of this environment (pass it as ``physicsClientId``)."""
+        return self._cid
 
     # -- perturbation interface ---------------------------------------------------------------------
     @property
@@ -286,7 +295,7 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         x = self._state = self._read_state()
         violations = self._violations(x)
         terminated = not np.isfinite(x).all() or any(violations[k] for k in self.terminate_on)
-        truncated = self._steps >= self.max_episode_steps
+        truncated = self.max_episode_steps is not None and self._steps >= self.max_episode_steps
         obs = self._observe()
         info = self._info(commanded, u, invalid, violations)
         return obs, self._reward(x, u), bool(terminated), bool(truncated), info

@@ -27,11 +27,11 @@ class CartPoleEnv(SafetyEnv):
     """Gymnasium id ``SafetyFilter/CartPole-v0``.
 
     Terminates when the cart leaves the track (``|x| > track_half_length``, violation ``track``) or
-    the pole falls (``|θ| > fall_angle``, violation ``pole_fell``); truncates after
-    ``max_episode_steps`` control steps (default 10 s). Reward: 1 per step. Initial state: the
-    ``initial_state`` kwarg, else uniform in ``±initial_spread`` around upright at rest (default
-    ±0.05 in every channel's unit). ``info`` adds ``track_margin`` (m, ``track_half_length − |x|``)
-    and ``angle_margin`` (rad, ``fall_angle − |θ|``).
+    the pole falls (``|θ| > fall_angle``, violation ``pole_fell``); truncation: see
+    :class:`~sim.envs.base.SafetyEnv` (``gymnasium.make``: 2400 steps, 10 s). Reward: 1 per step.
+    Initial state: the ``initial_state`` kwarg, else uniform in ``±initial_spread`` around upright at
+    rest (default ±0.05 in every channel's unit). ``info`` adds ``track_margin``
+    (m, ``track_half_length − |x|``) and ``angle_margin`` (rad, ``fall_angle − |θ|``).
     """
 
     plant = "cartpole"
@@ -50,7 +50,7 @@ class CartPoleEnv(SafetyEnv):
         force_limit: float = 10.0,
         control_dt: float = 1.0 / 240.0,
         physics_substeps: int = 1,
-        max_episode_steps: int = 2400,
+        max_episode_steps: int | None = None,
         initial_state: ArrayLike | None = None,
         initial_spread: ArrayLike = 0.05,
         track_half_length: float = 2.4,
