@@ -6,11 +6,13 @@ must be closed (``with``), or the interpreter hangs at exit.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import logging
 import queue
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -18,6 +20,7 @@ from zenoh import handlers
 
 from .config import FilterConfig, ServiceConfig, load_config
 from .safety_filter import Decision
+from .service import driver_access_control
 from .wire import (
     ErrorCode,
     Keys,
@@ -54,7 +57,8 @@ class _Link:
     """A session connected to one robot's sidecar. ``config_or_robot``: a FilterConfig, a YAML path, or a
     robot name (then the sizes come from the sidecar's ``…/design`` and the endpoint defaults to
     :data:`DEFAULT_ENDPOINT`). ``endpoint`` overrides the config's first listen endpoint; ``tls`` is this
-    client's own mTLS identity (required for a ``tls/`` endpoint); ``timeout`` bounds each reply, s."""
+    client's own mTLS identity (required for a ``tls/`` endpoint); ``timeout`` bounds each reply, s;
+    ``access_control`` maps the robot name to this session's own Zenoh ACL."""
 
     def __init__(
         self,
@@ -63,6 +67,7 @@ class _Link:
         *,
         tls: TlsFiles | None = None,
         timeout: float = DEFAULT_TIMEOUT,
+        access_control: Callable[[str], dict] | None = None,
     ):
         service, self._sizes = _resolve(config_or_robot)
         self.endpoint = endpoint or (service.listen or service.connect or [DEFAULT_ENDPOINT])[0]
@@ -78,6 +83,7 @@ class _Link:
             [self.endpoint],
             "peer",
             tls=tls,
+            access_control=None if access_control is None else access_control(service.robot),
             lease_ms=int(service.lease * 1000),
             allow_non_loopback=service.allow_non_loopback,
         )
@@ -198,11 +204,19 @@ class SafetyFilterClient(_Link):
 class RobotLink(_Link):
     """The robot's side of the relay: publish state on ``…/state``, receive safe commands on ``…/cmd/safe``.
 
-    A deployment's driver also enforces, in its own Zenoh config, that only the sidecar's identity may put
-    on ``…/cmd/safe`` (see :func:`filter.service.access_control` for the sidecar's side)."""
+    With ``tls`` and ``sidecar_identities`` (certificate common names) the link enforces, in its own Zenoh
+    config, that only those identities may put on ``…/cmd/safe``
+    (:func:`filter.service.driver_access_control`): what a deployment's robot driver must do too."""
 
-    def __init__(self, config_or_robot, endpoint=None, *, tls=None, timeout=DEFAULT_TIMEOUT):
-        super().__init__(config_or_robot, endpoint, tls=tls, timeout=timeout)
+    def __init__(
+        self, config_or_robot, endpoint=None, *, tls=None, timeout=DEFAULT_TIMEOUT, sidecar_identities=None
+    ):
+        acl = None
+        if sidecar_identities is not None:
+            if tls is None:
+                raise ValueError("sidecar_identities are certificate common names: they need tls")
+            acl = functools.partial(driver_access_control, sidecar_identities=list(sidecar_identities))
+        super().__init__(config_or_robot, endpoint, tls=tls, timeout=timeout, access_control=acl)
         s = self.session
         self._state_pub = s.declare_publisher(
             self.keys.state, express=True, priority=zenoh.Priority.REAL_TIME

@@ -239,8 +239,15 @@ class SidecarCore:
 
 # -- access control ---------------------------------------------------------------------------------
 
-_ROLE_RULES: dict[str, list[tuple[str, list[str], list[str]]]] = {
-    # role: (flow, messages, key suffixes) as seen by the sidecar
+_Rule = tuple[str, list[str], list[str]]  # (flow, messages, key suffixes under safety/<robot>/)
+
+# every authenticated role may see whether the sidecar is alive
+_SEE_SIDECAR: list[_Rule] = [
+    ("ingress", ["liveliness_query", "declare_liveliness_subscriber"], ["alive/sidecar"]),
+    ("egress", ["liveliness_token", "reply"], ["alive/sidecar"]),
+]
+_ROLE_RULES: dict[str, list[_Rule]] = {
+    # as seen by the sidecar: ingress = from that peer, egress = to it
     "policy": [
         ("ingress", ["put"], ["cmd/raw"]),
         ("ingress", ["query"], ["filter", "design", "status"]),
@@ -250,6 +257,7 @@ _ROLE_RULES: dict[str, list[tuple[str, list[str], list[str]]]] = {
         ("egress", ["declare_queryable", "reply"], ["filter", "design", "status"]),
         ("egress", ["put"], ["status"]),
         ("egress", ["declare_liveliness_subscriber"], ["alive/policy/**"]),
+        *_SEE_SIDECAR,
     ],
     "robot": [
         ("ingress", ["put"], ["state"]),
@@ -258,50 +266,48 @@ _ROLE_RULES: dict[str, list[tuple[str, list[str], list[str]]]] = {
         ("egress", ["declare_subscriber"], ["state"]),
         ("egress", ["put"], ["cmd/safe", "status"]),
         ("egress", ["declare_queryable", "reply"], ["design", "status"]),
+        *_SEE_SIDECAR,
     ],
     "monitor": [
         ("ingress", ["declare_subscriber"], ["status"]),
         ("ingress", ["query"], ["design", "status"]),
         ("egress", ["put"], ["status"]),
         ("egress", ["declare_queryable", "reply"], ["design", "status"]),
+        *_SEE_SIDECAR,
+    ],
+    # as seen by the robot driver: only the sidecar may put on cmd/safe
+    "sidecar": [
+        ("ingress", ["put"], ["cmd/safe"]),
+        ("ingress", ["declare_subscriber"], ["state"]),
+        ("egress", ["put"], ["state"]),
+        ("egress", ["declare_subscriber"], ["cmd/safe"]),
+        ("ingress", ["liveliness_token", "reply"], ["alive/sidecar"]),
+        ("egress", ["liveliness_query", "declare_liveliness_subscriber"], ["alive/sidecar"]),
+        ("ingress", ["declare_queryable", "reply"], ["design", "status"]),
+        ("egress", ["query"], ["design", "status"]),
     ],
 }
-# every authenticated role may see whether the sidecar is alive
-_LIVELINESS_RULES = [
-    ("ingress", ["liveliness_query", "declare_liveliness_subscriber"], ["alive/sidecar"]),
-    ("egress", ["liveliness_token", "reply"], ["alive/sidecar"]),
-]
 
 
-def access_control(service: ServiceConfig) -> dict:
-    """The sidecar's Zenoh ``access_control`` (default deny) for the CNs of each role in ``service``.
-
-    Only ``policy_identities`` may put on ``cmd/raw`` and query ``filter``; only ``robot_identities`` may put
-    on ``state`` and subscribe to ``cmd/safe``; nobody may put on ``cmd/safe`` (only the sidecar publishes).
-    """
-    prefix = Keys(service.robot).prefix
-    identities = {
-        "policy": service.policy_identities,
-        "robot": service.robot_identities,
-        "monitor": service.monitor_identities,
-    }
+def _access_control(robot: str, identities: dict[str, list[str]]) -> dict:
+    """A default-deny Zenoh ``access_control`` granting each role's rules to its certificate common names."""
+    prefix = Keys(robot).prefix
     rules, subjects, policies = [], [], []
     for role, names in identities.items():
         if not names:
             continue
         rule_ids = []
-        for i, (flow, messages, suffixes) in enumerate(_ROLE_RULES[role] + _LIVELINESS_RULES):
-            rule_id = f"{role}_{i}"
+        for i, (flow, messages, suffixes) in enumerate(_ROLE_RULES[role]):
+            rule_ids.append(f"{role}_{i}")
             rules.append(
                 {
-                    "id": rule_id,
+                    "id": rule_ids[-1],
                     "permission": "allow",
                     "flows": [flow],
                     "messages": messages,
                     "key_exprs": [f"{prefix}/{s}" for s in suffixes],
                 }
             )
-            rule_ids.append(rule_id)
         subjects.append({"id": role, "cert_common_names": list(names)})
         policies.append({"id": f"{role}_policy", "rules": rule_ids, "subjects": [role]})
     return {
@@ -311,6 +317,25 @@ def access_control(service: ServiceConfig) -> dict:
         "subjects": subjects,
         "policies": policies,
     }
+
+
+def access_control(service: ServiceConfig) -> dict:
+    """The sidecar's ACL: only ``policy_identities`` may put on ``cmd/raw``, query ``filter`` and hold
+    ``alive/policy/**``; only ``robot_identities`` may put on ``state`` and subscribe to ``cmd/safe``;
+    ``monitor_identities`` may read ``status``/``design``; nobody may put on ``cmd/safe``."""
+    return _access_control(
+        service.robot,
+        {
+            "policy": service.policy_identities,
+            "robot": service.robot_identities,
+            "monitor": service.monitor_identities,
+        },
+    )
+
+
+def driver_access_control(robot: str, sidecar_identities: list[str]) -> dict:
+    """The robot driver's own ACL: only ``sidecar_identities`` may put on ``cmd/safe`` (and see its state)."""
+    return _access_control(robot, {"sidecar": sidecar_identities})
 
 
 def session_config(service: ServiceConfig, base_dir: Path | None = None) -> zenoh.Config:
