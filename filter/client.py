@@ -169,7 +169,7 @@ class SafetyFilterClient(_Link):
         self._cmd_pub = s.declare_publisher(
             self.keys.cmd_raw, express=True, priority=zenoh.Priority.REAL_TIME
         )
-        self._token = s.liveliness().declare_token(f"{self.keys.prefix}/alive/policy/{s.zid()}")
+        self._token = s.liveliness().declare_token(self.keys.policy_token(str(s.zid())))
 
     def filter(self, state, command) -> Decision:
         """The applied command for ``state`` and the policy's ``command`` (absolute units), decided remotely.

@@ -393,7 +393,7 @@ class Sidecar:
                 (s.declare_queryable(k.status, handler(self._on_status_query)), self._on_status_query),
                 (
                     s.liveliness().declare_subscriber(
-                        f"{k.prefix}/alive/policy/**", handler(self._on_policy_token), history=True
+                        k.policy_tokens, handler(self._on_policy_token), history=True
                     ),
                     self._on_policy_token,
                 ),

@@ -300,7 +300,11 @@ class Keys:
         """Liveliness token held by the sidecar."""
         return f"{self.prefix}/alive/sidecar"
 
+    def policy_token(self, session_id: str) -> str:
+        """Liveliness token held by one policy session (relay): ``…/alive/policy/<session id>``."""
+        return f"{self.prefix}/alive/policy/{session_id}"
+
     @property
-    def policy_token(self) -> str:
-        """Liveliness token held by the policy (relay): its loss sends the relay to LQR at once."""
-        return f"{self.prefix}/alive/policy"
+    def policy_tokens(self) -> str:
+        """What the sidecar watches: losing the last policy token sends the relay to LQR at once."""
+        return f"{self.prefix}/alive/policy/**"
