@@ -160,6 +160,13 @@ def test_cartpole_terminations_and_truncation():
     env.close()
 
 
+def test_unknown_termination_is_refused():
+    env = CartPoleEnv(render_mode=None, terminate_on=("track", "pole_broke"))
+    with pytest.raises(ValueError, match="pole_broke"):
+        env.reset()
+    env.close()
+
+
 def test_arm_violations():
     """Zero torque: the arm falls onto the table (terminates with table_contact); a fast joint is a
     joint_velocity violation that does not terminate; joint position limits are checked."""

@@ -269,9 +269,15 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         for pert, rng in zip(self.perturbations, self.np_random.spawn(len(self.perturbations)), strict=True):
             pert.reset(self, rng)
         self._state = self._read_state()
+        violations = self._violations(self._state)
+        unknown = set(self.terminate_on) - set(violations)
+        if unknown:
+            raise ValueError(
+                f"terminate_on names unknown violations {sorted(unknown)}; known: {sorted(violations)}"
+            )
         nan = np.full(self.action_space.shape, np.nan)
         obs = self._observe()
-        return obs, self._info(nan, nan, False, self._violations(self._state))
+        return obs, self._info(nan, nan, False, violations)
 
     def step(self, action: ArrayLike) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         commanded = np.array(action, dtype=float).reshape(self.action_space.shape)
