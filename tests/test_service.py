@@ -1,0 +1,159 @@
+"""`safety-filter serve` as a real subprocess on loopback: request/reply, fuzzing, control plane, shutdown."""
+
+import json
+import math
+import signal
+import struct
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from filter import SafetyFilter, load_config
+from filter.client import RequestRefused, SafetyFilterClient
+from filter.service import free_port, spawn, stop_process
+from filter.wire import ErrorCode, WireError, encode_request
+
+CONFIG = "configs/cartpole.yaml"
+X, U = [0.0, 0.0, 0.05, 0.0], [1.0]
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(CONFIG)
+
+
+def start(*args):
+    """A sidecar subprocess on a free port and a connected client (both stopped by the caller)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = spawn(CONFIG, "--listen", endpoint, "--log-level", "WARNING", *args)
+    client = SafetyFilterClient(CONFIG, endpoint, timeout=5.0)
+    try:
+        client.wait(30)
+    except BaseException:
+        client.close()
+        stop_process(proc)
+        raise
+    return proc, client
+
+
+@pytest.fixture(scope="module")
+def sidecar():
+    proc, client = start()
+    yield client
+    client.close()
+    assert stop_process(proc) == 0
+
+
+def raw_request(client, payload: bytes) -> tuple[bool, bytes]:
+    """Send raw bytes to ``…/filter``: (ok, payload) of the single reply."""
+    (reply,) = list(client.session.get(client.keys.filter, payload=payload, timeout=5.0))
+    return (
+        (True, reply.ok.payload.to_bytes()) if reply.ok is not None else (False, reply.err.payload.to_bytes())
+    )
+
+
+@pytest.mark.parametrize("receive", ["callback", "poll"])
+def test_remote_decisions_equal_the_in_process_filter(cfg, receive):
+    proc, client = start("--receive", receive)
+    try:
+        reference = SafetyFilter(cfg)
+        modes = set()
+        for x, u in samples(reference.design, 150):
+            got, want = client.filter(x, u), reference.filter(x, u)
+            modes.add(want.mode)
+            assert got.command.tolist() == want.command.tolist()
+            assert (got.mode, got.reason, got.solver_status) == (want.mode, want.reason, want.solver_status)
+            assert got.barrier == want.barrier and got.barrier_next == want.barrier_next
+        assert len(modes) == 3  # pass, project and fallback were all exercised
+    finally:
+        client.close()
+        assert stop_process(proc) == 0
+
+
+def samples(design, count, seed=1):
+    """States inside the safe set with commands near the LQR law, and now and then a wild one."""
+    rng = np.random.default_rng(seed)
+    for i in range(count):
+        z = rng.normal(size=design.n)
+        x = design.x_goal + z / np.sqrt(z @ design.P @ z) * np.sqrt(design.level.c) * rng.uniform(0.5, 0.98)
+        yield x, design.lqr(x) + rng.normal(0, 2.0, design.m) + (20.0 if i % 50 == 49 else 0.0)
+
+
+payloads = st.one_of(
+    st.binary(max_size=120),
+    st.integers(0, 63).map(lambda k: encode_request(1, 0, X, U)[:k]),
+    st.integers(0, 255).filter(lambda v: v != 1).map(lambda v: bytes([v]) + encode_request(1, 0, X, U)[1:]),
+    st.tuples(st.integers(0, 8), st.integers(0, 3))
+    .filter(lambda nm: nm != (4, 1))
+    .map(lambda nm: encode_request(1, 0, [0.0] * nm[0], [0.0] * nm[1])),
+    st.tuples(st.integers(0, 4), st.sampled_from([math.nan, math.inf, -math.inf])).map(
+        lambda iv: (
+            encode_request(1, 0, X, U)[: 24 + 8 * iv[0]]
+            + struct.pack("<d", iv[1])
+            + encode_request(1, 0, X, U)[32 + 8 * iv[0] :]
+        )
+    ),
+)
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(payload=payloads)
+def test_fuzzed_payloads_get_error_replies_and_service_keeps_answering(sidecar, payload):
+    ok, body = raw_request(sidecar, payload)
+    assert not ok
+    error = WireError.from_json(body)
+    assert error.code in set(ErrorCode) - {ErrorCode.INTERNAL, ErrorCode.BAD_JSON}
+    assert json.loads(body)["message"]
+    d = sidecar.filter(X, U)  # and a well-formed request is still answered, filtered
+    assert np.isfinite(d.command).all()
+
+
+def test_client_raises_on_refusal(sidecar):
+    with pytest.raises(RequestRefused, match="non_finite_state") as info:
+        sidecar.filter([0.0, math.nan, 0.0, 0.0], U)
+    assert info.value.error.code == ErrorCode.NON_FINITE_STATE
+    with pytest.raises(ValueError, match="65535"):
+        sidecar.filter(np.zeros(70000), U)
+
+
+def test_design_and_status(sidecar, cfg):
+    design = sidecar.design()
+    assert design == json.loads(json.dumps(SafetyFilter(cfg).design.to_dict()))
+    sidecar.filter(X, U)
+    status = sidecar.status()
+    assert status["robot"] == "cartpole" and status["wire_version"] == 1
+    assert status["latency_us"]["filter"]["count"] >= 1
+    assert sum(status["counters"]["mode"].values()) >= 1
+
+
+def test_status_is_published(sidecar):
+    sub = sidecar.session.declare_subscriber(sidecar.keys.status, zenoh.handlers.RingChannel(4))
+    try:
+        end = time.monotonic() + 10  # published at a few Hz
+        while (sample := sub.try_recv()) is None and time.monotonic() < end:
+            time.sleep(0.01)
+        assert sample is not None, "no status within 10 s"
+        assert json.loads(sample.payload.to_bytes())["robot"] == "cartpole"
+    finally:
+        sub.undeclare()
+
+
+def test_client_by_robot_name_learns_sizes_from_design(sidecar):
+    with SafetyFilterClient("cartpole", sidecar.endpoint, timeout=5.0) as by_name:
+        assert (by_name.n, by_name.m) == (4, 1)
+        assert by_name.filter(X, U).command.shape == (1,)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_clean_shutdown_on_signal(sig):
+    proc, client = start()
+    client.close()
+    proc.send_signal(sig)
+    try:
+        assert proc.wait(20) == 0
+    finally:
+        stop_process(proc)
