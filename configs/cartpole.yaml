@@ -15,7 +15,7 @@ model:
   cart_mass: 1.0                  # kg
   pole_mass: 0.1                  # kg
   pole_com: 0.5                   # hinge to pole centre of mass, m
-  pole_inertia: 0.0083542         # about the pole COM, kg*m^2 (PyBullet's value from the collision box)
+  pole_inertia: 0.008354166666666667  # about the COM, kg*m^2: PyBullet recomputes it from the box, m(w^2+h^2)/12
   gravity: 9.81                   # m/s^2
 x_goal: [0.0, 0.0, 0.0, 0.0]
 u_goal: [0.0]

@@ -99,13 +99,16 @@ class Condition:
         """Constraint value: ``≤ 0`` iff ``du`` keeps ``h(x⁺) ≥ (1 − γ) h(x)``."""
         return float(du @ (self.G @ du) + 2.0 * (self.g @ du) + self.offset)
 
-    def tangent(self, p: np.ndarray) -> tuple[np.ndarray, float]:
-        """Half-space ``aᵀũ ≤ b`` tangent at ``p`` (unit ``a``): it contains the condition's set."""
+    def tangent(self, p: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """Half-space ``aᵀũ ≤ b`` (unit ``a``) of the linearization at ``p``, and ``|∇q(p)|``.
+
+        By convexity it contains the condition's set, wherever ``p`` is.
+        """
         grad = 2.0 * (self.G @ p + self.g)
         norm = float(np.linalg.norm(grad))
         if norm == 0.0:  # p is the centre of the ellipsoid: every direction is admissible
-            return np.zeros_like(p), math.inf
-        return grad / norm, float(grad @ p - self.q(p)) / norm
+            return np.zeros_like(p), math.inf, 0.0
+        return grad / norm, float(grad @ p - self.q(p)) / norm, norm
 
     def blend(self, inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
         """The point of segment ``[inside, outside]`` furthest from ``inside`` that satisfies q ≤ 0.

@@ -23,6 +23,7 @@ def _matrix(name: str, M: np.ndarray) -> str:
 def format_design(d: Design) -> str:
     """A human-readable design report."""
     eig = ", ".join(f"{abs(z):.6f}" for z in d.eigenvalues)
+    verdict = "stable" if d.spectral_radius < 1 else "UNSTABLE"
     states = ", ".join(f"{n} [{u}]" for n, u in zip(d.state_names, d.state_units, strict=True))
     inputs = ", ".join(f"{n} [{u}]" for n, u in zip(d.input_names, d.input_units, strict=True))
     return "\n".join(
@@ -38,7 +39,7 @@ def format_design(d: Design) -> str:
             _matrix("P", d.P),
             f"  controllability rank: {d.ctrb_rank} of {d.n}",
             f"  |eig(A_d - B_d K)|: {eig}",
-            f"  spectral radius: {d.spectral_radius:.6f} ({'stable' if d.spectral_radius < 1 else 'UNSTABLE'})",
+            f"  spectral radius: {d.spectral_radius:.6f} ({verdict})",
             f"  barrier level c = {d.level.c:.6g} (margin {d.level.margin} x {d.level.c_max:.6g}),"
             f" bound by {d.level.binding}",
         ]
@@ -103,7 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s"
+    )
     try:
         return int(args.run(args) or 0)
     except (ConfigError, ValueError) as e:

@@ -141,7 +141,9 @@ class BarrierConfig(_Strict):
 
     gamma: float = Field(default=0.2, gt=0, le=1, description="decay rate per step, 0 < γ ≤ 1")
     margin: float = Field(default=0.95, gt=0, le=1, description="fraction of the largest admissible level")
-    refinements: int = Field(default=4, ge=1, le=20, description="max QP solves per projected step")
+    refinements: int = Field(
+        default=8, ge=1, le=50, description="max SQP iterations (QP solves) per projected step"
+    )
     rate_limit: list[Annotated[float, Field(gt=0)]] | None = Field(
         default=None, description="optional |u_k − u_(k−1)| bound per input, input units per step"
     )

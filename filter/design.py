@@ -61,7 +61,9 @@ class Design:
 
     def lqr(self, x: np.ndarray) -> np.ndarray:
         """Saturated LQR command ``clip(u* − K (x − x*), u_min, u_max)`` in input units."""
-        return np.clip(self.u_goal - self.K @ (np.asarray(x, dtype=float) - self.x_goal), self.u_min, self.u_max)
+        return np.clip(
+            self.u_goal - self.K @ (np.asarray(x, dtype=float) - self.x_goal), self.u_min, self.u_max
+        )
 
     def value(self, x: np.ndarray) -> float:
         """``V(x) = x̃ᵀ P x̃``."""
@@ -74,8 +76,10 @@ class Design:
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step of the discrete model: ``x*  + A_d x̃ + B_d ũ``."""
-        return self.x_goal + self.A_d @ (np.asarray(x, float) - self.x_goal) + self.B_d @ (
-            np.asarray(u, float) - self.u_goal
+        return (
+            self.x_goal
+            + self.A_d @ (np.asarray(x, float) - self.x_goal)
+            + self.B_d @ (np.asarray(u, float) - self.u_goal)
         )
 
     def to_dict(self) -> dict:
@@ -83,8 +87,12 @@ class Design:
         return {
             "plant": self.plant,
             "dt": self.dt,
-            "states": [{"name": n, "unit": u} for n, u in zip(self.state_names, self.state_units, strict=True)],
-            "inputs": [{"name": n, "unit": u} for n, u in zip(self.input_names, self.input_units, strict=True)],
+            "states": [
+                {"name": n, "unit": u} for n, u in zip(self.state_names, self.state_units, strict=True)
+            ],
+            "inputs": [
+                {"name": n, "unit": u} for n, u in zip(self.input_names, self.input_units, strict=True)
+            ],
             "x_goal": self.x_goal.tolist(),
             "u_goal": self.u_goal.tolist(),
             "u_min": self.u_min.tolist(),
@@ -121,7 +129,9 @@ def design(cfg: FilterConfig) -> Design:
     x_goal, u_goal = np.array(cfg.x_goal, float), np.array(cfg.u_goal, float)
     u_min, u_max = cfg.input_limits.arrays()
     n = len(x_goal)
-    x_min, x_max = cfg.state_limits.arrays() if cfg.state_limits else (np.full(n, -np.inf), np.full(n, np.inf))
+    x_min, x_max = (
+        cfg.state_limits.arrays() if cfg.state_limits else (np.full(n, -np.inf), np.full(n, np.inf))
+    )
     level = admissible_level(
         P,
         K,
@@ -136,7 +146,10 @@ def design(cfg: FilterConfig) -> Design:
     return Design(
         plant=cfg.plant,
         dt=cfg.dt,
-        **{k: _frozen(v) for k, v in dict(A=A, B=B, A_d=A_d, B_d=B_d, Q=Q, R=R, W=W, K=K, P=(P + P.T) / 2).items()},
+        **{
+            k: _frozen(v)
+            for k, v in dict(A=A, B=B, A_d=A_d, B_d=B_d, Q=Q, R=R, W=W, K=K, P=(P + P.T) / 2).items()
+        },
         eigenvalues=eig,
         ctrb_rank=controllability_rank(A_d, B_d),
         x_goal=_frozen(x_goal),

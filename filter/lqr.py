@@ -35,9 +35,7 @@ def _as_matrix(name: str, M: np.ndarray, shape: tuple[int, int] | None = None) -
     return M
 
 
-def _check_design(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray
-) -> tuple[np.ndarray, ...]:
+def _check_design(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, ...]:
     A = _as_matrix("A", A)
     n = A.shape[0]
     if A.shape != (n, n):
@@ -52,7 +50,9 @@ def _check_design(
     if not np.allclose(Q, Q.T, atol=1e-12, rtol=1e-9):
         raise ValueError("Q must be symmetric")
     if np.min(la.eigvalsh(Q)) < -1e-10 * max(1.0, np.abs(Q).max()):
-        raise ValueError(f"Q must be positive semi-definite (smallest eigenvalue {np.min(la.eigvalsh(Q)):.3g})")
+        raise ValueError(
+            f"Q must be positive semi-definite (smallest eigenvalue {np.min(la.eigvalsh(Q)):.3g})"
+        )
     if not np.allclose(R, R.T, atol=1e-12, rtol=1e-9):
         raise ValueError("R must be symmetric")
     if np.min(la.eigvalsh(R)) <= 0:

@@ -1,17 +1,19 @@
 """The projection QP, set up once and updated in place every step (OSQP).
 
-    min_ũ  ½ (ũ − ũ_π)ᵀ W (ũ − ũ_π)    s.t.   ũ_lo ≤ ũ ≤ ũ_hi,   aᵀũ ≤ b
+    min_ũ  ½ ũᵀHũ + fᵀũ    s.t.   lo ≤ ũ ≤ hi,   aᵀũ ≤ b
 
-in deviation coordinates. The barrier row ``aᵀũ ≤ b`` is a tangent half-space of the exact
-(quadratic) condition, supplied per solve; :class:`filter.safety_filter.SafetyFilter` makes the
-result exact. The constraint matrix ``[I; aᵀ]`` keeps one sparsity pattern for the life of the
-solver: the row is dense with placeholder non-zeros at setup, and only its values change
-(``update(Ax=, Ax_idx=)``), with ``q``, ``l``, ``u``.
+in deviation coordinates, with ``m`` variables. :class:`filter.safety_filter.SafetyFilter` uses it
+for the SQP steps of the exact projection: ``H = W + 2λG`` (the Lagrangian Hessian of the
+quadratic barrier condition), ``aᵀũ ≤ b`` its linearization. Both the upper triangle of ``H`` and
+the constraint matrix ``[I; aᵀ]`` keep one sparsity pattern for the life of the solver: they are
+dense with explicit (placeholder) entries at setup, and only their values change
+(``update(Px=, Ax=, Ax_idx=)``), with ``q``, ``l``, ``u``.
 
-Settings: ``eps_abs = eps_rel = 1e-7`` and polishing, so that an active barrier row is met to
-solver precision (the exact check and blend afterwards absorb the rest); ``check_termination = 5``
+Settings: ``eps_abs = eps_rel = 1e-7``, so that an active row is met to solver precision (the
+exact check and blend afterwards absorb the rest); no polishing (it adds a factorization, and
+OSQP 1.1 prints to stdout whenever it finds no active set); ``check_termination = 5``
 because these QPs converge in tens of iterations and the default 25 would dominate the cost;
-``max_iter = 400``; warm start on; no slack variables at all (a large slack weight stalls ADMM).
+``max_iter = 400``; warm start on; no slack variables (a large slack weight stalls ADMM).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ __all__ = ["Projection", "QPResult"]
 SETTINGS = dict(
     eps_abs=1e-7,
     eps_rel=1e-7,
-    polishing=True,
+    polishing=False,
     check_termination=5,
     max_iter=400,
     warm_starting=True,
@@ -37,42 +39,57 @@ SETTINGS = dict(
 
 @dataclass(frozen=True, slots=True)
 class QPResult:
-    """One solve: the minimizer (None unless solved), OSQP's status text and iteration count."""
+    """One solve: minimizer and the row's multiplier (None unless solved), status text, iterations."""
 
     du: np.ndarray | None
+    row_dual: float | None
     status: str
     iterations: int
 
 
+def _dense_upper_csc(M: np.ndarray) -> sp.csc_matrix:
+    """The upper triangle of ``M`` with *every* entry stored, zeros included (a fixed pattern)."""
+    m = M.shape[0]
+    rows = np.concatenate([np.arange(j + 1) for j in range(m)])
+    cols = np.concatenate([np.full(j + 1, j) for j in range(m)])
+    indptr = np.concatenate([[0], np.cumsum(np.arange(1, m + 1))])
+    return sp.csc_matrix((M[rows, cols], rows, indptr), shape=(m, m))
+
+
 class Projection:
-    """An OSQP problem for ``m`` inputs with metric ``W`` (m×m, positive definite)."""
+    """An OSQP problem with ``m`` variables, one box and one general row; Hessian ``W`` at setup."""
 
     def __init__(self, W: np.ndarray, **settings):
         W = np.asarray(W, dtype=float)
         m = W.shape[0]
-        self.m, self.W = m, W
-        self._settings = {**SETTINGS, **settings}
+        self.m = m
+        self._triu = np.triu_indices(m)
+        self._triu_order = np.lexsort((self._triu[0], self._triu[1]))  # CSC order: by column, then row
         self._solver = osqp.OSQP()
         # CSC of [I; aᵀ]: column j holds (j, 1.0) then (m, a_j); the row values sit at odd indices.
-        A = sp.csc_matrix(np.vstack([np.eye(m), np.ones((1, m))]))
+        indices = np.ravel(np.column_stack([np.arange(m), np.full(m, m)]))
+        A = sp.csc_matrix((np.ones(2 * m), indices, np.arange(0, 2 * m + 1, 2)), shape=(m + 1, m))
         self._row_idx = np.arange(1, 2 * m, 2)
         self._l = np.concatenate([-np.ones(m), [-np.inf]])
         self._u = np.concatenate([np.ones(m), [1.0]])
         self._solver.setup(
-            P=sp.triu(sp.csc_matrix(W), format="csc"),
+            P=_dense_upper_csc(W),
             q=np.zeros(m),
             A=A,
             l=self._l.copy(),
             u=self._u.copy(),
-            **self._settings,
+            **{**SETTINGS, **settings},
         )
 
-    def solve(self, du_pi: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: np.ndarray, b: float) -> QPResult:
-        """Solve for the target ``du_pi`` with box ``[lo, hi]`` and row ``aᵀũ ≤ b``."""
+    def solve(
+        self, H: np.ndarray, f: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: np.ndarray, b: float
+    ) -> QPResult:
+        """Solve with Hessian ``H`` (m×m, symmetric positive definite), linear term ``f``, box, row."""
         m = self.m
         self._l[:m], self._u[:m], self._u[m] = lo, hi, b
-        self._solver.update(q=-(self.W @ du_pi), l=self._l, u=self._u, Ax=a, Ax_idx=self._row_idx)
+        Px = H[self._triu][self._triu_order]
+        self._solver.update(Px=Px, q=f, l=self._l, u=self._u, Ax=a, Ax_idx=self._row_idx)
         res = self._solver.solve(raise_error=False)
-        status = res.info.status
-        solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
-        return QPResult(du=np.array(res.x) if solved else None, status=status, iterations=int(res.info.iter))
+        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+            return QPResult(None, None, res.info.status, int(res.info.iter))
+        return QPResult(np.array(res.x), float(res.y[m]), res.info.status, int(res.info.iter))

@@ -28,7 +28,7 @@ import math
 import time
 from collections import Counter
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -43,16 +43,13 @@ __all__ = ["Decision", "Mode", "Reason", "SafetyFilter"]
 log = logging.getLogger(__name__)
 
 
-class Mode(str, Enum):
+class Mode(StrEnum):
     PASS = "pass"
     PROJECT = "project"
     FALLBACK = "fallback"
 
-    def __str__(self) -> str:
-        return self.value
 
-
-class Reason(str, Enum):
+class Reason(StrEnum):
     """Why a decision was taken. The wire code is the position in this (append-only) list."""
 
     OK = "ok"
@@ -65,9 +62,6 @@ class Reason(str, Enum):
     HYSTERESIS = "hysteresis"
     STALE_COMMAND = "stale_command"
     POLICY_LOST = "policy_lost"
-
-    def __str__(self) -> str:
-        return self.value
 
     @property
     def code(self) -> int:
@@ -116,12 +110,13 @@ _PASS, _FALLBACK, _OK = Mode.PASS, Mode.FALLBACK, Reason.OK  # enum attribute ac
 class SafetyFilter:
     """The LQR-barrier safety filter of one plant (not thread-safe: one per control loop)."""
 
-    def __init__(self, config: FilterConfig):
+    def __init__(self, config: FilterConfig, *, solver_settings: dict | None = None):
+        """Design the filter of ``config``; ``solver_settings`` override OSQP's (see :mod:`filter.qp`)."""
         self.config = config
         self.design: Design = design(config)
         d = self.design
         self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma)
-        self._qp = Projection(d.W)
+        self._qp = Projection(d.W, **(solver_settings or {}))
         self._bounds = (d.u_min.tolist(), d.u_max.tolist())
         self._safe_state_command = np.clip(d.u_goal, d.u_min, d.u_max)
         rl = config.barrier.rate_limit
@@ -160,14 +155,12 @@ class SafetyFilter:
         d = self.design
         x, u_pi = _vector(state, d.n), _vector(command, d.m)
         if x is None:
-            return self._finish(t0, self._safe_state_command, Mode.FALLBACK, Reason.BAD_STATE)
-        h, raw_next, dev2, Ke = self._forms.evaluate(x, u_pi)
-        if not math.isfinite(h):
             return self._finish(t0, self._safe_state_command, _FALLBACK, Reason.BAD_STATE)
+        h, raw_next, dev2, Ke = self._forms.evaluate(x, u_pi)
         u_lqr = d.u_goal - Ke  # unsaturated inside S by construction of the level
         if h < 0.0:
             u_lqr = np.minimum(np.maximum(u_lqr, d.u_min), d.u_max)
-        if not math.isfinite(raw_next):
+        if u_pi is None:
             return self._fallback(t0, x, u_lqr, Reason.BAD_COMMAND, h)
         if h < 0.0:
             return self._fallback(t0, x, u_lqr, Reason.OUTSIDE_SET, h, u_pi, raw_next)
@@ -195,10 +188,9 @@ class SafetyFilter:
         """The saturated LQR decision at ``state`` for an external ``reason`` (e.g. a stale command)."""
         t0 = time.perf_counter_ns()
         x = _vector(state, self.design.n)
-        h = _NAN if x is None else self._barrier.h(x - self.design.x_goal)
-        if not math.isfinite(h):
-            return self._finish(t0, self._safe_state_command, Mode.FALLBACK, Reason.BAD_STATE)
-        return self._fallback(t0, x, self.design.lqr(x), reason, h)
+        if x is None:
+            return self._finish(t0, self._safe_state_command, _FALLBACK, Reason.BAD_STATE)
+        return self._fallback(t0, x, self.design.lqr(x), reason, self._barrier.h(x - self.design.x_goal))
 
     # ------------------------------------------------------------------------------------------
     def _box(self) -> tuple[list[float], list[float]]:
@@ -211,26 +203,32 @@ class SafetyFilter:
         return lo.tolist(), hi.tolist()
 
     def _project(self, cond, du_pi, du_lqr, lo, hi):
-        """Tangent-QP refinements made exact by the closed-form blend (module docstring)."""
-        point = cond.blend(du_lqr, np.clip(du_pi, lo, hi))
-        best, best_cost, status, iters = None, np.inf, "unsolved", 0
+        """SQP on the exact condition, made exact by the closed-form blend (module docstring).
+
+        Each QP minimizes the Lagrangian's quadratic model ``H = W + 2λG`` subject to the box and
+        the condition linearized at the current point; λ is the previous QP's row multiplier.
+        From a boundary point this converges quadratically to the KKT point; for one input the
+        first QP is already exact. Returns ``(du or None, status, iterations)``.
+        """
         W = self.design.W
+        Wu = W @ du_pi
+        point = cond.blend(du_lqr, np.clip(du_pi, lo, hi))
+        lam, status, iters = 0.0, "unsolved", 0
         for _ in range(self._refinements):
-            a, b = cond.tangent(point)
-            res = self._qp.solve(du_pi, lo, hi, a, b)
+            a, b, grad_norm = cond.tangent(point)
+            H = W + (2.0 * lam) * cond.G
+            res = self._qp.solve(H, -Wu - (2.0 * lam) * (cond.G @ point), lo, hi, a, b)
             status, iters = res.status, iters + res.iterations
             if res.du is None:
                 return None, status, iters
-            du_qp = np.clip(res.du, lo, hi)
-            exact = cond.q(du_qp) <= 0.0
-            point = du_qp if exact else cond.blend(du_lqr, du_qp)
-            r = point - du_pi
-            cost = float(r @ (W @ r))
-            if cost < best_cost:
-                best, best_cost = point, cost
-            if exact:
+            step = np.clip(res.du, lo, hi) - point
+            point = point + step
+            lam = max(res.row_dual, 0.0) / grad_norm if grad_norm > 0.0 else 0.0  # the row is a/|∇q|
+            if float(step @ (W @ step)) <= 1e-16 * (1.0 + float(point @ (W @ point))):
                 break
-        return best, status, iters
+        if cond.q(point) > 0.0:
+            point = cond.blend(du_lqr, point)
+        return point, status, iters
 
     def _fallback(self, t0, x, u_lqr, reason, h, u_pi=None, raw_next=_NAN, status="not_run", iters=0):
         d = self.design
@@ -293,21 +291,28 @@ class _StepForms:
         KI = np.hstack([d.K, np.eye(m)])
         self._n, self._N = n, n + m
         self._M = np.vstack(
-            [AB.T @ d.P @ AB, np.hstack([d.P, np.zeros((n, m))]), KI.T @ d.W @ KI, np.hstack([d.K, np.zeros((m, m))])]
+            [
+                AB.T @ d.P @ AB,
+                np.hstack([d.P, np.zeros((n, m))]),
+                KI.T @ d.W @ KI,
+                np.hstack([d.K, np.zeros((m, m))]),
+            ]
         )
         self._z = np.empty(n + m)
         self._z_goal = np.concatenate([d.x_goal, d.u_goal])
         self._d = d
 
     def evaluate(self, x: np.ndarray, u_pi: np.ndarray | None) -> tuple[float, float, float, np.ndarray]:
-        """``(h, h⁺ under u_π, ‖u_π − u_lqr‖²_W, Kx̃)``; the middle two are nan if u_π is None."""
+        """``(h, h⁺ under u_π, ‖u_π − u_lqr‖²_W, Kx̃)`` for finite inputs; nan, nan if u_π is None."""
         n, N, z, d = self._n, self._N, self._z, self._d
         z[:n] = x
-        z[n:] = _NAN if u_pi is None else u_pi
+        z[n:] = d.u_goal if u_pi is None else u_pi
         z -= self._z_goal
         y = self._M.dot(z)
         c = d.level.c
         h = c - float(z[:n].dot(y[N : N + n]))
+        if u_pi is None:
+            return h, _NAN, _NAN, y[2 * N + n :]
         return h, c - float(z.dot(y[:N])), float(z.dot(y[N + n : 2 * N + n])), y[2 * N + n :]
 
 
@@ -317,9 +322,13 @@ def _inside(v: list[float], lo: list[float], hi: list[float]) -> bool:
 
 
 def _vector(v, size: int) -> np.ndarray | None:
-    """``v`` copied as a float vector of ``size`` entries, or None (finiteness is checked by the caller)."""
+    """``v`` copied as a float vector of ``size`` finite entries, or None.
+
+    Finite is checked as ``vᵀv < ∞``: one product instead of a slow reduction; it also refuses
+    entries beyond ~1e154, which no physical state or command reaches.
+    """
     try:
         a = np.array(v, dtype=float).reshape(-1)
     except (TypeError, ValueError):
         return None
-    return a if a.shape[0] == size else None
+    return a if a.shape[0] == size and math.isfinite(a.dot(a)) else None

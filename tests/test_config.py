@@ -91,7 +91,9 @@ def test_not_yaml_and_missing_file(tmp_path):
 
 def test_matrix_model_and_model_file(tmp_path):
     A, B = load_config(CARTPOLE).matrices()
-    (tmp_path / "model.json").write_text(json.dumps({"A": A.tolist(), "B": B.tolist(), "x_goal": [0, 0, 0, 0]}))
+    (tmp_path / "model.json").write_text(
+        json.dumps({"A": A.tolist(), "B": B.tolist(), "x_goal": [0, 0, 0, 0]})
+    )
     by_file = load_config(_write(tmp_path, model={"kind": "file", "path": "model.json"}, x_goal=None))
     np.testing.assert_allclose(by_file.matrices()[0], A)
     assert by_file.x_goal == [0, 0, 0, 0]

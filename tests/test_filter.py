@@ -1,0 +1,284 @@
+"""The filter core on real OSQP: invariance, minimality, fallbacks and their reasons."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import nnls
+
+from filter import FilterConfig, Mode, Reason, SafetyFilter, load_config
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+TOL = 1e-9
+
+
+def cartpole_filter(**overrides) -> SafetyFilter:
+    raw = yaml.safe_load((CONFIGS / "cartpole.yaml").read_text())
+    for section, values in overrides.items():
+        raw[section] = {**raw[section], **values} if isinstance(values, dict) else values
+    return SafetyFilter(FilterConfig.model_validate(raw))
+
+
+def random_plant(seed: int, n: int, m: int, threshold: float = 1e9) -> SafetyFilter:
+    """A random stabilizable plant with random limits, as a matrix-model config."""
+    rng = np.random.default_rng(seed)
+    while True:
+        A = rng.normal(scale=1.0, size=(n, n))
+        B = rng.normal(size=(n, m))
+        if np.linalg.matrix_rank(np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])) == n:
+            break
+    u_goal = rng.uniform(-0.5, 0.5, m)
+    raw = {
+        "plant": f"random{seed}",
+        "dt": float(rng.choice([0.002, 0.01, 0.05])),
+        "states": [{"name": f"x{i}", "unit": "1"} for i in range(n)],
+        "inputs": [{"name": f"u{j}", "unit": "1"} for j in range(m)],
+        "model": {"kind": "matrices", "A": A.tolist(), "B": B.tolist()},
+        "x_goal": rng.normal(size=n).tolist(),
+        "u_goal": u_goal.tolist(),
+        "Q": {"bryson": rng.uniform(0.2, 2.0, n).tolist()},
+        "R": {"bryson": rng.uniform(0.5, 3.0, m).tolist()},
+        "input_limits": {
+            "lower": (u_goal - rng.uniform(1, 5, m)).tolist(),
+            "upper": (u_goal + rng.uniform(1, 5, m)).tolist(),
+        },
+        "barrier": {"gamma": float(rng.uniform(0.05, 1.0)), "margin": float(rng.uniform(0.5, 1.0))},
+        "fallback": {"threshold": threshold, "hysteresis": 3},
+        "service": {"robot": "random"},
+    }
+    return SafetyFilter(FilterConfig.model_validate(raw))
+
+
+def start_inside(f: SafetyFilter, rng: np.random.Generator, depth: float = 1.0) -> np.ndarray:
+    """A random state with V ≤ depth · c (uniform direction, random radius)."""
+    d = f.design
+    v = rng.normal(size=d.n)
+    v /= np.sqrt(v @ d.P @ v)
+    return d.x_goal + v * np.sqrt(d.level.c * depth) * rng.uniform(0.0, 1.0) ** 0.5
+
+
+def adversarial_command(f: SafetyFilter, x: np.ndarray, kind: str, k: int, rng: np.random.Generator):
+    """Commands meant to break the filter: growth of V at full torque, random, bang-bang, NaN bursts."""
+    d = f.design
+    span = d.u_max - d.u_min
+    if kind == "grow":  # the box corner that increases V(x⁺) the most, to first order
+        g = d.B_d.T @ d.P @ d.A_d @ (x - d.x_goal)
+        return np.where(g >= 0, d.u_max, d.u_min)
+    if kind == "random":
+        return d.u_min - 0.5 * span + 2 * span * rng.uniform(size=d.m)
+    if kind == "bang_bang":
+        return d.u_max if (k // 7) % 2 == 0 else d.u_min
+    if kind == "nan_bursts":
+        return np.full(d.m, np.nan) if (k // 5) % 3 == 0 else d.u_max * rng.choice([-2, 2], size=d.m)
+    raise ValueError(kind)
+
+
+KINDS = ["grow", "random", "bang_bang", "nan_bursts"]
+
+
+def closed_loop_min_barrier(f: SafetyFilter, x: np.ndarray, kind: str, steps: int, rng) -> float:
+    """Run the filter on its own discrete model; return the smallest h seen (must stay ≥ 0)."""
+    d = f.design
+    h_min = d.barrier(x)
+    for k in range(steps):
+        dec = f.filter(x, adversarial_command(f, x, kind, k, rng))
+        assert np.all(dec.command >= d.u_min - 1e-12) and np.all(dec.command <= d.u_max + 1e-12)
+        x = d.step(x, dec.command)
+        h = d.barrier(x)
+        assert h >= dec.barrier_next - 1e-7 * max(1.0, d.level.c)  # the prediction is the model
+        h_min = min(h_min, h)
+    return h_min / d.level.c
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(2, 5), m=st.integers(1, 3), kind=st.sampled_from(KINDS))
+def test_invariance_random_plants(seed, n, m, kind):
+    f = random_plant(seed, n, m)
+    rng = np.random.default_rng(seed + 1)
+    assert closed_loop_min_barrier(f, start_inside(f, rng), kind, 300, rng) >= -TOL
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("config", ["cartpole.yaml", "point3d.yaml"])
+def test_invariance_shipped_configs_projection_only(config, kind):
+    """With the deviation fallback disabled, only the projection keeps the state in S."""
+    raw = yaml.safe_load((CONFIGS / config).read_text())
+    raw["fallback"] = {"threshold": 1e9, "hysteresis": 0}
+    f = SafetyFilter(FilterConfig.model_validate(raw))
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        f.reset()
+        assert closed_loop_min_barrier(f, start_inside(f, rng), kind, 2000, rng) >= -TOL
+    assert f.counters["mode"].get("project", 0) > 0
+
+
+def test_safe_command_passes_bit_for_bit():
+    f = cartpole_filter()
+    x = np.array([0.05, 0.0, 0.01, 0.0])
+    u = np.array([0.123456789012345])
+    dec = f.filter(x, u)
+    assert dec.mode is Mode.PASS and dec.reason is Reason.OK
+    assert dec.command.tobytes() == u.tobytes() and dec.command is not u
+    assert dec.correction == 0.0 and dec.solver_status == "not_run"
+    assert f.filter(x, [0.123456789012345]).mode == "pass"  # lists and str-enum comparison work too
+
+
+def interval_oracle(f: SafetyFilter, x: np.ndarray, u_pi: float) -> float:
+    """One input: the exact feasible set is an interval; the projection is a clip onto it."""
+    d = f.design
+    e = x - d.x_goal
+    z, b = d.A_d @ e, d.B_d[:, 0]
+    h = d.barrier(x)
+    rho = d.level.c - (1 - f.config.barrier.gamma) * h
+    a2, a1, a0 = b @ d.P @ b, 2 * b @ d.P @ z, z @ d.P @ z - rho
+    r = np.sqrt(a1**2 - 4 * a2 * a0)
+    lo = max((-a1 - r) / (2 * a2), d.u_min[0] - d.u_goal[0])
+    hi = min((-a1 + r) / (2 * a2), d.u_max[0] - d.u_goal[0])
+    return float(np.clip(u_pi - d.u_goal[0], lo, hi) + d.u_goal[0])
+
+
+def test_projection_matches_closed_form_interval():
+    f = cartpole_filter(fallback={"threshold": 1e9, "hysteresis": 0})
+    rng = np.random.default_rng(3)
+    projected = 0
+    for _ in range(400):
+        x = start_inside(f, rng)
+        u_pi = rng.uniform(-25, 25)
+        dec = f.filter(x, [u_pi])
+        expected = interval_oracle(f, x, u_pi)
+        if dec.mode is Mode.PASS:
+            assert expected == pytest.approx(u_pi, abs=1e-9)
+        else:
+            assert dec.mode is Mode.PROJECT, dec.reason
+            assert dec.command[0] == pytest.approx(expected, abs=1e-6 * max(1, abs(expected)))
+            assert dec.barrier_next >= (1 - f.config.barrier.gamma) * dec.barrier - 1e-9
+            projected += 1
+    assert projected > 50
+
+
+def kkt_residual(f: SafetyFilter, x: np.ndarray, u_pi: np.ndarray, u: np.ndarray) -> float:
+    """Relative residual of the KKT stationarity condition with non-negative multipliers."""
+    d = f.design
+    e, du, du_pi = x - d.x_goal, u - d.u_goal, u_pi - d.u_goal
+    h = d.barrier(x)
+    cond = f._barrier.condition(e, h)
+    grad_f = d.W @ (du - du_pi)
+    cols = []
+    scale = max(1.0, abs(cond.offset))
+    if cond.q(du) >= -1e-6 * scale:
+        cols.append(2 * (cond.G @ du + cond.g))
+    for j in range(d.m):
+        if u[j] >= d.u_max[j] - 1e-5:
+            cols.append(np.eye(d.m)[j])
+        if u[j] <= d.u_min[j] + 1e-5:
+            cols.append(-np.eye(d.m)[j])
+    if not cols:
+        return float(np.linalg.norm(grad_f)) / max(1e-12, float(np.linalg.norm(d.W @ du_pi)))
+    _, res = nnls(np.array(cols).T, -grad_f)
+    return res / max(1e-12, float(np.linalg.norm(grad_f)))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(2, 6), m=st.integers(2, 4))
+def test_projection_satisfies_kkt_several_inputs(seed, n, m):
+    f = random_plant(seed, n, m)
+    rng = np.random.default_rng(seed)
+    d = f.design
+    for _ in range(20):
+        x = start_inside(f, rng, depth=0.98)
+        u_pi = d.u_goal + rng.normal(scale=3.0, size=m) * (d.u_max - d.u_min)
+        dec = f.filter(x, u_pi)
+        if dec.mode is Mode.PROJECT:
+            assert dec.barrier_next >= (1 - f.config.barrier.gamma) * dec.barrier - 1e-9
+            assert kkt_residual(f, x, u_pi, dec.command) < 1e-3
+
+
+def test_solver_failure_falls_back_never_raw():
+    f = cartpole_filter(fallback={"threshold": 1e9, "hysteresis": 0})
+    f_bad = SafetyFilter(
+        f.config, solver_settings={"max_iter": 1, "check_termination": 1, "polishing": False}
+    )
+    x = np.array([0.1, 0.2, 0.05, 0.1])
+    u_pi = np.array([-10.0])
+    good = f.filter(x, u_pi)
+    assert good.mode is Mode.PROJECT
+    bad = f_bad.filter(x, u_pi)
+    assert bad.mode is Mode.FALLBACK and bad.reason is Reason.SOLVER_FAILURE
+    assert "maximum iterations" in bad.solver_status
+    np.testing.assert_allclose(bad.command, f.design.lqr(x))
+    assert bad.command[0] != u_pi[0]
+
+
+def test_deviation_threshold_and_hysteresis():
+    f = cartpole_filter(fallback={"threshold": 1.0, "hysteresis": 3})  # ||.||_R = 1 means 3 N
+    x = np.array([0.0, 0.0, 0.02, 0.0])
+    u_lqr = f.design.lqr(x)
+    dec = f.filter(x, u_lqr + 3.5)
+    assert (dec.mode, dec.reason) == (Mode.FALLBACK, Reason.DEVIATION)
+    np.testing.assert_array_equal(dec.command, u_lqr)
+    reasons = [f.filter(x, u_lqr + 0.5).reason for _ in range(4)]
+    assert reasons == [Reason.HYSTERESIS] * 3 + [Reason.OK]
+    assert f.counters["reason"] == {"deviation": 1, "hysteresis": 3, "ok": 1}
+    f.reset()
+    assert f.counters == {"mode": {}, "reason": {}}
+
+
+@pytest.mark.parametrize("command", [[np.nan], [np.inf], [1.0, 2.0], [], "abc", None, [[1.0, 2.0]]])
+def test_bad_command_gives_lqr(command):
+    f = cartpole_filter()
+    x = np.array([0.0, 0.1, 0.02, -0.1])
+    dec = f.filter(x, command)
+    assert (dec.mode, dec.reason) == (Mode.FALLBACK, Reason.BAD_COMMAND)
+    np.testing.assert_allclose(dec.command, f.design.lqr(x))
+
+
+@pytest.mark.parametrize("state", [[np.nan, 0, 0, 0], [0, 0, np.inf, 0], [0.0, 0.0, 0.0], "abcd", None, 5.0])
+def test_bad_state_gives_saturated_equilibrium_input(state):
+    f = cartpole_filter()
+    dec = f.filter(state, [1.0])
+    assert (dec.mode, dec.reason) == (Mode.FALLBACK, Reason.BAD_STATE)
+    np.testing.assert_array_equal(dec.command, f.design.u_goal)
+
+
+def test_outside_set_start_gives_saturated_lqr():
+    f = cartpole_filter()
+    x = np.array([0.0, 0.0, 0.4, 0.0])
+    assert f.design.barrier(x) < 0
+    dec = f.filter(x, [0.0])
+    assert (dec.mode, dec.reason) == (Mode.FALLBACK, Reason.OUTSIDE_SET)
+    assert dec.command[0] == pytest.approx(np.clip(-(f.design.K @ x)[0], -10, 10))
+    assert abs(dec.command[0]) <= 10.0
+
+
+def test_float32_batched_command_is_accepted():
+    """A LeRobot action arrives as float32 of shape (1, m)."""
+    f = cartpole_filter()
+    x = np.array([0.0, 0.0, 0.01, 0.0])
+    dec = f.filter(x.astype(np.float32), np.array([[0.5]], dtype=np.float32))
+    assert dec.mode is Mode.PASS and dec.command.dtype == np.float64 and dec.command.shape == (1,)
+
+
+def test_rate_limit_is_honoured_when_safe():
+    f = cartpole_filter(barrier={"rate_limit": [0.5]}, fallback={"threshold": 1e9, "hysteresis": 0})
+    x = np.array([0.0, 0.0, 0.01, 0.0])
+    first = f.filter(x, [0.0])
+    second = f.filter(x, [3.0])
+    assert first.mode is Mode.PASS
+    assert second.mode is Mode.PROJECT and second.command[0] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_external_fallback_and_reason_codes():
+    f = cartpole_filter()
+    dec = f.fallback([0.0, 0.0, 0.02, 0.0], Reason.STALE_COMMAND)
+    assert (dec.mode, dec.reason) == (Mode.FALLBACK, Reason.STALE_COMMAND)
+    assert [Reason.from_code(r.code) for r in Reason] == list(Reason)
+    assert str(Mode.PROJECT) == "project" and Mode("pass") is Mode.PASS
+
+
+def test_shipped_configs_load():
+    for path in sorted(CONFIGS.glob("*.yaml")):
+        f = SafetyFilter(load_config(path))
+        assert f.design.spectral_radius < 1 and f.design.level.c > 0
