@@ -4,7 +4,8 @@ The echo (:class:`EchoSidecar`, started here as a subprocess on a free loopback 
 Zenoh entities, session config and receive loop (it copies the sidecar's ``receive`` mode) but does no work:
 it answers with a fixed reply carrying the request's sequence number and timestamp. Both targets are
 measured by the same client code, paced at ``--rate`` Hz, in interleaved blocks so that background load
-hits both alike; the difference is what the filter (decode, decide, encode) adds.
+hits both alike; the difference is what the filter (decode, decide, encode) adds. The inputs are
+:func:`sample_inputs` (mostly pass, some projections and fallbacks), the same sequence for both.
 
 - ``--mode request``: ``SafetyFilterClient.filter`` round trips (query ``…/filter``);
 - ``--mode relay``: the policy's command on ``…/cmd/raw``, then a state on ``…/state`` and the wait for its
@@ -16,11 +17,12 @@ A lost reply (none within the timeout) counts as a deadline miss.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +30,7 @@ import zenoh
 
 from .client import RobotLink, SafetyFilterClient, SidecarUnavailable
 from .config import FilterConfig, ServiceConfig
+from .design import Design, design
 from .service import Sidecar, add_serve_arguments, configure, free_port, run_until_signal, spawn, stop_process
 from .tls import identity
 from .wire import encode_reply
@@ -92,16 +95,24 @@ def paced(round_trip: Callable[[], bool], rate: float, seconds: float) -> np.nda
     return out
 
 
-class _Target:
+def sample_inputs(d: Design, seed: int = 0, wild_every: int = 50) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Endless (state, command) pairs: states inside the safe set, commands near the LQR law (N(0, 2²) in
+    input units), and every ``wild_every``-th command 20 units off (a deviation fallback)."""
+    rng = np.random.default_rng(seed)
+    for i in itertools.count(1):
+        z = rng.normal(size=d.n)
+        x = d.x_goal + z / np.sqrt(z @ d.P @ z) * np.sqrt(d.level.c) * rng.uniform(0.5, 0.98)
+        yield x, d.lqr(x) + rng.normal(0, 2.0, d.m) + (20.0 if i % wild_every == 0 else 0.0)
+
+
+class Target:
     """One measured endpoint: a policy client (and a robot link in relay mode) and its round trip."""
 
     def __init__(self, cfg: FilterConfig, endpoint: str, mode: str, timeout: float, tls=None, robot_tls=None):
         self.client = SafetyFilterClient(cfg, endpoint, tls=tls, timeout=timeout)
         self.link = RobotLink(cfg, endpoint, tls=robot_tls, timeout=timeout) if mode == "relay" else None
         self.mode, self.timeout = mode, timeout
-        d = cfg.x_goal
-        self.state = np.asarray(d, dtype=float) + 0.01
-        self.command = np.asarray(cfg.u_goal, dtype=float)
+        self.inputs = sample_inputs(design(cfg))
 
     def wait(self, timeout: float) -> None:
         self.client.wait(timeout)
@@ -112,12 +123,13 @@ class _Target:
             time.sleep(0.05)
 
     def round_trip(self) -> bool:
+        state, command = next(self.inputs)
         try:
             if self.link is None:
-                self.client.filter(self.state, self.command)
+                self.client.filter(state, command)
                 return True
-            self.client.send_command(self.command)
-            return self.link.recv(self.link.send_state(self.state), self.timeout) is not None
+            self.client.send_command(command)
+            return self.link.recv(self.link.send_state(state), self.timeout) is not None
         except SidecarUnavailable:
             return False
 
@@ -137,7 +149,7 @@ def measure(args: argparse.Namespace) -> dict:
         cert_dir = args.tls_dir or Path(service.tls.ca).parent
         tls, robot_tls = identity(cert_dir, args.identity), identity(cert_dir, args.robot_identity)
     timeout = max(args.timeout, 2 * args.miss_deadline)
-    targets = {"sidecar": _Target(cfg, endpoint, args.mode, timeout, tls, robot_tls)}
+    targets = {"sidecar": Target(cfg, endpoint, args.mode, timeout, tls, robot_tls)}
     echo_proc = None
     try:
         targets["sidecar"].wait(args.wait)
@@ -152,7 +164,7 @@ def measure(args: argparse.Namespace) -> dict:
         )
         echo_args = ["--listen", echo_ep, "--receive", receive, "--log-level", "ERROR"]
         echo_proc = spawn("--echo", args.config, *echo_args, module="filter.ping")
-        targets["echo"] = _Target(echo_cfg, echo_ep, args.mode, timeout)
+        targets["echo"] = Target(echo_cfg, echo_ep, args.mode, timeout)
         targets["echo"].wait(args.wait)
         for t in targets.values():
             for _ in range(_WARMUP):

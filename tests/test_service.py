@@ -1,5 +1,6 @@
 """`safety-filter serve` as a real subprocess on loopback: request/reply, fuzzing, control plane, shutdown."""
 
+import itertools
 import json
 import math
 import signal
@@ -14,6 +15,7 @@ from hypothesis import strategies as st
 
 from filter import SafetyFilter, load_config
 from filter.client import RequestRefused, SafetyFilterClient
+from filter.ping import sample_inputs
 from filter.service import free_port, spawn, stop_process
 from filter.wire import ErrorCode, WireError, encode_request
 
@@ -62,7 +64,7 @@ def test_remote_decisions_equal_the_in_process_filter(cfg, receive):
     try:
         reference = SafetyFilter(cfg)
         modes = set()
-        for x, u in samples(reference.design, 150):
+        for x, u in itertools.islice(sample_inputs(reference.design, seed=1), 150):
             got, want = client.filter(x, u), reference.filter(x, u)
             modes.add(want.mode)
             assert got.command.tolist() == want.command.tolist()
@@ -72,15 +74,6 @@ def test_remote_decisions_equal_the_in_process_filter(cfg, receive):
     finally:
         client.close()
         assert stop_process(proc) == 0
-
-
-def samples(design, count, seed=1):
-    """States inside the safe set with commands near the LQR law, and now and then a wild one."""
-    rng = np.random.default_rng(seed)
-    for i in range(count):
-        z = rng.normal(size=design.n)
-        x = design.x_goal + z / np.sqrt(z @ design.P @ z) * np.sqrt(design.level.c) * rng.uniform(0.5, 0.98)
-        yield x, design.lqr(x) + rng.normal(0, 2.0, design.m) + (20.0 if i % 50 == 49 else 0.0)
 
 
 payloads = st.one_of(
