@@ -22,6 +22,7 @@ alarm, and neither ever applies an unfiltered command.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
@@ -385,19 +386,21 @@ class Sidecar:
                 congestion_control=zenoh.CongestionControl.DROP,
             )
             status_pub = s.declare_publisher(k.status)
-            served = [
-                (s.declare_queryable(k.filter, handler(self._on_filter)), self._on_filter),
-                (s.declare_subscriber(k.state, handler(self._on_state)), self._on_state),
-                (s.declare_subscriber(k.cmd_raw, handler(self._on_command)), self._on_command),
-                (s.declare_queryable(k.design, handler(self._on_design)), self._on_design),
-                (s.declare_queryable(k.status, handler(self._on_status_query)), self._on_status_query),
+            served = []  # (entity, handler): polled in poll mode
+            for declare, key, fn in (
+                (s.declare_queryable, k.filter, self._on_filter),
+                (s.declare_subscriber, k.state, self._on_state),
+                (s.declare_subscriber, k.cmd_raw, self._on_command),
+                (s.declare_queryable, k.design, self._on_design),
+                (s.declare_queryable, k.status, self._on_status_query),
                 (
-                    s.liveliness().declare_subscriber(
-                        k.policy_tokens, handler(self._on_policy_token), history=True
-                    ),
+                    functools.partial(s.liveliness().declare_subscriber, history=True),
+                    k.policy_tokens,
                     self._on_policy_token,
                 ),
-            ]
+            ):
+                fn = _guarded(fn)
+                served.append((declare(key, handler(fn)), fn))
             token = s.liveliness().declare_token(k.sidecar_token)  # held until the session closes
             log.info(
                 "sidecar for %s serving %s/** on %s (receive=%s, tls=%s)",
@@ -476,6 +479,18 @@ class Sidecar:
     def _on_status_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.status, json.dumps(self.core.status(), default=_json_default).encode())
         query.drop()
+
+
+def _guarded(fn: Callable[[object], None]) -> Callable[[object], None]:
+    """``fn`` with any exception logged instead of raised: one bad message never stops the service."""
+
+    def run(item) -> None:
+        try:
+            fn(item)
+        except Exception:
+            log.exception("%s failed; the message is dropped", fn.__name__)
+
+    return run
 
 
 def _json_default(value):
