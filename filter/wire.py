@@ -26,6 +26,7 @@ import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import NamedTuple
 
 import numpy as np
 
@@ -95,9 +96,9 @@ class WireError:
             return cls(ErrorCode.BAD_JSON, payload.decode(errors="replace")[:200])
 
 
-@dataclass(frozen=True, slots=True)
-class Message:
-    """A decoded request, state or command message (``state``/``command`` are empty when absent)."""
+class Message(NamedTuple):
+    """A decoded request, state or command message: ``state``/``command`` are read-only float64 views of
+    the payload (empty when absent)."""
 
     kind: Kind
     seq: int
@@ -106,8 +107,7 @@ class Message:
     command: np.ndarray
 
 
-@dataclass(frozen=True, slots=True)
-class Reply:
+class Reply(NamedTuple):
     """A decoded reply: the decision plus the echoed ``seq`` and ``t_ns``."""
 
     seq: int
@@ -199,11 +199,18 @@ def decode_message(buf: bytes, kind: Kind, n: int, m: int) -> Message | WireErro
     if len(buf) != expected:
         return WireError(ErrorCode.LENGTH, f"{len(buf)} bytes, expected {expected} for n={n}, m={m}", seq)
     values = _doubles(n + m).unpack_from(buf, HEADER_SIZE)
-    if not all(map(math.isfinite, values[:n])):
-        return WireError(ErrorCode.NON_FINITE_STATE, "state contains NaN or infinity", seq)
-    if not all(map(math.isfinite, values[n:])):
-        return WireError(ErrorCode.NON_FINITE_COMMAND, "command contains NaN or infinity", seq)
-    return Message(kind, seq, t_ns, np.array(values[:n]), np.array(values[n:]))
+    if not math.isfinite(sum(values)):  # a finite sum means all are finite; otherwise look closer
+        if not all(map(math.isfinite, values[:n])):
+            return WireError(ErrorCode.NON_FINITE_STATE, "state contains NaN or infinity", seq)
+        if not all(map(math.isfinite, values[n:])):
+            return WireError(ErrorCode.NON_FINITE_COMMAND, "command contains NaN or infinity", seq)
+    return Message(
+        kind,
+        seq,
+        t_ns,
+        np.frombuffer(buf, _F64, n, HEADER_SIZE),
+        np.frombuffer(buf, _F64, m, HEADER_SIZE + 8 * n),
+    )
 
 
 @functools.cache
