@@ -48,6 +48,7 @@ class Plant:
     sigma: float  # default DART noise std, input units (N or N·m)
     demo_env: dict[str, Any]  # env kwargs for demos: a wider initial spread than the evaluation's
     eval_env: dict[str, Any]  # env kwargs for evaluation: small initial deviations
+    settle_tolerance: float  # evaluation: final |x - x*| bound in every channel, state units
 
 
 PLANTS: dict[str, Plant] = {
@@ -58,6 +59,7 @@ PLANTS: dict[str, Plant] = {
         sigma=2.0,
         demo_env={"initial_spread": (0.5, 0.5, 0.2, 0.5)},  # m, m/s, rad, rad/s
         eval_env={"initial_spread": (0.05, 0.05, 0.1, 0.05)},  # small tilts: |θ0| <= 0.1 rad
+        settle_tolerance=0.05,
     ),
     "arm": Plant(
         "sim:SafetyFilter/Arm-v0",
@@ -66,6 +68,7 @@ PLANTS: dict[str, Plant] = {
         sigma=5.0,
         demo_env={"initial_spread": 0.1},  # rad on every joint, at rest
         eval_env={"initial_spread": 0.05},
+        settle_tolerance=0.02,
     ),
 }
 

@@ -200,16 +200,21 @@ class LeRobotPolicy:
 
         ``observation.environment_state`` defaults to a copy of ``observation.state`` when the policy
         declares it."""
+        return self._select(observation, observation[OBS_STATE])
+
+    def act(self, state: np.ndarray) -> np.ndarray:
+        """The protocol: the policy sees the float32 state, post steps (the filter) the exact one."""
+        exact = torch.as_tensor(np.asarray(state, dtype=np.float64))
+        return self._select(state_observation(state), exact).double().numpy().reshape(-1)
+
+    def _select(self, observation: dict[str, Any], state: torch.Tensor) -> torch.Tensor:
         observation = dict(observation)
-        raw = {OBS_STATE: torch.as_tensor(observation[OBS_STATE])}
+        raw = {OBS_STATE: torch.as_tensor(state)}
         if OBS_ENV_STATE in self.policy.config.input_features and OBS_ENV_STATE not in observation:
-            observation[OBS_ENV_STATE] = raw[OBS_STATE].clone()
+            observation[OBS_ENV_STATE] = torch.as_tensor(observation[OBS_STATE]).clone()
         with torch.inference_mode():
             action = self.policy.select_action(self.preprocessor(observation))
             return self.postprocessor((action, raw))
-
-    def act(self, state: np.ndarray) -> np.ndarray:
-        return self.select_action(state_observation(state)).double().numpy().reshape(-1)
 
 
 class SafePolicy(LeRobotPolicy):
@@ -249,6 +254,11 @@ class SafePolicy(LeRobotPolicy):
         name: str | None = None,
     ) -> SafePolicy:
         return cls(*load_pretrained(directory), safety_filter=safety_filter, name=name)
+
+    def act(self, state: np.ndarray) -> np.ndarray:
+        """The protocol: the filter's float64 command (``select_action`` returns it cast to float32)."""
+        super().act(state)
+        return np.array(self.last_decision.command, dtype=np.float64)
 
     @property
     def safety_filter(self) -> SafetyFilter:

@@ -2,7 +2,7 @@
 
 Used to check that trained policies are useful (the ≥ 8/10 balance criterion) and by the tests; the
 benchmark proper lives in ``sim/``. An episode *succeeds* when the env never terminates, every state stays
-inside the design's state box, and the final state is back in the certified safe set (``h(x_T) ≥ 0``).
+inside the design's state box, and the final state has settled near the goal (per-plant tolerance).
 """
 
 from __future__ import annotations
@@ -70,10 +70,12 @@ def run_episode(
     return Episode(np.array(states), np.array(commands), np.array(applied), bool(terminated), modes)
 
 
-def succeeded(design, ep: Episode, steps: int) -> bool:
-    """Full length, no termination, inside the state box throughout, final state in the safe set."""
+def succeeded(design, ep: Episode, steps: int, tolerance: float) -> bool:
+    """Full length, no termination, inside the state box throughout, and settled at the end:
+    ``|x_T − x*| ≤ tolerance`` in every channel (state units)."""
     inside = np.all((ep.states >= design.x_min) & (ep.states <= design.x_max))
-    return ep.steps == steps and not ep.terminated and bool(inside) and design.barrier(ep.states[-1]) >= 0.0
+    settled = np.all(np.abs(ep.states[-1] - design.x_goal) <= tolerance)
+    return ep.steps == steps and not ep.terminated and bool(inside) and bool(settled)
 
 
 def evaluate(
@@ -94,7 +96,8 @@ def evaluate(
     finally:
         if own:
             env.close()
-    ok = [succeeded(design, ep, steps) for ep in eps]
+    tol = PLANTS[sim].settle_tolerance
+    ok = [succeeded(design, ep, steps, tol) for ep in eps]
     dev = [np.abs(ep.states - design.x_goal).max(axis=0).tolist() for ep in eps]
     final = [np.abs(ep.states[-1] - design.x_goal).tolist() for ep in eps]
     summary = {
@@ -104,7 +107,7 @@ def evaluate(
         "seeds": [seed + i for i in range(episodes)],
         "successes": int(sum(ok)),
         "success": ok,
-        "criterion": "full length, inside the state box, final state in the safe set (h >= 0)",
+        "criterion": f"full length, inside the state box, final |x - x*| <= {tol} in every channel",
         "max_abs_deviation": dev,
         "final_abs_deviation": final,
         "state_names": list(design.state_names),

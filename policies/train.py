@@ -206,7 +206,7 @@ def _optimize(
 ) -> list[tuple[int, float]]:
     """AdamW on random mini-batches of frame indices; returns the loss log ``[(step, loss)]``."""
     gen = torch.Generator().manual_seed(s.seed)
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=s.lr)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=s.lr, fused=True)
     model.train()
     losses: list[tuple[int, float]] = []
     bar = tqdm(range(1, s.steps + 1), desc=desc, unit="step", disable=not progress)
@@ -328,7 +328,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float)
     p.add_argument("--seed", type=int)
     p.add_argument("--dataset", type=Path, help="demo dataset directory (default OUT/dataset)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch threads (default 1: on shared cores 2 threads spin)"
+    )
     p.add_argument("--eval", type=int, default=0, metavar="N", help="then run N seeded episodes unfiltered")
     p.add_argument("-v", "--verbose", action="store_true")
     a = p.parse_args(argv)
