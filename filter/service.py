@@ -39,9 +39,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 import zenoh
+from pydantic import ValidationError
 from zenoh import handlers
 
-from .config import FilterConfig, ServiceConfig, load_config
+from .config import ConfigError, FilterConfig, ServiceConfig, load_config
 from .safety_filter import Decision, Reason, SafetyFilter
 from .wire import VERSION, ErrorCode, Keys, Kind, WireError, decode_message, encode_reply
 from .zenoh_config import loopback_config, open_session
@@ -527,17 +528,29 @@ def configure(args: argparse.Namespace) -> FilterConfig:
         value = getattr(args, name, None)
         if value is not None:
             service[name] = value
-    return cfg.model_copy(update={"service": ServiceConfig.model_validate(service)})
+    return cfg.model_copy(update={"service": _validated(service, "command-line service settings")})
 
 
 def load_service_profile(path: Path) -> ServiceConfig:
     """A ``service:`` block from its own YAML file; relative TLS paths start at that file's directory."""
-    raw = yaml.safe_load(Path(path).read_text())
-    block = raw.get("service", raw) if isinstance(raw, dict) else raw
-    service = ServiceConfig.model_validate(block)
+    try:
+        raw = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise ConfigError(f"cannot read service profile {path}: {e}") from e
+    service = _validated(raw.get("service", raw) if isinstance(raw, dict) else raw, str(path))
     if service.tls is not None:
         service = service.model_copy(update={"tls": service.tls.relative_to(Path(path).resolve().parent)})
     return service
+
+
+def _validated(block, source: str) -> ServiceConfig:
+    try:
+        return ServiceConfig.model_validate(block)
+    except ValidationError as e:
+        problems = "; ".join(
+            f"{'.'.join(map(str, err['loc'])) or 'service'}: {err['msg']}" for err in e.errors()
+        )
+        raise ConfigError(f"{source}: invalid service: {problems}") from None
 
 
 def run_until_signal(sidecar: Sidecar, log_level: str) -> int:
