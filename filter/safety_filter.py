@@ -105,6 +105,7 @@ class Decision:
 
 _NAN = float("nan")
 _PASS, _FALLBACK, _OK = Mode.PASS, Mode.FALLBACK, Reason.OK  # enum attribute access is slow in 3.11
+_BAD = (_NAN, _NAN, _NAN, None)
 
 
 class SafetyFilter:
@@ -121,7 +122,8 @@ class SafetyFilter:
         self._safe_state_command = np.clip(d.u_goal, d.u_min, d.u_max)
         rl = config.barrier.rate_limit
         self._rate = None if rl is None else np.array(rl, dtype=float)
-        self._threshold = config.fallback.threshold
+        self._threshold2 = config.fallback.threshold**2
+        self._decay = 1.0 - config.barrier.gamma  # h(x⁺) ≥ decay · h(x)
         self._hysteresis = config.fallback.hysteresis
         self._refinements = config.barrier.refinements
         self._forms = _StepForms(d)
@@ -154,32 +156,32 @@ class SafetyFilter:
         t0 = time.perf_counter_ns()
         d = self.design
         x, u_pi = _vector(state, d.n), _vector(command, d.m)
-        if x is None:
-            return self._finish(t0, self._safe_state_command, _FALLBACK, Reason.BAD_STATE)
-        h, raw_next, dev2, Ke = self._forms.evaluate(x, u_pi)
-        u_lqr = d.u_goal - Ke  # unsaturated inside S by construction of the level
+        v, v_next, dev2, Ke = self._forms.evaluate(x, u_pi) if x is not None and u_pi is not None else _BAD
+        if not (math.isfinite(v) and math.isfinite(v_next) and math.isfinite(dev2)):  # rare: find out which
+            if x is None or not np.isfinite(x).all():
+                return self._finish(t0, self._safe_state_command, _FALLBACK, Reason.BAD_STATE)
+            return self._fallback(t0, x, Reason.BAD_COMMAND)
+        c = d.level.c
+        h, raw_next = c - v, c - v_next
         if h < 0.0:
-            u_lqr = np.minimum(np.maximum(u_lqr, d.u_min), d.u_max)
-        if u_pi is None:
-            return self._fallback(t0, x, u_lqr, Reason.BAD_COMMAND, h)
-        if h < 0.0:
-            return self._fallback(t0, x, u_lqr, Reason.OUTSIDE_SET, h, u_pi, raw_next)
-        if dev2 > self._threshold**2:
-            return self._fallback(t0, x, u_lqr, Reason.DEVIATION, h, u_pi, raw_next)
+            return self._fallback(t0, x, Reason.OUTSIDE_SET, u_pi, raw_next)
+        if dev2 > self._threshold2:
+            return self._fallback(t0, x, Reason.DEVIATION, u_pi, raw_next)
         if self._latched:
             self._acceptable_streak += 1
             if self._acceptable_streak <= self._hysteresis:
-                return self._fallback(t0, x, u_lqr, Reason.HYSTERESIS, h, u_pi, raw_next)
+                return self._fallback(t0, x, Reason.HYSTERESIS, u_pi, raw_next)
             self._latched = False
+        u_lqr = d.u_goal - Ke  # inside S the LQR command is unsaturated, by construction of the level
         lo, hi = self._box()
-        if raw_next >= (1.0 - self._barrier.gamma) * h and _inside(u_pi.tolist(), lo, hi):
+        if raw_next >= self._decay * h and _inside(u_pi.tolist(), lo, hi):
             return self._finish(t0, u_pi, _PASS, _OK, h, raw_next, raw_next, u_pi, u_lqr)
         cond = self._barrier.condition(x - d.x_goal, h)
         du_lo, du_hi = np.array(lo) - d.u_goal, np.array(hi) - d.u_goal
         du, status, iters = self._project(cond, u_pi - d.u_goal, u_lqr - d.u_goal, du_lo, du_hi)
         if du is None:
-            return self._fallback(t0, x, u_lqr, Reason.SOLVER_FAILURE, h, u_pi, raw_next, status, iters)
-        nxt = (1.0 - self._barrier.gamma) * h - cond.q(du)
+            return self._fallback(t0, x, Reason.SOLVER_FAILURE, u_pi, raw_next, status, iters)
+        nxt = self._decay * h - cond.q(du)
         return self._finish(
             t0, du + d.u_goal, Mode.PROJECT, Reason.PROJECTED, h, nxt, raw_next, u_pi, u_lqr, status, iters
         )
@@ -188,9 +190,9 @@ class SafetyFilter:
         """The saturated LQR decision at ``state`` for an external ``reason`` (e.g. a stale command)."""
         t0 = time.perf_counter_ns()
         x = _vector(state, self.design.n)
-        if x is None:
+        if x is None or not np.isfinite(x).all():
             return self._finish(t0, self._safe_state_command, _FALLBACK, Reason.BAD_STATE)
-        return self._fallback(t0, x, self.design.lqr(x), reason, self._barrier.h(x - self.design.x_goal))
+        return self._fallback(t0, x, reason)
 
     # ------------------------------------------------------------------------------------------
     def _box(self) -> tuple[list[float], list[float]]:
@@ -230,10 +232,12 @@ class SafetyFilter:
             point = cond.blend(du_lqr, point)
         return point, status, iters
 
-    def _fallback(self, t0, x, u_lqr, reason, h, u_pi=None, raw_next=_NAN, status="not_run", iters=0):
+    def _fallback(self, t0, x, reason, u_pi=None, raw_next=_NAN, status="not_run", iters=0):
+        """The saturated LQR command at the (finite) state ``x``."""
         d = self.design
-        nxt = d.barrier(d.step(x, u_lqr))
-        return self._finish(t0, u_lqr, Mode.FALLBACK, reason, h, nxt, raw_next, u_pi, u_lqr, status, iters)
+        u_lqr = d.lqr(x)
+        h, nxt = d.barrier(x), d.barrier(d.step(x, u_lqr))
+        return self._finish(t0, u_lqr, _FALLBACK, reason, h, nxt, raw_next, u_pi, u_lqr, status, iters)
 
     def _finish(
         self,
@@ -277,43 +281,36 @@ class SafetyFilter:
 
 
 class _StepForms:
-    """The per-step quadratic forms of the fast path, stacked so that one product gives them all.
+    """The fast path's quadratic forms, stacked so that two products give them all.
 
-    With ``z = [x̃; ũ_π]``: ``V(x̃)``, the predicted ``V(x̃⁺) = zᵀHz`` (H from ``[A_d B_d]ᵀP[A_d B_d]``),
-    the squared deviation ``‖ũ_π + Kx̃‖²_W`` from the unsaturated LQR command, and ``Kx̃``.
-    Inside S the LQR command is unsaturated by construction of the level, so there the
-    deviation from the saturated command is exactly this one.
+    With ``z = [x̃; ũ_π]`` (length N = n + m) and ``M = [H; P̄; D; K̄]``: ``V(x̃⁺) = zᵀHz`` with
+    ``H = [A_d B_d]ᵀP[A_d B_d]``, ``V(x̃) = zᵀP̄z`` (P padded with zeros), the squared deviation from
+    the unsaturated LQR command ``‖ũ_π + Kx̃‖²_W = zᵀDz``, and ``Kx̃ = K̄z``. Inside S the LQR
+    command is unsaturated by construction of the level, so there this is the deviation from the
+    applied LQR command. A non-finite entry anywhere makes ``V(x̃)`` non-finite.
     """
 
     def __init__(self, d: Design):
         n, m = d.n, d.m
+        N = n + m
         AB = np.hstack([d.A_d, d.B_d])
         KI = np.hstack([d.K, np.eye(m)])
-        self._n, self._N = n, n + m
-        self._M = np.vstack(
-            [
-                AB.T @ d.P @ AB,
-                np.hstack([d.P, np.zeros((n, m))]),
-                KI.T @ d.W @ KI,
-                np.hstack([d.K, np.zeros((m, m))]),
-            ]
-        )
-        self._z = np.empty(n + m)
+        P_pad = np.zeros((N, N))
+        P_pad[:n, :n] = d.P
+        self._n, self._N = n, N
+        self._M = np.vstack([AB.T @ d.P @ AB, P_pad, KI.T @ d.W @ KI, np.hstack([d.K, np.zeros((m, m))])])
+        self._z = np.empty(N)
         self._z_goal = np.concatenate([d.x_goal, d.u_goal])
-        self._d = d
 
-    def evaluate(self, x: np.ndarray, u_pi: np.ndarray | None) -> tuple[float, float, float, np.ndarray]:
-        """``(h, h⁺ under u_π, ‖u_π − u_lqr‖²_W, Kx̃)`` for finite inputs; nan, nan if u_π is None."""
-        n, N, z, d = self._n, self._N, self._z, self._d
+    def evaluate(self, x: np.ndarray, u_pi: np.ndarray) -> tuple[float, float, float, np.ndarray]:
+        """``(V(x̃), V(x̃⁺) under u_π, ‖u_π − u_lqr‖²_W, Kx̃)``."""
+        n, N, z = self._n, self._N, self._z
         z[:n] = x
-        z[n:] = d.u_goal if u_pi is None else u_pi
+        z[n:] = u_pi
         z -= self._z_goal
         y = self._M.dot(z)
-        c = d.level.c
-        h = c - float(z[:n].dot(y[N : N + n]))
-        if u_pi is None:
-            return h, _NAN, _NAN, y[2 * N + n :]
-        return h, c - float(z.dot(y[:N])), float(z.dot(y[N + n : 2 * N + n])), y[2 * N + n :]
+        v_next, v, dev2 = y[: 3 * N].reshape(3, N).dot(z).tolist()
+        return v, v_next, dev2, y[3 * N :]
 
 
 def _inside(v: list[float], lo: list[float], hi: list[float]) -> bool:
@@ -322,13 +319,11 @@ def _inside(v: list[float], lo: list[float], hi: list[float]) -> bool:
 
 
 def _vector(v, size: int) -> np.ndarray | None:
-    """``v`` copied as a float vector of ``size`` finite entries, or None.
-
-    Finite is checked as ``vᵀv < ∞``: one product instead of a slow reduction; it also refuses
-    entries beyond ~1e154, which no physical state or command reaches.
-    """
+    """``v`` copied as a float vector of ``size`` entries (``(1, size)`` batches too), or None."""
     try:
-        a = np.array(v, dtype=float).reshape(-1)
+        a = np.array(v, dtype=float)
     except (TypeError, ValueError):
         return None
-    return a if a.shape[0] == size and math.isfinite(a.dot(a)) else None
+    if a.ndim != 1:
+        a = a.reshape(-1)
+    return a if a.shape[0] == size else None
