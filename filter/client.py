@@ -204,12 +204,21 @@ class SafetyFilterClient(_Link):
 class RobotLink(_Link):
     """The robot's side of the relay: publish state on ``…/state``, receive safe commands on ``…/cmd/safe``.
 
+    ``busy_poll=True`` is the low-latency receive: :meth:`recv` spins on the channel instead of sleeping on
+    a queue (it burns a core while waiting; do not combine with a busy-polling sidecar on two cores).
     With ``tls`` and ``sidecar_identities`` (certificate common names) the link enforces, in its own Zenoh
     config, that only those identities may put on ``…/cmd/safe``
     (:func:`filter.service.driver_access_control`): what a deployment's robot driver must do too."""
 
     def __init__(
-        self, config_or_robot, endpoint=None, *, tls=None, timeout=DEFAULT_TIMEOUT, sidecar_identities=None
+        self,
+        config_or_robot,
+        endpoint=None,
+        *,
+        tls=None,
+        timeout=DEFAULT_TIMEOUT,
+        sidecar_identities=None,
+        busy_poll: bool = False,
     ):
         acl = None
         if sidecar_identities is not None:
@@ -221,11 +230,14 @@ class RobotLink(_Link):
         self._state_pub = s.declare_publisher(
             self.keys.state, express=True, priority=zenoh.Priority.REAL_TIME
         )
+        self._busy_poll = busy_poll
         self._safe = queue.SimpleQueue()
-        self._safe_sub = s.declare_subscriber(
-            self.keys.cmd_safe,
-            handlers.Callback(lambda sample: self._safe.put(sample.payload.to_bytes()), indirect=False),
+        handler = (
+            handlers.RingChannel(16)
+            if busy_poll
+            else handlers.Callback(lambda sample: self._safe.put(sample.payload.to_bytes()), indirect=False)
         )
+        self._safe_sub = s.declare_subscriber(self.keys.cmd_safe, handler)
 
     @property
     def matching(self) -> bool:
@@ -243,16 +255,24 @@ class RobotLink(_Link):
 
         A malformed message raises RequestRefused (it is never returned as a command)."""
         end = time.monotonic() + (self.timeout if timeout is None else timeout)
-        while True:
-            try:
-                body = self._safe.get(timeout=max(0.0, end - time.monotonic()))
-            except queue.Empty:
-                return None
+        while (body := self._next(end)) is not None:
             reply = decode_reply(body, self.m)
             if isinstance(reply, WireError):
                 raise RequestRefused(reply)
             if seq is None or reply.seq >= seq:
                 return reply
+        return None
+
+    def _next(self, end: float) -> bytes | None:
+        if not self._busy_poll:
+            try:
+                return self._safe.get(timeout=max(0.0, end - time.monotonic()))
+            except queue.Empty:
+                return None
+        while (sample := self._safe_sub.try_recv()) is None:
+            if time.monotonic() >= end:
+                return None
+        return sample.payload.to_bytes()
 
 
 def _resolve(config_or_robot: FilterConfig | str | Path) -> tuple[ServiceConfig, tuple[int, int] | None]:

@@ -108,9 +108,20 @@ def sample_inputs(d: Design, seed: int = 0, wild_every: int = 50) -> Iterator[tu
 class Target:
     """One measured endpoint: a policy client (and a robot link in relay mode) and its round trip."""
 
-    def __init__(self, cfg: FilterConfig, endpoint: str, mode: str, timeout: float, tls=None, robot_tls=None):
+    def __init__(
+        self,
+        cfg: FilterConfig,
+        endpoint: str,
+        mode: str,
+        timeout: float,
+        tls=None,
+        robot_tls=None,
+        busy_poll: bool = False,
+    ):
         self.client = SafetyFilterClient(cfg, endpoint, tls=tls, timeout=timeout)
-        self.link = RobotLink(cfg, endpoint, tls=robot_tls, timeout=timeout) if mode == "relay" else None
+        self.link = None
+        if mode == "relay":
+            self.link = RobotLink(cfg, endpoint, tls=robot_tls, timeout=timeout, busy_poll=busy_poll)
         self.mode, self.timeout = mode, timeout
         self.inputs = sample_inputs(design(cfg))
 
@@ -149,7 +160,7 @@ def measure(args: argparse.Namespace) -> dict:
         cert_dir = args.tls_dir or Path(service.tls.ca).parent
         tls, robot_tls = identity(cert_dir, args.identity), identity(cert_dir, args.robot_identity)
     timeout = max(args.timeout, 2 * args.miss_deadline)
-    targets = {"sidecar": Target(cfg, endpoint, args.mode, timeout, tls, robot_tls)}
+    targets = {"sidecar": Target(cfg, endpoint, args.mode, timeout, tls, robot_tls, args.robot_busy_poll)}
     echo_proc = None
     try:
         targets["sidecar"].wait(args.wait)
@@ -164,7 +175,7 @@ def measure(args: argparse.Namespace) -> dict:
         )
         echo_args = ["--listen", echo_ep, "--receive", receive, "--log-level", "ERROR"]
         echo_proc = spawn("--echo", args.config, *echo_args, module="filter.ping")
-        targets["echo"] = Target(echo_cfg, echo_ep, args.mode, timeout)
+        targets["echo"] = Target(echo_cfg, echo_ep, args.mode, timeout, busy_poll=args.robot_busy_poll)
         targets["echo"].wait(args.wait)
         for t in targets.values():
             for _ in range(_WARMUP):
@@ -186,6 +197,7 @@ def measure(args: argparse.Namespace) -> dict:
         "robot": service.robot,
         "mode": args.mode,
         "receive": receive,
+        "robot_busy_poll": args.robot_busy_poll,
         "rate_hz": args.rate,
         "seconds_per_target": args.seconds,
         "deadline_ms": args.miss_deadline * 1e3,
@@ -198,7 +210,8 @@ def format_result(result: dict) -> str:
     """The human-readable table of :func:`measure`'s result."""
     s = result["settings"]
     lines = [
-        f"safety-filter ping: robot {s['robot']}, {s['mode']}, receive={s['receive']}, {s['rate_hz']:g} Hz, "
+        f"safety-filter ping: robot {s['robot']}, {s['mode']}, receive={s['receive']}"
+        f"{' + robot busy-poll' if s['robot_busy_poll'] else ''}, {s['rate_hz']:g} Hz, "
         f"{s['seconds_per_target']:g} s per target, deadline {s['deadline_ms']:g} ms",
         f"{'target':<8} {'count':>7} {'lost':>5} "
         + " ".join(f"{k:>8}" for k in ("p50", "p90", "p99", "p99.9", "max"))
@@ -246,6 +259,9 @@ def add_ping_arguments(parser: argparse.ArgumentParser) -> None:
         "--identity", default="policy", help="policy certificate name for tls/ (default policy)"
     )
     parser.add_argument("--robot-identity", default="robot", help="robot certificate name (relay over tls/)")
+    parser.add_argument(
+        "--robot-busy-poll", action="store_true", help="relay: the robot side spins on its receive channel"
+    )
     parser.add_argument("--json", type=Path, help="also write the result as JSON here")
 
 
