@@ -7,7 +7,9 @@ bar, and writes to ``DIR``:
 - LeRobot: ``config.json``, ``model.safetensors`` (``save_pretrained``) and the pre/post processor
   pipelines (``policy_preprocessor.json``, ``policy_postprocessor.json`` + their stats);
 - MLP: ``mlp_config.json``, ``mlp.safetensors``;
-- both: ``loss.csv`` (step, loss) and ``training.json`` (settings, timings, final loss, evaluation).
+- both: ``loss.csv`` (step, loss) and ``training.json`` (settings, timings, final loss, a probe of the
+  trained model's actions at 8 demo states that a reloaded checkpoint must reproduce exactly, and with
+  ``--eval N`` the unfiltered evaluation).
 
 Training samples pre-stacked tensors (windows from ``cfg.observation_delta_indices`` /
 ``cfg.action_delta_indices``, clamped at episode edges with ``*_is_pad`` masks), which is ~3x faster
@@ -39,7 +41,9 @@ __all__ = [
     "TrainSettings",
     "default_settings",
     "ensure_trained",
+    "is_trained",
     "main",
+    "probe",
     "train",
 ]
 
@@ -261,9 +265,9 @@ def train(
         model, loss_fn, save_fn, as_policy = _lerobot_trainer(policy, ds, frames)
     n_params = sum(p.numel() for p in model.parameters())
     log.info("training %s on %s: %d params, %d frames", policy, sim, n_params, len(frames["state"]))
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     losses = _optimize(model, loss_fn, len(frames["state"]), s, f"train {sim}-{policy}", progress)
-    t_train = time.perf_counter() - t1
+    t_train, c_train = time.perf_counter() - t1, time.process_time() - c1
 
     save_fn(out)
     probe_states = frames["state"][np.linspace(0, len(frames["state"]) - 1, PROBES).astype(int)]
@@ -281,7 +285,8 @@ def train(
         "parameters": n_params,
         "torch_threads": torch.get_num_threads(),
         "demo_seconds": round(t_demos, 2),
-        "train_seconds": round(t_train, 2),
+        "train_seconds": round(t_train, 2),  # wall clock
+        "train_cpu_seconds": round(c_train, 2),  # process CPU time (wall time on shared cores varies)
         "final_loss": float(np.mean([v for _, v in losses[-50:]])),
         "probe": {"states": probe_states.tolist(), "actions": probe(as_policy(), probe_states).tolist()},
     }

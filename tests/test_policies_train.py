@@ -1,0 +1,120 @@
+"""Training (``safety-train`` / ``train``): MLP, Diffusion, arm ACT, save → reload, caching, the CLI.
+Every model here trains for seconds on real PyBullet demos; nothing depends on a cached checkpoint."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from policies import load_policy, make_policy
+from policies.base import LQRPolicy
+from policies.demos import PLANTS, load_frames
+from policies.mlp import MLP, MLPPolicy
+from policies.train import default_settings, ensure_trained, main, probe, train
+
+TINY = {"episodes": 2, "episode_steps": 150}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+def _probe_matches(out) -> None:
+    info = json.loads((out / "training.json").read_text())
+    states = np.array(info["probe"]["states"])
+    np.testing.assert_array_equal(probe(load_policy(out), states), np.array(info["probe"]["actions"]))
+
+
+def test_mlp_learns_the_expert_and_reloads_identically(tmp_path):
+    out = train("cartpole", "mlp", tmp_path / "mlp", steps=400, batch_size=128, progress=False, **TINY)
+    _probe_matches(out)
+    policy = load_policy(out)
+    assert isinstance(policy, MLPPolicy) and policy.name == "mlp"
+
+    # Behaviour cloning did something: far closer to the LQR labels than the untrained network.
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    frames = load_frames(LeRobotDataset("local/cartpole_expert", root=out / "dataset"))
+    states, labels = frames["state"], frames["action"]
+    trained = np.array([policy.act(x) for x in states])
+    torch.manual_seed(0)
+    untrained = MLP(policy.model.config)
+    untrained.set_stats(states, labels)
+    before = np.array([MLPPolicy(untrained).act(x) for x in states])
+    err, err0 = np.abs(trained - labels).mean(), np.abs(before - labels).mean()
+    assert err < 0.3 * err0, (err, err0)
+    assert np.array_equal(LQRPolicy(PLANTS["cartpole"].config).act(states[0]), labels[0].astype(np.float32))
+
+
+def test_cli_writes_checkpoint_loss_log_and_reuses_the_dataset(tmp_path, capsys):
+    out = tmp_path / "cli"
+    args = "--sim cartpole --policy mlp --steps 30 --episodes 1 --episode-steps 100 --seed 4".split()
+    assert main([*args, "--out", str(out)]) == 0
+    assert "saved" in capsys.readouterr().out
+    info = json.loads((out / "training.json").read_text())
+    assert info["settings"]["steps"] == 30 and info["settings"]["seed"] == 4 and info["frames"] == 100
+    assert info["settings"]["sigma"] == PLANTS["cartpole"].sigma
+    with (out / "loss.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["step"]) for r in rows] == list(range(1, 31))
+    assert all(np.isfinite(float(r["loss"])) for r in rows)
+    assert {"mlp_config.json", "mlp.safetensors"} <= {p.name for p in out.iterdir()}
+
+    # A second model on the first one's demos: no new dataset is recorded.
+    info_file = out / "dataset" / "meta" / "info.json"
+    mtime = info_file.stat().st_mtime_ns
+    spec = {"seed": 4, "episodes": 1, "episode_steps": 100}
+    out2 = train(
+        "cartpole", "mlp", tmp_path / "cli2", dataset=out / "dataset", steps=5, progress=False, **spec
+    )
+    assert info_file.stat().st_mtime_ns == mtime and not (out2 / "dataset").exists()
+    assert json.loads((out2 / "training.json").read_text())["frames"] == 100
+
+
+def test_ensure_trained_caches_and_make_policy_loads(tmp_path):
+    root = tmp_path / "artifacts"
+    out = ensure_trained("cartpole", "mlp", root=root, steps=10, episodes=1, episode_steps=50)
+    assert out == root / "cartpole-mlp"
+    stamp = (out / "training.json").stat().st_mtime_ns
+    assert ensure_trained("cartpole", "mlp", root=root, steps=10, episodes=1, episode_steps=50) == out
+    assert (out / "training.json").stat().st_mtime_ns == stamp  # not retrained
+    p = make_policy("mlp", "configs/cartpole.yaml", path=out)
+    assert p.act(np.zeros(4)).shape == (1,)
+    with pytest.raises(FileNotFoundError, match="safety-train"):
+        make_policy("mlp", "configs/cartpole.yaml", path=tmp_path / "nothing")
+
+
+def test_defaults_and_validation():
+    s = default_settings("cartpole", "act")
+    assert s.episodes * s.episode_steps >= 10_000 and s.steps >= 1000
+    with pytest.raises(ValueError, match="unknown sim"):
+        train("pendulum", "act", "/nonexistent")
+    with pytest.raises(ValueError, match="unknown policy"):
+        train("cartpole", "vqbet", "/nonexistent")
+
+
+@pytest.mark.slow
+def test_diffusion_reloads_identically_per_seed(tmp_path):
+    out = train("cartpole", "diffusion", tmp_path / "diff", steps=20, progress=False, **TINY)
+    _probe_matches(out)
+    p = load_policy(out)
+    assert p.name == "diffusion"
+    x = np.array([0.0, 0.0, 0.05, 0.0])
+    p.reset(seed=1)
+    a = [p.act(x) for _ in range(10)]  # n_action_steps = 8: a second chunk is sampled
+    p.reset(seed=1)
+    np.testing.assert_array_equal([p.act(x) for _ in range(10)], a)
+
+
+@pytest.mark.slow
+def test_arm_act_trains_and_acts(tmp_path):
+    out = train("arm", "act", tmp_path / "arm", steps=20, progress=False, **TINY)
+    _probe_matches(out)
+    p = load_policy(out)
+    u = p.act(np.concatenate([np.array([0.0, 0.6, 0.0, -1.2, 0.0, 0.8, 0.0]), np.zeros(7)]))
+    assert u.shape == (7,) and u.dtype == np.float64 and np.all(np.isfinite(u))
