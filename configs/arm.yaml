@@ -42,7 +42,7 @@ state_limits:                     # URDF joint position limits (rad) and iiwa 14
   upper: [2.96705972839, 2.09439510239, 2.96705972839, 2.09439510239, 2.96705972839, 2.09439510239,
           3.05432619099, 1.48, 1.48, 1.75, 1.31, 2.27, 2.36, 2.36]
 barrier:
-  gamma: 0.2                      # h(x+) >= (1 - gamma) h(x)
+  gamma: 0.05                     # h(x+) >= (1 - gamma) h(x): h may shrink 5 % per step (time constant ~80 ms)
   margin: 0.95                    # fraction of the largest admissible level
 fallback:
   threshold: 3.0                  # ||u_pi - u_lqr||_R: e.g. 30 % of one joint's torque limit

@@ -27,7 +27,7 @@ state_limits:                     # track half-length 2.4 m; the pole must stay 
   lower: [-2.4, null, -0.8, null]
   upper: [2.4, null, 0.8, null]
 barrier:
-  gamma: 0.2                      # h(x+) >= (1 - gamma) h(x)
+  gamma: 0.05                     # h(x+) >= (1 - gamma) h(x): h may shrink 5 % per step (time constant ~80 ms)
   margin: 0.95                    # fraction of the largest admissible level
 fallback:
   threshold: 3.0                  # ||u_pi - u_lqr||_R; with R = 1/(3 N)^2 this is 9 N
