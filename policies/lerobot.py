@@ -90,7 +90,7 @@ class LQRSafetyFilterStep(PolicyActionProcessorStep):
     been built from that config). The last :class:`~filter.Decision` is ``last_decision``.
     """
 
-    config_path: str = "configs/cartpole.yaml"
+    config_path: str
     safety_filter: SafetyFilter | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -238,6 +238,8 @@ class SafePolicy(LeRobotPolicy):
                 raise ValueError("SafePolicy needs a safety filter (object or config path)")
             if isinstance(safety_filter, SafetyFilter):
                 config_path = safety_filter.config.source or "<in-memory>"
+                if safety_filter.config.source is None:
+                    log.warning("safety filter has no config file: its pipeline cannot be saved and reloaded")
                 postprocessor = append_safety_filter(postprocessor, config_path, safety_filter)
             else:
                 postprocessor = append_safety_filter(postprocessor, safety_filter)

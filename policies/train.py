@@ -253,11 +253,11 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(s.seed)
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     spec = DemoSpec(sim=sim, episodes=s.episodes, steps=s.episode_steps, sigma=sigma, seed=s.seed)
     ds = collect_demos(spec, Path(dataset) if dataset else out / "dataset", env=env, progress=progress)
     frames = load_frames(ds)
-    t_demos = time.perf_counter() - t0
+    t_demos, c_demos = time.perf_counter() - t0, time.process_time() - c0
 
     if policy == "mlp":
         model, loss_fn, save_fn, as_policy = _mlp_trainer(frames)
@@ -284,7 +284,8 @@ def train(
         "frames": len(frames["state"]),
         "parameters": n_params,
         "torch_threads": torch.get_num_threads(),
-        "demo_seconds": round(t_demos, 2),
+        "demo_seconds": round(t_demos, 2),  # wall clock (0 when a matching dataset was reused)
+        "demo_cpu_seconds": round(c_demos, 2),
         "train_seconds": round(t_train, 2),  # wall clock
         "train_cpu_seconds": round(c_train, 2),  # process CPU time (wall time on shared cores varies)
         "final_loss": float(np.mean([v for _, v in losses[-50:]])),

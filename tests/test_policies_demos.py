@@ -12,6 +12,7 @@ from policies.base import LQRPolicy
 from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames, make_env
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sim", ["cartpole", "arm"])
 def test_demos_are_seeded_dart_expert_episodes(sim, tmp_path):
     spec = DemoSpec(sim=sim, episodes=2, steps=60, sigma=PLANTS[sim].sigma, seed=3)

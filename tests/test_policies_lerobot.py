@@ -28,6 +28,7 @@ from policies.lerobot import (
 from policies.train import probe, train
 
 CONFIG = "configs/cartpole.yaml"
+pytestmark = pytest.mark.slow  # the module fixture records demos and trains an ACT (~10 s)
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +105,6 @@ def test_safe_policy_changes_unsafe_and_keeps_safe_actions(act_dir, safety_filte
     np.testing.assert_allclose(sp.act(unsafe_x), expected.command, atol=1e-5)  # the Policy protocol too
 
 
-@pytest.mark.slow
 def test_safe_policy_filters_every_chunk_action_against_the_current_state(act_dir):
     """ACT plans 10 actions from the chunk's first state; each one, as executed, is filtered at the
     state the plant is in *then* (closed loop in PyBullet, the raw twin fed the same states)."""
