@@ -74,11 +74,22 @@ def test_fresh_command_passes_with_the_state_sequence_number(relay):
     assert reply.decision.mode is Mode.PASS and reply.decision.command.tolist() == U
 
 
+def test_busy_polling_robot_link_gets_the_same_answers(relay):
+    policy, robot = relay
+    with RobotLink(CONFIG, robot.endpoint, busy_poll=True, timeout=5.0) as spinning:
+        spinning.wait(30)
+        d = until(spinning, lambda d: d.mode is Mode.PASS, policy)
+        assert d.mode is Mode.PASS and d.command.tolist() == U
+        policy.send_command(U)
+        seq = spinning.send_state(X)
+        assert spinning.recv(seq).seq == seq
+
+
 def test_stale_command_is_replaced_by_lqr(relay):
     policy, robot = relay
     deadline = load_config(CONFIG).service.deadline
-    policy.send_command(U)
-    time.sleep(3 * deadline)  # the command is now older than the deadline
+    until(robot, lambda d: d.mode is Mode.PASS, policy)
+    time.sleep(max(10 * deadline, 0.5))  # no command since (with room for a late delivery on a busy machine)
     d = step(robot)
     assert (d.mode, d.reason) == (Mode.FALLBACK, Reason.STALE_COMMAND)
     np.testing.assert_array_equal(d.command, SafetyFilter(load_config(CONFIG)).design.lqr(np.array(X)))
@@ -88,8 +99,7 @@ def test_stale_command_is_replaced_by_lqr(relay):
 def test_bad_command_forces_lqr_and_bad_state_publishes_nothing(relay):
     policy, robot = relay
     policy.send_command([float("nan")])
-    time.sleep(0.005)
-    d = step(robot)
+    d = until(robot, lambda d: d.reason is Reason.BAD_COMMAND)  # once the bad command has arrived
     assert (d.mode, d.reason) == (Mode.FALLBACK, Reason.BAD_COMMAND)
     assert step(robot, [0.0, float("inf"), 0.0, 0.0], timeout=0.3) is None
     status = policy.status()
