@@ -1,8 +1,8 @@
 """Expert demonstrations as a local LeRobotDataset, collected DART-style in the PyBullet sims.
 
 The expert is the saturated LQR law of the plant's filter design. At every control period the env
-executes the expert's command plus Gaussian noise (std ``sigma``, input units), clipped to the input
-limits, while the frame records the *clean* expert command as the label (DART: Laskey et al. 2017), so
+executes the expert's command plus Gaussian noise (std ``sigma`` per input, input units), clipped to
+the input limits, while the frame records the *clean* expert command as the label (DART: Laskey et al. 2017), so
 the learned policy sees, and is taught, recoveries from the states that its own errors lead to.
 
 Frames: ``observation.state`` and ``observation.environment_state`` (the same plant state; ACT and
@@ -45,7 +45,7 @@ class Plant:
     env_id: str
     config: str
     task: str
-    sigma: float  # default DART noise std, input units (N or N·m)
+    sigma: float | tuple[float, ...]  # default DART noise std per input, input units (N or N·m)
     demo_env: dict[str, Any]  # env kwargs for demos: a wider initial spread than the evaluation's
     eval_env: dict[str, Any]  # env kwargs for evaluation: small initial deviations
     settle_tolerance: float  # evaluation: final |x - x*| bound in every channel, state units
@@ -65,7 +65,9 @@ PLANTS: dict[str, Plant] = {
         "sim:SafetyFilter/Arm-v0",
         "configs/arm.yaml",
         "hold the arm at the goal posture",
-        sigma=5.0,
+        # 15 / (M⁻¹)_jj at q*: the same velocity kick (≈ 0.06 rad/s per step) on every joint; a common
+        # σ would shake the light wrist joints (M⁻¹ up to 1700 /(kg·m²)) far outside the safe set.
+        sigma=(5.2, 21.8, 1.4, 4.2, 0.23, 0.15, 0.009),
         demo_env={"initial_spread": 0.1},  # rad on every joint, at rest
         eval_env={"initial_spread": 0.05},
         settle_tolerance=0.02,
@@ -80,7 +82,7 @@ class DemoSpec:
     sim: str
     episodes: int
     steps: int  # control periods per episode (fewer if the env terminates)
-    sigma: float  # DART noise std, input units
+    sigma: float | tuple[float, ...]  # DART noise std (scalar or per input), input units
     seed: int
 
 
@@ -125,7 +127,7 @@ def collect_demos(
     root = Path(root)
     repo_id = f"local/{spec.sim}_expert"
     spec_file = root / SPEC_NAME
-    if spec_file.is_file() and json.loads(spec_file.read_text()) == asdict(spec):
+    if spec_file.is_file() and json.loads(spec_file.read_text()) == json.loads(json.dumps(asdict(spec))):
         log.info("reusing demos in %s", root)
         return LeRobotDataset(repo_id, root=root)
     if root.exists():
@@ -156,13 +158,14 @@ def collect_demos(
 
 def _record(ds: LeRobotDataset, env: gym.Env, expert: LQRPolicy, spec: DemoSpec, progress: bool) -> None:
     d, task = expert.design, PLANTS[spec.sim].task
+    sigma = np.broadcast_to(np.asarray(spec.sigma, dtype=np.float64), (d.m,))
     rng = np.random.default_rng(spec.seed)
     for e in tqdm(range(spec.episodes), desc=f"demos {spec.sim}", unit="ep", disable=not progress):
         x, _ = env.reset(seed=spec.seed + e)
         for _ in range(spec.steps):
             x = np.asarray(x, dtype=np.float64)
             label = expert.act(x)
-            u = np.clip(label + spec.sigma * rng.standard_normal(label.shape), d.u_min, d.u_max)
+            u = np.clip(label + sigma * rng.standard_normal(label.shape), d.u_min, d.u_max)
             ds.add_frame(
                 {
                     "observation.state": x.astype(np.float32),

@@ -61,7 +61,7 @@ class TrainSettings:
 
     episodes: int = 20  # demo episodes
     episode_steps: int = 1200  # control periods per demo episode
-    sigma: float | None = None  # DART noise std (input units); None: the plant's default
+    sigma: float | tuple[float, ...] | None = None  # DART noise std (input units); None: the plant's default
     steps: int = 3000  # optimizer steps
     batch_size: int = 64
     lr: float = 1e-3
@@ -329,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, help="optimizer steps")
     p.add_argument("--episodes", type=int, help="demo episodes")
     p.add_argument("--episode-steps", type=int, help="control periods per demo episode")
-    p.add_argument("--sigma", type=float, help="DART noise std, input units")
+    p.add_argument("--sigma", type=float, help="DART noise std, input units (same on every input)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
     p.add_argument("--seed", type=int)

@@ -41,8 +41,8 @@ def test_demos_are_seeded_dart_expert_episodes(sim, tmp_path):
     # Labels are the clean expert command; the executed command is noisy and inside the limits.
     labels = np.array([expert.act(x) for x in frames["state"]])
     np.testing.assert_allclose(frames["action"], labels, rtol=1e-5, atol=1e-4 * np.abs(d.u_max).max())
-    noise = executed - frames["action"]
-    assert 0.5 * spec.sigma < noise.std() < 1.5 * spec.sigma
+    noise = (executed - frames["action"]).std(axis=0)
+    assert np.all(noise > 0.6 * np.asarray(spec.sigma)) and np.all(noise < 1.4 * np.asarray(spec.sigma))
     assert np.all(executed >= d.u_min - 1e-3) and np.all(executed <= d.u_max + 1e-3)
 
     # The frames are a real closed-loop trajectory: replaying the executed commands reproduces it.
