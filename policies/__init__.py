@@ -44,12 +44,14 @@ def load_policy(directory: str | Path, name: str | None = None) -> Policy:
 def make_policy(name: str, config_path: str | Path, **kw: Any) -> Policy:
     """Build a policy by benchmark name for the plant of ``config_path``.
 
-    - ``lqr``: no options.
+    - ``lqr``: no options (``seed`` is accepted and unused, as for learned policies: they take their
+      seed at ``reset(seed=...)``).
     - stress names: ``seed`` and the class's options (e.g. ``sigma=0.3`` for ``noisy``).
     - learned names: ``path=DIR`` loads that checkpoint; otherwise ``artifacts/policies/<plant>-<name>``
       is used and, with ``train_if_missing=True``, trained first with the defaults.
     """
     if name == "lqr":
+        kw.pop("seed", None)
         return LQRPolicy(config_path, **kw)
     if name in STRESS_POLICIES:
         return STRESS_POLICIES[name](config_path, **kw)
@@ -57,6 +59,7 @@ def make_policy(name: str, config_path: str | Path, **kw: Any) -> Policy:
         from .base import load_design
         from .train import ARTIFACTS, ensure_trained, is_trained
 
+        kw.pop("seed", None)
         path = kw.pop("path", None)
         train_if_missing = kw.pop("train_if_missing", False)
         if kw:

@@ -2,8 +2,8 @@
 
 The expert is the saturated LQR law of the plant's filter design. At every control period the env
 executes the expert's command plus Gaussian noise (std ``sigma`` per input, input units), clipped to
-the input limits, while the frame records the *clean* expert command as the label (DART: Laskey et al. 2017), so
-the learned policy sees, and is taught, recoveries from the states that its own errors lead to.
+the input limits, while the frame records the *clean* expert command as the label (DART: Laskey et al.
+2017), so the learned policy sees, and is taught, recoveries from the states its own errors lead to.
 
 Frames: ``observation.state`` and ``observation.environment_state`` (the same plant state; ACT and
 Diffusion need both), ``action`` (the expert label), ``executed_action`` (what was applied) and
