@@ -81,13 +81,16 @@ class _Link:
         config = loopback_config(
             (),
             [self.endpoint],
-            "peer",
+            service.mode,  # "client" when the sidecar is reached through a fleet router
             tls=tls,
             access_control=None if access_control is None else access_control(service.robot),
             lease_ms=int(service.lease * 1000),
             allow_non_loopback=service.allow_non_loopback,
         )
-        self.session = open_session(config, allow_non_loopback=service.allow_non_loopback)
+        try:
+            self.session = open_session(config, allow_non_loopback=service.allow_non_loopback)
+        except zenoh.ZError as e:  # client mode: the router is not up
+            raise SidecarUnavailable(self._unreachable(f"(cannot connect: {e})")) from None
 
     # sizes --------------------------------------------------------------------------------------
     @property
@@ -118,16 +121,14 @@ class _Link:
 
     def design(self) -> dict:
         """The filter design as JSON (``Design.to_dict()``)."""
-        return json.loads(self._get(self.keys.design, None))
+        return json.loads(self._get(self.keys.design))
 
     def status(self) -> dict:
         """The sidecar's telemetry now (the same JSON as on ``…/status``)."""
-        return json.loads(self._get(self.keys.status, None))
+        return json.loads(self._get(self.keys.status))
 
-    def _get(self, key: str, payload: bytes | None) -> bytes:
-        replies = self.session.get(
-            key, payload=payload, timeout=self.timeout, consolidation=zenoh.ConsolidationMode.NONE
-        )
+    def _get(self, key: str) -> bytes:
+        replies = self.session.get(key, timeout=self.timeout, consolidation=zenoh.ConsolidationMode.NONE)
         return _first_ok(replies, self._unreachable)
 
     def _unreachable(self, detail: str) -> str:

@@ -344,7 +344,9 @@ def session_config(service: ServiceConfig, base_dir: Path | None = None) -> zeno
     """The sidecar's Zenoh config: loopback endpoints, lease, and mTLS + ACL when ``tls`` is set."""
     tls = None if service.tls is None else service.tls.relative_to(base_dir or Path.cwd())
     return loopback_config(
-        service.listen,
+        []
+        if service.mode == "client"
+        else service.listen,  # a client reaches the fleet router, listens nowhere
         service.connect,
         service.mode,
         tls=tls,
@@ -507,6 +509,10 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``safety-filter serve``."""
     parser.add_argument("config", type=Path, help="plant configuration (YAML)")
     parser.add_argument("--service", type=Path, help="YAML whose 'service:' block replaces the config's")
+    parser.add_argument("--robot", help="robot name: key expressions safety/<robot>/… (one per fleet member)")
+    parser.add_argument(
+        "--zenoh-mode", choices=["peer", "client"], help="Zenoh session mode (client: through a fleet router)"
+    )
     parser.add_argument(
         "--listen", action="append", help="listen endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)"
     )
@@ -518,16 +524,26 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="INFO", help="Python logging level (default INFO)")
 
 
+_OVERRIDES = {  # command-line dest -> ServiceConfig field
+    "robot": "robot",
+    "zenoh_mode": "mode",
+    "listen": "listen",
+    "connect": "connect",
+    "receive": "receive",
+    "deadline": "deadline",
+}
+
+
 def configure(args: argparse.Namespace) -> FilterConfig:
     """The config named by ``args`` with the service overrides applied (validated again)."""
     cfg = load_config(args.config)
     service = cfg.service.model_dump()
     if getattr(args, "service", None) is not None:
         service = load_service_profile(args.service).model_dump()
-    for name in ("listen", "connect", "receive", "deadline"):
-        value = getattr(args, name, None)
+    for dest, field in _OVERRIDES.items():
+        value = getattr(args, dest, None)
         if value is not None:
-            service[name] = value
+            service[field] = value
     return cfg.model_copy(update={"service": _validated(service, "command-line service settings")})
 
 
@@ -565,8 +581,13 @@ def run_until_signal(sidecar: Sidecar, log_level: str) -> int:
 
 
 def serve_main(args: argparse.Namespace) -> int:
-    """``safety-filter serve``: run the sidecar until SIGINT/SIGTERM; 0 on a clean stop."""
-    return run_until_signal(Sidecar(configure(args)), args.log_level)
+    """``safety-filter serve``: run the sidecar until SIGINT/SIGTERM; 0 on a clean stop, 1 if it cannot
+    start."""
+    try:
+        return run_until_signal(Sidecar(configure(args)), args.log_level)
+    except zenoh.ZError as e:  # e.g. client mode with no router up
+        log.error("cannot start the sidecar: %s", e)
+        return 1
 
 
 def free_port() -> int:
@@ -594,7 +615,21 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
     return proc.wait(timeout)
 
 
+def router_main(listen: list[str]) -> int:
+    """A loopback Zenoh router for a fleet (no zenohd needed), serving until SIGINT/SIGTERM."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with open_session(loopback_config(listen, mode="router")):
+        stop.wait()
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    """``python -m filter.service CONFIG [options]`` (the sidecar), or ``… --router ENDPOINT…``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--router"]:
+        return router_main(argv[1:])
     parser = argparse.ArgumentParser(
         prog="python -m filter.service", description="Run the safety-filter sidecar."
     )

@@ -101,7 +101,8 @@ def loopback_config(
     ``tls`` turns on mutual TLS with one identity for both listening and connecting (endpoints must then be
     ``tls/``). ``access_control`` is the Zenoh ``access_control`` object (see ``filter.service.build_acl``).
     ``lease_ms`` bounds how long a hung peer goes unnoticed (both sides should use the same value);
-    ``retry_ms`` = (first, max) reconnect period in ms.
+    ``retry_ms`` = (first, max) reconnect period in ms. A peer opens even when nothing answers on its
+    connect endpoints yet and connects when the other side appears; a client needs its router up.
     """
     if mode not in MODES:
         raise ValueError(f"Zenoh mode must be one of {MODES}, got {mode!r}")
