@@ -121,7 +121,11 @@ class Target:
         self.client = SafetyFilterClient(cfg, endpoint, tls=tls, timeout=timeout)
         self.link = None
         if mode == "relay":
-            self.link = RobotLink(cfg, endpoint, tls=robot_tls, timeout=timeout, busy_poll=busy_poll)
+            try:
+                self.link = RobotLink(cfg, endpoint, tls=robot_tls, timeout=timeout, busy_poll=busy_poll)
+            except BaseException:
+                self.client.close()  # an open session left behind hangs the interpreter at exit
+                raise
         self.mode, self.timeout = mode, timeout
         self.inputs = sample_inputs(design(cfg))
 
