@@ -91,6 +91,14 @@ class _Link:
             self.session = open_session(config, allow_non_loopback=service.allow_non_loopback)
         except zenoh.ZError as e:  # client mode: the router is not up
             raise SidecarUnavailable(self._unreachable(f"(cannot connect: {e})")) from None
+        try:
+            self._declare(self.session)
+        except BaseException:
+            self.session.close()  # an open session left behind hangs the interpreter at exit
+            raise
+
+    def _declare(self, session: zenoh.Session) -> None:
+        """Declare the subclass's publishers, subscribers, queriers and tokens on ``session``."""
 
     # sizes --------------------------------------------------------------------------------------
     @property
@@ -156,12 +164,10 @@ class SafetyFilterClient(_Link):
     """The policy's side. Request/reply: :meth:`filter`. Relay: :meth:`send_command` (the robot sends the
     state); while the client is open it holds the policy liveliness token the relay watches."""
 
-    def __init__(self, config_or_robot, endpoint=None, *, tls=None, timeout=DEFAULT_TIMEOUT):
-        super().__init__(config_or_robot, endpoint, tls=tls, timeout=timeout)
-        s = self.session
+    def _declare(self, s: zenoh.Session) -> None:
         self._querier = s.declare_querier(
             self.keys.filter,
-            timeout=timeout,
+            timeout=self.timeout,
             consolidation=zenoh.ConsolidationMode.NONE,
             congestion_control=zenoh.CongestionControl.BLOCK,
             priority=zenoh.Priority.REAL_TIME,
@@ -226,16 +232,17 @@ class RobotLink(_Link):
             if tls is None:
                 raise ValueError("sidecar_identities are certificate common names: they need tls")
             acl = functools.partial(driver_access_control, sidecar_identities=list(sidecar_identities))
+        self._busy_poll = busy_poll
         super().__init__(config_or_robot, endpoint, tls=tls, timeout=timeout, access_control=acl)
-        s = self.session
+
+    def _declare(self, s: zenoh.Session) -> None:
         self._state_pub = s.declare_publisher(
             self.keys.state, express=True, priority=zenoh.Priority.REAL_TIME
         )
-        self._busy_poll = busy_poll
         self._safe = queue.SimpleQueue()
         handler = (
             handlers.RingChannel(16)
-            if busy_poll
+            if self._busy_poll
             else handlers.Callback(lambda sample: self._safe.put(sample.payload.to_bytes()), indirect=False)
         )
         self._safe_sub = s.declare_subscriber(self.keys.cmd_safe, handler)
