@@ -10,6 +10,7 @@ import functools
 import itertools
 import json
 import logging
+import os
 import queue
 import time
 from collections.abc import Callable
@@ -211,8 +212,9 @@ class SafetyFilterClient(_Link):
 class RobotLink(_Link):
     """The robot's side of the relay: publish state on ``…/state``, receive safe commands on ``…/cmd/safe``.
 
-    ``busy_poll=True`` is the low-latency receive: :meth:`recv` spins on the channel instead of sleeping on
-    a queue (it burns a core while waiting; do not combine with a busy-polling sidecar on two cores).
+    ``busy_poll=True`` is the low-latency receive: :meth:`recv` spins on the channel (yielding the CPU and
+    the GIL each turn) instead of sleeping on a queue; it burns a core while waiting, so do not combine it
+    with a busy-polling sidecar on a two-core machine.
     With ``tls`` and ``sidecar_identities`` (certificate common names) the link enforces, in its own Zenoh
     config, that only those identities may put on ``…/cmd/safe``
     (:func:`filter.service.driver_access_control`): what a deployment's robot driver must do too."""
@@ -280,6 +282,7 @@ class RobotLink(_Link):
         while (sample := self._safe_sub.try_recv()) is None:
             if time.monotonic() >= end:
                 return None
+            os.sched_yield()  # lets this process's other threads take the GIL
         return sample.payload.to_bytes()
 
 
