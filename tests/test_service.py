@@ -29,9 +29,9 @@ def cfg():
 
 
 def start(*args):
-    """A sidecar subprocess on a free port and a connected client (both stopped by the caller)."""
+    """`safety-filter serve` as a subprocess on a free port and a connected client (the caller stops both)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = spawn(CONFIG, "--listen", endpoint, "--log-level", "WARNING", *args)
+    proc = spawn("serve", CONFIG, "--listen", endpoint, "--log-level", "WARNING", *args, module="filter.cli")
     client = SafetyFilterClient(CONFIG, endpoint, timeout=5.0)
     try:
         client.wait(30)
