@@ -643,51 +643,57 @@ def run(
     checkpoints = {(s, k): str(root / f"{s}-{k}") for s in needed for k in needed[s]}
     ctx = multiprocessing.get_context("spawn")
     interrupted = False
+    trainable = {s: [k for k in ks if not is_trained(root / f"{s}-{k}")] for s, ks in needed.items()}
+    trainable = {s: ks for s, ks in trainable.items() if ks and train}
     with cf.ProcessPoolExecutor(
         max_workers=jobs or os.cpu_count() or 1, mp_context=ctx, initializer=_init_worker
     ) as pool:
-        pending: dict[cf.Future, Any] = {}
-        waiting = [e for e in todo if e.policy in LEARNED]
-        trainable = {s: [k for k in ks if not is_trained(root / f"{s}-{k}")] for s, ks in needed.items()}
-        for s, ks in trainable.items():
-            if ks and train:
-                pending[pool.submit(_train, s, ks, str(root))] = ("train", s)
-        ready_sims = {s for s in needed if not trainable.get(s) or not train}
-        if extras:
-            for name, task in (("pid", _pid_task), ("sweep", _sweep_task)):
-                if not (run_dir / f"{name}.json").exists():
-                    pending[pool.submit(task, str(run_dir / f"{name}.json"))] = (name, None)
+        pending: dict[cf.Future, tuple[str, Any]] = {}
 
         def submit(e: EpisodeSpec) -> None:
             pending[pool.submit(run_episode, e, str(run_dir), checkpoints.get((e.sim, e.policy)))] = ("ep", e)
 
+        def after_training(sim: str) -> list[EpisodeSpec]:
+            return [e for e in todo if e.sim == sim and e.policy in LEARNED]
+
+        for s, ks in trainable.items():
+            pending[pool.submit(_train, s, ks, str(root))] = ("train", s)
+        for name, task in (("pid", _pid_task), ("sweep", _sweep_task)) if extras else ():
+            if not (run_dir / f"{name}.json").exists():
+                pending[pool.submit(task, str(run_dir / f"{name}.json"))] = (name, None)
         for e in todo:
-            if e.policy not in LEARNED or e.sim in ready_sims:
+            if e.policy not in LEARNED or e.sim not in trainable:
                 submit(e)
-        waiting = [e for e in waiting if e.sim not in ready_sims]
         bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress, smoothing=0.05)
         try:
             while pending:
                 finished, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
                 for fut in finished:
                     kind, item = pending.pop(fut)
-                    result = fut.result()
-                    if kind == "ep":
+                    if kind == "ep":  # run_episode records its own errors: anything here is fatal
+                        result = fut.result()
                         _append(jsonl, result)
                         bar.update()
                         if result["error"]:
                             bar.write(f"evaluation error in {result['key']}: {result['error']}")
+                    elif fut.exception() is not None:
+                        log.error("%s %s failed: %s", kind, item or "", fut.exception())
+                        if kind == "train":
+                            skipped += [e.key for e in after_training(item)]
+                            bar.total -= len(after_training(item))
                     elif kind == "train":
-                        bar.write(f"trained {item}: {', '.join(result)}")
-                        for e in [w for w in waiting if w.sim == item]:
+                        bar.write(f"trained {item}: {', '.join(fut.result())}")
+                        for e in after_training(item):
                             submit(e)
-                        waiting = [w for w in waiting if w.sim != item]
                     else:
-                        bar.write(f"{kind} comparison written")
+                        bar.write(f"{kind} written")
         except KeyboardInterrupt:
             interrupted = True
             bar.write("interrupted: finished episodes are kept; run the same command again to resume")
             pool.shutdown(wait=False, cancel_futures=True)
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
         finally:
             bar.close()
     elapsed = time.perf_counter() - t0

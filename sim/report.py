@@ -318,6 +318,43 @@ def _md_table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(out)
 
 
+DETAILS = [
+    "sim",
+    "policy",
+    "filter",
+    "project",
+    "fallback",
+    "fallback reasons",
+    "correction rate (ε)",
+    "max ‖u−u_π‖",
+    "TV applied / raw",
+    "cost",
+    "latency misses",
+]
+
+
+def _detail_rows(summary: dict[str, Any]) -> list[list[str]]:
+    rows = []
+    for g in sorted(summary["groups"], key=lambda g: (g["sim"], g["policy"], g["filter"])):
+        reasons = ", ".join(f"{k} {_pct(v)}" for k, v in g["fallback_by_reason"].items() if v) or "—"
+        rows.append(
+            [
+                g["sim"],
+                g["policy"],
+                g["filter"],
+                _pct(g["projection_rate"]["mean"]),
+                _pct(g["fallback_rate"]["mean"]),
+                reasons,
+                _pct(g["correction_rate"]["mean"]),
+                _num(g["correction_max"]),
+                f"{_num(g['tv_applied_rate']['mean'])} / {_num(g['tv_raw_rate']['mean'])}",
+                _num(g["cost"]["mean"]),
+                str(g["latency_misses"]),
+            ]
+        )
+    return rows
+
+
 def headline_text(summary: dict[str, Any]) -> str:
     """The headline table (plain text) and the headline numbers."""
     red = summary["safety_critical_reduction"]["all"]
@@ -801,6 +838,12 @@ def _markdown(summary: dict[str, Any], cfg: RunConfig, plots: dict[str, str]) ->
             ),
         ]
     ag = summary["sidecar_agreement"]
+    md += ["", "## Details per sim × policy × filter", "", _md_table(DETAILS, _detail_rows(summary))]
+    md += [
+        "",
+        "Rates are means over episodes; fallback reasons as fractions of all steps; TV rates in input "
+        "units per second (chattering: applied command vs the policy's raw command).",
+    ]
     md += ["", "## Sidecar path", ""]
     if ag["episodes"]:
         md.append(
@@ -815,7 +858,7 @@ def _markdown(summary: dict[str, Any], cfg: RunConfig, plots: dict[str, str]) ->
                     "episode",
                     "steps (sidecar, in-process)",
                     "agreeing steps",
-                    "max |Δu|",
+                    "max ‖Δu‖∞",
                     "identical",
                     "round trip p50/p99 [µs]",
                     "in-process p50 [µs]",
