@@ -66,13 +66,16 @@ class TrainSettings:
     batch_size: int = 64
     lr: float = 1e-3
     seed: int = 0
+    n_action_steps: int | None = None  # LeRobot: chunk actions executed per plan (None: 10 ACT, 8 Diffusion)
 
 
 _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("cartpole", "act"): {},
     ("cartpole", "diffusion"): {"steps": 3000},
     ("cartpole", "mlp"): {"steps": 4000, "batch_size": 256},
-    ("arm", "act"): {"episodes": 20, "episode_steps": 480},
+    # The wrist joints are fast (closed-loop ω ≈ 50 rad/s on joint 7): an open-loop 10-step (42 ms)
+    # chunk destabilizes them, so the arm's ACT re-plans every period and executes the first action.
+    ("arm", "act"): {"episodes": 20, "episode_steps": 480, "n_action_steps": 1},
     ("arm", "diffusion"): {"episodes": 20, "episode_steps": 480},
     ("arm", "mlp"): {"episodes": 20, "episode_steps": 480, "steps": 4000, "batch_size": 256},
 }
@@ -83,7 +86,7 @@ def default_settings(sim: str, policy: str) -> TrainSettings:
     return TrainSettings(**_DEFAULTS[(sim, policy)])
 
 
-def _lerobot_config(policy: str, input_features: dict, output_features: dict):
+def _lerobot_config(policy: str, input_features: dict, output_features: dict, n_action_steps: int | None):
     """Small CPU configs (lerobot notes §1); ENV is normalized explicitly (it is not by default)."""
     from lerobot.configs.types import NormalizationMode
 
@@ -100,7 +103,7 @@ def _lerobot_config(policy: str, input_features: dict, output_features: dict):
 
         return ACTConfig(
             chunk_size=10,
-            n_action_steps=10,
+            n_action_steps=n_action_steps or 10,
             dim_model=64,
             n_heads=4,
             dim_feedforward=256,
@@ -118,7 +121,7 @@ def _lerobot_config(policy: str, input_features: dict, output_features: dict):
         return DiffusionConfig(
             n_obs_steps=2,
             horizon=16,
-            n_action_steps=8,
+            n_action_steps=n_action_steps or 8,
             down_dims=(64, 128),
             kernel_size=3,
             n_groups=8,
@@ -148,16 +151,15 @@ class _Windows:
         return torch.minimum(torch.maximum(raw, lo), hi), (raw < lo) | (raw > hi)
 
 
-def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray]):
+def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], n_action_steps: int | None):
     """(model, loss_fn(idx), save_fn(dir)) for a LeRobot policy trained on the dataset's frames."""
     from lerobot.datasets.utils import dataset_to_policy_features
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
     feats = dataset_to_policy_features(ds.meta.features)
-    cfg = _lerobot_config(
-        policy_kind, {k: feats[k] for k in (OBS_STATE, OBS_ENV_STATE)}, {ACTION: feats[ACTION]}
-    )
+    inputs = {k: feats[k] for k in (OBS_STATE, OBS_ENV_STATE)}
+    cfg = _lerobot_config(policy_kind, inputs, {ACTION: feats[ACTION]}, n_action_steps)
     model = get_policy_class(cfg.type)(cfg)
     pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
     states = torch.as_tensor(frames["state"], dtype=torch.float32)
@@ -262,7 +264,7 @@ def train(
     if policy == "mlp":
         model, loss_fn, save_fn, as_policy = _mlp_trainer(frames)
     else:
-        model, loss_fn, save_fn, as_policy = _lerobot_trainer(policy, ds, frames)
+        model, loss_fn, save_fn, as_policy = _lerobot_trainer(policy, ds, frames, s.n_action_steps)
     n_params = sum(p.numel() for p in model.parameters())
     log.info("training %s on %s: %d params, %d frames", policy, sim, n_params, len(frames["state"]))
     t1, c1 = time.perf_counter(), time.process_time()
@@ -333,6 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
     p.add_argument("--seed", type=int)
+    p.add_argument("--n-action-steps", type=int, help="LeRobot: chunk actions executed per plan")
     p.add_argument("--dataset", type=Path, help="demo dataset directory (default OUT/dataset)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads (default 1: on shared cores 2 threads spin)"
@@ -344,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s"
     )
     torch.set_num_threads(a.threads)
-    keys = ("steps", "episodes", "episode_steps", "sigma", "batch_size", "lr", "seed")
+    keys = ("steps", "episodes", "episode_steps", "sigma", "batch_size", "lr", "seed", "n_action_steps")
     overrides = {k: getattr(a, k) for k in keys if getattr(a, k) is not None}
     out = train(a.sim, a.policy, a.out, dataset=a.dataset, **overrides)
     info = json.loads((out / "training.json").read_text())
