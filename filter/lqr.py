@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as la
-from scipy.signal import cont2discrete
 
 __all__ = [
     "controllability_rank",
@@ -127,8 +126,9 @@ def discretize(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.
     A = _as_matrix("A", A)
     B = _as_matrix("B", B).reshape(A.shape[0], -1)
     n, m = B.shape
-    A_d, B_d, *_ = cont2discrete((A, B, np.eye(n), np.zeros((n, m))), dt, method="zoh")
-    return A_d, B_d
+    # exp([[A, B], [0, 0]] dt) = [[A_d, B_d], [0, I]]  (what scipy.signal.cont2discrete "zoh" computes)
+    E = la.expm(np.block([[A, B], [np.zeros((m, n)), np.zeros((m, m))]]) * dt)
+    return E[:n, :n], E[:n, n:]
 
 
 def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):

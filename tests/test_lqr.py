@@ -3,9 +3,10 @@
 import control
 import numpy as np
 import pytest
-import scipy.linalg as la
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.integrate import solve_ivp
+from scipy.signal import cont2discrete
 
 from filter.lqr import controllability_rank, discretize, dlqr, lqr
 
@@ -76,13 +77,21 @@ def test_dlqr_matches_python_control(seed, n, k, dt):
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31), n=st.integers(1, 6), k=st.integers(1, 3), dt=st.floats(1e-3, 0.5))
-def test_discretize_is_zero_order_hold(seed, n, k, dt):
-    """Independent check: the block exponential expm([[A, B], [0, 0]] dt) = [[A_d, B_d], [0, I]]."""
+def test_discretize_matches_scipy_zoh(seed, n, k, dt):
     A, B, _, _ = _stabilizable_system(seed, n, k)
-    E = la.expm(np.block([[A, B], [np.zeros((k, n)), np.zeros((k, k))]]) * dt)
+    A_ref, B_ref, *_ = cont2discrete((A, B, np.eye(n), np.zeros((n, k))), dt, method="zoh")
     A_d, B_d = discretize(A, B, dt)
-    np.testing.assert_allclose(A_d, E[:n, :n], rtol=1e-9, atol=1e-10)
-    np.testing.assert_allclose(B_d, E[:n, n:], rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(A_d, A_ref, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(B_d, B_ref, rtol=1e-9, atol=1e-10)
+
+
+def test_discretize_integrates_the_flow():
+    """x(dt) from x0 under constant u, by a fine Runge-Kutta integration, equals A_d x0 + B_d u."""
+    A, B = seed_cartpole()
+    x0, u, dt = np.array([0.1, -0.2, 0.05, 0.3]), np.array([2.0]), 0.05
+    sol = solve_ivp(lambda t, x: A @ x + B @ u, (0, dt), x0, rtol=1e-12, atol=1e-14)
+    A_d, B_d = discretize(A, B, dt)
+    np.testing.assert_allclose(A_d @ x0 + B_d @ u, sol.y[:, -1], atol=1e-10)
 
 
 def test_uncontrollable_unstable_mode_is_refused_by_name():
