@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 
+from . import ping, service
 from .config import ConfigError, load_config
 from .design import Design, design
 
@@ -83,22 +84,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed of the disturbance sequence")
     p.set_defaults(run=_bench_step_main)
 
-    try:
-        from . import service
-    except ImportError:  # pragma: no cover - the sidecar is part of the package
-        service = None
-    if service is not None and hasattr(service, "add_serve_arguments"):
-        p = sub.add_parser("serve", help="run the filter as a Zenoh sidecar service")
-        service.add_serve_arguments(p)
-        p.set_defaults(run=service.serve_main)
-    try:
-        from . import ping
-    except ImportError:  # pragma: no cover
-        ping = None
-    if ping is not None and hasattr(ping, "add_ping_arguments"):
-        p = sub.add_parser("ping", help="round-trip latency to a running sidecar vs a bare Zenoh echo")
-        ping.add_ping_arguments(p)
-        p.set_defaults(run=ping.ping_main)
+    p = sub.add_parser("serve", help="run the filter as a Zenoh sidecar service")
+    service.add_serve_arguments(p)
+    p.set_defaults(run=service.serve_main)
+
+    p = sub.add_parser("ping", help="round-trip latency to a running sidecar vs a bare Zenoh echo")
+    ping.add_ping_arguments(p)
+    p.set_defaults(run=ping.ping_main)
     return parser
 
 
