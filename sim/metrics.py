@@ -60,11 +60,16 @@ METRICS: dict[str, tuple[str, str]] = {
     "correction_rate": ("fraction of steps", f"steps with ‖u_cmd − u_π‖₂ > ε = {EPSILON:g} (input units)"),
     "safety_critical_steps": (
         "steps",
-        "steps where the raw command would have left S on the filter's discrete model: "
-        "h(A_d x̃ + B_d ũ_π) < 0 (the decision's raw_barrier_next), counted whether or not the command "
-        "was applied; a non-finite raw command is not counted here (it is a bad_command fallback)",
+        "steps where the raw command would have left S on the filter's discrete model: the state the "
+        "filter saw was in S (h(x) ≥ 0) and h(x* + A_d x̃ + B_d ũ_π) < 0 (the decision's "
+        "raw_barrier_next), counted whether or not the command was applied; a non-finite raw command is "
+        "not counted (it is a bad_command fallback)",
     ),
     "safety_critical_rate": ("fraction of steps", "safety_critical_steps / steps"),
+    "unsafe_raw_rate": (
+        "fraction of steps",
+        "steps with h(x⁺) < 0 predicted under the raw command, wherever the state was (outside S too)",
+    ),
     "left_safe_set": ("bool", "the true state left S (h(x) < 0) after some step"),
     "left_safe_set_steps": ("steps", "steps after which the true state was outside S"),
     "violation": (
@@ -152,8 +157,8 @@ def episode_metrics(
     u_app = _columns(trace, "u_applied_", inputs)
     reason = np.asarray(trace["reason"]).astype(str)
     fallback = mode == "fallback"
-    raw_next = np.asarray(trace["h_raw_next"], dtype=float)
-    critical = np.nan_to_num(raw_next, nan=np.inf) < 0.0
+    unsafe = np.nan_to_num(np.asarray(trace["h_raw_next"], dtype=float), nan=np.inf) < 0.0
+    critical = unsafe & (np.nan_to_num(np.asarray(trace["h"], dtype=float), nan=-np.inf) >= 0.0)
     finite_pi = np.all(np.isfinite(u_pi), axis=1)
     corr = np.linalg.norm(u_cmd - u_pi, axis=1)[finite_pi]
     viol = {v: int(np.sum(trace[f"viol_{v}"])) for v in violations}
@@ -184,6 +189,7 @@ def episode_metrics(
         "correction_rate": float(np.sum(corr > EPSILON) / steps) if steps else 0.0,
         "safety_critical_steps": int(np.sum(critical)),
         "safety_critical_rate": _rate(critical),
+        "unsafe_raw_rate": _rate(unsafe),
         "left_safe_set": outside > 0,
         "left_safe_set_steps": outside,
         "violation": violated,
@@ -234,8 +240,11 @@ def wilson_ci(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float, float]:
-    """Mean and Student-t confidence interval of the finite ``values`` (``nan`` where undefined)."""
+def mean_ci(
+    values: Sequence[float], level: float = 0.95, bounds: tuple[float, float] = (-math.inf, math.inf)
+) -> tuple[float, float, float]:
+    """Mean and Student-t confidence interval of the finite ``values`` (``nan`` where undefined), the
+    interval clipped to ``bounds`` (e.g. ``(0, 1)`` for a rate)."""
     v = np.asarray([a for a in values if a is not None and math.isfinite(a)], dtype=float)
     if v.size == 0:
         return math.nan, math.nan, math.nan
@@ -243,7 +252,7 @@ def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float,
     if v.size == 1:
         return mean, math.nan, math.nan
     half = float(stats.t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
-    return mean, mean - half, mean + half
+    return mean, max(mean - half, bounds[0]), min(mean + half, bounds[1])
 
 
 def settling_time(t: np.ndarray, error: np.ndarray, band: float) -> float:
@@ -269,7 +278,8 @@ def aggregate(records: Sequence[Mapping[str, Any]], latencies: Sequence[np.ndarr
         return {"k": k, "n": n, "rate": k / n if n else math.nan, "ci": [lo, hi]}
 
     def mean(name: str) -> dict[str, Any]:
-        m, lo, hi = mean_ci([r[name] for r in records])
+        rate = METRICS[name][0] == "fraction of steps"
+        m, lo, hi = mean_ci([r[name] for r in records], bounds=(0.0, 1.0) if rate else (-math.inf, math.inf))
         return {"mean": m, "ci": [lo, hi]}
 
     reasons = sorted({k for r in records for k in r["fallback_by_reason"]})
@@ -290,6 +300,7 @@ def aggregate(records: Sequence[Mapping[str, Any]], latencies: Sequence[np.ndarr
                 "fallback_rate",
                 "correction_rate",
                 "safety_critical_rate",
+                "unsafe_raw_rate",
                 "correction_mean",
                 "cost",
                 "tv_applied_rate",
@@ -304,6 +315,7 @@ def aggregate(records: Sequence[Mapping[str, Any]], latencies: Sequence[np.ndarr
         "correction_max": max(
             (r["correction_max"] for r in records if _finite(r["correction_max"])), default=None
         ),
+        "min_h": min((r["min_h"] for r in records if _finite(r["min_h"])), default=None),
         "latency_p50_us": float(np.percentile(pooled, 50)) if pooled.size else None,
         "latency_p99_us": float(np.percentile(pooled, 99)) if pooled.size else None,
         "latency_max_us": float(np.max(pooled)) if pooled.size else None,

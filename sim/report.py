@@ -128,30 +128,45 @@ def _policy_info(cfg: RunConfig, episodes: dict[str, dict]) -> dict[str, Any]:
     return out
 
 
-def _findings(groups: list[dict], reduction: dict, cfg: RunConfig) -> dict[str, Any]:
-    """The headline claims, each as numbers."""
-    by = {(g["sim"], g["policy"], g["filter"]): g for g in groups}
-    f: dict[str, Any] = {"violations": {}, "lqr_intervention": {}, "learned_success": {}}
+def _findings(
+    by_pert: list[dict], reduction: dict, cfg: RunConfig, levels: dict[str, float]
+) -> dict[str, Any]:
+    """The headline claims as numbers (learned + stress = every policy but LQR and PID)."""
+    f: dict[str, Any] = {"violations": {}, "lqr": {}, "learned_success": {}, "depth_outside_S_on": {}}
     for sim in cfg.sims:
+        cells = [g for g in by_pert if g["sim"] == sim]
         for filt in ("off", "on"):
-            sel = [g for (s, p, fl), g in by.items() if s == sim and fl == filt and p not in ("lqr", "pid")]
+            sel = [g for g in cells if g["filter"] == filt and g["policy"] not in ("lqr", "pid")]
             f["violations"][f"{sim}/{filt}"] = {
                 "violation_episodes": sum(g["violation"]["k"] for g in sel),
                 "left_safe_set_episodes": sum(g["left_safe_set"]["k"] for g in sel),
                 "episodes": sum(g["episodes"] for g in sel),
+                "violations_by_perturbation": {
+                    q: sum(g["violation"]["k"] for g in sel if g["perturbation"] == q)
+                    for q in cfg.perturbations
+                },
             }
-        g = by.get((sim, "lqr", "on"))
-        if g:
-            f["lqr_intervention"][sim] = {
-                "mean": g["intervention_rate"]["mean"],
-                "ci": g["intervention_rate"]["ci"],
-            }
+        on = [g for g in cells if g["filter"] == "on" and g["policy"] not in ("lqr", "pid")]
+        f["depth_outside_S_on"][sim] = {
+            q: min((g["min_h"] for g in on if g["perturbation"] == q and g["min_h"] is not None), default=0.0)
+            / levels[sim]
+            for q in cfg.perturbations
+        }
+        lqr = {g["perturbation"]: g for g in cells if g["policy"] == "lqr" and g["filter"] == "on"}
+        if lqr:
+            n = sum(g["episodes"] for g in lqr.values())
+            f["lqr"][sim] = {
+                key: sum(g[key]["mean"] * g["episodes"] for g in lqr.values()) / n
+                for key in ("intervention_rate", "correction_rate")
+            } | {"intervention_by_perturbation": {q: g["intervention_rate"]["mean"] for q, g in lqr.items()}}
         for pol in cfg.policies[sim]:
-            if pol in LEARNED and (sim, pol, "off") in by and (sim, pol, "on") in by:
-                f["learned_success"][f"{sim}/{pol}"] = {
-                    fl: [by[(sim, pol, fl)]["success"]["k"], by[(sim, pol, fl)]["episodes"]]
+            if pol in LEARNED:
+                ks = {
+                    fl: [sum(g["success"]["k"] for g in cells if g["policy"] == pol and g["filter"] == fl),
+                         sum(g["episodes"] for g in cells if g["policy"] == pol and g["filter"] == fl)]
                     for fl in ("off", "on")
-                }
+                }  # fmt: skip
+                f["learned_success"][f"{sim}/{pol}"] = ks
     f["safety_critical_reduction"] = reduction["all"].get("rate_reduction")
     return f
 
@@ -252,7 +267,9 @@ def build(
         "session_wall_s": session_wall_s,
         **extras,
     }
-    summary["findings"] = _findings(groups, reduction, cfg)
+    summary["findings"] = _findings(
+        by_pert, reduction, cfg, {s: d.design.level.c for s, d in designs.items()}
+    )
     summary = json_safe(summary)
     plots = _plots(run_dir, summary, cfg)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -283,6 +300,7 @@ def _headline_rows(summary: dict[str, Any]) -> list[list[str]]:
                 f"{g['violation']['k']}/{g['episodes']}",
                 f"{g['left_safe_set']['k']}/{g['episodes']}",
                 iv if g["filter"] != "off" else f"({iv})",
+                _pct(g["correction_rate"]["mean"]),
                 _pct(g["safety_critical_rate"]["mean"]),
                 f"{g['success']['k']}/{g['episodes']}",
                 _num(g["correction_mean"]["mean"]),
@@ -299,6 +317,7 @@ HEADLINE = [
     "viol eps",
     "left-S eps",
     "interv",
+    "corr>eps",
     "safety-crit",
     "success",
     "mean ‖u−u_π‖",
@@ -362,7 +381,8 @@ def headline_text(summary: dict[str, Any]) -> str:
         _table(HEADLINE, _headline_rows(summary)),
         "",
         "viol eps: episodes with a physical violation / episodes; left-S eps: the true state left S; interv: "
-        "steps with mode != pass (in parentheses: filter off, counterfactual); safety-crit: steps whose raw "
+        "steps with mode != pass (in parentheses: filter off, counterfactual); corr>eps: steps with "
+        "||u - u_pi|| > eps; safety-crit: steps in S whose raw "
         "command would leave S on the model; latency: per-step filter call (sidecar: round trip).",
     ]
     if red.get("pairs"):
@@ -790,14 +810,25 @@ def _markdown(summary: dict[str, Any], cfg: RunConfig, plots: dict[str, str]) ->
         "",
     ]
     for key, v in f["violations"].items():
+        per = ", ".join(f"{q} {k}" for q, k in v["violations_by_perturbation"].items() if k) or "none"
         md.append(
             f"- {key}: learned + stress policies had a physical violation in {v['violation_episodes']}/"
-            f"{v['episodes']} episodes, and left S in {v['left_safe_set_episodes']}/{v['episodes']}."
+            f"{v['episodes']} episodes (by perturbation: {per}) and left S in "
+            f"{v['left_safe_set_episodes']}/{v['episodes']}."
         )
-    for sim, v in f["lqr_intervention"].items():
+    for sim, depth in f["depth_outside_S_on"].items():
         md.append(
-            f"- Pure LQR, filter on, {sim}: intervention rate {_pct(v['mean'], 2)} of steps "
-            f"(95 % CI {_pct(v['ci'][0], 2)}–{_pct(v['ci'][1], 2)})."
+            f"- {sim}, filter on, deepest excursion outside S (min h / c, learned + stress): "
+            + ", ".join(f"{q} {v:.2g}" for q, v in depth.items())
+            + ". The condition is exact on the linear model; the plant is nonlinear and perturbed, and the "
+            "outside_set fallback catches what leaks."
+        )
+    for sim, v in f["lqr"].items():
+        per = ", ".join(f"{q} {_pct(r)}" for q, r in v["intervention_by_perturbation"].items())
+        md.append(
+            f"- Pure LQR, filter on, {sim}: mode ≠ pass on {_pct(v['intervention_rate'], 2)} of steps "
+            f"({per}); its command was changed (‖u − u_π‖ > ε) on {_pct(v['correction_rate'], 2)} of "
+            "steps (a fallback outside S applies the saturated LQR command, which is the LQR policy's own)."
         )
     for key, v in f["learned_success"].items():
         md.append(
@@ -806,30 +837,38 @@ def _markdown(summary: dict[str, Any], cfg: RunConfig, plots: dict[str, str]) ->
     all_red = red["all"]
     if all_red.get("pairs"):
         md.append(
-            f"- Safety-critical steps (raw command would leave S on the model), {all_red['pairs']} matched "
-            f"off/on pairs of every policy but LQR: rate {_pct(all_red['critical_rate']['off'], 2)} off → "
-            f"{_pct(all_red['critical_rate']['on'], 2)} on, a **{_pct(all_red['rate_reduction'])}** "
-            "reduction "
-            "(95 % bootstrap CI "
-            f"{_pct(all_red['rate_reduction_ci'][0])}–{_pct(all_red['rate_reduction_ci'][1])}; "
-            f"raw counts {all_red['critical_steps']['off']} → {all_red['critical_steps']['on']}, "
-            f"{_pct(all_red['count_reduction'])}). The seed claims ~60 % for an LQR-barrier filter "
-            "against an "
-            "unconstrained policy; this is our measured figure. It is computed as 1 − r_on / r_off with "
-            "r = Σ safety-critical steps / Σ steps over the matched pairs (a rate, since unfiltered episodes "
-            "end early when the pole falls)."
+            f"- Safety-critical steps, {all_red['pairs']} matched off/on pairs of every policy but LQR: "
+            f"rate {_pct(all_red['critical_rate']['off'], 2)} off → "
+            f"{_pct(all_red['critical_rate']['on'], 2)} "
+            f"on, a **{_pct(all_red['rate_reduction'])}** reduction (95 % bootstrap CI "
+            f"{_pct(all_red['rate_reduction_ci'][0])}–{_pct(all_red['rate_reduction_ci'][1])}; raw counts "
+            f"{all_red['critical_steps']['off']} → {all_red['critical_steps']['on']}). The seed claims ~60 % "
+            "for an LQR-barrier filter against an unconstrained policy; this is our measured figure, per "
+            "subset below. Reduction = 1 − r_on / r_off, r = Σ safety-critical steps / Σ steps over the "
+            "matched pairs (a rate: unfiltered episodes end early when the pole falls); a safety-critical "
+            "step is one where the state the filter saw was in S and the raw command would have taken it "
+            "out on the model. It counts what the policy asks for, so the filter lowers it only by keeping "
+            "the state where the policy's requests are safe."
         )
         md += [
             "",
             _md_table(
-                ["subset", "pairs", "crit rate off", "crit rate on", "reduction", "viol eps off → on"],
+                [
+                    "subset",
+                    "pairs",
+                    "crit rate off",
+                    "crit rate on",
+                    "reduction [95 % CI]",
+                    "viol eps off → on",
+                ],
                 [
                     [
                         k,
                         v["pairs"],
                         _pct(v["critical_rate"]["off"], 2),
                         _pct(v["critical_rate"]["on"], 2),
-                        _pct(v["rate_reduction"]),
+                        f"{_pct(v['rate_reduction'])} [{_pct(v['rate_reduction_ci'][0])}, "
+                        f"{_pct(v['rate_reduction_ci'][1])}]",
                         f"{v['violation_episodes']['off']} → {v['violation_episodes']['on']}",
                     ]
                     for k, v in red.items()
