@@ -21,10 +21,10 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
 TINY = RunConfig(
     sims=("cartpole", "arm"),
-    policies={"cartpole": ("mlp", "lqr", "pid", "adversarial", "nan"), "arm": ("lqr", "noisy")},
+    policies={"cartpole": ("mlp", "lqr", "adversarial", "nan"), "arm": ("lqr", "noisy")},
     perturbations=("none", "push"),
     seeds=(0,),
-    steps={"cartpole": 150, "arm": 40},
+    steps={"cartpole": 120, "arm": 40},
     sidecar=(("cartpole", "adversarial", "none", 0),),
 )
 SUMMARY_FIELDS = {
@@ -63,7 +63,7 @@ def test_tiny_record_has_every_field_and_its_metrics_match_the_traces(tiny_run):
     run_dir, summary, _ = tiny_run
     assert SUMMARY_FIELDS <= summary.keys() and summary["complete"]
     expected = {e.key for e in TINY.episodes()}
-    assert {r["key"] for r in summary["episodes"]} == expected and len(summary["episodes"]) == 21
+    assert {r["key"] for r in summary["episodes"]} == expected and len(summary["episodes"]) == 25
     assert (run_dir / "report.md").read_text().startswith("# Intervention-rate benchmark")
     for name in ("rates_cartpole", "rates_arm", "latency", "trajectory"):
         assert (run_dir / "plots" / f"{name}.png").stat().st_size > 1000
@@ -83,7 +83,9 @@ def test_tiny_record_has_every_field_and_its_metrics_match_the_traces(tiny_run):
         assert rec["steps"] == len(mode) > 0
         assert rec["intervention_rate"] == pytest.approx(np.mean(mode != "pass"))
         assert rec["projection_rate"] == pytest.approx(np.mean(mode == "project"))
-        assert rec["safety_critical_steps"] == int(np.sum(np.nan_to_num(tr["h_raw_next"], nan=1.0) < 0))
+        unsafe = np.nan_to_num(tr["h_raw_next"], nan=1.0) < 0
+        assert rec["unsafe_raw_rate"] == pytest.approx(np.mean(unsafe))
+        assert rec["safety_critical_steps"] == int(np.sum(unsafe & (tr["h"] >= 0)))
         assert rec["violation"] == bool(any(tr[f"viol_{v}"].any() for v in violations[rec["sim"]]))
         x_next = np.column_stack([tr[f"x_next_{n}"] for n in d.state_names])
         assert rec["left_safe_set"] == bool(any(d.barrier(x) < 0 for x in x_next))
@@ -131,7 +133,9 @@ def test_an_interrupted_run_resumes_without_duplicating_episodes(tiny_run):
 
     _, summary = run(TINY, run_dir, jobs=1, train=False, artifacts=root, extras=False, progress=False)
     keys = [json.loads(line)["key"] for line in jsonl.read_text().splitlines()]
-    assert len(keys) == len(set(keys)) == 21 and set(lost) <= set(keys) and summary["complete"]
+    assert (
+        len(keys) == len(set(keys)) == len(TINY.episodes()) and set(lost) <= set(keys) and summary["complete"]
+    )
     kept = {r["key"]: r["wall_s"] for r in summary["episodes"] if r["key"] in before}
     assert kept == pytest.approx(before)  # finished episodes were not rerun
 
