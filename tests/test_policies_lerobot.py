@@ -102,7 +102,14 @@ def test_safe_policy_changes_unsafe_and_keeps_safe_actions(act_dir, safety_filte
     assert not torch.equal(out, raw)
     assert out.shape == raw.shape and out.dtype == raw.dtype
     np.testing.assert_allclose(out.double().numpy()[0], expected.command, rtol=0, atol=1e-5)
-    np.testing.assert_allclose(sp.act(unsafe_x), expected.command, atol=1e-5)  # the Policy protocol too
+    sp.reset()
+    u = sp.act(unsafe_x)  # the Policy protocol: the filter's float64 command (OSQP warm starts differ)
+    assert u.dtype == np.float64
+    np.testing.assert_allclose(u, expected.command, rtol=0, atol=1e-9)
+
+    # A filter object is used as is; the step records the config file it came from.
+    own = SafePolicy(*load_pretrained(act_dir), safety_filter=safety_filter)
+    assert own.safety_filter is safety_filter and own.step.config_path == safety_filter.config.source
 
 
 def test_safe_policy_filters_every_chunk_action_against_the_current_state(act_dir):
