@@ -369,7 +369,8 @@ class SafetyEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         }
 
     def __del__(self) -> None:
-        if not getattr(self, "_closed", True):
+        # At interpreter shutdown pybullet may already be torn down (p.disconnect is None): nothing to free.
+        if not getattr(self, "_closed", True) and getattr(p, "disconnect", None) is not None:
             self.close()
 
 
