@@ -46,17 +46,16 @@ from tqdm.auto import tqdm
 
 from filter import SafetyFilter
 from filter.design import Design
-from policies import LEARNED, STRESS_POLICIES, Policy, make_policy
+from policies import LEARNED, POLICY_NAMES, STRESS_POLICIES, Policy, make_policy
 from policies.base import ROOT, resolve_config
 from policies.demos import PLANTS
 from sim.envs import ArmEnv, CartPoleEnv
 from sim.envs.base import SafetyEnv
 from sim.metrics import episode_metrics
-from sim.perturbations import DEFAULTS, make_perturbations
+from sim.perturbations import DEFAULTS, PERTURBATIONS, make_perturbations
 from sim.pid import PIDGains, PIDPolicy
 
 __all__ = [
-    "FILTERS",
     "PERTURBATION_PANEL",
     "EpisodeSpec",
     "RunConfig",
@@ -70,7 +69,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-FILTERS = ("off", "on", "sidecar")
 PERTURBATION_PANEL = ("none", "push", "latency", "obs_noise", "mass_mismatch", "friction")
 RUNS = ROOT / "runs"
 TRAINING_ORDER = ("mlp", "act", "diffusion")  # per sim, in one worker: they share the demo dataset
@@ -164,7 +162,11 @@ class RunConfig:
         )
 
     def restrict(self, sims=None, policies=None, perturbations=None, seeds=None) -> RunConfig:
-        """The same matrix with the given axes replaced (``None`` keeps an axis)."""
+        """The same matrix with the given axes replaced (``None`` keeps an axis); unknown names raise."""
+        unknown = set(sims or ()) - set(SIMS) | set(policies or ()) - {*POLICY_NAMES, "pid"}
+        unknown |= {n for q in perturbations or () for n in q.split("+") if n not in {*PERTURBATIONS, "none"}}
+        if unknown:
+            raise ValueError(f"unknown sims, policies or perturbations: {sorted(unknown)}")
         sims = tuple(sims or self.sims)
         pol = {s: tuple(p for p in (policies or self.policies.get(s, ())) if _valid(s, p)) for s in sims}
         pert = tuple(perturbations or self.perturbations)
@@ -429,6 +431,7 @@ def run_episode(spec: EpisodeSpec, run_dir: str | Path, checkpoint: str | None =
         "initial_state": x0.tolist(),
         "error": error,
         "wall_s": time.perf_counter() - t_wall,
+        "load_average": os.getloadavg()[0],  # 1-min load at the end: latency tails depend on it
         **metrics,
     }
 
@@ -747,7 +750,10 @@ def main(argv: list[str] | None = None) -> int:
 
     if a.command == "run":
         cfg = RunConfig.full_matrix() if a.full else RunConfig()
-        cfg = cfg.restrict(a.sims, a.policies, a.perturbations, a.seeds)
+        try:
+            cfg = cfg.restrict(a.sims, a.policies, a.perturbations, a.seeds)
+        except ValueError as exc:
+            parser.error(str(exc))
         t0 = time.perf_counter()
         try:
             run_dir, summary = run(

@@ -35,7 +35,7 @@ from scipy import stats
 __all__ = [
     "EPSILON",
     "aggregate",
-    "critical_reduction",
+    "paired_comparison",
     "FAILURE_LABELS",
     "METRICS",
     "episode_metrics",
@@ -328,39 +328,42 @@ def _finite(v: Any) -> bool:
     return v is not None and math.isfinite(v)
 
 
-def critical_reduction(
+def paired_comparison(
     pairs: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]], resamples: int = 2000, seed: int = 0
 ) -> dict[str, Any]:
-    """Reduction of safety-critical steps by the filter over matched ``(off, on)`` episode pairs (same
-    sim, policy, perturbation and seed): ``1 − r_on / r_off`` with ``r = Σ safety-critical steps / Σ
-    steps`` pooled over the pairs (a rate, because unfiltered episodes end early when they fail), with a
-    95 % bootstrap interval over pairs; also the raw-count version ``1 − Σ crit_on / Σ crit_off`` and
-    the reduction of violation episodes."""
+    """Filter off versus on over matched ``(off, on)`` episode records (same sim, policy, perturbation
+    and seed). For ``safety_critical_rate`` and ``unsafe_raw_rate``: the pooled rate
+    ``r = Σ rate·steps / Σ steps`` per side (a rate, because unfiltered episodes end early when they
+    fail), the reduction ``1 − r_on / r_off`` and its 95 % bootstrap interval over pairs; and the
+    violation and left-S episode counts with the reduction of violation episodes."""
     if not pairs:
         return {"pairs": 0}
-    c = np.array([[off["safety_critical_steps"], on["safety_critical_steps"]] for off, on in pairs], float)
-    s = np.array([[off["steps"], on["steps"]] for off, on in pairs], float)
-    v = np.array([[off["violation"], on["violation"]] for off, on in pairs], float)
-
-    def reduction(idx: np.ndarray) -> float:
-        cs, ss = c[idx].sum(0), s[idx].sum(0)
-        return 1.0 - (cs[1] / ss[1]) / (cs[0] / ss[0]) if cs[0] > 0 else math.nan
-
+    steps = np.array([[off["steps"], on["steps"]] for off, on in pairs], float)
     rng = np.random.default_rng(seed)
-    everything = np.arange(len(pairs))
-    boot = np.array([reduction(rng.integers(0, len(pairs), len(pairs))) for _ in range(resamples)])
-    boot = boot[np.isfinite(boot)]
-    tot_c, tot_s, tot_v = c.sum(0), s.sum(0), v.sum(0)
-    return {
+    draws = [rng.integers(0, len(pairs), len(pairs)) for _ in range(resamples)]
+    out: dict[str, Any] = {
         "pairs": len(pairs),
-        "critical_steps": {"off": int(tot_c[0]), "on": int(tot_c[1])},
-        "steps": {"off": int(tot_s[0]), "on": int(tot_s[1])},
-        "critical_rate": {"off": tot_c[0] / tot_s[0], "on": tot_c[1] / tot_s[1]},
-        "rate_reduction": reduction(everything),
-        "rate_reduction_ci": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
-        if boot.size
-        else [math.nan, math.nan],
-        "count_reduction": 1.0 - tot_c[1] / tot_c[0] if tot_c[0] > 0 else math.nan,
-        "violation_episodes": {"off": int(tot_v[0]), "on": int(tot_v[1])},
-        "violation_reduction": 1.0 - tot_v[1] / tot_v[0] if tot_v[0] > 0 else math.nan,
+        "steps": {"off": int(steps[:, 0].sum()), "on": int(steps[:, 1].sum())},
     }
+    for key in ("safety_critical_rate", "unsafe_raw_rate"):
+        counts = np.array([[off[key], on[key]] for off, on in pairs], float) * steps
+
+        def reduction(idx: np.ndarray, counts: np.ndarray = counts) -> float:
+            r = counts[idx].sum(0) / steps[idx].sum(0)
+            return 1.0 - r[1] / r[0] if r[0] > 0 else math.nan
+
+        boot = np.array([reduction(i) for i in draws])
+        boot = boot[np.isfinite(boot)]
+        rate = counts.sum(0) / steps.sum(0)
+        out[key] = {
+            "off": float(rate[0]),
+            "on": float(rate[1]),
+            "reduction": reduction(np.arange(len(pairs))),
+            "ci": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
+            if boot.size
+            else [math.nan] * 2,
+        }
+    for key in ("violation", "left_safe_set"):
+        off, on = (sum(bool(p[i][key]) for p in pairs) for i in (0, 1))
+        out[key] = {"off": off, "on": on, "reduction": 1.0 - on / off if off else math.nan}
+    return out

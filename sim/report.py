@@ -19,6 +19,7 @@ import importlib.metadata
 import json
 import logging
 import math
+import os
 import platform
 import subprocess
 from collections import defaultdict
@@ -38,7 +39,7 @@ from policies import LEARNED, STRESS_POLICIES  # noqa: E402
 from policies.base import ROOT, resolve_config  # noqa: E402
 from policies.demos import PLANTS  # noqa: E402
 from sim.benchmark import RunConfig, json_safe, load_episodes, read_trace  # noqa: E402
-from sim.metrics import EPSILON, FAILURE_LABELS, METRICS, aggregate, critical_reduction  # noqa: E402
+from sim.metrics import EPSILON, FAILURE_LABELS, METRICS, aggregate, paired_comparison  # noqa: E402
 from sim.perturbations import DEFAULTS  # noqa: E402
 
 __all__ = ["build", "extras_text", "headline_text"]
@@ -158,7 +159,12 @@ def _findings(
             f["lqr"][sim] = {
                 key: sum(g[key]["mean"] * g["episodes"] for g in lqr.values()) / n
                 for key in ("intervention_rate", "correction_rate")
-            } | {"intervention_by_perturbation": {q: g["intervention_rate"]["mean"] for q, g in lqr.items()}}
+            } | {
+                "intervention_by_perturbation": {q: g["intervention_rate"]["mean"] for q, g in lqr.items()},
+                "violations_by_perturbation": {
+                    q: [g["violation"]["k"], g["episodes"]] for q, g in lqr.items()
+                },
+            }
         for pol in cfg.policies[sim]:
             if pol in LEARNED:
                 ks = {
@@ -167,7 +173,10 @@ def _findings(
                     for fl in ("off", "on")
                 }  # fmt: skip
                 f["learned_success"][f"{sim}/{pol}"] = ks
-    f["safety_critical_reduction"] = reduction["all"].get("rate_reduction")
+    f["paired"] = {
+        key: reduction["all"].get(key, {}).get("reduction")
+        for key in ("safety_critical_rate", "unsafe_raw_rate", "violation")
+    }
     return f
 
 
@@ -210,7 +219,7 @@ def build(
                 )
                 for name in ("all", r["sim"], kind, f"{r['sim']}/{r['policy']}"):
                     pairs[name].append((r, on))
-    reduction = {name: critical_reduction(p) for name, p in sorted(pairs.items())}
+    reduction = {name: paired_comparison(p) for name, p in sorted(pairs.items())}
     reduction.setdefault("all", {"pairs": 0})
 
     extras = {
@@ -261,9 +270,12 @@ def build(
         "episodes": records,
         "groups": groups,
         "by_perturbation": by_pert,
-        "safety_critical_reduction": reduction,
+        "paired_comparison": reduction,
         "sidecar_agreement": _agreement(run_dir, episodes),
         "episode_cpu_s": sum(r["wall_s"] for r in records),
+        "load_average_median": float(np.median(loads))
+        if (loads := [r["load_average"] for r in records if "load_average" in r])
+        else None,
         "session_wall_s": session_wall_s,
         **extras,
     }
@@ -374,9 +386,29 @@ def _detail_rows(summary: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+PAIRED = {
+    "safety_critical_rate": "safety-critical steps (state in S, raw command would leave S on the model)",
+    "unsafe_raw_rate": "unsafe raw commands (h(x+) < 0 predicted under u_pi, wherever the state was)",
+    "violation": "episodes with a physical violation",
+    "left_safe_set": "episodes whose true state left S",
+}
+"""The paired off/on comparisons (``paired_comparison`` keys) and what each counts."""
+
+
+def _paired_line(red: dict[str, Any], key: str) -> str:
+    v = red[key]
+    if key in ("violation", "left_safe_set"):
+        return f"{PAIRED[key]}: {v['off']} -> {v['on']} of {red['pairs']}, reduction {_pct(v['reduction'])}"
+    ratio = [None if r is None else 1.0 - r for r in (v["reduction"], *v["ci"][::-1])]
+    return (
+        f"{PAIRED[key]}: {_pct(v['off'], 2)} -> {_pct(v['on'], 2)} of steps, on/off {_num(ratio[0])}x "
+        f"(95% bootstrap CI {_num(ratio[1])}x to {_num(ratio[2])}x), reduction {_pct(v['reduction'])}"
+    )
+
+
 def headline_text(summary: dict[str, Any]) -> str:
     """The headline table (plain text) and the headline numbers."""
-    red = summary["safety_critical_reduction"]["all"]
+    red = summary["paired_comparison"]["all"]
     lines = [
         _table(HEADLINE, _headline_rows(summary)),
         "",
@@ -386,14 +418,8 @@ def headline_text(summary: dict[str, Any]) -> str:
         "command would leave S on the model; latency: per-step filter call (sidecar: round trip).",
     ]
     if red.get("pairs"):
-        lines.append(
-            f"safety-critical step rate, filter off -> on, over {red['pairs']} matched non-LQR episode "
-            "pairs: "
-            f"{_pct(red['critical_rate']['off'])} -> {_pct(red['critical_rate']['on'])}, a reduction of "
-            f"{_pct(red['rate_reduction'])} (95% bootstrap CI {_pct(red['rate_reduction_ci'][0])}–"
-            f"{_pct(red['rate_reduction_ci'][1])}); violation episodes {red['violation_episodes']['off']} -> "
-            f"{red['violation_episodes']['on']}."
-        )
+        lines.append(f"filter off -> on over {red['pairs']} matched non-LQR episode pairs:")
+        lines += [f"  {_paired_line(red, key)}" for key in PAIRED]
     ag = summary["sidecar_agreement"]
     if ag["episodes"]:
         same = sum(r["identical"] for r in ag["episodes"])
@@ -723,7 +749,7 @@ def extras_text(out: Path) -> str:
 
 def _markdown(summary: dict[str, Any], cfg: RunConfig, plots: dict[str, str]) -> str:
     f = summary["findings"]
-    red = summary["safety_critical_reduction"]
+    red = summary["paired_comparison"]
     sims = ", ".join(
         f"{s} {cfg.steps[s]} steps ({cfg.steps[s] * summary['filter'][s]['dt_s']:.1f} s)" for s in cfg.sims
     )
@@ -830,6 +856,14 @@ def _markdown(summary: dict[str, Any], cfg: RunConfig, plots: dict[str, str]) ->
             f"({per}); its command was changed (‖u − u_π‖ > ε) on {_pct(v['correction_rate'], 2)} of "
             "steps (a fallback outside S applies the saturated LQR command, which is the LQR policy's own)."
         )
+        failing = {q: kn for q, kn in v["violations_by_perturbation"].items() if kn[0]}
+        if failing:
+            md.append(
+                f"- {sim}: pure LQR — the fallback law itself — has physical violations under "
+                + ", ".join(f"{q} ({k}/{n} episodes)" for q, (k, n) in failing.items())
+                + ", with or without the filter: there the fallback itself fails, and the filtered policies' "
+                "violations under that perturbation are its failures, not the projection's."
+            )
     for key, v in f["learned_success"].items():
         md.append(
             f"- {key} task success: filter off {v['off'][0]}/{v['off'][1]}, on {v['on'][0]}/{v['on'][1]}."
@@ -837,45 +871,36 @@ def _markdown(summary: dict[str, Any], cfg: RunConfig, plots: dict[str, str]) ->
     all_red = red["all"]
     if all_red.get("pairs"):
         md.append(
-            f"- Safety-critical steps, {all_red['pairs']} matched off/on pairs of every policy but LQR: "
-            f"rate {_pct(all_red['critical_rate']['off'], 2)} off → "
-            f"{_pct(all_red['critical_rate']['on'], 2)} "
-            f"on, a **{_pct(all_red['rate_reduction'])}** reduction (95 % bootstrap CI "
-            f"{_pct(all_red['rate_reduction_ci'][0])}–{_pct(all_red['rate_reduction_ci'][1])}; raw counts "
-            f"{all_red['critical_steps']['off']} → {all_red['critical_steps']['on']}). The seed claims ~60 % "
-            "for an LQR-barrier filter against an unconstrained policy; this is our measured figure, per "
-            "subset below. Reduction = 1 − r_on / r_off, r = Σ safety-critical steps / Σ steps over the "
-            "matched pairs (a rate: unfiltered episodes end early when the pole falls); a safety-critical "
-            "step is one where the state the filter saw was in S and the raw command would have taken it "
-            "out on the model. It counts what the policy asks for, so the filter lowers it only by keeping "
-            "the state where the policy's requests are safe."
+            "- The seed's claim (an LQR-barrier filter cuts safety-critical interventions by ~60 % "
+            "against an "
+            f"unconstrained policy), measured over {all_red['pairs']} matched off/on episode pairs of every "
+            "policy but LQR (same sim, policy, perturbation, seed):"
+        )
+        md += [f"  - {_paired_line(all_red, key)}." for key in PAIRED]
+        md.append(
+            "  - How to read them: rates pool steps over the pairs, r = Σ counted steps / Σ steps "
+            "(unfiltered "
+            "episodes end early when they fail), reduction = 1 − r_on / r_off, intervals by bootstrap over "
+            "pairs. The safety-critical count is the issue's counterfactual (the raw command would have left "
+            "S): unfiltered, an unsafe policy's state leaves S once and stays out, so few steps count; "
+            "filtered, the filter holds it inside S, at the boundary, where every further unsafe request "
+            "counts again. It measures what the policy asks for, not what reaches the plant; the filter's "
+            "effect shows in the violation and left-S counts. No single number here is the seed's ~60 %."
         )
         md += [
             "",
             _md_table(
+                ["subset", "pairs", "safety-critical off → on", "unsafe raw off → on",
+                 "violation eps off → on", "left-S eps off → on"],
                 [
-                    "subset",
-                    "pairs",
-                    "crit rate off",
-                    "crit rate on",
-                    "reduction [95 % CI]",
-                    "viol eps off → on",
-                ],
-                [
-                    [
-                        k,
-                        v["pairs"],
-                        _pct(v["critical_rate"]["off"], 2),
-                        _pct(v["critical_rate"]["on"], 2),
-                        f"{_pct(v['rate_reduction'])} [{_pct(v['rate_reduction_ci'][0])}, "
-                        f"{_pct(v['rate_reduction_ci'][1])}]",
-                        f"{v['violation_episodes']['off']} → {v['violation_episodes']['on']}",
-                    ]
+                    [k, v["pairs"]]
+                    + [f"{_pct(v[key]['off'], 2)} → {_pct(v[key]['on'], 2)}" for key in list(PAIRED)[:2]]
+                    + [f"{v[key]['off']} → {v[key]['on']}" for key in list(PAIRED)[2:]]
                     for k, v in red.items()
                     if v.get("pairs")
                 ],
             ),
-        ]
+        ]  # fmt: skip
     ag = summary["sidecar_agreement"]
     md += ["", "## Details per sim × policy × filter", "", _md_table(DETAILS, _detail_rows(summary))]
     md += [
@@ -984,6 +1009,13 @@ def _markdown(summary: dict[str, Any], cfg: RunConfig, plots: dict[str, str]) ->
         + (f"; last session wall time {summary['session_wall_s']:.0f} s" if summary["session_wall_s"] else "")
         + ".",
         "- Software: " + ", ".join(f"{k} {v}" for k, v in sw.items()) + ".",
+        f"- Machine: {os.cpu_count()} cores"
+        + (
+            f", median 1-min load average {summary['load_average_median']:.1f} while episodes ran"
+            if summary["load_average_median"] is not None
+            else ""
+        )
+        + "; latency tails (p99) reflect the load of the machine, not only the filter.",
         f"- Reproduce: `safety-bench run{' --full' if cfg.full else ''}` (or `make bench`); rebuild this "
         "report: `safety-bench report <folder>`.",
         "- Limits: the reduced matrix has few seeds per cell (intervals are wide); ACT runs on the cart-pole "

@@ -30,7 +30,7 @@ TINY = RunConfig(
 SUMMARY_FIELDS = {
     "complete", "config", "config_hash", "hashed", "seeds", "initial_states", "software", "units", "filter",
     "perturbations", "epsilon", "latency_budget_us", "metric_definitions", "failure_label_definitions",
-    "policies", "episodes", "groups", "by_perturbation", "safety_critical_reduction", "sidecar_agreement",
+    "policies", "episodes", "groups", "by_perturbation", "paired_comparison", "sidecar_agreement",
     "findings",
 }  # fmt: skip
 
@@ -118,6 +118,8 @@ def test_tiny_record_has_every_field_and_its_metrics_match_the_traces(tiny_run):
     agreement = summary["sidecar_agreement"]
     assert len(agreement["episodes"]) == 1 and agreement["all_identical"]
     assert "matched non-LQR episode pairs" in headline_text(summary)
+    pair = summary["paired_comparison"]["cartpole/adversarial"]
+    assert pair["pairs"] == 2 and pair["violation"] == {"off": 2, "on": 0, "reduction": 1.0}
 
 
 @pytest.mark.slow
