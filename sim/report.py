@@ -662,15 +662,26 @@ def pid_section(pid: dict[str, Any], plot: str | None) -> str:
                 "controller",
                 "angle settling [s]",
                 "full settling [s]",
-                "peak |x| [m]",
-                "peak |F| [N]",
+                "peak abs(x) [m]",
+                "peak abs(F) [N]",
                 "largest recoverable tilt [rad]",
             ],
             rows,
         ),
         "",
         "The seed claims independent PID loops take 30–60 s to settle a 0.2 rad tilt and fail above 0.3 rad, "
-        "while LQR settles in under 2 s; the table above is what this plant and these controllers measure.",
+        "while LQR settles in under 2 s. Measured here: "
+        + "; ".join(
+            f"{name.upper()} settles the angle in {_s(c['angle_s'])} s (fully in {_s(c['full_s'])} s) and "
+            f"recovers tilts up to {c['largest_recoverable_tilt_rad']:.3f} rad"
+            for name, c in pid["controllers"].items()
+        )
+        + (
+            ". The seed's PID figures (30–60 s, failure above 0.3 rad) are not reproduced by this PID."
+            if (pid["controllers"]["pid"]["angle_s"] or math.inf) < 30
+            and pid["controllers"]["pid"]["largest_recoverable_tilt_rad"] > 0.3
+            else ". This is in line with the seed's PID figures."
+        ),
     ]
     if plot:
         text += ["", f"![PID vs LQR]({plot})"]
@@ -718,10 +729,10 @@ def sweep_section(sweep: dict[str, Any], plot: str | None) -> str:
                 "Q[θ,θ]",
                 "R",
                 "K",
-                "max |λ_d|",
+                "max abs(λ_d)",
                 "continuous eigenvalues [1/s]",
-                "peak |x| [m]",
-                "peak |F| [N]",
+                "peak abs(x) [m]",
+                "peak abs(F) [N]",
                 "angle settling [s]",
                 "full settling [s]",
             ],
