@@ -187,8 +187,10 @@ def build(
     interrupted: bool = False,
 ) -> dict[str, Any]:
     """Rebuild ``summary.json``, the plots and ``report.md`` of ``run_dir``; returns the summary."""
-    run_dir = Path(run_dir)
+    run_dir = Path(run_dir).resolve()
     meta = json.loads((run_dir / "run.json").read_text())
+    if session_wall_s is None and (run_dir / "summary.json").exists():  # a rebuild keeps the run's own
+        session_wall_s = json.loads((run_dir / "summary.json").read_text()).get("session_wall_s")
     cfg = RunConfig.from_dict(meta["config"])
     episodes = load_episodes(run_dir)
     expected = {e.key for e in cfg.episodes()}
