@@ -12,6 +12,7 @@ import json
 import logging
 import os
 import queue
+import random
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -78,7 +79,7 @@ class _Link:
             )
         self.keys = Keys(service.robot)
         self.timeout = timeout
-        self._seq = itertools.count(1)
+        self._seq = itertools.count(random.getrandbits(48))  # distinct from other links on the same key
         config = loopback_config(
             (),
             [self.endpoint],
@@ -261,7 +262,8 @@ class RobotLink(_Link):
         return seq
 
     def recv(self, seq: int | None = None, timeout: float | None = None) -> Reply | None:
-        """The next safe command (for ``seq`` if given, skipping older ones), or None after ``timeout`` s.
+        """The safe command for ``seq`` (the next one if None), or None after ``timeout`` s. Replies to other
+        states (late ones, or another link's) are skipped.
 
         A malformed message raises RequestRefused (it is never returned as a command)."""
         end = time.monotonic() + (self.timeout if timeout is None else timeout)
@@ -269,7 +271,7 @@ class RobotLink(_Link):
             reply = decode_reply(body, self.m)
             if isinstance(reply, WireError):
                 raise RequestRefused(reply)
-            if seq is None or reply.seq >= seq:
+            if seq is None or reply.seq == seq:
                 return reply
         return None
 
