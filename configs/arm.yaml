@@ -44,6 +44,7 @@ state_limits:                     # URDF joint position limits (rad) and iiwa 14
 barrier:
   gamma: 0.05                     # h(x+) >= (1 - gamma) h(x): h may shrink 5 % per step (time constant ~80 ms)
   margin: 0.95                    # fraction of the largest admissible level
+  robustness: 0.005               # delta: h(x+) >= (1 - gamma) h(x) + delta c, a band for one-step model error
 fallback:
   threshold: 3.0                  # ||u_pi - u_lqr||_R: e.g. 30 % of one joint's torque limit
   hysteresis: 10                  # steps (about 42 ms)

@@ -29,6 +29,7 @@ state_limits:                     # track half-length 2.4 m; the pole must stay 
 barrier:
   gamma: 0.05                     # h(x+) >= (1 - gamma) h(x): h may shrink 5 % per step (time constant ~80 ms)
   margin: 0.95                    # fraction of the largest admissible level
+  robustness: 0.001               # delta: h(x+) >= (1 - gamma) h(x) + delta c, a band for one-step model error
 fallback:
   threshold: 3.0                  # ||u_pi - u_lqr||_R; with R = 1/(3 N)^2 this is 9 N
   hysteresis: 10                  # steps (about 42 ms)

@@ -5,13 +5,18 @@
 LQR law must stay admissible, the input box (``a = Kⱼᵀ``, ``b`` = distance from ``u*`` to the nearer
 input limit). Inside S the LQR law is unsaturated and ``V`` decreases on the model, so S is invariant.
 
-**Condition.** With ``x̃⁺ = A_d x̃ + B_d ũ`` the discrete CBF condition ``h(x⁺) ≥ (1 − γ) h(x)`` reads
+**Condition.** With ``x̃⁺ = A_d x̃ + B_d ũ`` the discrete CBF condition with a robustness band δ,
+``h(x⁺) ≥ (1 − γ) h(x) + δc``, reads
 
     q(ũ) = ũᵀGũ + 2gᵀũ + s − ρ ≤ 0,   G = B_dᵀPB_d,  g = B_dᵀP A_d x̃,  s = x̃ᵀA_dᵀPA_d x̃,
-                                       ρ = γc + (1 − γ) V(x̃),
+                                       ρ = (γ − δ)c + (1 − γ) V(x̃),
 
-a convex quadratic in ``ũ`` (an ellipsoid). The LQR command satisfies it strictly anywhere in S
-(``V(x̃⁺) = V(x̃) − x̃ᵀ(Q + KᵀRK)x̃ < ρ`` for ``0 < V ≤ c``), which makes the blend below exact.
+a convex quadratic in ``ũ`` (an ellipsoid). The LQR command satisfies it strictly anywhere in S:
+``h(x⁺) − (1 − γ)h(x) = γh(x) + x̃ᵀ(Q + KᵀRK)x̃ ≥ γ(c − V) + σV ≥ min(γ, σ) c > δc`` with σ the
+smallest eigenvalue of ``P^-½(Q + KᵀRK)P^-½`` (the LQR's guaranteed decrease rate per step), which
+makes the blend below exact — hence the design requires ``δ < min(γ, σ)``. The band keeps the
+model's ``h`` at least ``δc`` above its decayed value, so a one-step model error below ``δc``
+cannot take the true plant out of S.
 """
 
 from __future__ import annotations
@@ -66,10 +71,10 @@ def admissible_level(
 class Barrier:
     """``h = c − x̃ᵀPx̃`` with the matrices of its discrete condition precomputed."""
 
-    __slots__ = ("AtPA", "BtPA", "G", "P", "c", "gamma")
+    __slots__ = ("AtPA", "BtPA", "G", "P", "band", "c", "gamma")
 
-    def __init__(self, P: np.ndarray, A_d: np.ndarray, B_d: np.ndarray, c: float, gamma: float):
-        self.P, self.c, self.gamma = P, c, gamma
+    def __init__(self, P: np.ndarray, A_d: np.ndarray, B_d: np.ndarray, c: float, gamma: float, delta: float):
+        self.P, self.c, self.gamma, self.band = P, c, gamma, delta * c
         self.G = B_d.T @ P @ B_d
         self.BtPA = B_d.T @ P @ A_d
         self.AtPA = A_d.T @ P @ A_d
@@ -80,14 +85,14 @@ class Barrier:
 
     def condition(self, e: np.ndarray, h: float) -> Condition:
         """The condition at deviation state ``e`` whose barrier value is ``h``."""
-        rho = self.c - (1.0 - self.gamma) * h  # = γc + (1 − γ)V
+        rho = self.c - (1.0 - self.gamma) * h - self.band  # = (γ − δ)c + (1 − γ)V
         return Condition(self.G, self.BtPA @ e, float(e @ (self.AtPA @ e)) - rho)
 
 
 class Condition:
     """The exact discrete condition ``q(ũ) = ũᵀGũ + 2gᵀũ + offset ≤ 0`` at one state.
 
-    The predicted barrier after applying ``ũ`` is ``h(x⁺) = (1 − γ) h(x) − q(ũ)``.
+    The predicted barrier after applying ``ũ`` is ``h(x⁺) = (1 − γ) h(x) + δc − q(ũ)``.
     """
 
     __slots__ = ("G", "g", "offset")
@@ -99,12 +104,16 @@ class Condition:
         """Constraint value: ``≤ 0`` iff ``du`` keeps ``h(x⁺) ≥ (1 − γ) h(x)``."""
         return float(du @ (self.G @ du) + 2.0 * (self.g @ du) + self.offset)
 
+    def gradient(self, p: np.ndarray) -> np.ndarray:
+        """``∇q(p) = 2(Gp + g)``."""
+        return 2.0 * (self.G @ p + self.g)
+
     def tangent(self, p: np.ndarray) -> tuple[np.ndarray, float, float]:
         """Half-space ``aᵀũ ≤ b`` (unit ``a``) of the linearization at ``p``, and ``|∇q(p)|``.
 
         By convexity it contains the condition's set, wherever ``p`` is.
         """
-        grad = 2.0 * (self.G @ p + self.g)
+        grad = self.gradient(p)
         norm = float(np.linalg.norm(grad))
         if norm == 0.0:  # p is the centre of the ellipsoid: every direction is admissible
             return np.zeros_like(p), math.inf, 0.0

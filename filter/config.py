@@ -137,12 +137,15 @@ class Limits(_Strict):
 
 
 class BarrierConfig(_Strict):
-    """Discrete CBF ``h(x⁺) ≥ (1 − γ) h(x)`` on the level set ``{x̃ᵀPx̃ ≤ margin · c_max}``."""
+    """Discrete CBF ``h(x⁺) ≥ (1 − γ) h(x) + δc`` on the level set ``{x̃ᵀPx̃ ≤ c = margin · c_max}``."""
 
     gamma: float = Field(default=0.2, gt=0, le=1, description="decay rate per step, 0 < γ ≤ 1")
     margin: float = Field(default=0.95, gt=0, le=1, description="fraction of the largest admissible level")
+    robustness: float = Field(
+        default=0.0, ge=0, lt=1, description="δ: demand h(x⁺) ≥ (1 − γ)h(x) + δc; must be < min(γ, σ)"
+    )
     refinements: int = Field(
-        default=8, ge=1, le=50, description="max SQP iterations (QP solves) per projected step"
+        default=12, ge=1, le=50, description="max SQP iterations (QP solves) per projected step"
     )
     rate_limit: list[Annotated[float, Field(gt=0)]] | None = Field(
         default=None, description="optional |u_k − u_(k−1)| bound per input, input units per step"
@@ -222,6 +225,30 @@ class FilterConfig(_Strict):
     service: ServiceConfig
     source: str | None = Field(default=None, exclude=True, description="the file it was loaded from")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _read_model_file(cls, raw: Any) -> Any:
+        """Read a ``model: {kind: file}`` artifact (path relative to the YAML file, else to the working
+        directory) and take from it the goals the YAML leaves out."""
+        model = raw.get("model") if isinstance(raw, dict) else None
+        is_file = isinstance(model, dict) and model.get("kind") == "file"
+        if not is_file or not isinstance(model.get("path"), str):
+            return raw
+        base = Path(raw["source"]).parent if raw.get("source") else Path.cwd()
+        path = (base / model["path"]).resolve()
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"model.path: cannot read model file {path}: {e}") from e
+        missing = [key for key in ("A", "B") if key not in data]
+        if missing:
+            raise ValueError(f"model.path: model file {path} has no {missing}")
+        raw = {**raw, "model": {**model, "data": data}}
+        for key in ("x_goal", "u_goal"):
+            if raw.get(key) is None and key in data:
+                raw[key] = data[key]
+        return raw
+
     @field_validator("dt")
     @classmethod
     def _finite_dt(cls, v: float) -> float:
@@ -286,25 +313,6 @@ def _field_path(loc: tuple) -> str:
 _UNION_TAGS = {"cartpole", "matrices", "file", "Bryson", "list[list[float]]", "list[float]"}
 
 
-def _load_model_file(raw: dict, base: Path) -> None:
-    """Read a ``model: {kind: file}`` artifact and fill goals the YAML leaves out."""
-    model = raw.get("model")
-    if not (isinstance(model, dict) and model.get("kind") == "file" and isinstance(model.get("path"), str)):
-        return
-    path = (base / model["path"]).resolve()
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"model.path: cannot read model file {path}: {e}") from e
-    for key in ("A", "B"):
-        if key not in data:
-            raise ConfigError(f"model.path: model file {path} has no '{key}'")
-    model["data"] = data
-    for key in ("x_goal", "u_goal"):
-        if raw.get(key) is None and key in data:
-            raw[key] = data[key]
-
-
 def load_config(path: str | Path) -> FilterConfig:
     """Load and validate a YAML configuration; raise :class:`ConfigError` naming the bad field."""
     path = Path(path)
@@ -316,7 +324,6 @@ def load_config(path: str | Path) -> FilterConfig:
         raise ConfigError(f"{path}: not valid YAML: {e}") from e
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(raw).__name__}")
-    _load_model_file(raw, path.parent)
     raw["source"] = str(path)
     try:
         return FilterConfig.model_validate(raw)

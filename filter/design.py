@@ -42,6 +42,7 @@ class Design:
     x_min: np.ndarray
     x_max: np.ndarray
     level: Level
+    decrease_rate: float
     state_names: tuple[str, ...]
     state_units: tuple[str, ...]
     input_names: tuple[str, ...]
@@ -111,6 +112,7 @@ class Design:
             "level": self.level.c,
             "level_max": self.level.c_max,
             "binding": self.level.binding,
+            "decrease_rate": self.decrease_rate,
         }
 
 
@@ -132,6 +134,15 @@ def design(cfg: FilterConfig) -> Design:
     x_min, x_max = (
         cfg.state_limits.arrays() if cfg.state_limits else (np.full(n, -np.inf), np.full(n, np.inf))
     )
+    L_inv = np.linalg.inv(np.linalg.cholesky(P))
+    sigma = float(np.linalg.eigvalsh(L_inv @ (Q + K.T @ R @ K) @ L_inv.T).min())
+    delta, gamma = cfg.barrier.robustness, cfg.barrier.gamma
+    if delta >= min(gamma, sigma):
+        raise ValueError(
+            f"barrier.robustness = {delta} must be below min(gamma, sigma) = {min(gamma, sigma):.6g}: "
+            f"beyond it the LQR command no longer satisfies the condition (sigma = {sigma:.6g} is the "
+            "LQR's guaranteed decrease of V per step, relative to V)"
+        )
     level = admissible_level(
         P,
         K,
@@ -159,6 +170,7 @@ def design(cfg: FilterConfig) -> Design:
         x_min=_frozen(x_min),
         x_max=_frozen(x_max),
         level=level,
+        decrease_rate=sigma,
         state_names=tuple(c.name for c in cfg.states),
         state_units=tuple(c.unit for c in cfg.states),
         input_names=tuple(c.name for c in cfg.inputs),

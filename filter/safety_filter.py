@@ -106,6 +106,7 @@ class Decision:
 _NAN = float("nan")
 _PASS, _FALLBACK, _OK = Mode.PASS, Mode.FALLBACK, Reason.OK  # enum attribute access is slow in 3.11
 _BAD = (_NAN, _NAN, _NAN, None)
+_MAX_CONDITION = 1e4  # ADMM stalls on worse-conditioned Hessians (measured on the arm: 5.6e4 → max_iter)
 
 
 class SafetyFilter:
@@ -116,16 +117,21 @@ class SafetyFilter:
         self.config = config
         self.design: Design = design(config)
         d = self.design
-        self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma)
+        self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma, config.barrier.robustness)
         self._qp = Projection(d.W, **(solver_settings or {}))
         self._bounds = (d.u_min.tolist(), d.u_max.tolist())
         self._safe_state_command = np.clip(d.u_goal, d.u_min, d.u_max)
         rl = config.barrier.rate_limit
         self._rate = None if rl is None else np.array(rl, dtype=float)
         self._threshold2 = config.fallback.threshold**2
-        self._decay = 1.0 - config.barrier.gamma  # h(x⁺) ≥ decay · h(x)
+        self._decay = 1.0 - config.barrier.gamma  # h(x⁺) ≥ decay · h(x) + band
+        self._band = self._barrier.band
         self._hysteresis = config.fallback.hysteresis
         self._refinements = config.barrier.refinements
+        # Cap of the multiplier λ in the SQP Hessian W + 2λG, so that cond(H) ≤ _MAX_CONDITION.
+        w = np.linalg.eigvalsh(d.W)
+        g_max = float(np.linalg.eigvalsh(self._barrier.G).max())
+        self._lam_cap = max(_MAX_CONDITION * w[0] - w[-1], 0.0) / (2.0 * g_max)
         self._forms = _StepForms(d)
         self.reset()
 
@@ -174,14 +180,14 @@ class SafetyFilter:
             self._latched = False
         u_lqr = d.u_goal - Ke  # inside S the LQR command is unsaturated, by construction of the level
         lo, hi = self._box()
-        if raw_next >= self._decay * h and _inside(u_pi.tolist(), lo, hi):
+        if raw_next >= self._decay * h + self._band and _inside(u_pi.tolist(), lo, hi):
             return self._finish(t0, u_pi, _PASS, _OK, h, raw_next, raw_next, u_pi, u_lqr)
         cond = self._barrier.condition(x - d.x_goal, h)
         du_lo, du_hi = np.array(lo) - d.u_goal, np.array(hi) - d.u_goal
         du, status, iters = self._project(cond, u_pi - d.u_goal, u_lqr - d.u_goal, du_lo, du_hi)
         if du is None:
             return self._fallback(t0, x, Reason.SOLVER_FAILURE, u_pi, raw_next, status, iters)
-        nxt = self._decay * h - cond.q(du)
+        nxt = self._decay * h + self._band - cond.q(du)
         return self._finish(
             t0, du + d.u_goal, Mode.PROJECT, Reason.PROJECTED, h, nxt, raw_next, u_pi, u_lqr, status, iters
         )
@@ -208,24 +214,36 @@ class SafetyFilter:
         """SQP on the exact condition, made exact by the closed-form blend (module docstring).
 
         Each QP minimizes the Lagrangian's quadratic model ``H = W + 2λG`` subject to the box and
-        the condition linearized at the current point; λ is the previous QP's row multiplier.
-        From a boundary point this converges quadratically to the KKT point; for one input the
-        first QP is already exact. Returns ``(du or None, status, iterations)``.
+        the condition linearized at the current point; λ is the previous QP's row multiplier,
+        capped so that ``cond(H) ≤ 1e4`` (ADMM stalls beyond; the cap only slows convergence).
+        From a boundary point this converges to the KKT point, quadratically while the cap is
+        inactive; for one input the first QP is already exact. If the first QP is not solved the
+        step falls back; a later one that is not solved only ends the refinement, since the point
+        kept is checked against the exact condition like any other. Returns
+        ``(du or None, status of the last solved QP, iterations)``.
         """
         W = self.design.W
         Wu = W @ du_pi
         point = cond.blend(du_lqr, np.clip(du_pi, lo, hi))
-        lam, status, iters = 0.0, "unsolved", 0
-        for _ in range(self._refinements):
+        grad = cond.gradient(point)  # first multiplier: least-squares stationarity at the start point
+        lam = min(
+            max(-float(grad @ (W @ (point - du_pi))) / max(float(grad @ grad), 1e-300), 0.0), self._lam_cap
+        )
+        status, iters = "unsolved", 0
+        for k in range(self._refinements):
             a, b, grad_norm = cond.tangent(point)
             H = W + (2.0 * lam) * cond.G
             res = self._qp.solve(H, -Wu - (2.0 * lam) * (cond.G @ point), lo, hi, a, b)
-            status, iters = res.status, iters + res.iterations
+            iters += res.iterations
             if res.du is None:
-                return None, status, iters
+                if k == 0:
+                    return None, res.status, iters
+                break  # a refinement failed: keep the last point (verified below), which is safe
+            status = res.status
             step = np.clip(res.du, lo, hi) - point
             point = point + step
             lam = max(res.row_dual, 0.0) / grad_norm if grad_norm > 0.0 else 0.0  # the row is a/|∇q|
+            lam = min(lam, self._lam_cap)
             if float(step @ (W @ step)) <= 1e-16 * (1.0 + float(point @ (W @ point))):
                 break
         if cond.q(point) > 0.0:

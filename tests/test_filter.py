@@ -49,6 +49,8 @@ def random_plant(seed: int, n: int, m: int, threshold: float = 1e9) -> SafetyFil
         "fallback": {"threshold": threshold, "hysteresis": 3},
         "service": {"robot": "random"},
     }
+    sigma = SafetyFilter(FilterConfig.model_validate(raw)).design.decrease_rate
+    raw["barrier"]["robustness"] = float(rng.uniform(0, 0.9) * min(sigma, raw["barrier"]["gamma"]))
     return SafetyFilter(FilterConfig.model_validate(raw))
 
 
@@ -132,7 +134,7 @@ def interval_oracle(f: SafetyFilter, x: np.ndarray, u_pi: float) -> float:
     e = x - d.x_goal
     z, b = d.A_d @ e, d.B_d[:, 0]
     h = d.barrier(x)
-    rho = d.level.c - (1 - f.config.barrier.gamma) * h
+    rho = d.level.c - (1 - f.config.barrier.gamma) * h - f.config.barrier.robustness * d.level.c
     a2, a1, a0 = b @ d.P @ b, 2 * b @ d.P @ z, z @ d.P @ z - rho
     r = np.sqrt(a1**2 - 4 * a2 * a0)
     lo = max((-a1 - r) / (2 * a2), d.u_min[0] - d.u_goal[0])
@@ -276,6 +278,26 @@ def test_external_fallback_and_reason_codes():
     assert (dec.mode, dec.reason) == (Mode.FALLBACK, Reason.STALE_COMMAND)
     assert [Reason.from_code(r.code) for r in Reason] == list(Reason)
     assert str(Mode.PROJECT) == "project" and Mode("pass") is Mode.PASS
+
+
+def test_robustness_beyond_the_lqr_decrease_is_refused():
+    sigma = cartpole_filter().design.decrease_rate
+    with pytest.raises(ValueError, match=r"barrier.robustness = .* must be below min\(gamma, sigma\)"):
+        cartpole_filter(barrier={"robustness": 1.01 * sigma})
+
+
+def test_robustness_band_holds_on_the_model():
+    """Projected or passed, h(x⁺) ≥ (1 − γ) h(x) + δc on the model."""
+    f = cartpole_filter(fallback={"threshold": 1e9, "hysteresis": 0})
+    gamma, delta, c = f.config.barrier.gamma, f.config.barrier.robustness, f.design.level.c
+    assert delta > 0
+    rng = np.random.default_rng(11)
+    x = start_inside(f, rng)
+    for k in range(1500):
+        dec = f.filter(x, adversarial_command(f, x, "grow", k, rng))
+        if dec.mode is not Mode.FALLBACK:
+            assert dec.barrier_next >= (1 - gamma) * dec.barrier + delta * c - 1e-9
+        x = f.design.step(x, dec.command)
 
 
 def test_shipped_configs_load():
