@@ -22,7 +22,7 @@ from zenoh import handlers
 
 from .config import FilterConfig, ServiceConfig, load_config
 from .safety_filter import Decision
-from .service import driver_access_control
+from .service import driver_access_control, free_port, spawn, stop_process
 from .wire import (
     ErrorCode,
     Keys,
@@ -288,6 +288,46 @@ class RobotLink(_Link):
         return sample.payload.to_bytes()
 
 
+class SidecarProcess:
+    """``safety-filter serve CONFIG ARGS…`` as a subprocess listening on ``endpoint`` (default: a free
+    loopback port), with a connected :class:`SafetyFilterClient` (``.client``); as a context manager it
+    stops both, the process by its PID. :meth:`close` returns the process's exit code (0: clean)."""
+
+    def __init__(
+        self,
+        config: str | Path,
+        *args: str,
+        endpoint: str | None = None,
+        tls: TlsFiles | None = None,
+        timeout: float = 5.0,
+        wait: float = 60.0,
+    ):
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+        self.process = spawn("serve", config, "--listen", self.endpoint, *args, module="filter.cli")
+        try:
+            self.client = SafetyFilterClient(config, self.endpoint, tls=tls, timeout=timeout)
+            try:
+                self.client.wait(wait)
+            except BaseException:
+                self.client.close()
+                raise
+        except BaseException:
+            stop_process(self.process)
+            raise
+
+    def close(self) -> int:
+        self.client.close()
+        return stop_process(self.process)
+
+    def __enter__(self) -> SidecarProcess:
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        code = self.close()
+        if code != 0:
+            log.warning("sidecar pid %d exited with %d", self.process.pid, code)
+
+
 def _resolve(config_or_robot: FilterConfig | str | Path) -> tuple[ServiceConfig, tuple[int, int] | None]:
     if isinstance(config_or_robot, FilterConfig):
         cfg = config_or_robot
@@ -310,4 +350,4 @@ def _first_ok(replies, unreachable) -> bytes:
     raise SidecarUnavailable(unreachable("(no reply)"))
 
 
-__all__ = ["RequestRefused", "RobotLink", "SafetyFilterClient", "SidecarUnavailable"]
+__all__ = ["RequestRefused", "RobotLink", "SafetyFilterClient", "SidecarProcess", "SidecarUnavailable"]

@@ -6,8 +6,8 @@ import pytest
 import yaml
 
 from filter import Mode, Reason
-from filter.client import RobotLink, SafetyFilterClient, SidecarUnavailable
-from filter.service import free_port, load_service_profile, spawn, stop_process
+from filter.client import RobotLink, SafetyFilterClient, SidecarProcess, SidecarUnavailable
+from filter.service import free_port, load_service_profile
 from filter.tls import identity, issue
 from filter.wire import Keys, encode_request
 from filter.zenoh_config import loopback_config, open_session
@@ -30,18 +30,22 @@ def certs(tmp_path_factory):
 def secure(certs):
     """The shipped profile on a free port, with this module's certificates."""
     raw = yaml.safe_load(open(PROFILE))
-    endpoint = f"tls/127.0.0.1:{free_port()}"
-    raw["service"]["listen"] = [endpoint]
     profile = certs / "service.yaml"
-    profile.write_text(yaml.safe_dump(raw))
-    assert load_service_profile(profile).tls.ca == certs / "certs" / "ca.pem"
-    proc = spawn(CONFIG, "--service", profile, "--log-level", "WARNING")
-    try:
-        with SafetyFilterClient(CONFIG, endpoint, tls=identity(certs / "certs", "policy"), timeout=2.0) as c:
-            c.wait(30)
-        yield endpoint, certs / "certs"
-    finally:
-        assert stop_process(proc) == 0
+    profile.write_text(yaml.safe_dump(raw))  # the shipped profile, relative paths now under ``certs``
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    root = certs / "certs"
+    assert load_service_profile(profile).tls.ca == root / "ca.pem"
+    served = SidecarProcess(
+        CONFIG,
+        "--service",
+        str(profile),
+        "--log-level",
+        "WARNING",
+        endpoint=endpoint,
+        tls=identity(root, "policy"),
+    )
+    yield endpoint, root
+    assert served.close() == 0
 
 
 def test_the_right_identity_is_served(secure):

@@ -14,9 +14,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from filter import SafetyFilter, load_config
-from filter.client import RequestRefused, SafetyFilterClient
+from filter.client import RequestRefused, SafetyFilterClient, SidecarProcess
 from filter.ping import sample_inputs
-from filter.service import free_port, spawn, stop_process
 from filter.wire import ErrorCode, WireError, encode_request
 
 CONFIG = "configs/cartpole.yaml"
@@ -29,25 +28,14 @@ def cfg():
 
 
 def start(*args):
-    """`safety-filter serve` as a subprocess on a free port and a connected client (the caller stops both)."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = spawn("serve", CONFIG, "--listen", endpoint, "--log-level", "WARNING", *args, module="filter.cli")
-    client = SafetyFilterClient(CONFIG, endpoint, timeout=5.0)
-    try:
-        client.wait(30)
-    except BaseException:
-        client.close()
-        stop_process(proc)
-        raise
-    return proc, client
+    return SidecarProcess(CONFIG, "--log-level", "WARNING", *args)
 
 
 @pytest.fixture(scope="module")
 def sidecar():
-    proc, client = start()
-    yield client
-    client.close()
-    assert stop_process(proc) == 0
+    served = start()
+    yield served.client
+    assert served.close() == 0
 
 
 def raw_request(client, payload: bytes) -> tuple[bool, bytes]:
@@ -60,20 +48,19 @@ def raw_request(client, payload: bytes) -> tuple[bool, bytes]:
 
 @pytest.mark.parametrize("receive", ["callback", "poll"])
 def test_remote_decisions_equal_the_in_process_filter(cfg, receive):
-    proc, client = start("--receive", receive)
+    served = start("--receive", receive)
     try:
         reference = SafetyFilter(cfg)
         modes = set()
         for x, u in itertools.islice(sample_inputs(reference.design, seed=1), 150):
-            got, want = client.filter(x, u), reference.filter(x, u)
+            got, want = served.client.filter(x, u), reference.filter(x, u)
             modes.add(want.mode)
             assert got.command.tolist() == want.command.tolist()
             assert (got.mode, got.reason, got.solver_status) == (want.mode, want.reason, want.solver_status)
             assert got.barrier == want.barrier and got.barrier_next == want.barrier_next
         assert len(modes) == 3  # pass, project and fallback were all exercised
     finally:
-        client.close()
-        assert stop_process(proc) == 0
+        assert served.close() == 0
 
 
 payloads = st.one_of(
@@ -143,10 +130,10 @@ def test_client_by_robot_name_learns_sizes_from_design(sidecar):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_clean_shutdown_on_signal(sig):
-    proc, client = start()
-    client.close()
-    proc.send_signal(sig)
+    served = start()
+    served.client.close()
+    served.process.send_signal(sig)
     try:
-        assert proc.wait(20) == 0
+        assert served.process.wait(20) == 0
     finally:
-        stop_process(proc)
+        served.close()
