@@ -1,6 +1,7 @@
 """The secure profile: mTLS on loopback; access control by certificate CN in the sidecar and the driver."""
 
 import time
+from pathlib import Path
 
 import pytest
 import yaml
@@ -29,7 +30,7 @@ def certs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def secure(certs):
     """The shipped profile on a free port, with this module's certificates."""
-    raw = yaml.safe_load(open(PROFILE))
+    raw = yaml.safe_load(Path(PROFILE).read_text())
     profile = certs / "service.yaml"
     profile.write_text(yaml.safe_dump(raw))  # the shipped profile, relative paths now under ``certs``
     endpoint = f"tls/127.0.0.1:{free_port()}"
