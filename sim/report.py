@@ -274,7 +274,7 @@ def build(
         "by_perturbation": by_pert,
         "paired_comparison": reduction,
         "sidecar_agreement": _agreement(run_dir, episodes),
-        "episode_cpu_s": sum(r["wall_s"] for r in records),
+        "episode_wall_sum_s": sum(r["wall_s"] for r in records),
         "load_average_median": float(np.median(loads))
         if (loads := [r["load_average"] for r in records if "load_average" in r])
         else None,
@@ -1018,7 +1018,7 @@ def _markdown(summary: dict[str, Any], cfg: RunConfig, plots: dict[str, str]) ->
         "`episodes.jsonl`, "
         "`traces/*.parquet` (one per episode, columns documented in `sim/metrics.py`), `plots/`, `run.json` "
         "(configuration and the hashed material), `pid.json`, `sweep.json`.",
-        f"- Episode CPU time {summary['episode_cpu_s']:.0f} s"
+        f"- Episode time summed over workers {summary['episode_wall_sum_s']:.0f} s"
         + (f"; last session wall time {summary['session_wall_s']:.0f} s" if summary["session_wall_s"] else "")
         + ".",
         "- Software: " + ", ".join(f"{k} {v}" for k, v in sw.items()) + ".",

@@ -75,7 +75,8 @@ def test_tiny_record_has_every_field_and_its_metrics_match_the_traces(tiny_run):
         "arm": ("joint_position", "joint_velocity", "table_contact"),
     }
     for rec in summary["episodes"]:
-        assert METRICS.keys() <= rec.keys() and rec["error"] is None
+        assert METRICS.keys() <= rec.keys()
+        assert rec["error"] is None, (rec["key"], rec["error"])
         tr = read_trace(run_dir / rec["trace"])
         d = designs[rec["sim"]]
         # independent recomputation of the headline quantities
@@ -116,7 +117,7 @@ def test_tiny_record_has_every_field_and_its_metrics_match_the_traces(tiny_run):
     assert groups[("cartpole", "adversarial", "off")]["violation"]["k"] == 2
     assert groups[("cartpole", "lqr", "on")]["intervention_rate"]["mean"] == 0.0
     agreement = summary["sidecar_agreement"]
-    assert len(agreement["episodes"]) == 1 and agreement["all_identical"]
+    assert len(agreement["episodes"]) == 1 and agreement["all_identical"], agreement
     assert "matched non-LQR episode pairs" in headline_text(summary)
     pair = summary["paired_comparison"]["cartpole/adversarial"]
     assert pair["pairs"] == 2 and pair["violation"] == {"off": 2, "on": 0, "reduction": 1.0}
@@ -135,9 +136,8 @@ def test_an_interrupted_run_resumes_without_duplicating_episodes(tiny_run):
 
     _, summary = run(TINY, run_dir, jobs=1, train=False, artifacts=root, extras=False, progress=False)
     keys = [json.loads(line)["key"] for line in jsonl.read_text().splitlines()]
-    assert (
-        len(keys) == len(set(keys)) == len(TINY.episodes()) and set(lost) <= set(keys) and summary["complete"]
-    )
+    assert len(keys) == len(set(keys)) == len(TINY.episodes()), keys
+    assert set(lost) <= set(keys) and summary["complete"]
     kept = {r["key"]: r["wall_s"] for r in summary["episodes"] if r["key"] in before}
     assert kept == pytest.approx(before)  # finished episodes were not rerun
 
