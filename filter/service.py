@@ -447,7 +447,7 @@ class Sidecar:
                 next_tick = now + tick_ns
             if core.alarm_raised.is_set() or now >= next_status:
                 core.alarm_raised.clear()
-                status_pub.put(json.dumps(core.status(), default=_json_default).encode())
+                status_pub.put(self._status_json())
                 next_status = now + status_period_ns
 
     # Handlers: each runs on a Zenoh thread (callback mode) or in the poll loop. None of them raises.
@@ -480,8 +480,11 @@ class Sidecar:
         query.drop()
 
     def _on_status_query(self, query: zenoh.Query) -> None:
-        query.reply(self.keys.status, json.dumps(self.core.status(), default=_json_default).encode())
+        query.reply(self.keys.status, self._status_json())
         query.drop()
+
+    def _status_json(self) -> bytes:
+        return json.dumps(self.core.status(), default=_json_default).encode()
 
 
 def _guarded(fn: Callable[[object], None]) -> Callable[[object], None]:
