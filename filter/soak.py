@@ -1,6 +1,6 @@
 """Soak test of the sidecar: a subprocess served at 1 kHz for 10 minutes, RSS at start and end.
 
-    python scripts/soak.py configs/cartpole.yaml [--seconds 600] [--rate 1000] [--mode relay|request]
+    python -m filter.soak configs/cartpole.yaml [--seconds 600] [--rate 1000] [--mode relay|request]
                            [--receive callback|poll] [--report 60] [--json PATH]
 
 Prints one line per report interval (sidecar RSS, round-trip percentiles, misses of a 2 ms deadline) and
