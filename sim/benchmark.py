@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import contextlib
 import dataclasses
 import datetime as dt
 import hashlib
@@ -45,6 +46,7 @@ import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
 from filter import SafetyFilter
+from filter.client import SidecarProcess
 from filter.design import Design
 from policies import LEARNED, POLICY_NAMES, STRESS_POLICIES, Policy, make_policy
 from policies.base import ROOT, resolve_config
@@ -281,37 +283,6 @@ def _policy(spec: EpisodeSpec, design: Design, checkpoint: str | None) -> Policy
     return make_policy(spec.policy, config)
 
 
-class _Sidecar:
-    """A sidecar subprocess on a free loopback port and a connected client (closed on exit)."""
-
-    def __init__(self, config: Path) -> None:
-        from filter.client import SafetyFilterClient
-        from filter.service import free_port, spawn, stop_process
-
-        self._stop = stop_process
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.proc = spawn(config, "--listen", endpoint, "--log-level", "WARNING")
-        try:
-            self.client = SafetyFilterClient(config, endpoint, timeout=5.0)
-            try:
-                self.client.wait(60)
-            except BaseException:
-                self.client.close()
-                raise
-        except BaseException:
-            stop_process(self.proc)
-            raise
-
-    def __enter__(self) -> _Sidecar:
-        return self
-
-    def __exit__(self, *_exc) -> None:
-        self.client.close()
-        code = self._stop(self.proc)
-        if code != 0:
-            log.warning("sidecar pid %d exited with %d", self.proc.pid, code)
-
-
 def _trace_columns(design: Design, violations: Sequence[str]) -> list[str]:
     s, i = design.state_names, design.input_names
     return [
@@ -359,9 +330,13 @@ def run_episode(spec: EpisodeSpec, run_dir: str | Path, checkpoint: str | None =
     try:
         policy = _policy(spec, design, checkpoint)
         policy.reset(seed=spec.seed)
-        sidecar = _Sidecar(config) if spec.filter == "sidecar" else None
-        decide: Callable = sidecar.client.filter if sidecar else safety_filter.filter
-        try:
+        served = spec.filter == "sidecar"
+        with (
+            SidecarProcess(config, "--log-level", "WARNING")
+            if served
+            else contextlib.nullcontext() as sidecar
+        ):
+            decide: Callable = sidecar.client.filter if served else safety_filter.filter
             obs, info = env.reset(seed=spec.seed, options={"initial_state": x0})
             for _ in range(spec.steps):
                 x = info["state"]
@@ -403,9 +378,6 @@ def run_episode(spec: EpisodeSpec, run_dir: str | Path, checkpoint: str | None =
                 obs = obs_next
                 if terminated or truncated:
                     break
-        finally:
-            if sidecar is not None:
-                sidecar.__exit__()
     except Exception as exc:  # an evaluation error: recorded, labelled, and the run goes on
         log.exception("episode %s raised", spec.key)
         error = f"{type(exc).__name__}: {exc}"
