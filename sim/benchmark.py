@@ -16,7 +16,7 @@ worker processes, and writes an evidence record (one folder per run, see :mod:`s
   configuration resumes: episodes already there are skipped, nothing is duplicated.
 
 ``safety-bench pid`` and ``safety-bench sweep`` run the seed's PID comparison and Q/R lab alone
-(``run`` includes both).
+(``run`` includes both); ``safety-bench report DIR`` rebuilds a run's summary, plots and report.
 """
 
 from __future__ import annotations
@@ -62,9 +62,12 @@ __all__ = [
     "EpisodeSpec",
     "RunConfig",
     "SIMS",
+    "config_hash",
     "initial_state",
+    "json_safe",
     "load_episodes",
     "main",
+    "read_trace",
     "run",
     "run_episode",
 ]
