@@ -9,6 +9,12 @@ the constraint matrix ``[I; aᵀ]`` keep one sparsity pattern for the life of th
 dense with explicit (placeholder) entries at setup, and only their values change
 (``update(Px=, Ax=, Ax_idx=)``), with ``q``, ``l``, ``u``.
 
+The calls go to the extension object under ``osqp.OSQP`` (``update_data_vec``, ``update_data_mat``,
+``solve``): the Python wrapper's ``update()``/``solve()`` add ~20 µs of bookkeeping to each (a module
+look-up per infinity clip, derivative caches, a namespace copy of the info), measured here, which is
+more than the solve of these tiny problems. Infinite bounds are clipped to ``OSQP_INFTY`` as the
+wrapper would.
+
 Settings: ``eps_abs = eps_rel = 1e-7``, so that an active row is met to solver precision (the
 exact check and blend afterwards absorb the rest); no polishing (it adds a factorization, and
 OSQP 1.1 prints to stdout whenever it finds no active set); ``check_termination = 5``
@@ -70,7 +76,8 @@ class Projection:
         indices = np.ravel(np.column_stack([np.arange(m), np.full(m, m)]))
         A = sp.csc_matrix((np.ones(2 * m), indices, np.arange(0, 2 * m + 1, 2)), shape=(m + 1, m))
         self._row_idx = np.arange(1, 2 * m, 2)
-        self._l = np.concatenate([-np.ones(m), [-np.inf]])
+        self._infinity = self._solver.constant("OSQP_INFTY")
+        self._l = np.concatenate([-np.ones(m), [-self._infinity]])
         self._u = np.concatenate([np.ones(m), [1.0]])
         self._solver.setup(
             P=_dense_upper_csc(W),
@@ -80,16 +87,21 @@ class Projection:
             u=self._u.copy(),
             **{**SETTINGS, **settings},
         )
+        self._ext = self._solver._solver  # the extension's OSQPSolver (see the module docstring)
 
     def solve(
         self, H: np.ndarray, f: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: np.ndarray, b: float
     ) -> QPResult:
         """Solve with Hessian ``H`` (m×m, symmetric positive definite), linear term ``f``, box, row."""
-        m = self.m
-        self._l[:m], self._u[:m], self._u[m] = lo, hi, b
-        Px = H[self._triu][self._triu_order]
-        self._solver.update(Px=Px, q=f, l=self._l, u=self._u, Ax=a, Ax_idx=self._row_idx)
-        res = self._solver.solve(raise_error=False)
-        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
-            return QPResult(None, None, res.info.status, int(res.info.iter))
-        return QPResult(np.array(res.x), float(res.y[m]), res.info.status, int(res.info.iter))
+        m, inf = self.m, self._infinity
+        self._l[:m] = np.maximum(lo, -inf)
+        self._u[:m] = np.minimum(hi, inf)
+        self._u[m] = min(b, inf)
+        ext = self._ext
+        ext.update_data_vec(q=np.ascontiguousarray(f, dtype=float), l=self._l, u=self._u)
+        ext.update_data_mat(P_x=H[self._triu][self._triu_order], P_i=None, A_x=a, A_i=self._row_idx)
+        ext.solve()
+        info = ext.info
+        if info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+            return QPResult(None, None, info.status, int(info.iter))
+        return QPResult(np.array(ext.solution.x), float(ext.solution.y[m]), info.status, int(info.iter))

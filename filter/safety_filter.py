@@ -106,6 +106,7 @@ class Decision:
 _NAN = float("nan")
 _PASS, _FALLBACK, _OK = Mode.PASS, Mode.FALLBACK, Reason.OK  # enum attribute access is slow in 3.11
 _BAD = (_NAN, _NAN, _NAN, None)
+_STEP_TOL = 1e-5  # SQP stop: W-norm step relative to the point, above OSQP's eps (1e-7) and its noise
 _MAX_CONDITION = 1e4  # ADMM stalls on worse-conditioned Hessians (measured on the arm: 5.6e4 → max_iter)
 
 
@@ -244,8 +245,8 @@ class SafetyFilter:
             point = point + step
             lam = max(res.row_dual, 0.0) / grad_norm if grad_norm > 0.0 else 0.0  # the row is a/|∇q|
             lam = min(lam, self._lam_cap)
-            if float(step @ (W @ step)) <= 1e-16 * (1.0 + float(point @ (W @ point))):
-                break
+            if float(step @ (W @ step)) <= _STEP_TOL**2 * (1.0 + float(point @ (W @ point))):
+                break  # converged to the QP's own accuracy
         if cond.q(point) > 0.0:
             point = cond.blend(du_lqr, point)
         return point, status, iters
