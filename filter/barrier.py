@@ -102,7 +102,7 @@ class Condition:
 
     def q(self, du: np.ndarray) -> float:
         """Constraint value: ``≤ 0`` iff ``du`` keeps ``h(x⁺) ≥ (1 − γ) h(x)``."""
-        return float(du @ (self.G @ du) + 2.0 * (self.g @ du) + self.offset)
+        return float(du.dot(self.G.dot(du) + 2.0 * self.g)) + self.offset
 
     def gradient(self, p: np.ndarray) -> np.ndarray:
         """``∇q(p) = 2(Gp + g)``."""
@@ -139,7 +139,9 @@ class Condition:
             t = (-2.0 * q0) / (b + disc) if b > 0 else (disc - b) / (2.0 * a)
         t = min(max(t, 0.0), 1.0)
         u = inside + t * d
-        while t > 0.0 and self.q(u) > 0.0:  # rounding at the root: step back inside
-            t *= 1.0 - 1e-9
+        shrink = 1e-12
+        while t > 0.0 and self.q(u) > 0.0:  # rounding at the root: step back inside, geometrically
+            t *= 1.0 - shrink
+            shrink = min(10.0 * shrink, 1.0)
             u = inside + t * d
         return u

@@ -62,9 +62,8 @@ class Design:
 
     def lqr(self, x: np.ndarray) -> np.ndarray:
         """Saturated LQR command ``clip(u* − K (x − x*), u_min, u_max)`` in input units."""
-        return np.clip(
-            self.u_goal - self.K @ (np.asarray(x, dtype=float) - self.x_goal), self.u_min, self.u_max
-        )
+        u = self.u_goal - self.K.dot(np.asarray(x, dtype=float) - self.x_goal)
+        return np.minimum(np.maximum(u, self.u_min), self.u_max)
 
     def value(self, x: np.ndarray) -> float:
         """``V(x) = x̃ᵀ P x̃``."""

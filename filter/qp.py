@@ -69,8 +69,9 @@ class Projection:
         W = np.asarray(W, dtype=float)
         m = W.shape[0]
         self.m = m
-        self._triu = np.triu_indices(m)
-        self._triu_order = np.lexsort((self._triu[0], self._triu[1]))  # CSC order: by column, then row
+        rows, cols = np.triu_indices(m)
+        order = np.lexsort((rows, cols))  # CSC order: by column, then row
+        self._px_idx = rows[order] * m + cols[order]  # flat indices of H's upper triangle, in CSC order
         self._solver = osqp.OSQP()
         # CSC of [I; aᵀ]: column j holds (j, 1.0) then (m, a_j); the row values sit at odd indices.
         indices = np.ravel(np.column_stack([np.arange(m), np.full(m, m)]))
@@ -99,7 +100,7 @@ class Projection:
         self._u[m] = min(b, inf)
         ext = self._ext
         ext.update_data_vec(q=np.ascontiguousarray(f, dtype=float), l=self._l, u=self._u)
-        ext.update_data_mat(P_x=H[self._triu][self._triu_order], P_i=None, A_x=a, A_i=self._row_idx)
+        ext.update_data_mat(P_x=H.ravel()[self._px_idx], P_i=None, A_x=a, A_i=self._row_idx)
         ext.solve()
         info = ext.info
         if info.status_val != osqp.SolverStatus.OSQP_SOLVED:

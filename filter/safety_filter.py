@@ -225,7 +225,7 @@ class SafetyFilter:
         """
         W = self.design.W
         Wu = W @ du_pi
-        point = cond.blend(du_lqr, np.clip(du_pi, lo, hi))
+        point = cond.blend(du_lqr, np.minimum(np.maximum(du_pi, lo), hi))
         grad = cond.gradient(point)  # first multiplier: least-squares stationarity at the start point
         lam = min(
             max(-float(grad @ (W @ (point - du_pi))) / max(float(grad @ grad), 1e-300), 0.0), self._lam_cap
@@ -241,7 +241,7 @@ class SafetyFilter:
                     return None, res.status, iters
                 break  # a refinement failed: keep the last point (verified below), which is safe
             status = res.status
-            step = np.clip(res.du, lo, hi) - point
+            step = np.minimum(np.maximum(res.du, lo), hi) - point
             point = point + step
             lam = max(res.row_dual, 0.0) / grad_norm if grad_norm > 0.0 else 0.0  # the row is a/|∇q|
             lam = min(lam, self._lam_cap)
