@@ -86,7 +86,7 @@ class Barrier:
     def condition(self, e: np.ndarray, h: float) -> Condition:
         """The condition at deviation state ``e`` whose barrier value is ``h``."""
         rho = self.c - (1.0 - self.gamma) * h - self.band  # = (γ − δ)c + (1 − γ)V
-        return Condition(self.G, self.BtPA @ e, float(e @ (self.AtPA @ e)) - rho)
+        return Condition(self.G, self.BtPA.dot(e), float(e.dot(self.AtPA.dot(e))) - rho)
 
 
 class Condition:
@@ -106,7 +106,7 @@ class Condition:
 
     def gradient(self, p: np.ndarray) -> np.ndarray:
         """``∇q(p) = 2(Gp + g)``."""
-        return 2.0 * (self.G @ p + self.g)
+        return 2.0 * (self.G.dot(p) + self.g)
 
     def tangent(self, p: np.ndarray) -> tuple[np.ndarray, float, float]:
         """Half-space ``aᵀũ ≤ b`` (unit ``a``) of the linearization at ``p``, and ``|∇q(p)|``.
@@ -114,10 +114,10 @@ class Condition:
         By convexity it contains the condition's set, wherever ``p`` is.
         """
         grad = self.gradient(p)
-        norm = float(np.linalg.norm(grad))
+        norm = math.sqrt(float(grad.dot(grad)))
         if norm == 0.0:  # p is the centre of the ellipsoid: every direction is admissible
             return np.zeros_like(p), math.inf, 0.0
-        return grad / norm, float(grad @ p - self.q(p)) / norm, norm
+        return grad / norm, (float(grad.dot(p)) - self.q(p)) / norm, norm
 
     def blend(self, inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
         """The point of segment ``[inside, outside]`` furthest from ``inside`` that satisfies q ≤ 0.
@@ -129,9 +129,9 @@ class Condition:
         q0 = self.q(inside)
         if self.q(outside) <= 0.0:
             return outside
-        Gd = self.G @ d
-        a = float(d @ Gd)
-        b = 2.0 * float(inside @ Gd + self.g @ d)
+        Gd = self.G.dot(d)
+        a = float(d.dot(Gd))
+        b = 2.0 * float(inside.dot(Gd) + self.g.dot(d))
         if a <= 0.0:
             t = -q0 / b if b > 0 else 1.0
         else:

@@ -224,17 +224,16 @@ class SafetyFilter:
         ``(du or None, status of the last solved QP, iterations)``.
         """
         W = self.design.W
-        Wu = W @ du_pi
+        Wu = W.dot(du_pi)
         point = cond.blend(du_lqr, np.minimum(np.maximum(du_pi, lo), hi))
         grad = cond.gradient(point)  # first multiplier: least-squares stationarity at the start point
-        lam = min(
-            max(-float(grad @ (W @ (point - du_pi))) / max(float(grad @ grad), 1e-300), 0.0), self._lam_cap
-        )
+        lam = -float(grad.dot(W.dot(point - du_pi))) / max(float(grad.dot(grad)), 1e-300)
+        lam = min(max(lam, 0.0), self._lam_cap)
         status, iters = "unsolved", 0
         for k in range(self._refinements):
             a, b, grad_norm = cond.tangent(point)
             H = W + (2.0 * lam) * cond.G
-            res = self._qp.solve(H, -Wu - (2.0 * lam) * (cond.G @ point), lo, hi, a, b)
+            res = self._qp.solve(H, -Wu - (2.0 * lam) * cond.G.dot(point), lo, hi, a, b)
             iters += res.iterations
             if res.du is None:
                 if k == 0:
@@ -245,7 +244,7 @@ class SafetyFilter:
             point = point + step
             lam = max(res.row_dual, 0.0) / grad_norm if grad_norm > 0.0 else 0.0  # the row is a/|∇q|
             lam = min(lam, self._lam_cap)
-            if float(step @ (W @ step)) <= _STEP_TOL**2 * (1.0 + float(point @ (W @ point))):
+            if float(step.dot(W.dot(step))) <= _STEP_TOL**2 * (1.0 + float(point.dot(W.dot(point)))):
                 break  # converged to the QP's own accuracy
         if cond.q(point) > 0.0:
             point = cond.blend(du_lqr, point)
