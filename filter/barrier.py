@@ -69,19 +69,16 @@ def admissible_level(
 
 
 class Barrier:
-    """``h = c − x̃ᵀPx̃`` with the matrices of its discrete condition precomputed."""
+    """The matrices of the discrete condition of ``h = c − x̃ᵀPx̃``, precomputed (``h`` itself is
+    :meth:`filter.design.Design.barrier`)."""
 
-    __slots__ = ("AtPA", "BtPA", "G", "P", "band", "c", "gamma")
+    __slots__ = ("AtPA", "BtPA", "G", "band", "c", "gamma")
 
     def __init__(self, P: np.ndarray, A_d: np.ndarray, B_d: np.ndarray, c: float, gamma: float, delta: float):
-        self.P, self.c, self.gamma, self.band = P, c, gamma, delta * c
+        self.c, self.gamma, self.band = c, gamma, delta * c
         self.G = B_d.T @ P @ B_d
         self.BtPA = B_d.T @ P @ A_d
         self.AtPA = A_d.T @ P @ A_d
-
-    def h(self, e: np.ndarray) -> float:
-        """Barrier value at the deviation state ``e = x − x*``."""
-        return self.c - float(e @ (self.P @ e))
 
     def condition(self, e: np.ndarray, h: float) -> Condition:
         """The condition at deviation state ``e`` whose barrier value is ``h``."""

@@ -12,18 +12,17 @@
   ``u*`` clipped to the limits (``bad_state``). Nothing that fails ever yields the raw command.
 
 **Why the projection is exact.** Let ``C = {ũ : q(ũ) ≤ 0} ∩ box`` (convex; :mod:`filter.barrier`).
-The QP replaces ``q ≤ 0`` by a tangent half-space ``H ⊇ {q ≤ 0}`` (convexity), so its minimizer
-``ũ_qp`` (clipped into the box) minimizes the distance over a superset of ``C``. If ``q(ũ_qp) ≤ 0``
-it lies in ``C`` and is therefore the exact projection. Otherwise the segment from the LQR command
-(in ``C`` for every state in S) to ``ũ_qp`` lies in the box, and the closed-form root of ``q`` on it
-gives a point of ``C`` on the boundary; the next QP is linearized there, which converges to the
-KKT point of the exact problem. The command returned is always one that was *checked* against the
-exact condition — never an unverified QP output.
+Each QP replaces ``q ≤ 0`` by its linearization, a half-space that contains ``{q ≤ 0}`` (convexity),
+and the SQP iterates converge to the KKT point of the exact problem (optimality). Feasibility does
+not rest on that convergence: the final point is clipped into the box and checked against the exact
+condition; if it fails, the segment from the LQR command (in ``C`` for every state in S) to it lies
+in the box, and the closed-form root of ``q`` on that segment gives a point of ``C``. The command
+returned is always one that was *checked* against the exact condition — never an unverified QP
+output.
 """
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 from collections import Counter
@@ -39,8 +38,6 @@ from .design import Design, design
 from .qp import Projection
 
 __all__ = ["Decision", "Mode", "Reason", "SafetyFilter"]
-
-log = logging.getLogger(__name__)
 
 
 class Mode(StrEnum):
@@ -171,13 +168,13 @@ class SafetyFilter:
         c = d.level.c
         h, raw_next = c - v, c - v_next
         if h < 0.0:
-            return self._fallback(t0, x, Reason.OUTSIDE_SET, u_pi, raw_next)
+            return self._fallback(t0, x, Reason.OUTSIDE_SET, u_pi, raw_next, h)
         if dev2 > self._threshold2:
-            return self._fallback(t0, x, Reason.DEVIATION, u_pi, raw_next)
+            return self._fallback(t0, x, Reason.DEVIATION, u_pi, raw_next, h)
         if self._latched:
             self._acceptable_streak += 1
             if self._acceptable_streak <= self._hysteresis:
-                return self._fallback(t0, x, Reason.HYSTERESIS, u_pi, raw_next)
+                return self._fallback(t0, x, Reason.HYSTERESIS, u_pi, raw_next, h)
             self._latched = False
         u_lqr = d.u_goal - Ke  # inside S the LQR command is unsaturated, by construction of the level
         lo, hi = self._box()
@@ -187,7 +184,7 @@ class SafetyFilter:
         du_lo, du_hi = np.array(lo) - d.u_goal, np.array(hi) - d.u_goal
         du, status, iters = self._project(cond, u_pi - d.u_goal, u_lqr - d.u_goal, du_lo, du_hi)
         if du is None:
-            return self._fallback(t0, x, Reason.SOLVER_FAILURE, u_pi, raw_next, status, iters)
+            return self._fallback(t0, x, Reason.SOLVER_FAILURE, u_pi, raw_next, h, status, iters)
         nxt = self._decay * h + self._band - cond.q(du)
         return self._finish(
             t0, du + d.u_goal, Mode.PROJECT, Reason.PROJECTED, h, nxt, raw_next, u_pi, u_lqr, status, iters
@@ -226,12 +223,12 @@ class SafetyFilter:
         W = self.design.W
         Wu = W.dot(du_pi)
         point = cond.blend(du_lqr, np.minimum(np.maximum(du_pi, lo), hi))
-        grad = cond.gradient(point)  # first multiplier: least-squares stationarity at the start point
-        lam = -float(grad.dot(W.dot(point - du_pi))) / max(float(grad.dot(grad)), 1e-300)
+        a, b, grad_norm = cond.tangent(point)
+        # first multiplier: least-squares stationarity W(p − ũ_π) + λ∇q = 0 at the start point (∇q = a|∇q|)
+        lam = -float(a.dot(W.dot(point - du_pi))) / grad_norm if grad_norm > 0.0 else 0.0
         lam = min(max(lam, 0.0), self._lam_cap)
         status, iters = "unsolved", 0
         for k in range(self._refinements):
-            a, b, grad_norm = cond.tangent(point)
             H = W + (2.0 * lam) * cond.G
             res = self._qp.solve(H, -Wu - (2.0 * lam) * cond.G.dot(point), lo, hi, a, b)
             iters += res.iterations
@@ -246,15 +243,17 @@ class SafetyFilter:
             lam = min(lam, self._lam_cap)
             if float(step.dot(W.dot(step))) <= _STEP_TOL**2 * (1.0 + float(point.dot(W.dot(point)))):
                 break  # converged to the QP's own accuracy
+            a, b, grad_norm = cond.tangent(point)
         if cond.q(point) > 0.0:
             point = cond.blend(du_lqr, point)
         return point, status, iters
 
-    def _fallback(self, t0, x, reason, u_pi=None, raw_next=_NAN, status="not_run", iters=0):
-        """The saturated LQR command at the (finite) state ``x``."""
+    def _fallback(self, t0, x, reason, u_pi=None, raw_next=_NAN, h=None, status="not_run", iters=0):
+        """The saturated LQR command at the (finite) state ``x``, whose barrier value ``h`` may be known."""
         d = self.design
         u_lqr = d.lqr(x)
-        h, nxt = d.barrier(x), d.barrier(d.step(x, u_lqr))
+        h = d.barrier(x) if h is None else h
+        nxt = d.barrier(d.step(x, u_lqr))
         return self._finish(t0, u_lqr, _FALLBACK, reason, h, nxt, raw_next, u_pi, u_lqr, status, iters)
 
     def _finish(
