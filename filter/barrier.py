@@ -21,10 +21,11 @@ cannot take the true plant out of S.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from .kernels import blend, condition_value
 
 __all__ = ["Barrier", "Condition", "Level", "admissible_level"]
 
@@ -98,47 +99,12 @@ class Condition:
         self.G, self.g, self.offset = G, g, offset
 
     def q(self, du: np.ndarray) -> float:
-        """Constraint value: ``≤ 0`` iff ``du`` keeps ``h(x⁺) ≥ (1 − γ) h(x)``."""
-        return float(du.dot(self.G.dot(du) + 2.0 * self.g)) + self.offset
-
-    def gradient(self, p: np.ndarray) -> np.ndarray:
-        """``∇q(p) = 2(Gp + g)``."""
-        return 2.0 * (self.G.dot(p) + self.g)
-
-    def tangent(self, p: np.ndarray) -> tuple[np.ndarray, float, float]:
-        """Half-space ``aᵀũ ≤ b`` (unit ``a``) of the linearization at ``p``, and ``|∇q(p)|``.
-
-        By convexity it contains the condition's set, wherever ``p`` is.
-        """
-        grad = self.gradient(p)
-        norm = math.sqrt(float(grad.dot(grad)))
-        if norm == 0.0:  # p is the centre of the ellipsoid: every direction is admissible
-            return np.zeros_like(p), math.inf, 0.0
-        return grad / norm, (float(grad.dot(p)) - self.q(p)) / norm, norm
+        """Constraint value: ``≤ 0`` iff ``du`` keeps ``h(x⁺) ≥ (1 − γ) h(x) + δc``."""
+        return condition_value(self.G, self.g, self.offset, np.asarray(du, dtype=float))
 
     def blend(self, inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
-        """The point of segment ``[inside, outside]`` furthest from ``inside`` that satisfies q ≤ 0.
-
-        ``inside`` must satisfy the condition. Along ``ũ(t) = inside + t d`` the condition is the
-        scalar quadratic ``a t² + b t + q₀ ≤ 0`` with ``q₀ ≤ 0``; its larger root, in closed form.
-        """
-        d = outside - inside
-        q0 = self.q(inside)
-        if self.q(outside) <= 0.0:
-            return outside
-        Gd = self.G.dot(d)
-        a = float(d.dot(Gd))
-        b = 2.0 * float(inside.dot(Gd) + self.g.dot(d))
-        if a <= 0.0:
-            t = -q0 / b if b > 0 else 1.0
-        else:
-            disc = math.sqrt(max(b * b - 4.0 * a * q0, 0.0))
-            t = (-2.0 * q0) / (b + disc) if b > 0 else (disc - b) / (2.0 * a)
-        t = min(max(t, 0.0), 1.0)
-        u = inside + t * d
-        shrink = 1e-12
-        while t > 0.0 and self.q(u) > 0.0:  # rounding at the root: step back inside, geometrically
-            t *= 1.0 - shrink
-            shrink = min(10.0 * shrink, 1.0)
-            u = inside + t * d
-        return u
+        """The point of segment ``[inside, outside]`` furthest from ``inside`` that satisfies q ≤ 0
+        (``inside`` must): :func:`filter.kernels.blend`."""
+        return blend(
+            self.G, self.g, self.offset, np.asarray(inside, dtype=float), np.asarray(outside, dtype=float)
+        )

@@ -25,13 +25,19 @@ __all__ = ["bench_step"]
 class FreshProjection(Projection):
     """The baseline: the same QP, but ``setup()`` on a new OSQP object for every solve."""
 
-    def __init__(self, W: np.ndarray, **settings):
+    def __init__(self, W: np.ndarray, G: np.ndarray, **settings):
+        self._args = (W, G)
         self._settings = settings
-        super().__init__(W, **settings)
+        super().__init__(W, G, **settings)
 
-    def solve(self, H, f, lo, hi, a, b):
-        super().__init__(H, **self._settings)  # a new OSQP object, set up with this step's Hessian
-        return super().solve(H, f, lo, hi, a, b)
+    def box(self, lo, hi):
+        self._box = (lo.copy(), hi.copy())
+        super().box(lo, hi)
+
+    def solve(self, lam, f, a, b):
+        super().__init__(*self._args, **self._settings)  # a new OSQP object for this step's QP
+        super().box(*self._box)
+        return super().solve(lam, f, a, b)
 
 
 @dataclass
@@ -102,7 +108,8 @@ def bench_step(path: str, steps: int = 100_000, seed: int = 0, memory_steps: int
     trace = _closed_loop(f, steps, rng)
     baseline_steps = min(steps, 20_000)
     fresh = SafetyFilter(cfg)
-    fresh._qp = FreshProjection(fresh.design.W)
+    fresh._qp = FreshProjection(fresh.design.W, fresh._G)
+    fresh._qp.box(*fresh._deviation_limits)
     sub = _Trace(
         trace.states[:baseline_steps],
         trace.commands[:baseline_steps],

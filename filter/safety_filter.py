@@ -35,6 +35,7 @@ import numpy as np
 from .barrier import Barrier
 from .config import FilterConfig, load_config
 from .design import Design, design
+from .kernels import sqp_finish, sqp_start, sqp_step, step_forms
 from .qp import Projection
 
 __all__ = ["Decision", "Mode", "Reason", "SafetyFilter"]
@@ -101,8 +102,8 @@ class Decision:
 
 
 _NAN = float("nan")
-_PASS, _FALLBACK, _OK = Mode.PASS, Mode.FALLBACK, Reason.OK  # enum attribute access is slow in 3.11
-_BAD = (_NAN, _NAN, _NAN, None)
+_PASS, _PROJECT, _FALLBACK = Mode.PASS, Mode.PROJECT, Mode.FALLBACK  # enum attribute access is slow
+_OK, _PROJECTED = Reason.OK, Reason.PROJECTED
 _STEP_TOL = 1e-5  # SQP stop: W-norm step relative to the point, above OSQP's eps (1e-7) and its noise
 _MAX_CONDITION = 1e4  # ADMM stalls on worse-conditioned Hessians (measured on the arm: 5.6e4 → max_iter)
 
@@ -116,8 +117,11 @@ class SafetyFilter:
         self.design: Design = design(config)
         d = self.design
         self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma, config.barrier.robustness)
-        self._qp = Projection(d.W, **(solver_settings or {}))
-        self._bounds = (d.u_min.tolist(), d.u_max.tolist())
+        self._G = self._barrier.G
+        self._qp = Projection(d.W, self._G, **(solver_settings or {}))
+        self._limits = (d.u_min, d.u_max)
+        self._deviation_limits = (d.u_min - d.u_goal, d.u_max - d.u_goal)
+        self._qp.box(*self._deviation_limits)
         self._safe_state_command = np.clip(d.u_goal, d.u_min, d.u_max)
         rl = config.barrier.rate_limit
         self._rate = None if rl is None else np.array(rl, dtype=float)
@@ -130,7 +134,10 @@ class SafetyFilter:
         w = np.linalg.eigvalsh(d.W)
         g_max = float(np.linalg.eigvalsh(self._barrier.G).max())
         self._lam_cap = max(_MAX_CONDITION * w[0] - w[-1], 0.0) / (2.0 * g_max)
-        self._forms = _StepForms(d)
+        self._M = _stacked_forms(d)
+        self._z_goal = np.concatenate([d.x_goal, d.u_goal])
+        self._y = np.empty(self._M.shape[0])  # step buffers: M z, and the SQP's p, r, Wũ_π, f, a
+        self._work = (*(np.zeros(d.m) for _ in range(4)), np.ones(d.m))  # a: the QP's placeholder row
         self.reset()
 
     @classmethod
@@ -160,7 +167,12 @@ class SafetyFilter:
         t0 = time.perf_counter_ns()
         d = self.design
         x, u_pi = _vector(state, d.n), _vector(command, d.m)
-        v, v_next, dev2, Ke = self._forms.evaluate(x, u_pi) if x is not None and u_pi is not None else _BAD
+        lo, hi = self._box()
+        if x is None or u_pi is None:
+            v = v_next = dev2 = _NAN
+        else:
+            forms = step_forms(self._M, self._z_goal, x, u_pi, lo, hi, self._y)
+            v_next, v, dev2, v_lqr, v_free, inside, u_lqr = forms
         if not (math.isfinite(v) and math.isfinite(v_next) and math.isfinite(dev2)):  # rare: find out which
             if x is None or not np.isfinite(x).all():
                 return self._finish(t0, self._safe_state_command, _FALLBACK, Reason.BAD_STATE)
@@ -176,18 +188,17 @@ class SafetyFilter:
             if self._acceptable_streak <= self._hysteresis:
                 return self._fallback(t0, x, Reason.HYSTERESIS, u_pi, raw_next, h)
             self._latched = False
-        u_lqr = d.u_goal - Ke  # inside S the LQR command is unsaturated, by construction of the level
-        lo, hi = self._box()
-        if raw_next >= self._decay * h + self._band and _inside(u_pi.tolist(), lo, hi):
-            return self._finish(t0, u_pi, _PASS, _OK, h, raw_next, raw_next, u_pi, u_lqr)
-        cond = self._barrier.condition(x - d.x_goal, h)
-        du_lo, du_hi = np.array(lo) - d.u_goal, np.array(hi) - d.u_goal
-        du, status, iters = self._project(cond, u_pi - d.u_goal, u_lqr - d.u_goal, du_lo, du_hi)
-        if du is None:
+        # inside S the LQR command u_lqr is unsaturated, by construction of the level
+        bound = self._decay * h + self._band  # the condition: h(x⁺) ≥ bound
+        if inside and raw_next >= bound:
+            return self._finish(t0, u_pi, _PASS, _OK, h, raw_next, raw_next, u_pi, u_lqr, correction=0.0)
+        du_lo, du_hi = self._deviation_box(lo, hi)
+        rho = c - bound  # q(ũ) = V(x̃⁺) − ρ
+        u, q, dist, status, iters = self._project(u_pi - d.u_goal, rho, v_lqr, v_free, du_lo, du_hi)
+        if u is None:
             return self._fallback(t0, x, Reason.SOLVER_FAILURE, u_pi, raw_next, h, status, iters)
-        nxt = self._decay * h + self._band - cond.q(du)
         return self._finish(
-            t0, du + d.u_goal, Mode.PROJECT, Reason.PROJECTED, h, nxt, raw_next, u_pi, u_lqr, status, iters
+            t0, u, _PROJECT, _PROJECTED, h, bound - q, raw_next, u_pi, u_lqr, status, iters, dist
         )
 
     def fallback(self, state, reason: Reason) -> Decision:
@@ -199,54 +210,56 @@ class SafetyFilter:
         return self._fallback(t0, x, reason)
 
     # ------------------------------------------------------------------------------------------
-    def _box(self) -> tuple[list[float], list[float]]:
+    def _box(self) -> tuple[np.ndarray, np.ndarray]:
         """Input bounds this step (absolute units): the limits, tightened by the rate limit."""
         if self._rate is None or self._last_command is None:
-            return self._bounds
-        d = self.design
-        lo = np.maximum(d.u_min, self._last_command - self._rate)
-        hi = np.minimum(d.u_max, self._last_command + self._rate)
-        return lo.tolist(), hi.tolist()
+            return self._limits
+        d, u = self.design, self._last_command
+        return np.maximum(d.u_min, u - self._rate), np.minimum(d.u_max, u + self._rate)
 
-    def _project(self, cond, du_pi, du_lqr, lo, hi):
+    def _deviation_box(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The box of this step in deviation coordinates, also set in the QP (once, without a rate limit)."""
+        if self._rate is None:
+            return self._deviation_limits
+        du_lo, du_hi = lo - self.design.u_goal, hi - self.design.u_goal
+        self._qp.box(du_lo, du_hi)
+        return du_lo, du_hi
+
+    def _project(self, du_pi, rho: float, v_lqr: float, v_free: float, lo, hi):
         """SQP on the exact condition, made exact by the closed-form blend (module docstring).
 
-        Each QP minimizes the Lagrangian's quadratic model ``H = W + 2λG`` subject to the box and
-        the condition linearized at the current point; λ is the previous QP's row multiplier,
-        capped so that ``cond(H) ≤ 1e4`` (ADMM stalls beyond; the cap only slows convergence).
-        From a boundary point this converges to the KKT point, quadratically while the cap is
-        inactive; for one input the first QP is already exact. If the first QP is not solved the
-        step falls back; a later one that is not solved only ends the refinement, since the point
-        kept is checked against the exact condition like any other. Returns
-        ``(du or None, status of the last solved QP, iterations)``.
+        ``q(ũ) = V(x̃⁺) − ρ``; ``v_lqr``, ``v_free`` are ``V(x̃⁺)`` under the LQR command and
+        under ``ũ = 0``. The start point is the blend from the LQR command toward the clipped
+        command (:func:`filter.kernels.sqp_start`). Each QP minimizes the Lagrangian's quadratic
+        model ``W + 2λG`` subject to the box and the condition linearized at the current point;
+        λ is the previous QP's row multiplier (first: least-squares stationarity at the start),
+        capped so that ``cond(W + 2λG) ≤ 1e4`` (ADMM stalls beyond; the cap only slows
+        convergence). From a boundary point this converges to the KKT point, quadratically while
+        the cap is inactive; for one input the first QP is already exact. If the first QP is not
+        solved the step falls back; a later one that is not solved only ends the refinement,
+        since the point kept is checked against the exact condition like any other
+        (:func:`filter.kernels.sqp_finish`). Returns ``(command or None, q(ũ), ‖ũ − ũ_π‖₂,
+        status of the last solved QP, iterations)``.
         """
-        W = self.design.W
-        Wu = W.dot(du_pi)
-        point = cond.blend(du_lqr, np.minimum(np.maximum(du_pi, lo), hi))
-        a, b, grad_norm = cond.tangent(point)
-        # first multiplier: least-squares stationarity W(p − ũ_π) + λ∇q = 0 at the start point (∇q = a|∇q|)
-        lam = -float(a.dot(W.dot(point - du_pi))) / grad_norm if grad_norm > 0.0 else 0.0
-        lam = min(max(lam, 0.0), self._lam_cap)
+        y, G, W, qp, cap = self._y, self._G, self.design.W, self._qp, self._lam_cap
+        p, r, Wu, f, a = self._work
+        q, lam, norm, b, tol2 = sqp_start(G, W, y, du_pi, v_lqr - rho, lo, hi, qp.lam, cap, p, r, Wu, f, a)
         status, iters = "unsolved", 0
         for k in range(self._refinements):
-            H = W + (2.0 * lam) * cond.G
-            res = self._qp.solve(H, -Wu - (2.0 * lam) * cond.G.dot(point), lo, hi, a, b)
+            res = qp.solve(lam, f, a, b)
             iters += res.iterations
             if res.du is None:
                 if k == 0:
-                    return None, res.status, iters
+                    return None, _NAN, _NAN, res.status, iters
                 break  # a refinement failed: keep the last point (verified below), which is safe
             status = res.status
-            step = np.minimum(np.maximum(res.du, lo), hi) - point
-            point = point + step
-            lam = max(res.row_dual, 0.0) / grad_norm if grad_norm > 0.0 else 0.0  # the row is a/|∇q|
-            lam = min(lam, self._lam_cap)
-            if float(step.dot(W.dot(step))) <= _STEP_TOL**2 * (1.0 + float(point.dot(W.dot(point)))):
-                break  # converged to the QP's own accuracy
-            a, b, grad_norm = cond.tangent(point)
-        if cond.q(point) > 0.0:
-            point = cond.blend(du_lqr, point)
-        return point, status, iters
+            q, lam, norm, b, converged = sqp_step(
+                G, W, y, res.du, res.row_dual, norm, q, tol2, lo, hi, qp.lam, cap, p, r, Wu, f, a
+            )
+            if converged:
+                break
+        u, q, dist = sqp_finish(G, y, v_free - rho, p, du_pi, self.design.u_goal)
+        return u, q, dist, status, iters
 
     def _fallback(self, t0, x, reason, u_pi=None, raw_next=_NAN, h=None, status="not_run", iters=0):
         """The saturated LQR command at the (finite) state ``x``, whose barrier value ``h`` may be known."""
@@ -269,19 +282,15 @@ class SafetyFilter:
         u_lqr: np.ndarray | None = None,
         status: str = "not_run",
         iters: int = 0,
+        correction: float | None = None,
     ) -> Decision:
         self._last_command = u
         if mode is _FALLBACK and reason is not Reason.HYSTERESIS:
             self._latched, self._acceptable_streak = True, 0
         self._mode_counts[mode] += 1
         self._reason_counts[reason] += 1
-        if u_pi is None:
-            correction = _NAN
-        elif mode is _PASS:
-            correction = 0.0
-        else:
-            r = u - u_pi
-            correction = math.sqrt(float(r.dot(r)))
+        if correction is None:
+            correction = _NAN if u_pi is None else float(np.linalg.norm(u - u_pi))
         return Decision(  # positional: keyword construction costs microseconds here
             u,
             mode,
@@ -297,42 +306,39 @@ class SafetyFilter:
         )
 
 
-class _StepForms:
-    """The fast path's quadratic forms, stacked so that two products give them all.
+def _stacked_forms(d: Design) -> np.ndarray:
+    """The fast path's forms, stacked so that one product and five dots give them all.
 
-    With ``z = [x̃; ũ_π]`` (length N = n + m) and ``M = [H; P̄; D; K̄]``: ``V(x̃⁺) = zᵀHz`` with
-    ``H = [A_d B_d]ᵀP[A_d B_d]``, ``V(x̃) = zᵀP̄z`` (P padded with zeros), the squared deviation from
-    the unsaturated LQR command ``‖ũ_π + Kx̃‖²_W = zᵀDz``, and ``Kx̃ = K̄z``. Inside S the LQR
-    command is unsaturated by construction of the level, so there this is the deviation from the
-    applied LQR command. A non-finite entry anywhere makes ``V(x̃)`` non-finite.
+    With ``z = [x̃; ũ_π]`` (length N = n + m), five N×N quadratic forms: ``V(x̃⁺)`` under ``ũ_π``,
+    ``V(x̃)``, the squared deviation from the unsaturated LQR command ``‖ũ_π + Kx̃‖²_W``, ``V(x̃⁺)``
+    under the LQR law and ``V(A_d x̃)`` (the free response); then three m-row linear forms
+    ``Kx̃``, ``g = B_dᵀPA_d x̃`` and ``Gũ_lqr + g = B_dᵀP(A_d − B_dK)x̃`` (half the condition's
+    gradient at the LQR command). Inside S the LQR command is unsaturated by construction of
+    the level, so there the deviation is from the applied LQR command. A non-finite entry
+    anywhere makes ``V(x̃)`` non-finite.
     """
+    n, m = d.n, d.m
 
-    def __init__(self, d: Design):
-        n, m = d.n, d.m
-        N = n + m
-        AB = np.hstack([d.A_d, d.B_d])
-        KI = np.hstack([d.K, np.eye(m)])
-        P_pad = np.zeros((N, N))
-        P_pad[:n, :n] = d.P
-        self._n, self._N = n, N
-        self._M = np.vstack([AB.T @ d.P @ AB, P_pad, KI.T @ d.W @ KI, np.hstack([d.K, np.zeros((m, m))])])
-        self._z = np.empty(N)
-        self._z_goal = np.concatenate([d.x_goal, d.u_goal])
+    def pad(M: np.ndarray) -> np.ndarray:  # rows over x̃ only: zero columns for ũ
+        return np.hstack([M, np.zeros((M.shape[0], m))])
 
-    def evaluate(self, x: np.ndarray, u_pi: np.ndarray) -> tuple[float, float, float, np.ndarray]:
-        """``(V(x̃), V(x̃⁺) under u_π, ‖u_π − u_lqr‖²_W, Kx̃)``."""
-        n, N, z = self._n, self._N, self._z
-        z[:n] = x
-        z[n:] = u_pi
-        z -= self._z_goal
-        y = self._M.dot(z)
-        v_next, v, dev2 = y[: 3 * N].reshape(3, N).dot(z).tolist()
-        return v, v_next, dev2, y[3 * N :]
+    def embed(M: np.ndarray) -> np.ndarray:  # a form in x̃ only, as a form in z
+        return np.vstack([pad(M), np.zeros((m, n + m))])
 
-
-def _inside(v: list[float], lo: list[float], hi: list[float]) -> bool:
-    """``lo ≤ v ≤ hi`` element-wise (Python floats: faster than numpy for a handful of inputs)."""
-    return all(a <= b <= c for a, b, c in zip(lo, v, hi, strict=True))
+    A_cl = d.A_d - d.B_d @ d.K
+    AB, KI, PA = np.hstack([d.A_d, d.B_d]), np.hstack([d.K, np.eye(m)]), d.B_d.T @ d.P
+    return np.vstack(
+        [
+            AB.T @ d.P @ AB,
+            embed(d.P),
+            KI.T @ d.W @ KI,
+            embed(A_cl.T @ d.P @ A_cl),
+            embed(d.A_d.T @ d.P @ d.A_d),
+            pad(d.K),
+            pad(PA @ d.A_d),
+            pad(PA @ A_cl),
+        ]
+    )
 
 
 def _vector(v, size: int) -> np.ndarray | None:

@@ -204,14 +204,10 @@ def test_projection_satisfies_kkt_several_inputs(seed, n, m):
     check_projections_are_kkt_points(seed, n, m)
 
 
-# Open defect (issue 3): on these plants a refinement QP of the SQP hits OSQP's max_iter; the command
-# stays exact (checked against the condition) but the projection is not optimal (KKT residual up to 0.8).
-KNOWN_SUBOPTIMAL = [(1232283, 3, 3), (13548, 6, 4)]
-
-
-@pytest.mark.xfail(strict=True, reason="SQP refinement QP reaches OSQP max_iter: feasible, not optimal")
-@pytest.mark.parametrize(("seed", "n", "m"), KNOWN_SUBOPTIMAL)
-def test_known_suboptimal_projections(seed, n, m):
+# Plants where random exploration found a refinement QP stopped at 400 ADMM iterations, which left a
+# feasible but suboptimal command (KKT residual up to 0.8); OSQP's max_iter is 2000 since.
+@pytest.mark.parametrize(("seed", "n", "m"), [(1232283, 3, 3), (13548, 6, 4), (6601, 3, 4)])
+def test_projection_optimal_where_admm_needs_many_iterations(seed, n, m):
     check_projections_are_kkt_points(seed, n, m)
 
 

@@ -1,0 +1,245 @@
+"""The per-step arithmetic of the filter, compiled (numba, nopython, cached on disk).
+
+At these sizes (n ≲ 20 states, m ≲ 10 inputs) every numpy call costs about a microsecond of
+dispatch whatever it computes, and a decision needs a hundred of them; one compiled call costs
+about as much as a single numpy call and does a whole stage. So each stage of a decision is one
+kernel over preallocated buffers: the stacked forms of the fast path, the start of the
+projection, one SQP step between two QPs, and the exact finish. Plain IEEE arithmetic (no
+``fastmath``): the exactness checks compare values computed here. Vectors are deviations from
+the goal (``x̃``, ``ũ``); the condition is ``q(ũ) = ũᵀGũ + 2gᵀũ + offset ≤ 0`` (:mod:`filter.barrier`).
+
+The first import compiles (a few seconds) and caches the machine code beside this file (or in
+``NUMBA_CACHE_DIR``); later imports load it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["blend", "condition_value", "segment_root", "sqp_finish", "sqp_start", "sqp_step", "step_forms"]
+
+
+@njit(cache=True)
+def segment_root(a: float, b: float, c: float) -> float:
+    """The largest ``t ∈ [0, 1]`` with ``a t² + b t + c ≤ 0``, for ``a ≥ 0`` and ``c ≤ 0`` (feasible at 0).
+
+    The larger root of the convex quadratic, in the cancellation-free form.
+    """
+    if a + b + c <= 0.0:
+        return 1.0
+    if a <= 0.0:
+        return min(max(-c / b, 0.0), 1.0)  # b > 0 here
+    disc = math.sqrt(max(b * b - 4.0 * a * c, 0.0))
+    t = (-2.0 * c) / (b + disc) if b > 0.0 else (disc - b) / (2.0 * a)
+    return min(max(t, 0.0), 1.0)
+
+
+@njit(cache=True)
+def condition_value(G: np.ndarray, g: np.ndarray, offset: float, u: np.ndarray) -> float:
+    """``q(u) = uᵀGu + 2gᵀu + offset``."""
+    m = u.shape[0]
+    acc = offset
+    for i in range(m):
+        gu = 2.0 * g[i]
+        for j in range(m):
+            gu += G[i, j] * u[j]
+        acc += u[i] * gu
+    return acc
+
+
+@njit(cache=True)
+def blend(G: np.ndarray, g: np.ndarray, offset: float, inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
+    """The point of segment ``[inside, outside]`` furthest from ``inside`` with ``q ≤ 0``.
+
+    ``inside`` must satisfy the condition. Along ``inside + t d`` the condition is the scalar
+    quadratic ``a t² + b t + q(inside) ≤ 0``; its larger root in closed form, then stepped back
+    geometrically while rounding leaves the point outside.
+    """
+    m = inside.shape[0]
+    d = outside - inside
+    a = 0.0
+    b = 0.0
+    for i in range(m):
+        Gd = 0.0
+        for j in range(m):
+            Gd += G[i, j] * d[j]
+        a += d[i] * Gd
+        b += 2.0 * (inside[i] * Gd + g[i] * d[i])
+    t = segment_root(a, b, condition_value(G, g, offset, inside))
+    u = inside + t * d
+    shrink = 1e-12
+    while t > 0.0 and condition_value(G, g, offset, u) > 0.0:
+        t *= 1.0 - shrink
+        shrink = min(10.0 * shrink, 1.0)
+        u = inside + t * d
+    return u
+
+
+@njit(cache=True)
+def step_forms(M: np.ndarray, z_goal: np.ndarray, x: np.ndarray, u: np.ndarray, lo, hi, y: np.ndarray):
+    """The fast path: ``y ← M z`` with ``z = [x; u] − z_goal``, the quadratic forms, the box test.
+
+    ``M`` stacks five quadratic forms (N rows each) over its linear rows (see
+    :class:`filter.safety_filter.SafetyFilter`). Returns the five forms ``zᵀM_k z``, whether
+    ``lo ≤ u ≤ hi`` (false for a NaN), and ``u_goal − y[5N : 5N + m]`` (the LQR command).
+    """
+    n, N, m = x.shape[0], z_goal.shape[0], u.shape[0]
+    z = np.empty(N)
+    for i in range(n):
+        z[i] = x[i] - z_goal[i]
+    for j in range(m):
+        z[n + j] = u[j] - z_goal[n + j]
+    for i in range(M.shape[0]):
+        acc = 0.0
+        for j in range(N):
+            acc += M[i, j] * z[j]
+        y[i] = acc
+    f = np.zeros(5)
+    for k in range(5):
+        for j in range(N):
+            f[k] += y[k * N + j] * z[j]
+    inside = True
+    u_lqr = np.empty(m)
+    for j in range(m):
+        if not (lo[j] <= u[j] <= hi[j]):
+            inside = False
+        u_lqr[j] = z_goal[n + j] - y[5 * N + j]
+    return f[0], f[1], f[2], f[3], f[4], inside, u_lqr
+
+
+@njit(cache=True)
+def _clip(v: float, lo: float, hi: float) -> float:
+    return min(max(v, lo), hi)
+
+
+@njit(cache=True)
+def _row(g, lam_est, lam_model, lam_cap, q, p, r, Wu, f, a):
+    """The next QP's data at point ``p`` (with ``r = Gp + g``, ``q = q(p)``): writes ``f`` and the
+    unit row ``a`` (which holds the previous row); returns ``(λ of the model Hessian, |r|, b)``.
+
+    The row is the linearization ``q(p) + 2rᵀ(ũ − p) ≤ 0`` scaled to a unit normal (none at the
+    ellipsoid's centre, ``r = 0``); ``f = −Wũ_π − 2λGp`` so that ``½ũᵀ(W + 2λG)ũ + fᵀũ`` is the
+    Lagrangian's quadratic model. Only the convergence rate depends on the model's λ (a fixed
+    point of the SQP is a KKT point of the exact problem for any λ), and a new Hessian costs
+    OSQP a refactorization: so λ is refreshed when the row changes (which refactors anyway) and
+    the solver's ``lam_model`` kept when it does not — for one input the row is ±1 and the
+    matrices stay as they are.
+    """
+    m = p.shape[0]
+    rr = 0.0
+    rp = 0.0
+    for i in range(m):
+        rr += r[i] * r[i]
+        rp += r[i] * p[i]
+    norm = math.sqrt(rr)
+    same = True
+    for i in range(m):
+        ai = r[i] / norm if norm > 0.0 else 0.0
+        same = same and ai == a[i]
+        a[i] = ai
+    lam = lam_model if same else _clip(lam_est, 0.0, lam_cap)
+    for i in range(m):
+        f[i] = 2.0 * lam * (g[i] - r[i]) - Wu[i]  # Gp = r − g
+    b = (rp - 0.5 * q) / norm if norm > 0.0 else math.inf
+    return lam, norm, b
+
+
+@njit(cache=True)
+def sqp_start(G, W, y, du_pi, q_lqr, lo, hi, lam_model, lam_cap, p, r, Wu, f, a):
+    """The start of the projection and its first QP's data.
+
+    ``y`` ends with ``[Kx̃; g; r_lqr]`` (:func:`step_forms`). ``p`` ← the blend from the LQR
+    command (``q(ũ_lqr) = q_lqr < 0``, ``Gũ_lqr + g = r_lqr``) toward the command clipped into
+    the box; ``r ← Gp + g``; ``Wu ← Wũ_π``; first multiplier by least-squares stationarity
+    ``W(p − ũ_π) + 2λr = 0``. Returns ``(q(p), λ, |r|, b, tol²)`` where ``tol² = 1e-10 (1 +
+    ũ_πᵀWũ_π)`` is the squared W-norm of a step small enough to stop.
+    """
+    m = p.shape[0]
+    du_lqr, g, r_lqr = _tail(y, m)
+    d = np.empty(m)
+    for i in range(m):
+        d[i] = _clip(du_pi[i], lo[i], hi[i]) - du_lqr[i]
+    a2 = 0.0
+    b1 = 0.0
+    for i in range(m):
+        Gd = 0.0
+        for j in range(m):
+            Gd += G[i, j] * d[j]
+        r[i] = Gd  # r holds Gd until t is known
+        a2 += d[i] * Gd
+        b1 += 2.0 * d[i] * r_lqr[i]
+    t = segment_root(a2, b1, q_lqr)  # q(ũ_lqr + t d) = q_lqr + b1 t + a2 t²
+    for i in range(m):
+        p[i] = du_lqr[i] + t * d[i]
+        r[i] = r_lqr[i] + t * r[i]
+    q = q_lqr + t * (b1 + a2 * t)
+    num = 0.0
+    rr = 0.0
+    uWu = 0.0
+    for i in range(m):
+        wu = 0.0
+        wp = 0.0
+        for j in range(m):
+            wu += W[i, j] * du_pi[j]
+            wp += W[i, j] * p[j]
+        Wu[i] = wu
+        num += r[i] * (wp - wu)
+        rr += r[i] * r[i]
+        uWu += du_pi[i] * wu
+    lam_est = -num / (2.0 * rr) if rr > 0.0 else 0.0
+    lam, norm, b = _row(g, lam_est, lam_model, lam_cap, q, p, r, Wu, f, a)
+    return q, lam, norm, b, 1e-10 * (1.0 + uWu)
+
+
+@njit(cache=True)
+def sqp_step(G, W, y, x_qp, row_dual, norm, q, tol2, lo, hi, lam_model, lam_cap, p, r, Wu, f, a):
+    """Take the QP's step from ``p`` (clipped into the box), and write the next QP's data.
+
+    ``q`` and ``r`` follow the step ``s`` exactly, since ``q`` is quadratic: ``q(p + s) = q(p) +
+    sᵀ(2r + Gs)``, ``r ← r + Gs``. The new multiplier is the row's dual over ``2|r|`` (the row
+    is ``r/|r|``). Returns ``(q, λ, |r|, b, converged)``; converged when ``sᵀWs ≤ tol²``.
+    """
+    m = p.shape[0]
+    g = _tail(y, m)[1]
+    s = np.empty(m)
+    for i in range(m):
+        s[i] = _clip(x_qp[i], lo[i], hi[i]) - p[i]
+    sWs = 0.0
+    for i in range(m):
+        Gs = 0.0
+        Ws = 0.0
+        for j in range(m):
+            Gs += G[i, j] * s[j]
+            Ws += W[i, j] * s[j]
+        q += s[i] * (2.0 * r[i] + Gs)
+        r[i] += Gs
+        sWs += s[i] * Ws
+    for i in range(m):
+        p[i] += s[i]
+    lam_est = row_dual / (2.0 * norm) if norm > 0.0 else 0.0
+    lam, norm, b = _row(g, lam_est, lam_model, lam_cap, q, p, r, Wu, f, a)
+    return q, lam, norm, b, sWs <= tol2
+
+
+@njit(cache=True)
+def sqp_finish(G, y, offset, p, du_pi, u_goal):
+    """The exact check: ``p`` if ``q(p) ≤ 0`` (recomputed, not accumulated), else the blend from
+    the LQR command toward it. Returns the command ``u_goal + ũ`` (a new array), ``q(ũ)`` and
+    ``‖ũ − ũ_π‖₂``."""
+    m = p.shape[0]
+    du_lqr, g = _tail(y, m)[:2]
+    du = blend(G, g, offset, du_lqr, p) if condition_value(G, g, offset, p) > 0.0 else p
+    dist = 0.0
+    for i in range(m):
+        dist += (du[i] - du_pi[i]) ** 2
+    return u_goal + du, condition_value(G, g, offset, du), math.sqrt(dist)
+
+
+@njit(cache=True)
+def _tail(y: np.ndarray, m: int):
+    """``(ũ_lqr = −Kx̃, g, r_lqr)`` from the end of the stacked forms ``y``."""
+    k = y.shape[0] - 3 * m
+    return -y[k : k + m], y[k + m : k + 2 * m], y[k + 2 * m :]
