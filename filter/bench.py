@@ -34,10 +34,10 @@ class FreshProjection(Projection):
         self._box = (lo.copy(), hi.copy())
         super().box(lo, hi)
 
-    def solve(self, lam, f, a, b):
+    def solve(self, lam, f, a, b, start=None):
         super().__init__(*self._args, **self._settings)  # a new OSQP object for this step's QP
         super().box(*self._box)
-        return super().solve(lam, f, a, b)
+        return super().solve(lam, f, a, b, start)
 
 
 @dataclass

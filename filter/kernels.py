@@ -148,14 +148,16 @@ def _row(g, lam_est, lam_model, lam_cap, q, p, r, Wu, f, a):
 
 
 @njit(cache=True)
-def sqp_start(G, W, y, du_pi, q_lqr, lo, hi, lam_model, lam_cap, p, r, Wu, f, a):
+def sqp_start(G, W, y, du_pi, q_lqr, lo, hi, lam_model, lam_cap, p, r, Wu, f, a, dual):
     """The start of the projection and its first QP's data.
 
     ``y`` ends with ``[Kx̃; g; r_lqr]`` (:func:`step_forms`). ``p`` ← the blend from the LQR
     command (``q(ũ_lqr) = q_lqr < 0``, ``Gũ_lqr + g = r_lqr``) toward the command clipped into
     the box; ``r ← Gp + g``; ``Wu ← Wũ_π``; first multiplier by least-squares stationarity
-    ``W(p − ũ_π) + 2λr = 0``. Returns ``(q(p), λ, |r|, b, tol²)`` where ``tol² = 1e-10 (1 +
-    ũ_πᵀWũ_π)`` is the squared W-norm of a step small enough to stop.
+    ``W(p − ũ_π) + 2λr = 0``, and ``dual`` ← the QP's duals it implies (box rows 0, the row
+    ``2λ|r|``), a warm start for ADMM closer than the previous step's solution. Returns ``(q(p),
+    λ, |r|, b, tol²)`` where ``tol² = 1e-10 (1 + ũ_πᵀWũ_π)`` is the squared W-norm of a step
+    small enough to stop.
     """
     m = p.shape[0]
     du_lqr, g, r_lqr = _tail(y, m)
@@ -191,6 +193,8 @@ def sqp_start(G, W, y, du_pi, q_lqr, lo, hi, lam_model, lam_cap, p, r, Wu, f, a)
         uWu += du_pi[i] * wu
     lam_est = -num / (2.0 * rr) if rr > 0.0 else 0.0
     lam, norm, b = _row(g, lam_est, lam_model, lam_cap, q, p, r, Wu, f, a)
+    dual[:m] = 0.0
+    dual[m] = 2.0 * max(lam_est, 0.0) * norm
     return q, lam, norm, b, 1e-10 * (1.0 + uWu)
 
 

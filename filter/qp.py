@@ -104,11 +104,19 @@ class Projection:
         self._u[: self.m] = hi
         self._box_changed = True
 
-    def solve(self, lam: float, f: np.ndarray, a: np.ndarray, b: float) -> QPResult:
-        """Solve with multiplier ``lam ≥ 0``, linear term ``f`` and row ``aᵀũ ≤ b``, in the current box."""
+    def solve(
+        self, lam: float, f: np.ndarray, a: np.ndarray, b: float, start: tuple | None = None
+    ) -> QPResult:
+        """Solve with multiplier ``lam ≥ 0``, linear term ``f`` and row ``aᵀũ ≤ b``, in the current box.
+
+        ADMM starts from the last solution, or from ``start = (ũ, y)`` (primal, and duals of the
+        box rows then the row) when given.
+        """
         m, ext = self.m, self._ext
+        if start is not None:
+            ext.warm_start(x=start[0], y=start[1])
         self._u[m] = min(b, self._infinity)
-        ext.update_data_vec(q=f, l=self._l if self._box_changed else None, u=self._u)
+        ext.update_data_vec(f, self._l if self._box_changed else None, self._u)  # (q, l, u)
         self._box_changed = False
         row = a.tolist()
         if lam != self._lam or row != self._row:

@@ -136,8 +136,9 @@ class SafetyFilter:
         self._lam_cap = max(_MAX_CONDITION * w[0] - w[-1], 0.0) / (2.0 * g_max)
         self._M = _stacked_forms(d)
         self._z_goal = np.concatenate([d.x_goal, d.u_goal])
-        self._y = np.empty(self._M.shape[0])  # step buffers: M z, and the SQP's p, r, Wũ_π, f, a
-        self._work = (*(np.zeros(d.m) for _ in range(4)), np.ones(d.m))  # a: the QP's placeholder row
+        self._y = np.empty(self._M.shape[0])  # step buffers: M z, and the SQP's (below)
+        # p, r, Wũ_π, f; a (the QP's placeholder row); the QP's duals
+        self._work = (*(np.zeros(d.m) for _ in range(4)), np.ones(d.m), np.zeros(d.m + 1))
         self.reset()
 
     @classmethod
@@ -242,11 +243,13 @@ class SafetyFilter:
         status of the last solved QP, iterations)``.
         """
         y, G, W, qp, cap = self._y, self._G, self.design.W, self._qp, self._lam_cap
-        p, r, Wu, f, a = self._work
-        q, lam, norm, b, tol2 = sqp_start(G, W, y, du_pi, v_lqr - rho, lo, hi, qp.lam, cap, p, r, Wu, f, a)
+        p, r, Wu, f, a, dual = self._work
+        q, lam, norm, b, tol2 = sqp_start(
+            G, W, y, du_pi, v_lqr - rho, lo, hi, qp.lam, cap, p, r, Wu, f, a, dual
+        )
         status, iters = "unsolved", 0
         for k in range(self._refinements):
-            res = qp.solve(lam, f, a, b)
+            res = qp.solve(lam, f, a, b, None if k else (p, dual))
             iters += res.iterations
             if res.du is None:
                 if k == 0:
