@@ -197,7 +197,7 @@ def check_projections_are_kkt_points(seed: int, n: int, m: int) -> None:
             assert kkt_residual(f, x, u_pi, dec.command) < 1e-3
 
 
-# Derandomized so that CI is deterministic: random exploration finds the plants below (KNOWN_SUBOPTIMAL).
+# Derandomized so that CI is deterministic; the plants random exploration found hard are pinned below.
 @settings(max_examples=30, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31), n=st.integers(2, 6), m=st.integers(2, 4))
 def test_projection_satisfies_kkt_several_inputs(seed, n, m):
