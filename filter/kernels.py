@@ -8,18 +8,29 @@ projection, one SQP step between two QPs, and the exact finish. Plain IEEE arith
 ``fastmath``): the exactness checks compare values computed here. Vectors are deviations from
 the goal (``x̃``, ``ũ``); the condition is ``q(ũ) = ũᵀGũ + 2gᵀũ + offset ≤ 0`` (:mod:`filter.barrier`).
 
-The first import compiles (a few seconds) and caches the machine code beside this file (or in
-``NUMBA_CACHE_DIR``); later imports load it.
+The first use on a machine compiles (a few seconds) and caches the machine code beside this file (or
+in ``NUMBA_CACHE_DIR``); later processes load it (~1 s). :func:`warm_up` does either when a filter is
+constructed, so that no control step pays for it.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 from numba import njit
 
-__all__ = ["blend", "condition_value", "segment_root", "sqp_finish", "sqp_start", "sqp_step", "step_forms"]
+__all__ = [
+    "blend",
+    "condition_value",
+    "segment_root",
+    "sqp_finish",
+    "sqp_start",
+    "sqp_step",
+    "step_forms",
+    "warm_up",
+]
 
 
 @njit(cache=True)
@@ -247,3 +258,17 @@ def _tail(y: np.ndarray, m: int):
     """``(ũ_lqr = −Kx̃, g, r_lqr)`` from the end of the stacked forms ``y``."""
     k = y.shape[0] - 3 * m
     return -y[k : k + m], y[k + m : k + 2 * m], y[k + 2 * m :]
+
+
+@functools.cache
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, for the argument types the filter passes
+    (C-contiguous float64 arrays, floats), so that no control step pays for it. Once per process."""
+    one, box = np.ones(1), (-np.ones(1), np.ones(1))
+    G, y, x = np.eye(1), np.zeros(13), np.zeros(1)
+    p, r, Wu, f, a, dual = np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1), np.zeros(2)
+    step_forms(np.zeros((13, 2)), np.zeros(2), x, x, *box, y)
+    sqp_start(G, G, y, one, -1.0, *box, 0.0, 1.0, p, r, Wu, f, a, dual)
+    sqp_step(G, G, y, one, 0.0, 1.0, 0.0, 1e-10, *box, 0.0, 1.0, p, r, Wu, f, a)
+    sqp_finish(G, y, -1.0, one, x, x)
+    blend(G, x, -1.0, x, one)

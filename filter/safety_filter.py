@@ -35,7 +35,7 @@ import numpy as np
 from .barrier import Barrier
 from .config import FilterConfig, load_config
 from .design import Design, design
-from .kernels import sqp_finish, sqp_start, sqp_step, step_forms
+from .kernels import sqp_finish, sqp_start, sqp_step, step_forms, warm_up
 from .qp import Projection
 
 __all__ = ["Decision", "Mode", "Reason", "SafetyFilter"]
@@ -113,6 +113,7 @@ class SafetyFilter:
 
     def __init__(self, config: FilterConfig, *, solver_settings: dict | None = None):
         """Design the filter of ``config``; ``solver_settings`` override OSQP's (see :mod:`filter.qp`)."""
+        warm_up()  # compile or load the kernels now, not at the first control step
         self.config = config
         self.design: Design = design(config)
         d = self.design
