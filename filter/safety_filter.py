@@ -120,7 +120,7 @@ class SafetyFilter:
         self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma, config.barrier.robustness)
         self._G = self._barrier.G
         self._qp = Projection(d.W, self._G, **(solver_settings or {}))
-        self._limits = (d.u_min, d.u_max)
+        self._limits = (d.u_min.copy(), d.u_max.copy())  # writable: the kernels are compiled for those
         self._deviation_limits = (d.u_min - d.u_goal, d.u_max - d.u_goal)
         self._qp.box(*self._deviation_limits)
         self._safe_state_command = np.clip(d.u_goal, d.u_min, d.u_max)
