@@ -120,7 +120,8 @@ class SafetyFilter:
         self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma, config.barrier.robustness)
         self._G = self._barrier.G
         self._qp = Projection(d.W, self._G, **(solver_settings or {}))
-        self._limits = (d.u_min.copy(), d.u_max.copy())  # writable: the kernels are compiled for those
+        # writable copies of what the kernels take: they are compiled (warm_up) for writable arrays
+        self._limits, self._W, self._u_goal = (d.u_min.copy(), d.u_max.copy()), d.W.copy(), d.u_goal.copy()
         self._deviation_limits = (d.u_min - d.u_goal, d.u_max - d.u_goal)
         self._qp.box(*self._deviation_limits)
         self._safe_state_command = np.clip(d.u_goal, d.u_min, d.u_max)
@@ -243,7 +244,7 @@ class SafetyFilter:
         (:func:`filter.kernels.sqp_finish`). Returns ``(command or None, q(ũ), ‖ũ − ũ_π‖₂,
         status of the last solved QP, iterations)``.
         """
-        y, G, W, qp, cap = self._y, self._G, self.design.W, self._qp, self._lam_cap
+        y, G, W, qp, cap = self._y, self._G, self._W, self._qp, self._lam_cap
         p, r, Wu, f, a, dual = self._work
         q, lam, norm, b, tol2 = sqp_start(
             G, W, y, du_pi, v_lqr - rho, lo, hi, qp.lam, cap, p, r, Wu, f, a, dual
@@ -262,7 +263,7 @@ class SafetyFilter:
             )
             if converged:
                 break
-        u, q, dist = sqp_finish(G, y, v_free - rho, p, du_pi, self.design.u_goal)
+        u, q, dist = sqp_finish(G, y, v_free - rho, p, du_pi, self._u_goal)
         return u, q, dist, status, iters
 
     def _fallback(self, t0, x, reason, u_pi=None, raw_next=_NAN, h=None, status="not_run", iters=0):

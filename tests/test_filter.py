@@ -317,3 +317,19 @@ def test_shipped_configs_load():
     for path in sorted(CONFIGS.glob("*.yaml")):
         f = SafetyFilter(load_config(path))
         assert f.design.spectral_radius < 1 and f.design.level.c > 0
+
+
+@pytest.mark.parametrize("config", ["configs/cartpole.yaml", "configs/arm.yaml", "configs/point3d.yaml"])
+def test_no_kernel_compiles_at_a_control_step(config):
+    """The kernels warmed up at construction are the ones every decision calls (one signature each)."""
+    from filter import kernels
+
+    f = SafetyFilter.from_config(config)
+    rng = np.random.default_rng(0)
+    d = f.design
+    for _ in range(200):
+        x = start_inside(f, rng)
+        f.filter(x, d.lqr(x) + rng.normal(scale=2.0, size=d.m) * (d.u_max - d.u_min))
+    assert f.counters["mode"].get("project", 0) > 0
+    for k in (kernels.step_forms, kernels.sqp_start, kernels.sqp_step, kernels.sqp_finish):
+        assert len(k.signatures) == 1, (k.__name__, k.signatures)
