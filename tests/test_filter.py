@@ -323,13 +323,9 @@ def test_shipped_configs_load():
 def test_no_kernel_compiles_at_a_control_step(config):
     """The kernels warmed up at construction are the ones every decision calls (one signature each)."""
     from filter import kernels
+    from filter.bench import _closed_loop
 
-    f = SafetyFilter.from_config(config)
-    rng = np.random.default_rng(0)
-    d = f.design
-    for _ in range(200):
-        x = start_inside(f, rng)
-        f.filter(x, d.lqr(x) + rng.normal(scale=2.0, size=d.m) * (d.u_max - d.u_min))
-    assert f.counters["mode"].get("project", 0) > 0
+    trace = _closed_loop(SafetyFilter.from_config(config), 300, np.random.default_rng(0))
+    assert Mode.PROJECT in trace.modes and Mode.PASS in trace.modes
     for k in (kernels.step_forms, kernels.sqp_start, kernels.sqp_step, kernels.sqp_finish):
         assert len(k.signatures) == 1, (k.__name__, k.signatures)
