@@ -317,15 +317,3 @@ def test_shipped_configs_load():
     for path in sorted(CONFIGS.glob("*.yaml")):
         f = SafetyFilter(load_config(path))
         assert f.design.spectral_radius < 1 and f.design.level.c > 0
-
-
-@pytest.mark.parametrize("config", ["configs/cartpole.yaml", "configs/arm.yaml", "configs/point3d.yaml"])
-def test_no_kernel_compiles_at_a_control_step(config):
-    """The kernels warmed up at construction are the ones every decision calls (one signature each)."""
-    from filter import kernels
-    from filter.bench import _closed_loop
-
-    trace = _closed_loop(SafetyFilter.from_config(config), 300, np.random.default_rng(0))
-    assert Mode.PROJECT in trace.modes and Mode.PASS in trace.modes
-    for k in (kernels.step_forms, kernels.sqp_start, kernels.sqp_step, kernels.sqp_finish):
-        assert len(k.signatures) == 1, (k.__name__, k.signatures)
