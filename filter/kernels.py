@@ -32,6 +32,8 @@ __all__ = [
     "warm_up",
 ]
 
+_STEP_TOL = 1e-5  # SQP stop: W-norm step relative to the command, above OSQP's eps (1e-7) and its noise
+
 
 @njit(cache=True)
 def segment_root(a: float, b: float, c: float) -> float:
@@ -167,14 +169,14 @@ def sqp_start(G, W, y, du_pi, q_lqr, lo, hi, lam_model, lam_cap, p, r, Wu, f, a,
     the box; ``r ← Gp + g``; ``Wu ← Wũ_π``; first multiplier by least-squares stationarity
     ``W(p − ũ_π) + 2λr = 0``, and ``dual`` ← the QP's duals it implies (box rows 0, the row
     ``2λ|r|``), a warm start for ADMM closer than the previous step's solution. Returns ``(q(p),
-    λ, |r|, b, tol²)`` where ``tol² = 1e-10 (1 + ũ_πᵀWũ_π)`` is the squared W-norm of a step
+    λ, |r|, b, tol²)`` where ``tol² = _STEP_TOL² (1 + ũ_πᵀWũ_π)`` is the squared W-norm of a step
     small enough to stop.
     """
     m = p.shape[0]
-    du_lqr, g, r_lqr = _tail(y, m)
+    Kx, g, r_lqr = _tail(y, m)  # ũ_lqr = −Kx̃
     d = np.empty(m)
     for i in range(m):
-        d[i] = _clip(du_pi[i], lo[i], hi[i]) - du_lqr[i]
+        d[i] = _clip(du_pi[i], lo[i], hi[i]) + Kx[i]
     a2 = 0.0
     b1 = 0.0
     for i in range(m):
@@ -186,7 +188,7 @@ def sqp_start(G, W, y, du_pi, q_lqr, lo, hi, lam_model, lam_cap, p, r, Wu, f, a,
         b1 += 2.0 * d[i] * r_lqr[i]
     t = segment_root(a2, b1, q_lqr)  # q(ũ_lqr + t d) = q_lqr + b1 t + a2 t²
     for i in range(m):
-        p[i] = du_lqr[i] + t * d[i]
+        p[i] = t * d[i] - Kx[i]
         r[i] = r_lqr[i] + t * r[i]
     q = q_lqr + t * (b1 + a2 * t)
     num = 0.0
@@ -206,7 +208,7 @@ def sqp_start(G, W, y, du_pi, q_lqr, lo, hi, lam_model, lam_cap, p, r, Wu, f, a,
     lam, norm, b = _row(g, lam_est, lam_model, lam_cap, q, p, r, Wu, f, a)
     dual[:m] = 0.0
     dual[m] = 2.0 * max(lam_est, 0.0) * norm
-    return q, lam, norm, b, 1e-10 * (1.0 + uWu)
+    return q, lam, norm, b, _STEP_TOL**2 * (1.0 + uWu)
 
 
 @njit(cache=True)
@@ -245,8 +247,8 @@ def sqp_finish(G, y, offset, p, du_pi, u_goal):
     the LQR command toward it. Returns the command ``u_goal + ũ`` (a new array), ``q(ũ)`` and
     ``‖ũ − ũ_π‖₂``."""
     m = p.shape[0]
-    du_lqr, g = _tail(y, m)[:2]
-    du = blend(G, g, offset, du_lqr, p) if condition_value(G, g, offset, p) > 0.0 else p
+    Kx, g = _tail(y, m)[:2]
+    du = blend(G, g, offset, -Kx, p) if condition_value(G, g, offset, p) > 0.0 else p
     dist = 0.0
     for i in range(m):
         dist += (du[i] - du_pi[i]) ** 2
@@ -255,9 +257,9 @@ def sqp_finish(G, y, offset, p, du_pi, u_goal):
 
 @njit(cache=True)
 def _tail(y: np.ndarray, m: int):
-    """``(ũ_lqr = −Kx̃, g, r_lqr)`` from the end of the stacked forms ``y``."""
+    """Views ``(Kx̃, g, r_lqr)`` of the end of the stacked forms ``y``."""
     k = y.shape[0] - 3 * m
-    return -y[k : k + m], y[k + m : k + 2 * m], y[k + 2 * m :]
+    return y[k : k + m], y[k + m : k + 2 * m], y[k + 2 * m :]
 
 
 @functools.cache

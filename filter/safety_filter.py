@@ -104,7 +104,6 @@ class Decision:
 _NAN = float("nan")
 _PASS, _PROJECT, _FALLBACK = Mode.PASS, Mode.PROJECT, Mode.FALLBACK  # enum attribute access is slow
 _OK, _PROJECTED = Reason.OK, Reason.PROJECTED
-_STEP_TOL = 1e-5  # SQP stop: W-norm step relative to the point, above OSQP's eps (1e-7) and its noise
 _MAX_CONDITION = 1e4  # ADMM stalls on worse-conditioned Hessians (measured on the arm: 5.6e4 → max_iter)
 
 
