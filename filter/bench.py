@@ -4,7 +4,7 @@ The loop runs the filter on its own discrete model with a process disturbance an
 pushes outward: ``u_π = u_lqr + δ``, where ``δ`` grows ``V`` at a random fraction (0–90 %) of the
 deviation threshold, so that the state rides the barrier and a good share of steps is projected.
 The same (state, command) sequence is then replayed through a filter whose QP is set up afresh
-for every solve — the pattern many public filters use — to time identical decisions. Latency is
+for every projection — the pattern many public filters use — to time identical decisions. Latency is
 the whole decision (``Decision.solve_time_us``), split by mode.
 """
 
@@ -22,22 +22,15 @@ from .safety_filter import Mode, SafetyFilter
 __all__ = ["bench_step"]
 
 
-class FreshProjection(Projection):
-    """The baseline: the same QP, but ``setup()`` on a new OSQP object for every solve."""
+class FreshSetup(SafetyFilter):
+    """The baseline: the same filter, but its QP is set up afresh (a new OSQP solver) for every
+    projection."""
 
-    def __init__(self, W: np.ndarray, G: np.ndarray, **settings):
-        self._args = (W, G)
-        self._settings = settings
-        super().__init__(W, G, **settings)
-
-    def box(self, lo, hi):
-        self._box = (lo.copy(), hi.copy())
-        super().box(lo, hi)
-
-    def solve(self, lam, f, a, b, start=None):
-        super().__init__(*self._args, **self._settings)  # a new OSQP object for this step's QP
-        super().box(*self._box)
-        return super().solve(lam, f, a, b, start)
+    def _project(self, du_pi, rho, v_lqr, v_free, lo, hi):
+        self._qp.close()
+        self._qp = Projection(self.design.W, self._G)
+        self._qp.box(lo, hi)
+        return super()._project(du_pi, rho, v_lqr, v_free, lo, hi)
 
 
 @dataclass
@@ -107,9 +100,7 @@ def bench_step(path: str, steps: int = 100_000, seed: int = 0, memory_steps: int
     _closed_loop(f, 2000, np.random.default_rng(seed + 1))  # warm-up (imports, caches)
     trace = _closed_loop(f, steps, rng)
     baseline_steps = min(steps, 20_000)
-    fresh = SafetyFilter(cfg)
-    fresh._qp = FreshProjection(fresh.design.W, fresh._G)
-    fresh._qp.box(*fresh._deviation_limits)
+    fresh = FreshSetup(cfg)
     sub = _Trace(
         trace.states[:baseline_steps],
         trace.commands[:baseline_steps],

@@ -8,7 +8,8 @@ projection, one SQP step between two QPs, and the exact finish. Plain IEEE arith
 ``fastmath``): the exactness checks compare values computed here. Vectors are deviations from
 the goal (``x̃``, ``ũ``); the condition is ``q(ũ) = ũᵀGũ + 2gᵀũ + offset ≤ 0`` (:mod:`filter.barrier`).
 
-The first use on a machine compiles (a few seconds) and caches the machine code beside this file (or
+The projection calls OSQP's C functions directly (:mod:`filter.qp` loads the library and sets the
+solver up). The first use on a machine compiles (a few seconds) and caches the machine code beside this file (or
 in ``NUMBA_CACHE_DIR``); later processes load it (~1 s). :func:`warm_up` does either when a filter is
 constructed, so that no control step pays for it.
 """
@@ -19,20 +20,22 @@ import functools
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
-__all__ = [
-    "blend",
-    "condition_value",
-    "segment_root",
-    "sqp_finish",
-    "sqp_start",
-    "sqp_step",
-    "step_forms",
-    "warm_up",
-]
+from .qp import INFINITY, ITER_WORD, SOLVED, STATUS_WORD, Projection
+
+__all__ = ["blend", "condition_value", "project", "qp_solve", "segment_root", "step_forms", "warm_up"]
 
 _STEP_TOL = 1e-5  # SQP stop: W-norm step relative to the command, above OSQP's eps (1e-7) and its noise
+
+# OSQP's C API (osqp_api_functions.h); pointers as integers, OSQPInt is 32-bit (checked by filter.qp)
+_i32, _ptr = types.int32, types.intp
+_osqp_solve = types.ExternalFunction("osqp_solve", _i32(_ptr))
+_osqp_warm_start = types.ExternalFunction("osqp_warm_start", _i32(_ptr, _ptr, _ptr))
+_osqp_update_data_vec = types.ExternalFunction("osqp_update_data_vec", _i32(_ptr, _ptr, _ptr, _ptr))
+_osqp_update_data_mat = types.ExternalFunction(
+    "osqp_update_data_mat", _i32(_ptr, _ptr, _ptr, _i32, _ptr, _ptr, _i32)
+)
 
 
 @njit(cache=True)
@@ -256,6 +259,68 @@ def sqp_finish(G, y, offset, p, du_pi, u_goal):
 
 
 @njit(cache=True)
+def qp_solve(qp, lam, f, a, b, x0, y0, warm):
+    """Solve the QP of :class:`filter.qp.Projection` (``qp`` is its :class:`filter.qp.QPData`)
+    with multiplier ``lam``, linear term ``f`` and row ``aᵀũ ≤ b``, from ``(x0, y0)`` if ``warm``
+    (else from the last solution). Matrices are sent only when λ or the row changed. Returns
+    ``(solved, iterations)``; the solution is in ``qp.x``, ``qp.y``.
+    """
+    handle, hess, bounds, row_index, state = qp.handle, qp.hess, qp.bounds, qp.row_index, qp.state
+    m = f.shape[0]
+    if warm:
+        _osqp_warm_start(handle, x0.ctypes.data, y0.ctypes.data)
+    bounds[1, m] = min(b, INFINITY)
+    lower = bounds[0].ctypes.data if state[1] != 0.0 else 0
+    _osqp_update_data_vec(handle, f.ctypes.data, lower, bounds[1].ctypes.data)
+    state[1] = 0.0
+    changed = lam != state[0]
+    for i in range(m):
+        if a[i] != state[2 + i]:
+            changed = True
+            state[2 + i] = a[i]
+    if changed:
+        state[0] = lam
+        values = hess[2]
+        for k in range(values.shape[0]):
+            values[k] = hess[0, k] + lam * hess[1, k]
+        _osqp_update_data_mat(
+            handle, values.ctypes.data, 0, values.shape[0], a.ctypes.data, row_index.ctypes.data, m
+        )
+    _osqp_solve(handle)
+    return qp.info[STATUS_WORD] == SOLVED, qp.info[ITER_WORD]
+
+
+@njit(cache=True)
+def project(qp, G, W, y, du_pi, q_lqr, q_free, lo, hi, lam_cap, refinements, work, u_goal):
+    """The exact projection: SQP start, at most ``refinements`` QPs, exact finish.
+
+    ``q_lqr`` and ``q_free`` are ``q`` at the LQR command and at ``ũ = 0``; ``work`` holds the
+    buffers ``(p, r, Wũ_π, f, a, dual)``. The first QP starts from the SQP's start point and
+    multiplier; if it is not solved, nothing is returned; a later one that is not solved only
+    ends the refinement (the point kept is checked like any other). Returns ``(solved,
+    iterations, command, q(ũ), ‖ũ − ũ_π‖₂)``; the command is ``u_goal`` when not solved.
+    """
+    p, r, Wu, f, a, dual = work
+    m = p.shape[0]
+    q, lam, norm, b, tol2 = sqp_start(G, W, y, du_pi, q_lqr, lo, hi, qp.state[0], lam_cap, p, r, Wu, f, a, dual)
+    iterations = 0
+    for k in range(refinements):
+        solved, it = qp_solve(qp, lam, f, a, b, p, dual, k == 0)
+        iterations += it
+        if not solved:
+            if k == 0:
+                return False, iterations, u_goal.copy(), math.nan, math.nan
+            break
+        q, lam, norm, b, converged = sqp_step(
+            G, W, y, qp.x, qp.y[m], norm, q, tol2, lo, hi, qp.state[0], lam_cap, p, r, Wu, f, a
+        )
+        if converged:
+            break
+    u, q, dist = sqp_finish(G, y, q_free, p, du_pi, u_goal)
+    return True, iterations, u, q, dist
+
+
+@njit(cache=True)
 def _tail(y: np.ndarray, m: int):
     """Views ``(Kx̃, g, r_lqr)`` of the end of the stacked forms ``y``."""
     k = y.shape[0] - 3 * m
@@ -265,12 +330,13 @@ def _tail(y: np.ndarray, m: int):
 @functools.cache
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, for the argument types the filter passes
-    (C-contiguous float64 arrays, floats), so that no control step pays for it. Once per process."""
+    (C-contiguous float64 arrays, floats, a solver's :class:`filter.qp.QPData`), so that no
+    control step pays for it. Once per process."""
     one, box = np.ones(1), (-np.ones(1), np.ones(1))
     G, y, x = np.eye(1), np.zeros(13), np.zeros(1)
-    p, r, Wu, f, a, dual = np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1), np.zeros(2)
+    work = (np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1), np.zeros(2))
     step_forms(np.zeros((13, 2)), np.zeros(2), x, x, *box, y)
-    sqp_start(G, G, y, one, -1.0, *box, 0.0, 1.0, p, r, Wu, f, a, dual)
-    sqp_step(G, G, y, one, 0.0, 1.0, 0.0, 1e-10, *box, 0.0, 1.0, p, r, Wu, f, a)
-    sqp_finish(G, y, -1.0, one, x, x)
+    qp = Projection(G, G)  # referenced until the call returns: collecting it frees the solver
+    project(qp.data, G, G, y, one, -1.0, -1.0, *box, 1.0, 1, work, x)
     blend(G, x, -1.0, x, one)
+    condition_value(G, x, -1.0, one)

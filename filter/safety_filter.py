@@ -35,7 +35,7 @@ import numpy as np
 from .barrier import Barrier
 from .config import FilterConfig, load_config
 from .design import Design, design
-from .kernels import sqp_finish, sqp_start, sqp_step, step_forms, warm_up
+from .kernels import project, step_forms, warm_up
 from .qp import Projection
 
 __all__ = ["Decision", "Mode", "Reason", "SafetyFilter"]
@@ -232,38 +232,23 @@ class SafetyFilter:
 
         ``q(ũ) = V(x̃⁺) − ρ``; ``v_lqr``, ``v_free`` are ``V(x̃⁺)`` under the LQR command and
         under ``ũ = 0``. The start point is the blend from the LQR command toward the clipped
-        command (:func:`filter.kernels.sqp_start`). Each QP minimizes the Lagrangian's quadratic
-        model ``W + 2λG`` subject to the box and the condition linearized at the current point;
-        λ is the previous QP's row multiplier (first: least-squares stationarity at the start),
-        capped so that ``cond(W + 2λG) ≤ 1e4`` (ADMM stalls beyond; the cap only slows
-        convergence). From a boundary point this converges to the KKT point, quadratically while
-        the cap is inactive; for one input the first QP is already exact. If the first QP is not
-        solved the step falls back; a later one that is not solved only ends the refinement,
-        since the point kept is checked against the exact condition like any other
-        (:func:`filter.kernels.sqp_finish`). Returns ``(command or None, q(ũ), ‖ũ − ũ_π‖₂,
-        status of the last solved QP, iterations)``.
+        command. Each QP minimizes the Lagrangian's quadratic model ``W + 2λG`` subject to the
+        box and the condition linearized at the current point; λ is the previous QP's row
+        multiplier (first: least-squares stationarity at the start), capped so that
+        ``cond(W + 2λG) ≤ 1e4`` (ADMM stalls beyond; the cap only slows convergence). From a
+        boundary point this converges to the KKT point, quadratically while the cap is inactive;
+        for one input the first QP is already exact. One compiled call
+        (:func:`filter.kernels.project`); returns ``(command or None, q(ũ), ‖ũ − ũ_π‖₂, status of
+        the last solved QP, iterations)``.
         """
-        y, G, W, qp, cap = self._y, self._G, self._W, self._qp, self._lam_cap
-        p, r, Wu, f, a, dual = self._work
-        q, lam, norm, b, tol2 = sqp_start(
-            G, W, y, du_pi, v_lqr - rho, lo, hi, qp.lam, cap, p, r, Wu, f, a, dual
-        )
-        status, iters = "unsolved", 0
-        for k in range(self._refinements):
-            res = qp.solve(lam, f, a, b, None if k else (p, dual))
-            iters += res.iterations
-            if res.du is None:
-                if k == 0:
-                    return None, _NAN, _NAN, res.status, iters
-                break  # a refinement failed: keep the last point (verified below), which is safe
-            status = res.status
-            q, lam, norm, b, converged = sqp_step(
-                G, W, y, res.du, res.row_dual, norm, q, tol2, lo, hi, qp.lam, cap, p, r, Wu, f, a
-            )
-            if converged:
-                break
-        u, q, dist = sqp_finish(G, y, v_free - rho, p, du_pi, self._u_goal)
-        return u, q, dist, status, iters
+        qp = self._qp
+        solved, iters, u, q, dist = project(
+            qp.data, self._G, self._W, self._y, du_pi, v_lqr - rho, v_free - rho, lo, hi,
+            self._lam_cap, self._refinements, self._work, self._u_goal,
+        )  # fmt: skip
+        if not solved:
+            return None, q, dist, qp.status, iters
+        return u, q, dist, "solved", iters
 
     def _fallback(self, t0, x, reason, u_pi=None, raw_next=_NAN, h=None, status="not_run", iters=0):
         """The saturated LQR command at the (finite) state ``x``, whose barrier value ``h`` may be known."""
