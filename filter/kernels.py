@@ -8,10 +8,10 @@ projection, one SQP step between two QPs, and the exact finish. Plain IEEE arith
 ``fastmath``): the exactness checks compare values computed here. Vectors are deviations from
 the goal (``x̃``, ``ũ``); the condition is ``q(ũ) = ũᵀGũ + 2gᵀũ + offset ≤ 0`` (:mod:`filter.barrier`).
 
-The projection calls OSQP's C functions directly (:mod:`filter.qp` loads the library and sets the
-solver up). The first use on a machine compiles (a few seconds) and caches the machine code beside this file (or
-in ``NUMBA_CACHE_DIR``); later processes load it (~1 s). :func:`warm_up` does either when a filter is
-constructed, so that no control step pays for it.
+The projection calls OSQP's C functions directly (:mod:`filter.qp` loads the library and sets
+the solver up). The first use on a machine compiles (a few seconds) and caches the machine code
+beside this file (or in ``NUMBA_CACHE_DIR``); later processes load it (~1 s). :func:`warm_up` does
+either when a filter is constructed, so that no control step pays for it.
 """
 
 from __future__ import annotations
@@ -24,7 +24,16 @@ from numba import njit, types
 
 from .qp import INFINITY, ITER_WORD, SOLVED, STATUS_WORD, Projection
 
-__all__ = ["blend", "condition_value", "project", "qp_solve", "segment_root", "step_forms", "warm_up"]
+__all__ = [
+    "blend",
+    "condition_value",
+    "ellipsoid_projection",
+    "project",
+    "qp_solve",
+    "segment_root",
+    "step_forms",
+    "warm_up",
+]
 
 _STEP_TOL = 1e-5  # SQP stop: W-norm step relative to the command, above OSQP's eps (1e-7) and its noise
 
@@ -164,22 +173,67 @@ def _row(g, lam_est, lam_model, lam_cap, q, p, r, Wu, f, a):
 
 
 @njit(cache=True)
-def sqp_start(G, W, y, du_pi, q_lqr, lo, hi, lam_model, lam_cap, p, r, Wu, f, a, dual):
+def ellipsoid_projection(T, T_inv, sigma, g, offset, u):
+    """The point of the ellipsoid ``q ≤ 0`` closest to ``u`` in the W-norm (the box ignored).
+
+    With ``W = LLᵀ`` and ``L⁻¹GL⁻ᵀ = VΣVᵀ``, the change ``ũ = Tz`` (``T = L⁻ᵀV``, ``T⁻¹ = VᵀLᵀ``)
+    makes the objective ``‖z − z_u‖²`` and the condition ``Σσᵢzᵢ² + 2g̃ᵀz + offset`` with
+    ``g̃ = Tᵀg``. Stationarity of ``½‖z − z_u‖² + λq`` gives ``zᵢ(λ) = (z_uᵢ − 2λg̃ᵢ)/(1 + 2λσᵢ)``,
+    and ``φ(λ) = q(z(λ))`` is convex and decreasing on ``λ ≥ 0`` (each term is ``σᵢ(zᵢ − cᵢ)²``
+    plus a constant, with ``zᵢ − cᵢ ∝ 1/(1 + 2λσᵢ)``, or linear when ``σᵢ = 0``;
+    ``φ' = −4Σ(σᵢzᵢ + g̃ᵢ)²/(1 + 2λσᵢ)``), so Newton from ``λ = 0`` rises monotonically to the
+    root ``φ = 0``. Returns ``ũ`` (a new array; ``u`` itself when ``q(u) ≤ 0``).
+    """
+    m = u.shape[0]
+    zu = np.zeros(m)
+    gt = np.zeros(m)
+    for i in range(m):
+        for j in range(m):
+            zu[i] += T_inv[i, j] * u[j]
+            gt[i] += T[j, i] * g[j]
+    z = zu.copy()
+    lam = 0.0
+    for _ in range(50):
+        phi = offset
+        dphi = 0.0
+        for i in range(m):
+            phi += z[i] * (sigma[i] * z[i] + 2.0 * gt[i])
+            dphi -= 4.0 * (sigma[i] * z[i] + gt[i]) ** 2 / (1.0 + 2.0 * lam * sigma[i])
+        if phi <= 0.0 or dphi >= 0.0:
+            break
+        step = -phi / dphi
+        lam += step
+        for i in range(m):
+            z[i] = (zu[i] - 2.0 * lam * gt[i]) / (1.0 + 2.0 * lam * sigma[i])
+        if step <= 1e-15 * lam:
+            break
+    v = np.zeros(m)
+    for i in range(m):
+        for j in range(m):
+            v[i] += T[i, j] * z[j]
+    return v
+
+
+@njit(cache=True)
+def sqp_start(G, W, E, y, du_pi, q_lqr, q_free, lo, hi, lam_model, lam_cap, p, r, Wu, f, a, dual):
     """The start of the projection and its first QP's data.
 
-    ``y`` ends with ``[Kx̃; g; r_lqr]`` (:func:`step_forms`). ``p`` ← the blend from the LQR
-    command (``q(ũ_lqr) = q_lqr < 0``, ``Gũ_lqr + g = r_lqr``) toward the command clipped into
-    the box; ``r ← Gp + g``; ``Wu ← Wũ_π``; first multiplier by least-squares stationarity
-    ``W(p − ũ_π) + 2λr = 0``, and ``dual`` ← the QP's duals it implies (box rows 0, the row
-    ``2λ|r|``), a warm start for ADMM closer than the previous step's solution. Returns ``(q(p),
+    ``y`` ends with ``[Kx̃; g; r_lqr]`` (:func:`step_forms`); ``E`` stacks ``T``, ``T⁻¹`` and
+    ``σ`` (rows), which diagonalize the condition (:func:`ellipsoid_projection`). ``p`` ← the
+    blend from the LQR command (``q(ũ_lqr) = q_lqr < 0``, ``Gũ_lqr + g = r_lqr``) toward the
+    projection of the command onto the ellipsoid ``q ≤ 0`` (``q(0) = q_free``), clipped into the
+    box — the exact solution when the box is inactive there, which the first QP then confirms
+    (warm-started at it, ADMM stops at its first check); ``r ← Gp + g``; ``Wu ← Wũ_π``; first
+    multiplier by least-squares stationarity ``W(p − ũ_π) + 2λr = 0`` (exact at that solution),
+    and ``dual`` ← the QP's duals it implies (box rows 0, the row ``2λ|r|``). Returns ``(q(p),
     λ, |r|, b, tol²)`` where ``tol² = _STEP_TOL² (1 + ũ_πᵀWũ_π)`` is the squared W-norm of a step
     small enough to stop.
     """
     m = p.shape[0]
     Kx, g, r_lqr = _tail(y, m)  # ũ_lqr = −Kx̃
-    d = np.empty(m)
+    d = ellipsoid_projection(E[:m], E[m : 2 * m], E[2 * m], g, q_free, du_pi)
     for i in range(m):
-        d[i] = _clip(du_pi[i], lo[i], hi[i]) + Kx[i]
+        d[i] = _clip(d[i], lo[i], hi[i]) + Kx[i]
     a2 = 0.0
     b1 = 0.0
     for i in range(m):
@@ -260,64 +314,79 @@ def sqp_finish(G, y, offset, p, du_pi, u_goal):
 
 @njit(cache=True)
 def qp_solve(qp, lam, f, a, b, x0, y0, warm):
-    """Solve the QP of :class:`filter.qp.Projection` (``qp`` is its :class:`filter.qp.QPData`)
-    with multiplier ``lam``, linear term ``f`` and row ``aᵀũ ≤ b``, from ``(x0, y0)`` if ``warm``
-    (else from the last solution). Matrices are sent only when λ or the row changed. Returns
-    ``(solved, iterations)``; the solution is in ``qp.x``, ``qp.y``.
+    """Solve the QP of :class:`filter.qp.Projection` (``qp`` is its ``data``) with multiplier
+    ``lam``, linear term ``f`` and row ``aᵀũ ≤ b``, from ``(x0, y0)`` if ``warm`` (else from the
+    last solution). Matrices are sent only when λ or the row changed.
+
+    Returns ``(code, iterations)``: ``code`` is OSQP's status value (``SOLVED`` = 1), or minus
+    its error code when a call failed (a rejected update: the solver then holds no valid
+    problem, and its status is stale). The solution is in the views ``qp[4]`` (primal) and
+    ``qp[5]`` (duals).
     """
-    handle, hess, bounds, row_index, state = qp.handle, qp.hess, qp.bounds, qp.row_index, qp.state
+    handle, hess, bounds, row_index, _, _, info, state = qp
     m = f.shape[0]
-    if warm:
-        _osqp_warm_start(handle, x0.ctypes.data, y0.ctypes.data)
     bounds[1, m] = min(b, INFINITY)
     lower = bounds[0].ctypes.data if state[1] != 0.0 else 0
-    _osqp_update_data_vec(handle, f.ctypes.data, lower, bounds[1].ctypes.data)
+    error = _osqp_update_data_vec(handle, f.ctypes.data, lower, bounds[1].ctypes.data)
     state[1] = 0.0
     changed = lam != state[0]
     for i in range(m):
         if a[i] != state[2 + i]:
             changed = True
             state[2 + i] = a[i]
-    if changed:
+    if changed and error == 0:
         state[0] = lam
         values = hess[2]
         for k in range(values.shape[0]):
             values[k] = hess[0, k] + lam * hess[1, k]
-        _osqp_update_data_mat(
+        error = _osqp_update_data_mat(
             handle, values.ctypes.data, 0, values.shape[0], a.ctypes.data, row_index.ctypes.data, m
         )
-    _osqp_solve(handle)
-    return qp.info[STATUS_WORD] == SOLVED, qp.info[ITER_WORD]
+    if warm and error == 0:  # after the updates: a matrix update rescales the stored iterate's problem
+        error = _osqp_warm_start(handle, x0.ctypes.data, y0.ctypes.data)
+    if error == 0:
+        error = _osqp_solve(handle)
+    if error != 0:
+        state[0] = math.nan  # the solver's data is not what state says: send everything next time
+        state[1] = 1.0
+        return -error, 0
+    return info[STATUS_WORD], info[ITER_WORD]
 
 
 @njit(cache=True)
-def project(qp, G, W, y, du_pi, q_lqr, q_free, lo, hi, lam_cap, refinements, work, u_goal):
+def project(qp, G, W, E, y, du_pi, q_lqr, q_free, lo, hi, lam_cap, refinements, work, u_goal):
     """The exact projection: SQP start, at most ``refinements`` QPs, exact finish.
 
-    ``q_lqr`` and ``q_free`` are ``q`` at the LQR command and at ``ũ = 0``; ``work`` holds the
-    buffers ``(p, r, Wũ_π, f, a, dual)``. The first QP starts from the SQP's start point and
+    ``q_lqr`` and ``q_free`` are ``q`` at the LQR command and at ``ũ = 0``; ``E`` diagonalizes the
+    condition (:func:`sqp_start`); the rows of ``work`` (6 × (m + 1)) are the buffers ``p``,
+    ``r``, ``Wũ_π``, ``f``, ``a`` (first m entries each) and the QP's duals (one array: numba
+    unboxes each argument array separately). The first QP starts from the SQP's start point and
     multiplier; if it is not solved, nothing is returned; a later one that is not solved only
-    ends the refinement (the point kept is checked like any other). Returns ``(solved,
-    iterations, command, q(ũ), ‖ũ − ũ_π‖₂)``; the command is ``u_goal`` when not solved.
+    ends the refinement (the point kept is checked like any other). Returns ``(code,
+    iterations, command, q(ũ), ‖ũ − ũ_π‖₂)``: ``code`` is ``SOLVED`` or the first QP's code
+    (:func:`qp_solve`), and the command ``u_goal`` when it is not solved.
     """
-    p, r, Wu, f, a, dual = work
-    m = p.shape[0]
-    q, lam, norm, b, tol2 = sqp_start(G, W, y, du_pi, q_lqr, lo, hi, qp.state[0], lam_cap, p, r, Wu, f, a, dual)
+    m = work.shape[1] - 1
+    p, r, Wu, f, a, dual = work[0, :m], work[1, :m], work[2, :m], work[3, :m], work[4, :m], work[5]
+    x_qp, y_qp, state = qp[4], qp[5], qp[7]
+    q, lam, norm, b, tol2 = sqp_start(
+        G, W, E, y, du_pi, q_lqr, q_free, lo, hi, state[0], lam_cap, p, r, Wu, f, a, dual
+    )
     iterations = 0
     for k in range(refinements):
-        solved, it = qp_solve(qp, lam, f, a, b, p, dual, k == 0)
+        code, it = qp_solve(qp, lam, f, a, b, p, dual, k == 0)
         iterations += it
-        if not solved:
+        if code != SOLVED:
             if k == 0:
-                return False, iterations, u_goal.copy(), math.nan, math.nan
+                return code, iterations, u_goal.copy(), math.nan, math.nan
             break
         q, lam, norm, b, converged = sqp_step(
-            G, W, y, qp.x, qp.y[m], norm, q, tol2, lo, hi, qp.state[0], lam_cap, p, r, Wu, f, a
+            G, W, y, x_qp, y_qp[m], norm, q, tol2, lo, hi, state[0], lam_cap, p, r, Wu, f, a
         )
         if converged:
             break
     u, q, dist = sqp_finish(G, y, q_free, p, du_pi, u_goal)
-    return True, iterations, u, q, dist
+    return SOLVED, iterations, u, q, dist
 
 
 @njit(cache=True)
@@ -330,13 +399,13 @@ def _tail(y: np.ndarray, m: int):
 @functools.cache
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, for the argument types the filter passes
-    (C-contiguous float64 arrays, floats, a solver's :class:`filter.qp.QPData`), so that no
+    (C-contiguous float64 arrays, floats, a solver's ``data``), so that no
     control step pays for it. Once per process."""
     one, box = np.ones(1), (-np.ones(1), np.ones(1))
     G, y, x = np.eye(1), np.zeros(13), np.zeros(1)
-    work = (np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1), np.zeros(2))
+    work = np.zeros((6, 2))
     step_forms(np.zeros((13, 2)), np.zeros(2), x, x, *box, y)
     qp = Projection(G, G)  # referenced until the call returns: collecting it frees the solver
-    project(qp.data, G, G, y, one, -1.0, -1.0, *box, 1.0, 1, work, x)
+    project(qp.data, G, G, np.ones((3, 1)), y, one, -1.0, -1.0, *box, 1.0, 1, work, x)
     blend(G, x, -1.0, x, one)
     condition_value(G, x, -1.0, one)

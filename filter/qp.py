@@ -36,13 +36,12 @@ from __future__ import annotations
 import ctypes
 import functools
 import weakref
-from typing import NamedTuple
 
 import llvmlite.binding as llvm
 import numpy as np
 import osqp.ext_builtin
 
-__all__ = ["INFINITY", "SETTINGS", "SOLVED", "Projection", "QPData", "check_abi"]
+__all__ = ["INFINITY", "SETTINGS", "SOLVED", "Projection", "check_abi"]
 
 LIBRARY = osqp.ext_builtin.__file__
 llvm.load_library_permanently(LIBRARY)  # the compiled kernels resolve OSQP's functions by name
@@ -151,26 +150,6 @@ _lib.osqp_error_message.restype = ctypes.c_char_p
 STATUS_WORD, ITER_WORD = _Info.status_val.offset // 4, _Info.iter.offset // 4
 
 
-class QPData(NamedTuple):
-    """What the kernels need of one solver (arrays shared with :class:`Projection`).
-
-    ``hess`` rows: ``W`` and ``2G`` in the Hessian's CSC order, then the values last sent to
-    OSQP; ``bounds`` the rows' lower and upper bounds ``[lo, -inf; hi, b]``; ``row_index`` the
-    positions of the row ``aᵀ`` in the constraint matrix's values; ``x``, ``y``, ``info`` views
-    of the solver's solution and info; ``state`` = ``[λ in the solver, box changed, row in the
-    solver (m)]``.
-    """
-
-    handle: int
-    hess: np.ndarray
-    bounds: np.ndarray
-    row_index: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    info: np.ndarray
-    state: np.ndarray
-
-
 def _settings(overrides: dict) -> _Settings:
     s = _Settings()
     _lib.osqp_set_default_settings(ctypes.byref(s))
@@ -200,6 +179,13 @@ class Projection:
     """An OSQP solver with ``m`` variables, one box and one general row, Hessian ``W + 2λG``.
 
     ``settings`` override :data:`SETTINGS` (names of OSQP's C settings, e.g. ``max_iter``).
+    ``data`` is what the kernels take of it (a plain tuple: numba unboxes one in a fraction of the
+    time of a named one): ``(handle, hess, bounds, row_index, x, y, info, state)`` — ``hess``
+    rows ``W`` and ``2G`` in the Hessian's CSC order, then the values last sent to OSQP;
+    ``bounds`` the rows' bounds ``[lo, −∞; hi, b]``; ``row_index`` the positions of the row
+    ``aᵀ`` among the constraint matrix's values; ``x``, ``y``, ``info`` views of the solver's
+    solution and info; ``state = [λ in the solver, box changed, row in the solver (m)]``. The
+    handle is valid while this object lives.
     """
 
     def __init__(self, W: np.ndarray, G: np.ndarray, **settings):
@@ -226,26 +212,30 @@ class Projection:
         self._finalizer = weakref.finalize(self, _lib.osqp_cleanup, handle.value)
         solver = _Solver.from_address(handle.value)
         self._info = solver.info.contents
-        self.data = QPData(
-            handle=handle.value,
-            hess=hess,
-            bounds=bounds,
-            row_index=np.arange(1, 2 * m, 2, dtype=np.int32),
-            x=np.ctypeslib.as_array(solver.solution.contents.x, (m,)),
-            y=np.ctypeslib.as_array(solver.solution.contents.y, (m + 1,)),
-            info=np.ctypeslib.as_array(ctypes.cast(solver.info, ctypes.POINTER(_Int)), (ITER_WORD + 1,)),
-            state=np.concatenate([[0.0, 0.0], np.ones(m)]),
+        self.data = (
+            handle.value,
+            hess,
+            bounds,
+            np.arange(1, 2 * m, 2, dtype=np.int32),
+            np.ctypeslib.as_array(solver.solution.contents.x, (m,)),
+            np.ctypeslib.as_array(solver.solution.contents.y, (m + 1,)),
+            np.ctypeslib.as_array(ctypes.cast(solver.info, ctypes.POINTER(_Int)), (ITER_WORD + 1,)),
+            np.concatenate([[0.0, 0.0], np.ones(m)]),
         )
+        self._state = self.data[-1]
 
     def box(self, lo: np.ndarray, hi: np.ndarray) -> None:
         """Set the (finite) box ``lo ≤ ũ ≤ hi`` for the solves that follow."""
-        self.data.bounds[0, : self.m] = lo
-        self.data.bounds[1, : self.m] = hi
-        self.data.state[1] = 1.0
+        bounds = self.data[2]
+        bounds[0, : self.m] = lo
+        bounds[1, : self.m] = hi
+        self._state[1] = 1.0
 
-    @property
-    def status(self) -> str:
-        """OSQP's status text of the last solve (e.g. ``solved``, ``maximum iterations reached``)."""
+    def status(self, code: int) -> str:
+        """The text of a code of :func:`filter.kernels.qp_solve`: OSQP's status of the last solve
+        (e.g. ``solved inaccurate``, ``maximum iterations reached``) or the failed call's error."""
+        if code < 0:
+            return f"update rejected: {_lib.osqp_error_message(-code).decode()}"
         return self._info.status.decode()
 
     def close(self) -> None:
@@ -271,9 +261,12 @@ def check_abi() -> None:
     P, keep_p = _csc((1, 1), np.array([2.0]), np.array([0]), np.array([0, 1]))
     A, keep_a = _csc((1, 1), np.array([1.0]), np.array([0]), np.array([0, 1]))
     q, lo, hi = np.array([-2.0]), np.array([-INFINITY]), np.array([0.5])
-    args = (ctypes.byref(handle), ctypes.byref(P), q.ctypes.data, ctypes.byref(A), lo.ctypes.data, hi.ctypes.data)
     s.verbose = 0
-    if _lib.osqp_setup(*args, 1, 1, ctypes.byref(s)) != 0:
+    code = _lib.osqp_setup(
+        ctypes.byref(handle), ctypes.byref(P), q.ctypes.data, ctypes.byref(A),
+        lo.ctypes.data, hi.ctypes.data, 1, 1, ctypes.byref(s),
+    )  # fmt: skip
+    if code != 0:
         raise ImportError(f"unsupported osqp build at {LIBRARY}: setup of a known QP failed")
     try:
         _lib.osqp_solve(handle.value)

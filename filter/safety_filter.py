@@ -36,7 +36,7 @@ from .barrier import Barrier
 from .config import FilterConfig, load_config
 from .design import Design, design
 from .kernels import project, step_forms, warm_up
-from .qp import Projection
+from .qp import SOLVED, Projection
 
 __all__ = ["Decision", "Mode", "Reason", "SafetyFilter"]
 
@@ -134,12 +134,13 @@ class SafetyFilter:
         # Cap of the multiplier λ in the SQP Hessian W + 2λG, so that cond(H) ≤ _MAX_CONDITION.
         w = np.linalg.eigvalsh(d.W)
         g_max = float(np.linalg.eigvalsh(self._barrier.G).max())
-        self._lam_cap = max(_MAX_CONDITION * w[0] - w[-1], 0.0) / (2.0 * g_max)
+        self._lam_cap = float(max(_MAX_CONDITION * w[0] - w[-1], 0.0) / (2.0 * g_max))
+        self._E = _diagonalization(d.W, self._G)
         self._M = _stacked_forms(d)
         self._z_goal = np.concatenate([d.x_goal, d.u_goal])
         self._y = np.empty(self._M.shape[0])  # step buffers: M z, and the SQP's (below)
-        # p, r, Wũ_π, f; a (the QP's placeholder row); the QP's duals
-        self._work = (*(np.zeros(d.m) for _ in range(4)), np.ones(d.m), np.zeros(d.m + 1))
+        self._work = np.zeros((6, d.m + 1))  # the projection's buffers (filter.kernels.project)
+        self._work[4] = 1.0  # the QP's placeholder row
         self.reset()
 
     @classmethod
@@ -242,12 +243,12 @@ class SafetyFilter:
         the last solved QP, iterations)``.
         """
         qp = self._qp
-        solved, iters, u, q, dist = project(
-            qp.data, self._G, self._W, self._y, du_pi, v_lqr - rho, v_free - rho, lo, hi,
+        code, iters, u, q, dist = project(
+            qp.data, self._G, self._W, self._E, self._y, du_pi, v_lqr - rho, v_free - rho, lo, hi,
             self._lam_cap, self._refinements, self._work, self._u_goal,
         )  # fmt: skip
-        if not solved:
-            return None, q, dist, qp.status, iters
+        if code != SOLVED:
+            return None, q, dist, qp.status(code), iters
         return u, q, dist, "solved", iters
 
     def _fallback(self, t0, x, reason, u_pi=None, raw_next=_NAN, h=None, status="not_run", iters=0):
@@ -293,6 +294,15 @@ class SafetyFilter:
             iters,
             (time.perf_counter_ns() - t0) / 1e3,
         )
+
+
+def _diagonalization(W: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """``T``, ``T⁻¹`` and ``σ`` stacked ((2m + 1) × m), with ``TᵀWT = I`` and ``TᵀGT = diag(σ)``:
+    ``W = LLᵀ``, ``L⁻¹GL⁻ᵀ = VΣVᵀ``, ``T = L⁻ᵀV`` (:func:`filter.kernels.ellipsoid_projection`)."""
+    L = np.linalg.cholesky(W)
+    L_inv = np.linalg.inv(L)
+    sigma, V = np.linalg.eigh(L_inv @ G @ L_inv.T)
+    return np.vstack([L_inv.T @ V, V.T @ L.T, np.maximum(sigma, 0.0)])
 
 
 def _stacked_forms(d: Design) -> np.ndarray:

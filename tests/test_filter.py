@@ -211,20 +211,34 @@ def test_projection_optimal_where_admm_needs_many_iterations(seed, n, m):
     check_projections_are_kkt_points(seed, n, m)
 
 
-def test_solver_failure_falls_back_never_raw():
+def _stopped_early(f: SafetyFilter) -> SafetyFilter:
+    """ADMM stopped after one iteration, before its (tiny) tolerance: ``solved inaccurate``."""
+    return SafetyFilter(f.config, solver_settings={"max_iter": 1, "eps_abs": 1e-14, "eps_rel": 1e-14})
+
+
+def _corrupted(f: SafetyFilter) -> SafetyFilter:
+    """NaN in the QP's Hessian data: OSQP rejects the matrix update (OSQP prints the error)."""
+    bad = SafetyFilter(f.config)
+    bad._qp.data[1][:] = np.nan  # the Hessian's values (qp.Projection.data)
+    return bad
+
+
+@pytest.mark.parametrize(
+    ("inject", "status"), [(_stopped_early, "solved inaccurate"), (_corrupted, "update rejected")]
+)
+def test_solver_failure_falls_back_never_raw(inject, status):
     f = cartpole_filter(fallback={"threshold": 1e9, "hysteresis": 0})
-    f_bad = SafetyFilter(
-        f.config, solver_settings={"max_iter": 1, "check_termination": 1, "polishing": False}
-    )
+    f_bad = inject(f)
     x = np.array([0.1, 0.2, 0.05, 0.1])
     u_pi = np.array([-10.0])
     good = f.filter(x, u_pi)
-    assert good.mode is Mode.PROJECT
-    bad = f_bad.filter(x, u_pi)
-    assert bad.mode is Mode.FALLBACK and bad.reason is Reason.SOLVER_FAILURE
-    assert "maximum iterations" in bad.solver_status
-    np.testing.assert_allclose(bad.command, f.design.lqr(x))
-    assert bad.command[0] != u_pi[0]
+    assert good.mode is Mode.PROJECT and good.solver_status == "solved"
+    for _ in range(2):  # and again: a failed solve leaves nothing behind that passes
+        bad = f_bad.filter(x, u_pi)
+        assert bad.mode is Mode.FALLBACK and bad.reason is Reason.SOLVER_FAILURE
+        assert status in bad.solver_status
+        np.testing.assert_allclose(bad.command, f.design.lqr(x))
+        assert bad.command[0] != u_pi[0]
 
 
 def test_deviation_threshold_and_hysteresis():
