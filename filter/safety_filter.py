@@ -184,14 +184,17 @@ class SafetyFilter:
         h, raw_next = c - v, c - v_next
         if h < 0.0:
             return self._fallback(t0, x, Reason.OUTSIDE_SET, u_pi, raw_next, h)
+        # inside S the LQR command u_lqr is unsaturated, by construction of the level: it is the fallback
+        lqr_next = c - v_lqr
         if dev2 > self._threshold2:
-            return self._fallback(t0, x, Reason.DEVIATION, u_pi, raw_next, h)
+            return self._finish(t0, u_lqr, _FALLBACK, Reason.DEVIATION, h, lqr_next, raw_next, u_pi, u_lqr)
         if self._latched:
             self._acceptable_streak += 1
             if self._acceptable_streak <= self._hysteresis:
-                return self._fallback(t0, x, Reason.HYSTERESIS, u_pi, raw_next, h)
+                return self._finish(
+                    t0, u_lqr, _FALLBACK, Reason.HYSTERESIS, h, lqr_next, raw_next, u_pi, u_lqr
+                )
             self._latched = False
-        # inside S the LQR command u_lqr is unsaturated, by construction of the level
         bound = self._decay * h + self._band  # the condition: h(x⁺) ≥ bound
         if inside and raw_next >= bound:
             return self._finish(t0, u_pi, _PASS, _OK, h, raw_next, raw_next, u_pi, u_lqr, correction=0.0)
@@ -199,7 +202,9 @@ class SafetyFilter:
         rho = c - bound  # q(ũ) = V(x̃⁺) − ρ
         u, q, dist, status, iters = self._project(u_pi - d.u_goal, rho, v_lqr, v_free, du_lo, du_hi)
         if u is None:
-            return self._fallback(t0, x, Reason.SOLVER_FAILURE, u_pi, raw_next, h, status, iters)
+            return self._finish(
+                t0, u_lqr, _FALLBACK, Reason.SOLVER_FAILURE, h, lqr_next, raw_next, u_pi, u_lqr, status, iters
+            )
         return self._finish(
             t0, u, _PROJECT, _PROJECTED, h, bound - q, raw_next, u_pi, u_lqr, status, iters, dist
         )
@@ -251,13 +256,14 @@ class SafetyFilter:
             return None, q, dist, qp.status(code), iters
         return u, q, dist, "solved", iters
 
-    def _fallback(self, t0, x, reason, u_pi=None, raw_next=_NAN, h=None, status="not_run", iters=0):
-        """The saturated LQR command at the (finite) state ``x``, whose barrier value ``h`` may be known."""
+    def _fallback(self, t0, x, reason, u_pi=None, raw_next=_NAN, h=None):
+        """The saturated LQR command at the (finite) state ``x``, whose barrier value ``h`` may be known
+        (inside S, :meth:`filter` has the unsaturated one at hand and does not come here)."""
         d = self.design
         u_lqr = d.lqr(x)
         h = d.barrier(x) if h is None else h
         nxt = d.barrier(d.step(x, u_lqr))
-        return self._finish(t0, u_lqr, _FALLBACK, reason, h, nxt, raw_next, u_pi, u_lqr, status, iters)
+        return self._finish(t0, u_lqr, _FALLBACK, reason, h, nxt, raw_next, u_pi, u_lqr)
 
     def _finish(
         self,
