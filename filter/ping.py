@@ -8,8 +8,8 @@ hits both alike; the difference is what the filter (decode, decide, encode) adds
 :func:`sample_inputs` (mostly pass, some projections and fallbacks), the same sequence for both.
 
 - ``--mode request``: ``SafetyFilterClient.filter`` round trips (query ``…/filter``);
-- ``--mode relay``: the policy's command on ``…/cmd/raw``, then a state on ``…/state`` and the wait for its
-  ``…/cmd/safe`` (the robot's view: state out to safe command in).
+- ``--mode relay``: the policy's command on ``…/cmd/raw`` (untimed), then a state on ``…/state`` and the wait
+  for its ``…/cmd/safe``, timed (the robot's view: state out to safe command in).
 
 A lost reply (none within the timeout) counts as a deadline miss.
 """
@@ -20,6 +20,7 @@ import argparse
 import itertools
 import json
 import logging
+import math
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -76,16 +77,14 @@ def stats(rtt_us: np.ndarray, deadline_us: float) -> dict:
     return out
 
 
-def paced(round_trip: Callable[[], bool], rate: float, seconds: float) -> np.ndarray:
-    """Call ``round_trip`` (True: answered) at ``rate`` Hz for ``seconds``; round trips in µs, NaN: lost."""
+def paced(round_trip: Callable[[], float], rate: float, seconds: float) -> np.ndarray:
+    """Call ``round_trip`` (its duration in µs, NaN: lost) at ``rate`` Hz for ``seconds``; the durations."""
     period = 1.0 / rate
     count = max(1, int(rate * seconds))
     out = np.full(count, np.nan)
     next_t = time.perf_counter()
     for i in range(count):
-        t0 = time.perf_counter_ns()
-        if round_trip():
-            out[i] = (time.perf_counter_ns() - t0) / 1e3
+        out[i] = round_trip()
         next_t += period
         delay = next_t - time.perf_counter()
         if delay > 0:
@@ -137,16 +136,23 @@ class Target:
                 raise SidecarUnavailable(f"no state subscriber at {self.client.endpoint}")
             time.sleep(0.05)
 
-    def round_trip(self) -> bool:
+    def round_trip(self) -> float:
+        """One round trip, µs (NaN: no answer): the client's ``filter`` call (request), or from the state
+        put to its safe command (relay: the robot's view; the policy's command is put just before, untimed,
+        as another process would)."""
         state, command = next(self.inputs)
         try:
             if self.link is None:
+                t0 = time.perf_counter_ns()
                 self.client.filter(state, command)
-                return True
-            self.client.send_command(command)
-            return self.link.recv(self.link.send_state(state), self.timeout) is not None
+            else:
+                self.client.send_command(command)
+                t0 = time.perf_counter_ns()
+                if self.link.recv(self.link.send_state(state), self.timeout) is None:
+                    return math.nan
+            return (time.perf_counter_ns() - t0) / 1e3
         except SidecarUnavailable:
-            return False
+            return math.nan
 
     def close(self) -> None:
         for c in (self.link, self.client):

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -153,15 +152,15 @@ class SafetyFilter:
         self._latched = False
         self._acceptable_streak = 0
         self._last_command: np.ndarray | None = None
-        self._mode_counts: Counter[Mode] = Counter()
-        self._reason_counts: Counter[Reason] = Counter()
+        self._mode_counts = dict.fromkeys(Mode, 0)  # every key present: a plain increment per decision
+        self._reason_counts = dict.fromkeys(Reason, 0)
 
     @property
     def counters(self) -> dict[str, dict[str, int]]:
         """Decisions since the last reset, per mode and per reason."""
         return {
-            "mode": {m.value: n for m, n in self._mode_counts.items()},
-            "reason": {r.value: n for r, n in self._reason_counts.items()},
+            "mode": {m.value: n for m, n in self._mode_counts.items() if n},
+            "reason": {r.value: n for r, n in self._reason_counts.items() if n},
         }
 
     # ------------------------------------------------------------------------------------------

@@ -127,7 +127,8 @@ def _f64(values, name: str) -> np.ndarray:
 
 def _encode(kind: Kind, seq: int, t_ns: int, state, command) -> bytes:
     x, u = _f64(state, "state"), _f64(command, "command")
-    return _HEADER.pack(VERSION, kind, x.size, u.size, 0, seq & _U64_MAX, t_ns) + x.tobytes() + u.tobytes()
+    layout = _message(x.size + u.size)
+    return layout.pack(VERSION, kind, x.size, u.size, 0, seq & _U64_MAX, t_ns, *x.tolist(), *u.tolist())
 
 
 def encode_request(seq: int, t_ns: int, state, command) -> bytes:
@@ -147,9 +148,9 @@ def encode_command(seq: int, t_ns: int, command) -> bytes:
 
 def encode_reply(seq: int, t_ns: int, d: Decision) -> bytes:
     """A reply (``…/filter``) or safe command (``…/cmd/safe``) carrying decision ``d``."""
-    u, u_lqr = _f64(d.command, "command"), _f64(d.lqr_command, "lqr_command")
+    u, u_lqr = d.command, d.lqr_command
     status = d.solver_status.encode("ascii", errors="replace")[:0xFFFF]
-    header = _REPLY.pack(
+    return _reply(u.size, len(status)).pack(
         VERSION,
         Kind.REPLY,
         _MODE_CODES[d.mode],
@@ -165,8 +166,10 @@ def encode_reply(seq: int, t_ns: int, d: Decision) -> bytes:
         d.raw_barrier_next,
         d.correction,
         d.solve_time_us,
+        *u.tolist(),
+        *u_lqr.tolist(),
+        status,
     )
-    return header + u.tobytes() + u_lqr.tobytes() + status
 
 
 # -- decoding -------------------------------------------------------------------------------------
@@ -189,33 +192,40 @@ def decode_message(buf: bytes, kind: Kind, n: int, m: int) -> Message | WireErro
 
     ``n``/``m`` are the robot's sizes; the caller passes 0 for the part the kind does not carry.
     """
-    error = _prefix(buf, kind, HEADER_SIZE)
+    layout = _message(n + m)
+    if len(buf) == layout.size and buf[0] == VERSION and buf[1] == kind:  # the usual case: one unpack
+        fields = layout.unpack_from(buf)
+        if fields[2] == n and fields[3] == m:
+            return _message_or_error(buf, kind, n, m, fields[5], fields[6], fields[7:])
+    error = _prefix(buf, kind, HEADER_SIZE)  # something is wrong: find out what, in order
     if error is not None:
         return error
     _, _, got_n, got_m, _, seq, t_ns = _HEADER.unpack_from(buf)
     if (got_n, got_m) != (n, m):
         return WireError(ErrorCode.SIZE, f"sizes n={got_n}, m={got_m}; this robot expects n={n}, m={m}", seq)
-    expected = HEADER_SIZE + 8 * (n + m)
-    if len(buf) != expected:
-        return WireError(ErrorCode.LENGTH, f"{len(buf)} bytes, expected {expected} for n={n}, m={m}", seq)
-    values = _doubles(n + m).unpack_from(buf, HEADER_SIZE)
+    return WireError(ErrorCode.LENGTH, f"{len(buf)} bytes, expected {layout.size} for n={n}, m={m}", seq)
+
+
+def _message_or_error(buf: bytes, kind: Kind, n: int, m: int, seq: int, t_ns: int, values: tuple):
     if not math.isfinite(sum(values)):  # a finite sum means all are finite; otherwise look closer
         if not all(map(math.isfinite, values[:n])):
             return WireError(ErrorCode.NON_FINITE_STATE, "state contains NaN or infinity", seq)
         if not all(map(math.isfinite, values[n:])):
             return WireError(ErrorCode.NON_FINITE_COMMAND, "command contains NaN or infinity", seq)
-    return Message(
-        kind,
-        seq,
-        t_ns,
-        np.frombuffer(buf, _F64, n, HEADER_SIZE),
-        np.frombuffer(buf, _F64, m, HEADER_SIZE + 8 * n),
-    )
+    both = np.frombuffer(buf, _F64, n + m, HEADER_SIZE)
+    return Message(kind, seq, t_ns, both[:n], both[n:])
 
 
 @functools.cache
-def _doubles(count: int) -> struct.Struct:
-    return struct.Struct(f"<{count}d")
+def _message(count: int) -> struct.Struct:
+    """The whole message: header and ``count`` doubles."""
+    return struct.Struct(_HEADER.format + f"{count}d")
+
+
+@functools.cache
+def _reply(m: int, status_len: int) -> struct.Struct:
+    """The whole reply: header, two commands of ``m`` doubles, ``status_len`` ASCII bytes."""
+    return struct.Struct(_REPLY.format + f"{2 * m}d{status_len}s")
 
 
 def decode_reply(buf: bytes, m: int) -> Reply | WireError:
@@ -243,19 +253,9 @@ def decode_reply(buf: bytes, m: int) -> Reply | WireError:
         status = bytes(buf[REPLY_HEADER_SIZE + 16 * m :]).decode("ascii")
     except UnicodeDecodeError:
         return WireError(ErrorCode.CODE, "solver status is not ASCII", seq)
-    decision = Decision(
-        command=values[:m].copy(),
-        mode=MODES[mode],
-        reason=REASONS[reason],
-        barrier=h,
-        barrier_next=h_next,
-        raw_barrier_next=h_raw,
-        correction=corr,
-        lqr_command=values[m:].copy(),
-        solver_status=status,
-        solver_iterations=iters,
-        solve_time_us=us,
-    )
+    u, u_lqr = values[:m].copy(), values[m:].copy()
+    # positional, in Decision's field order: keyword construction costs microseconds on the hot path
+    decision = Decision(u, MODES[mode], REASONS[reason], h, h_next, h_raw, corr, u_lqr, status, iters, us)
     return Reply(seq, t_ns, decision)
 
 
