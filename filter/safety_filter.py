@@ -214,7 +214,12 @@ class SafetyFilter:
         x = _vector(state, self.design.n)
         if x is None or not np.isfinite(x).all():
             return self._finish(t0, self._safe_state_command, _FALLBACK, Reason.BAD_STATE)
-        return self._fallback(t0, x, reason)
+        lo, hi = self._limits
+        _, v, _, v_lqr, _, _, u_lqr = step_forms(self._M, self._z_goal, x, self._u_goal, lo, hi, self._y)
+        c = self.design.level.c
+        if v > c:  # outside S the LQR command may saturate
+            return self._fallback(t0, x, reason, h=c - v)
+        return self._finish(t0, u_lqr, _FALLBACK, reason, c - v, c - v_lqr, _NAN, None, u_lqr)
 
     # ------------------------------------------------------------------------------------------
     def _box(self) -> tuple[np.ndarray, np.ndarray]:
