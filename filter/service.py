@@ -13,7 +13,7 @@ Key expressions (:class:`filter.wire.Keys`), all under ``safety/<robot>/``:
 - ``alive/sidecar`` — the sidecar's liveliness token; ``alive/policy/**`` — the policy's tokens (watched).
 
 ``receive: callback`` (default) handles every message in a direct Zenoh callback (``indirect=False``: no
-thread hop, ~20–70 µs of filter work on the network thread). ``receive: poll`` is the low-latency option: one
+thread hop; the handler takes 60–115 µs p50 there, measured). ``receive: poll`` is the low-latency option: one
 loop busy-polls ring channels (it burns one core; run at most one busy-polling process per two cores).
 Malformed input never stops the service: request/reply answers with an error reply, the relay raises an
 alarm, and neither ever applies an unfiltered command.

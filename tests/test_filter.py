@@ -331,3 +331,33 @@ def test_shipped_configs_load():
     for path in sorted(CONFIGS.glob("*.yaml")):
         f = SafetyFilter(load_config(path))
         assert f.design.spectral_radius < 1 and f.design.level.c > 0
+
+
+_SIGNATURES = """
+import sys
+import numpy as np
+from filter import Mode, SafetyFilter, kernels
+from filter.bench import _closed_loop
+def signatures():
+    return {k.__name__: len(k.signatures) for k in (kernels.step_forms, kernels.project)}
+f = SafetyFilter.from_config(sys.argv[1])
+print(signatures())  # warmed up at construction
+trace = _closed_loop(f, 300, np.random.default_rng(0))
+f.fallback(f.design.x_goal, f.filter(f.design.x_goal, [np.nan] * f.design.m).reason)
+assert Mode.PROJECT in trace.modes and Mode.PASS in trace.modes, set(trace.modes)
+print(signatures())  # and nothing else was compiled by the decisions
+"""
+
+
+@pytest.mark.parametrize("config", ["cartpole.yaml", "arm.yaml", "point3d.yaml"])
+def test_no_kernel_compiles_at_a_control_step(config):
+    """In a fresh process, the kernels warmed up at construction are the ones every decision calls: one
+    signature each after passes, projections and fallbacks (another would compile inside a step)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _SIGNATURES, str(CONFIGS / config)], capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:2] == ["{'step_forms': 1, 'project': 1}"] * 2
