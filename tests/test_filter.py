@@ -1,5 +1,7 @@
 """The filter core on real OSQP: invariance, minimality, fallbacks and their reasons."""
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -353,11 +355,7 @@ print(signatures())  # and nothing else was compiled by the decisions
 def test_no_kernel_compiles_at_a_control_step(config):
     """In a fresh process, the kernels warmed up at construction are the ones every decision calls: one
     signature each after passes, projections and fallbacks (another would compile inside a step)."""
-    import subprocess
-    import sys
-
-    out = subprocess.run(
-        [sys.executable, "-c", _SIGNATURES, str(CONFIGS / config)], capture_output=True, text=True, timeout=300
-    )
+    command = [sys.executable, "-c", _SIGNATURES, str(CONFIGS / config)]
+    out = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split("\n")[:2] == ["{'step_forms': 1, 'project': 1}"] * 2
