@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import gc
 import json
 import logging
 import os
@@ -405,6 +406,7 @@ class Sidecar:
                 fn = _guarded(fn)
                 served.append((declare(key, handler(fn)), fn))
             token = s.liveliness().declare_token(k.sidecar_token)  # held until the session closes
+            gc.freeze()  # what start-up built is permanent: the collector no longer walks it while serving
             log.info(
                 "sidecar for %s serving %s/** on %s (receive=%s, tls=%s)",
                 self.service.robot,
