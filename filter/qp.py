@@ -201,14 +201,14 @@ class Projection:
         bounds = np.array([[-1.0] * m + [-INFINITY], [1.0] * m + [1.0]])
         P, P_arrays = _csc((m, m), w_x, rows, indptr)
         A, A_arrays = _csc((m + 1, m), np.ones(2 * m), a_rows, np.arange(0, 2 * m + 1, 2))
-        handle = _Ptr()
+        handle, q = _Ptr(), np.zeros(m)  # every array named: it must outlive the call that reads it
         code = _lib.osqp_setup(
-            ctypes.byref(handle), ctypes.byref(P), np.zeros(m).ctypes.data, ctypes.byref(A),
+            ctypes.byref(handle), ctypes.byref(P), q.ctypes.data, ctypes.byref(A),
             bounds[0].ctypes.data, bounds[1].ctypes.data, m + 1, m, ctypes.byref(_settings(settings)),
         )  # fmt: skip
         if code != 0:
             raise ValueError(f"OSQP setup failed: {_lib.osqp_error_message(code).decode()}")
-        del P_arrays, A_arrays  # OSQP copied the data
+        del P_arrays, A_arrays, q  # OSQP copied the data
         self._finalizer = weakref.finalize(self, _lib.osqp_cleanup, handle.value)
         solver = _Solver.from_address(handle.value)
         self._info = solver.info.contents
