@@ -168,6 +168,21 @@ def _csc(shape: tuple[int, int], x: np.ndarray, rows: np.ndarray, indptr: np.nda
     return _Csc(shape[0], shape[1], p, i, x, len(arrays[0]), -1, 0), arrays
 
 
+def _setup(P: tuple, A: tuple, q, lo, hi, settings: _Settings) -> tuple[int, int]:
+    """``osqp_setup`` with ``P`` (upper triangle) and ``A`` given as ``(shape, x, rows, indptr)`` in
+    CSC; returns ``(error code, solver handle)``. Every array is referenced until the call returns
+    (OSQP copies the data)."""
+    (P_csc, _P_arrays), (A_csc, _A_arrays) = _csc(*P), _csc(*A)
+    q, lo, hi = (np.ascontiguousarray(v, dtype=float) for v in (q, lo, hi))
+    handle = _Ptr()
+    rows, cols = A[0]
+    code = _lib.osqp_setup(
+        ctypes.byref(handle), ctypes.byref(P_csc), q.ctypes.data, ctypes.byref(A_csc),
+        lo.ctypes.data, hi.ctypes.data, rows, cols, ctypes.byref(settings),
+    )  # fmt: skip
+    return code, handle.value
+
+
 def _upper_pattern(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rows, cols, indptr) of a dense upper triangle in CSC order: every entry stored, zeros too."""
     rows, cols = np.triu_indices(m)
@@ -199,21 +214,18 @@ class Projection:
         # [I; aᵀ] with a = 1: column j holds (j, 1.0) then (m, a_j); the row's values at odd indices.
         a_rows = np.ravel(np.column_stack([np.arange(m), np.full(m, m)]))
         bounds = np.array([[-1.0] * m + [-INFINITY], [1.0] * m + [1.0]])
-        P, P_arrays = _csc((m, m), w_x, rows, indptr)
-        A, A_arrays = _csc((m + 1, m), np.ones(2 * m), a_rows, np.arange(0, 2 * m + 1, 2))
-        handle, q = _Ptr(), np.zeros(m)  # every array named: it must outlive the call that reads it
-        code = _lib.osqp_setup(
-            ctypes.byref(handle), ctypes.byref(P), q.ctypes.data, ctypes.byref(A),
-            bounds[0].ctypes.data, bounds[1].ctypes.data, m + 1, m, ctypes.byref(_settings(settings)),
+        code, handle = _setup(
+            ((m, m), w_x, rows, indptr),
+            ((m + 1, m), np.ones(2 * m), a_rows, np.arange(0, 2 * m + 1, 2)),
+            np.zeros(m), bounds[0], bounds[1], _settings(settings),
         )  # fmt: skip
         if code != 0:
             raise ValueError(f"OSQP setup failed: {_lib.osqp_error_message(code).decode()}")
-        del P_arrays, A_arrays, q  # OSQP copied the data
-        self._finalizer = weakref.finalize(self, _lib.osqp_cleanup, handle.value)
-        solver = _Solver.from_address(handle.value)
+        self._finalizer = weakref.finalize(self, _lib.osqp_cleanup, handle)
+        solver = _Solver.from_address(handle)
         self._info = solver.info.contents
         self.data = (
-            handle.value,
+            handle,
             hess,
             bounds,
             np.arange(1, 2 * m, 2, dtype=np.int32),
@@ -257,20 +269,15 @@ def check_abi() -> None:
     found = {k: getattr(s, k) for k in expected}
     if found != expected:
         raise ImportError(f"unsupported osqp build at {LIBRARY}: settings read back as {found}")
-    handle = _Ptr()
-    P, keep_p = _csc((1, 1), np.array([2.0]), np.array([0]), np.array([0, 1]))
-    A, keep_a = _csc((1, 1), np.array([1.0]), np.array([0]), np.array([0, 1]))
-    q, lo, hi = np.array([-2.0]), np.array([-INFINITY]), np.array([0.5])
     s.verbose = 0
-    code = _lib.osqp_setup(
-        ctypes.byref(handle), ctypes.byref(P), q.ctypes.data, ctypes.byref(A),
-        lo.ctypes.data, hi.ctypes.data, 1, 1, ctypes.byref(s),
-    )  # fmt: skip
+    P = ((1, 1), np.array([2.0]), np.array([0]), np.array([0, 1]))
+    A = ((1, 1), np.array([1.0]), np.array([0]), np.array([0, 1]))
+    code, handle = _setup(P, A, [-2.0], [-INFINITY], [0.5], s)
     if code != 0:
         raise ImportError(f"unsupported osqp build at {LIBRARY}: setup of a known QP failed")
     try:
-        _lib.osqp_solve(handle.value)
-        solver = _Solver.from_address(handle.value)
+        _lib.osqp_solve(handle)
+        solver = _Solver.from_address(handle)
         info = solver.info.contents
         x, y = solver.solution.contents.x[0], solver.solution.contents.y[0]
         ok = info.status == b"solved" and info.status_val == SOLVED and 0 < info.iter <= 4000
@@ -280,4 +287,4 @@ def check_abi() -> None:
                 f"{info.status!r}/{info.status_val}, {info.iter} iterations, x = {x}, y = {y}"
             )
     finally:
-        _lib.osqp_cleanup(handle.value)
+        _lib.osqp_cleanup(handle)
