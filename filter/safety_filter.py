@@ -241,11 +241,13 @@ class SafetyFilter:
         """SQP on the exact condition, made exact by the closed-form blend (module docstring).
 
         ``q(ũ) = V(x̃⁺) − ρ``; ``v_lqr``, ``v_free`` are ``V(x̃⁺)`` under the LQR command and
-        under ``ũ = 0``. The start point is the blend from the LQR command toward the clipped
-        command. Each QP minimizes the Lagrangian's quadratic model ``W + 2λG`` subject to the
-        box and the condition linearized at the current point; λ is the previous QP's row
-        multiplier (first: least-squares stationarity at the start), capped so that
-        ``cond(W + 2λG) ≤ 1e4`` (ADMM stalls beyond; the cap only slows convergence). From a
+        under ``ũ = 0``. The start point is the blend from the LQR command toward the command's
+        projection onto the condition's ellipsoid, clipped into the box (exact when the box is
+        inactive there: :func:`filter.kernels.sqp_start`). Each QP minimizes the Lagrangian's
+        quadratic model ``W + 2λG`` subject to the box and the condition linearized at the
+        current point; λ is the previous QP's row multiplier (first: least-squares stationarity
+        at the start), capped so that ``cond(W + 2λG) ≤ 1e4`` (ADMM stalls beyond; the cap only
+        slows convergence). From a
         boundary point this converges to the KKT point, quadratically while the cap is inactive;
         for one input the first QP is already exact. One compiled call
         (:func:`filter.kernels.project`); returns ``(command or None, q(ũ), ‖ũ − ũ_π‖₂, status of
