@@ -87,6 +87,7 @@ class _Link:
             tls=tls,
             access_control=None if access_control is None else access_control(service.robot),
             lease_ms=int(service.lease * 1000),
+            low_latency=service.low_latency,
             allow_non_loopback=service.allow_non_loopback,
         )
         try:

@@ -1,8 +1,9 @@
 """``safety-filter ping``: round-trip latency against a running sidecar and a bare Zenoh echo, in one run.
 
 The echo (:class:`EchoSidecar`, started here as a subprocess on a free loopback port) has the sidecar's
-Zenoh entities, session config and receive loop (it copies the sidecar's ``receive`` mode) but does no work:
-it answers with a fixed reply carrying the request's sequence number and timestamp. Both targets are
+Zenoh entities, session config and receive loop (its ``receive``; the transport, ``low_latency``, is this
+client's) but does no work: it answers with a fixed reply carrying the request's sequence number and
+timestamp. Both targets are
 measured by the same client code, paced at ``--rate`` Hz, in interleaved blocks so that background load
 hits both alike; the difference is what the filter (decode, decide, encode) adds. The inputs are
 :func:`sample_inputs` (mostly pass, some projections and fallbacks), the same sequence for both.
@@ -174,16 +175,25 @@ def measure(args: argparse.Namespace) -> dict:
     echo_proc = None
     try:
         targets["sidecar"].wait(args.wait)
-        receive = targets["sidecar"].client.status()["receive"]
+        remote = targets["sidecar"].client.status()
+        receive, low_latency = remote["receive"], remote["low_latency"]
+        if low_latency != service.low_latency:
+            log.warning(
+                "the sidecar's low_latency is %s, this client's %s: pass the same setting (--low-latency)",
+                low_latency,
+                service.low_latency,
+            )
         echo_ep = f"tcp/127.0.0.1:{free_port()}"
-        echo_cfg = cfg.model_copy(
-            update={
-                "service": ServiceConfig(
-                    robot=service.robot + ECHO_SUFFIX, listen=[echo_ep], receive=receive, lease=service.lease
-                )
-            }
+        echo_service = ServiceConfig(
+            robot=service.robot + ECHO_SUFFIX,
+            listen=[echo_ep],
+            receive=receive,
+            lease=service.lease,
+            low_latency=service.low_latency,
         )
+        echo_cfg = cfg.model_copy(update={"service": echo_service})
         echo_args = ["--listen", echo_ep, "--receive", receive, "--log-level", "ERROR"]
+        echo_args += ["--low-latency"] if service.low_latency else []
         echo_proc = spawn("--echo", args.config, *echo_args, module="filter.ping")
         targets["echo"] = Target(echo_cfg, echo_ep, args.mode, timeout, busy_poll=args.robot_busy_poll)
         targets["echo"].wait(args.wait)
@@ -207,6 +217,7 @@ def measure(args: argparse.Namespace) -> dict:
         "robot": service.robot,
         "mode": args.mode,
         "receive": receive,
+        "low_latency": service.low_latency,
         "robot_busy_poll": args.robot_busy_poll,
         "rate_hz": args.rate,
         "seconds_per_target": args.seconds,
@@ -221,7 +232,8 @@ def format_result(result: dict) -> str:
     s = result["settings"]
     lines = [
         f"safety-filter ping: robot {s['robot']}, {s['mode']}, receive={s['receive']}"
-        f"{' + robot busy-poll' if s['robot_busy_poll'] else ''}, {s['rate_hz']:g} Hz, "
+        f"{' + robot busy-poll' if s['robot_busy_poll'] else ''}"
+        f"{', low-latency transport' if s['low_latency'] else ''}, {s['rate_hz']:g} Hz, "
         f"{s['seconds_per_target']:g} s per target, deadline {s['deadline_ms']:g} ms",
         f"{'target':<8} {'count':>7} {'lost':>5} "
         + " ".join(f"{k:>8}" for k in ("p50", "p90", "p99", "p99.9", "max"))
@@ -248,6 +260,12 @@ def add_ping_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--service", type=Path, help="YAML whose 'service:' block replaces the config's")
     parser.add_argument("--endpoint", help="the sidecar's endpoint (default: its first listen endpoint)")
     parser.add_argument("--mode", choices=["request", "relay"], default="request")
+    parser.add_argument(
+        "--low-latency",
+        action="store_true",
+        default=None,
+        help="Zenoh's low-latency transport, as the sidecar's (service.low_latency)",
+    )
     parser.add_argument("--rate", type=float, default=1000.0, help="requests per second, Hz (default 1000)")
     parser.add_argument(
         "--seconds", type=float, default=10.0, help="measured seconds per target (default 10)"

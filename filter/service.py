@@ -189,6 +189,7 @@ class SidecarCore:
                 "wire_version": VERSION,
                 "uptime_s": (now - self._started_ns) / 1e9,
                 "receive": self.service.receive,
+                "low_latency": self.service.low_latency,
                 "counters": {k: dict(v) for k, v in self.filter.counters.items()},
                 "errors": dict(self._errors),
                 "last_error": self._last_error,
@@ -353,6 +354,7 @@ def session_config(service: ServiceConfig, base_dir: Path | None = None) -> zeno
         tls=tls,
         access_control=None if tls is None else access_control(service),
         lease_ms=int(service.lease * 1000),
+        low_latency=service.low_latency,
         allow_non_loopback=service.allow_non_loopback,
     )
 
@@ -525,6 +527,12 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
         "--connect", action="append", help="connect endpoint (repeatable), e.g. a fleet router"
     )
     parser.add_argument("--receive", choices=["callback", "poll"], help="receive loop (poll: low latency)")
+    parser.add_argument(
+        "--low-latency",
+        action="store_true",
+        default=None,
+        help="Zenoh's low-latency transport (set it on the clients too: service.low_latency)",
+    )
     parser.add_argument("--deadline", type=float, help="max command age, s")
     parser.add_argument("--log-level", default="INFO", help="Python logging level (default INFO)")
 
@@ -535,6 +543,7 @@ _OVERRIDES = {  # command-line dest -> ServiceConfig field
     "listen": "listen",
     "connect": "connect",
     "receive": "receive",
+    "low_latency": "low_latency",
     "deadline": "deadline",
 }
 

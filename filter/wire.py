@@ -42,6 +42,7 @@ _REPLY = struct.Struct("<BBBBHHIIQqddddd")
 HEADER_SIZE = _HEADER.size  # 24
 REPLY_HEADER_SIZE = _REPLY.size  # 72
 _F64 = np.dtype("<f8")
+_NONE = np.empty(0)
 _U64_MAX = 2**64 - 1
 
 
@@ -52,6 +53,12 @@ class Kind(IntEnum):
     REPLY = 2
     STATE = 3
     COMMAND = 4
+
+
+# plain ints for the hot path (an enum attribute lookup costs a quarter of a microsecond)
+_KIND_REQUEST, _KIND_REPLY, _KIND_STATE, _KIND_COMMAND = map(
+    int, (Kind.REQUEST, Kind.REPLY, Kind.STATE, Kind.COMMAND)
+)
 
 
 class ErrorCode(IntEnum):
@@ -119,45 +126,48 @@ class Reply(NamedTuple):
 
 
 def _f64(values, name: str) -> np.ndarray:
-    a = np.ascontiguousarray(values, dtype=_F64).reshape(-1)
+    if type(values) is np.ndarray and values.ndim == 1 and values.dtype == _F64:
+        a = values  # the usual case: already little-endian float64
+    else:
+        a = np.ascontiguousarray(values, dtype=_F64).reshape(-1)
     if a.size > 0xFFFF:
         raise ValueError(f"{name} has {a.size} entries, more than the format's 65535")
     return a
 
 
-def _encode(kind: Kind, seq: int, t_ns: int, state, command) -> bytes:
+def _encode(kind: int, seq: int, t_ns: int, state, command) -> bytes:
     x, u = _f64(state, "state"), _f64(command, "command")
-    layout = _message(x.size + u.size)
-    return layout.pack(VERSION, kind, x.size, u.size, 0, seq & _U64_MAX, t_ns, *x.tolist(), *u.tolist())
+    header = _HEADER.pack(VERSION, kind, x.size, u.size, 0, seq & _U64_MAX, t_ns)
+    return header + x.tobytes() + u.tobytes()
 
 
 def encode_request(seq: int, t_ns: int, state, command) -> bytes:
     """A request for ``…/filter``: state (n) and the policy's command (m), absolute units."""
-    return _encode(Kind.REQUEST, seq, t_ns, state, command)
+    return _encode(_KIND_REQUEST, seq, t_ns, state, command)
 
 
 def encode_state(seq: int, t_ns: int, state) -> bytes:
     """A state sample for ``…/state`` (relay)."""
-    return _encode(Kind.STATE, seq, t_ns, state, ())
+    return _encode(_KIND_STATE, seq, t_ns, state, _NONE)
 
 
 def encode_command(seq: int, t_ns: int, command) -> bytes:
     """A raw policy command for ``…/cmd/raw`` (relay)."""
-    return _encode(Kind.COMMAND, seq, t_ns, (), command)
+    return _encode(_KIND_COMMAND, seq, t_ns, _NONE, command)
 
 
 def encode_reply(seq: int, t_ns: int, d: Decision) -> bytes:
     """A reply (``…/filter``) or safe command (``…/cmd/safe``) carrying decision ``d``."""
-    u, u_lqr = d.command, d.lqr_command
-    status = d.solver_status.encode("ascii", errors="replace")[:0xFFFF]
-    return _reply(u.size, len(status)).pack(
+    u, u_lqr = _f64(d.command, "command"), _f64(d.lqr_command, "LQR command")
+    status = _ascii(d.solver_status)
+    header = _REPLY.pack(
         VERSION,
-        Kind.REPLY,
+        _KIND_REPLY,
         _MODE_CODES[d.mode],
         d.reason.code,
         u.size,
         len(status),
-        min(int(d.solver_iterations), 0xFFFFFFFF),
+        min(d.solver_iterations, 0xFFFFFFFF),
         0,
         seq & _U64_MAX,
         t_ns,
@@ -166,10 +176,14 @@ def encode_reply(seq: int, t_ns: int, d: Decision) -> bytes:
         d.raw_barrier_next,
         d.correction,
         d.solve_time_us,
-        *u.tolist(),
-        *u_lqr.tolist(),
-        status,
     )
+    return header + u.tobytes() + u_lqr.tobytes() + status
+
+
+@functools.lru_cache(maxsize=64)
+def _ascii(status: str) -> bytes:
+    """A solver status as ASCII (few distinct values: cached), at most 65535 bytes."""
+    return status.encode("ascii", errors="replace")[:0xFFFF]
 
 
 # -- decoding -------------------------------------------------------------------------------------
@@ -222,7 +236,7 @@ def _message(count: int) -> struct.Struct:
     return struct.Struct(_HEADER.format + f"{count}d")
 
 
-@functools.cache
+@functools.lru_cache(maxsize=256)
 def _reply(m: int, status_len: int) -> struct.Struct:
     """The whole reply: header, two commands of ``m`` doubles, ``status_len`` ASCII bytes."""
     return struct.Struct(_REPLY.format + f"{2 * m}d{status_len}s")
@@ -233,12 +247,43 @@ def decode_reply(buf: bytes, m: int) -> Reply | WireError:
 
     The applied command must be finite; barrier values may be NaN (e.g. for a malformed state).
     """
+    if len(buf) >= REPLY_HEADER_SIZE and buf[0] == VERSION and buf[1] == _KIND_REPLY:  # usual: one unpack
+        layout = _reply(m, buf[6] | buf[7] << 8)  # status_len, u16 at byte 6
+        if (
+            len(buf) == layout.size
+            and buf[4] | buf[5] << 8 == m
+            and buf[2] < len(MODES)
+            and buf[3] < len(REASONS)
+        ):
+            fields = layout.unpack_from(buf)
+            if math.isfinite(sum(fields[15:-1])) and fields[-1].isascii():  # a finite sum: all finite
+                return _reply_of(fields, m)
+    return _reply_problem(buf, m)
+
+
+def _reply_of(fields: tuple, m: int) -> Reply:
+    """The reply of a checked ``_reply`` unpack."""
+    values = np.array(fields[15:-1])
+    # positional, in Decision's field order: keyword construction costs microseconds on the hot path
+    decision = Decision(
+        values[:m],
+        MODES[fields[2]],
+        REASONS[fields[3]],
+        *fields[10:14],
+        values[m:],
+        fields[-1].decode("ascii"),
+        fields[6],
+        fields[14],
+    )
+    return Reply(fields[8], fields[9], decision)
+
+
+def _reply_problem(buf: bytes, m: int) -> Reply | WireError:
+    """What is wrong with a reply, checked in order (or the reply, if nothing is)."""
     error = _prefix(buf, Kind.REPLY, REPLY_HEADER_SIZE)
     if error is not None:
         return error
-    (_, _, mode, reason, got_m, status_len, iters, _, seq, t_ns, h, h_next, h_raw, corr, us) = (
-        _REPLY.unpack_from(buf)
-    )
+    _, _, mode, reason, got_m, status_len, _, _, seq = _REPLY.unpack_from(buf)[:9]
     if got_m != m:
         return WireError(ErrorCode.SIZE, f"m={got_m}; this robot expects m={m}", seq)
     expected = REPLY_HEADER_SIZE + 16 * m + status_len
@@ -246,17 +291,12 @@ def decode_reply(buf: bytes, m: int) -> Reply | WireError:
         return WireError(ErrorCode.LENGTH, f"{len(buf)} bytes, expected {expected}", seq)
     if mode >= len(MODES) or reason >= len(REASONS):
         return WireError(ErrorCode.CODE, f"mode code {mode} or reason code {reason} out of range", seq)
-    values = np.frombuffer(buf, dtype=_F64, count=2 * m, offset=REPLY_HEADER_SIZE)
-    if not np.isfinite(values).all():
+    fields = _reply(m, status_len).unpack_from(buf)
+    if not all(map(math.isfinite, fields[15:-1])):
         return WireError(ErrorCode.NON_FINITE_COMMAND, "reply command contains NaN or infinity", seq)
-    try:
-        status = bytes(buf[REPLY_HEADER_SIZE + 16 * m :]).decode("ascii")
-    except UnicodeDecodeError:
+    if not fields[-1].isascii():
         return WireError(ErrorCode.CODE, "solver status is not ASCII", seq)
-    u, u_lqr = values[:m].copy(), values[m:].copy()
-    # positional, in Decision's field order: keyword construction costs microseconds on the hot path
-    decision = Decision(u, MODES[mode], REASONS[reason], h, h_next, h_raw, corr, u_lqr, status, iters, us)
-    return Reply(seq, t_ns, decision)
+    return _reply_of(fields, m)  # finite values whose sum overflowed
 
 
 # -- key expressions -----------------------------------------------------------------------------

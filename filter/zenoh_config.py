@@ -94,6 +94,7 @@ def loopback_config(
     access_control: Mapping[str, Any] | None = None,
     lease_ms: int = 1000,
     retry_ms: tuple[int, int] = (50, 500),
+    low_latency: bool = False,
     allow_non_loopback: bool = False,
 ) -> zenoh.Config:
     """Build a Zenoh config with explicit mode, no multicast scouting, no gossip, and checked endpoints.
@@ -101,7 +102,10 @@ def loopback_config(
     ``tls`` turns on mutual TLS with one identity for both listening and connecting (endpoints must then be
     ``tls/``). ``access_control`` is the Zenoh ``access_control`` object (see ``filter.service.build_acl``).
     ``lease_ms`` bounds how long a hung peer goes unnoticed (both sides should use the same value);
-    ``retry_ms`` = (first, max) reconnect period in ms. A peer opens even when nothing answers on its
+    ``retry_ms`` = (first, max) reconnect period in ms. ``low_latency`` selects Zenoh's low-latency unicast
+    transport with QoS off (each put is written to the link by the calling thread, without the transmit
+    thread's hop; no priorities); it helps only when both ends of a link set it, and a session that does
+    not still connects to one that does. A peer opens even when nothing answers on its
     connect endpoints yet and connects when the other side appears; a client needs its router up.
     """
     if mode not in MODES:
@@ -134,6 +138,9 @@ def loopback_config(
             "verify_name_on_connect": True,
         }
         config.insert_json5("transport/link/tls", json.dumps(tls_json))
+    if low_latency:
+        config.insert_json5("transport/unicast/lowlatency", "true")
+        config.insert_json5("transport/unicast/qos/enabled", "false")
     if access_control is not None:
         config.insert_json5("access_control", json.dumps(dict(access_control)))
     check_config(config, allow_non_loopback=allow_non_loopback)

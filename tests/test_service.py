@@ -14,8 +14,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from filter import SafetyFilter, load_config
+from filter.cli import build_parser
 from filter.client import RequestRefused, SafetyFilterClient, SidecarProcess
-from filter.ping import sample_inputs
+from filter.ping import format_result, measure, sample_inputs
 from filter.wire import ErrorCode, WireError, encode_request
 
 CONFIG = "configs/cartpole.yaml"
@@ -46,19 +47,27 @@ def raw_request(client, payload: bytes) -> tuple[bool, bytes]:
     )
 
 
-@pytest.mark.parametrize("receive", ["callback", "poll"])
-def test_remote_decisions_equal_the_in_process_filter(cfg, receive):
-    served = start("--receive", receive)
+@pytest.mark.parametrize(("receive", "low_latency"), [("callback", False), ("poll", False), ("poll", True)])
+def test_remote_decisions_equal_the_in_process_filter(cfg, receive, low_latency):
+    served = start("--receive", receive, *(["--low-latency"] if low_latency else []))
+    service = cfg.service.model_copy(update={"low_latency": low_latency})
     try:
-        reference = SafetyFilter(cfg)
-        modes = set()
-        for x, u in itertools.islice(sample_inputs(reference.design, seed=1), 150):
-            got, want = served.client.filter(x, u), reference.filter(x, u)
-            modes.add(want.mode)
-            assert got.command.tolist() == want.command.tolist()
-            assert (got.mode, got.reason, got.solver_status) == (want.mode, want.reason, want.solver_status)
-            assert got.barrier == want.barrier and got.barrier_next == want.barrier_next
-        assert len(modes) == 3  # pass, project and fallback were all exercised
+        with SafetyFilterClient(cfg.model_copy(update={"service": service}), served.endpoint) as client:
+            assert client.status()["low_latency"] is low_latency
+            reference = SafetyFilter(cfg)
+            modes = set()
+            for i, (x, u) in enumerate(itertools.islice(sample_inputs(reference.design, seed=1), 150)):
+                # every 10th through the fixture's client, whose transport is the default one
+                got, want = (served.client if i % 10 == 0 else client).filter(x, u), reference.filter(x, u)
+                modes.add(want.mode)
+                assert got.command.tolist() == want.command.tolist()
+                assert (got.mode, got.reason, got.solver_status) == (
+                    want.mode,
+                    want.reason,
+                    want.solver_status,
+                )
+                assert got.barrier == want.barrier and got.barrier_next == want.barrier_next
+            assert len(modes) == 3  # pass, project and fallback were all exercised
     finally:
         assert served.close() == 0
 
@@ -137,3 +146,22 @@ def test_clean_shutdown_on_signal(sig):
         assert served.process.wait(20) == 0
     finally:
         served.close()
+
+
+@pytest.mark.parametrize("mode", ["request", "relay"])
+def test_ping_measures_the_sidecar_and_the_echo_alike(mode):
+    """A short `safety-filter ping` over the low-latency transport (sidecar, echo and clients)."""
+    with start("--receive", "poll", "--low-latency") as served:
+        args = build_parser().parse_args(
+            ["ping", CONFIG, "--endpoint", served.endpoint, "--mode", mode, "--low-latency"]
+            + ["--rate", "500", "--seconds", "0.4", "--block", "0.2"]
+        )
+        result = measure(args)
+    assert result["settings"]["low_latency"] is True and result["settings"]["receive"] == "poll"
+    for target in ("sidecar", "echo"):
+        r = result[target]
+        assert r["count"] == 200 and r["lost"] == 0
+        assert 0 < r["p50"] <= r["p99"] <= r["max"] < 100_000  # µs, under the 0.1 s timeout
+    handler = result["sidecar_handler_us"]["filter" if mode == "request" else "relay"]
+    assert handler["count"] >= 200 + 200  # the warm-up and the measured round trips were all decided
+    assert "overhead of the filter" in format_result(result)

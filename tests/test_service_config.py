@@ -64,6 +64,16 @@ def test_every_zenoh_config_is_explicit_and_scouting_free():
     assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     empty = loopback_config()
     assert json.loads(empty.get_json("listen/endpoints")) == []  # never the default tcp/[::]:0
+    assert json.loads(empty.get_json("transport/unicast/lowlatency")) is False
+
+
+def test_low_latency_selects_zenohs_lowlatency_transport_without_qos():
+    c = loopback_config(["tcp/127.0.0.1:7447"], low_latency=True)
+    assert json.loads(c.get_json("transport/unicast/lowlatency")) is True
+    assert json.loads(c.get_json("transport/unicast/qos/enabled")) is False
+    assert ServiceConfig(robot="r").low_latency is False
+    with pytest.raises(ValidationError, match="low_latency"):
+        ServiceConfig(robot="r", low_latency="fast")
 
 
 def test_shipped_secure_profile_and_its_acl():
