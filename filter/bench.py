@@ -4,7 +4,7 @@ The loop runs the filter on its own discrete model with a process disturbance an
 pushes outward: ``u_π = u_lqr + δ``, where ``δ`` grows ``V`` at a random fraction (0–90 %) of the
 deviation threshold, so that the state rides the barrier and a good share of steps is projected.
 The same (state, command) sequence is then replayed through a filter whose QP is set up afresh
-for every projection — the pattern many public filters use — to time identical decisions. Latency is
+for every decision — the pattern many public filters use — to time identical projections. Latency is
 the whole decision (``Decision.solve_time_us``), split by mode.
 """
 
@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import load_config
-from .qp import Projection
 from .safety_filter import Mode, SafetyFilter
 
 __all__ = ["bench_step"]
@@ -24,13 +23,12 @@ __all__ = ["bench_step"]
 
 class FreshSetup(SafetyFilter):
     """The baseline: the same filter, but its QP is set up afresh (a new OSQP solver) for every
-    projection."""
+    decision (the benchmark compares the projected ones)."""
 
-    def _project(self, du_pi, rho, v_lqr, v_free, lo, hi):
+    def _decide(self, x, u_pi):
         self._qp.close()
-        self._qp = Projection(self.design.W, self._G)
-        self._qp.box(lo, hi)
-        return super()._project(du_pi, rho, v_lqr, v_free, lo, hi)
+        self._qp = self._projection({})
+        return super()._decide(x, u_pi)
 
 
 @dataclass

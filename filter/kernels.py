@@ -22,18 +22,47 @@ import math
 import numpy as np
 from numba import njit, types
 
+from .decision import (
+    MODE_CODES,
+    NOT_RUN,
+    R_BARRIER,
+    R_CODE,
+    R_CORRECTION,
+    R_ITERS,
+    R_MODE,
+    R_NEXT,
+    R_RAW_NEXT,
+    R_REASON,
+    REASON_CODES,
+    RECORD_SIZE,
+    Mode,
+    Reason,
+)
 from .qp import INFINITY, ITER_WORD, SOLVED, STATUS_WORD, Projection
 
 __all__ = [
+    "MALFORMED",
+    "OUTSIDE",
     "blend",
     "condition_value",
+    "decide",
     "ellipsoid_projection",
     "project",
     "qp_solve",
+    "record_decision",
     "segment_root",
     "step_forms",
     "warm_up",
 ]
+
+# codes as compile-time constants (filter.decision)
+_PASS, _PROJECT, _FALLBACK = (MODE_CODES[mode] for mode in (Mode.PASS, Mode.PROJECT, Mode.FALLBACK))
+_OK, _PROJECTED, _DEVIATION, _SOLVER_FAILURE, _HYSTERESIS = (
+    REASON_CODES[r]
+    for r in (Reason.OK, Reason.PROJECTED, Reason.DEVIATION, Reason.SOLVER_FAILURE, Reason.HYSTERESIS)
+)
+_N_MODES = len(MODE_CODES)
+MALFORMED, OUTSIDE = -1, -2  # what decide leaves to its caller: a non-finite form; a state outside S
 
 _STEP_TOL = 1e-5  # SQP stop: W-norm step relative to the command, above OSQP's eps (1e-7) and its noise
 
@@ -390,6 +419,105 @@ def project(qp, G, W, E, y, du_pi, q_lqr, q_free, lo, hi, lam_cap, refinements, 
 
 
 @njit(cache=True)
+def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work, x, u_pi, record):
+    """One decision of :class:`filter.safety_filter.SafetyFilter`, for finite ``x`` and ``u_π``.
+
+    ``limits`` = ``[u_min; u_max]``; ``rate`` the rate limit (empty: none); ``params`` = ``[c,
+    threshold², 1 − γ, band, λ cap, hysteresis, refinements]``; ``memory`` = ``[latched, streak,
+    has previous, previous command (m)]`` and ``counts`` (per mode, then per reason) persist
+    across decisions. The box is the limits tightened by the rate limit around the previous
+    command; then, in order: deviation → LQR (latches), hysteresis → LQR, the exact condition
+    holds inside the box → pass, else the projection (:func:`project`; not solved → LQR).
+    Writes ``record`` (:mod:`filter.decision`) and returns the mode code; returns
+    :data:`MALFORMED` (a non-finite form) or :data:`OUTSIDE` (``h(x) < 0``; h and the raw
+    prediction are in ``record``) without deciding or changing anything.
+    """
+    n, m = x.shape[0], u_pi.shape[0]
+    u_goal = z_goal[n:]
+    lo, hi = limits[0].copy(), limits[1].copy()
+    if rate.shape[0] > 0 and memory[2] != 0.0:
+        for j in range(m):
+            lo[j] = max(lo[j], memory[3 + j] - rate[j])
+            hi[j] = min(hi[j], memory[3 + j] + rate[j])
+    v_next, v, dev2, v_lqr, v_free, inside, u_lqr = step_forms(M, z_goal, x, u_pi, lo, hi, y)
+    if not (math.isfinite(v) and math.isfinite(v_next) and math.isfinite(dev2)):
+        return MALFORMED
+    c = params[0]
+    h, raw_next, lqr_next = c - v, c - v_next, c - v_lqr
+    record[R_BARRIER], record[R_RAW_NEXT] = h, raw_next
+    if h < 0.0:
+        return OUTSIDE
+    # inside S the LQR command u_lqr is unsaturated, by construction of the level: it is the fallback
+    if dev2 > params[1]:
+        return record_decision(
+            memory, counts, record, _FALLBACK, _DEVIATION, NOT_RUN, 0, u_lqr, u_lqr, h, lqr_next, raw_next,
+            _distance(u_lqr, u_pi),
+        )  # fmt: skip
+    if memory[0] != 0.0:
+        memory[1] += 1.0
+        if memory[1] <= params[5]:
+            return record_decision(
+                memory, counts, record, _FALLBACK, _HYSTERESIS, NOT_RUN, 0, u_lqr, u_lqr, h, lqr_next,
+                raw_next, _distance(u_lqr, u_pi),
+            )  # fmt: skip
+        memory[0] = 0.0
+    bound = params[2] * h + params[3]  # the condition: h(x⁺) ≥ bound
+    if inside and raw_next >= bound:
+        return record_decision(
+            memory, counts, record, _PASS, _OK, NOT_RUN, 0, u_pi, u_lqr, h, raw_next, raw_next, 0.0
+        )
+    du_pi, du_lo, du_hi = u_pi - u_goal, lo - u_goal, hi - u_goal
+    if rate.shape[0] > 0:  # this step's box, in the QP too
+        bounds, state = qp[2], qp[7]
+        bounds[0, :m] = du_lo
+        bounds[1, :m] = du_hi
+        state[1] = 1.0
+    rho = c - bound  # q(ũ) = V(x̃⁺) − ρ
+    lam_cap, refinements = params[4], int(params[6])
+    code, iters, u, q, dist = project(
+        qp, G, W, E, y, du_pi, v_lqr - rho, v_free - rho, du_lo, du_hi, lam_cap, refinements, work, u_goal
+    )
+    if code != SOLVED:
+        return record_decision(
+            memory, counts, record, _FALLBACK, _SOLVER_FAILURE, code, iters, u_lqr, u_lqr, h, lqr_next,
+            raw_next, _distance(u_lqr, u_pi),
+        )  # fmt: skip
+    return record_decision(
+        memory, counts, record, _PROJECT, _PROJECTED, code, iters, u, u_lqr, h, bound - q, raw_next, dist
+    )
+
+
+@njit(cache=True)
+def record_decision(
+    memory, counts, record, mode, reason, code, iters, u, u_lqr, h, nxt, raw_next, correction
+):  # noqa: E501
+    """Write a decision into ``record``, count it, remember its command (the rate limit's reference)
+    and latch the hysteresis on a fallback other than a hysteresis one (:func:`decide`'s
+    ``memory``, ``counts``). Returns ``mode``."""
+    m = u.shape[0]
+    record[R_MODE], record[R_REASON], record[R_CODE], record[R_ITERS] = mode, reason, code, iters
+    record[R_BARRIER], record[R_NEXT], record[R_RAW_NEXT], record[R_CORRECTION] = h, nxt, raw_next, correction
+    for j in range(m):
+        record[RECORD_SIZE + j] = u[j]
+        record[RECORD_SIZE + m + j] = u_lqr[j]
+        memory[3 + j] = u[j]
+    memory[2] = 1.0
+    if mode == _FALLBACK and reason != _HYSTERESIS:
+        memory[0], memory[1] = 1.0, 0.0
+    counts[mode] += 1
+    counts[_N_MODES + reason] += 1
+    return mode
+
+
+@njit(cache=True)
+def _distance(a: np.ndarray, b: np.ndarray) -> float:
+    acc = 0.0
+    for i in range(a.shape[0]):
+        acc += (a[i] - b[i]) ** 2
+    return math.sqrt(acc)
+
+
+@njit(cache=True)
 def _tail(y: np.ndarray, m: int):
     """Views ``(Kx̃, g, r_lqr)`` of the end of the stacked forms ``y``."""
     k = y.shape[0] - 3 * m
@@ -404,8 +532,10 @@ def warm_up() -> None:
     one, box = np.ones(1), (-np.ones(1), np.ones(1))
     G, y, x = np.eye(1), np.zeros(13), np.zeros(1)
     work = np.zeros((6, 2))
-    step_forms(np.zeros((13, 2)), np.zeros(2), x, x, *box, y)
     qp = Projection(G, G)  # referenced until the call returns: collecting it frees the solver
-    project(qp.data, G, G, np.ones((3, 1)), y, one, -1.0, -1.0, *box, 1.0, 1, work, x)
-    blend(G, x, -1.0, x, one)
-    condition_value(G, x, -1.0, one)
+    memory, counts, record = np.zeros(4), np.zeros(_N_MODES + len(REASON_CODES), np.int64), np.zeros(11)
+    decide(
+        qp.data, np.zeros((13, 2)), np.zeros(2), G, G, np.ones((3, 1)), np.vstack(box), np.zeros(0),
+        np.zeros(7), memory, counts, y, work, x, x.copy(), record,
+    )  # fmt: skip
+    record_decision(memory, counts, record, _FALLBACK, _OK, NOT_RUN, 0, one, one, 0.0, 0.0, 0.0, 0.0)

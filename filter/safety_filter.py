@@ -23,86 +23,38 @@ output.
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass
-from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
 from .barrier import Barrier
 from .config import FilterConfig, load_config
+from .decision import (
+    MODE_CODES,
+    MODES,
+    NOT_RUN,
+    R_BARRIER,
+    R_RAW_NEXT,
+    REASON_CODES,
+    REASONS,
+    RECORD_SIZE,
+    Decision,
+    Mode,
+    Reason,
+)
 from .design import Design, design
-from .kernels import project, step_forms, warm_up
+from .kernels import MALFORMED, decide, record_decision, warm_up
 from .qp import SOLVED, Projection
 
 __all__ = ["Decision", "Mode", "Reason", "SafetyFilter"]
 
 
-class Mode(StrEnum):
-    PASS = "pass"
-    PROJECT = "project"
-    FALLBACK = "fallback"
-
-
-class Reason(StrEnum):
-    """Why a decision was taken. The wire code is the position in this (append-only) list."""
-
-    OK = "ok"
-    PROJECTED = "projected"
-    DEVIATION = "deviation"
-    SOLVER_FAILURE = "solver_failure"
-    OUTSIDE_SET = "outside_set"
-    BAD_COMMAND = "bad_command"
-    BAD_STATE = "bad_state"
-    HYSTERESIS = "hysteresis"
-    STALE_COMMAND = "stale_command"
-    POLICY_LOST = "policy_lost"
-
-    @property
-    def code(self) -> int:
-        return _REASON_CODES[self]
-
-    @classmethod
-    def from_code(cls, code: int) -> Reason:
-        return _REASONS[code]
-
-
-_REASONS = list(Reason)
-_REASON_CODES = {r: i for i, r in enumerate(_REASONS)}
-
-
-@dataclass(slots=True)
-class Decision:
-    """One control period's outcome. Commands in input units; barrier values in units of ``V``.
-
-    ``barrier`` is h(x); ``barrier_next`` the predicted h(x⁺) under ``command`` on the discrete
-    model, ``raw_barrier_next`` the same under the raw command (nan if malformed or if the state
-    is); ``correction = ‖command − u_π‖₂`` (nan for a malformed command); ``solve_time_us`` is the
-    whole decision's wall time in µs. Treat it as read-only (not frozen only for speed).
-    """
-
-    command: np.ndarray
-    mode: Mode
-    reason: Reason
-    barrier: float
-    barrier_next: float
-    raw_barrier_next: float
-    correction: float
-    lqr_command: np.ndarray
-    solver_status: str
-    solver_iterations: int
-    solve_time_us: float
-
-    @property
-    def intervened(self) -> bool:
-        return self.mode is not Mode.PASS
-
-
 _NAN = float("nan")
-_PASS, _PROJECT, _FALLBACK = Mode.PASS, Mode.PROJECT, Mode.FALLBACK  # enum attribute access is slow
-_OK, _PROJECTED = Reason.OK, Reason.PROJECTED
+_FALLBACK = MODE_CODES[Mode.FALLBACK]
+_BAD_STATE, _BAD_COMMAND, _OUTSIDE_SET = (
+    REASON_CODES[r] for r in (Reason.BAD_STATE, Reason.BAD_COMMAND, Reason.OUTSIDE_SET)
+)
 _MAX_CONDITION = 1e4  # ADMM stalls on worse-conditioned Hessians (measured on the arm: 5.6e4 → max_iter)
 
 
@@ -115,32 +67,42 @@ class SafetyFilter:
         self.config = config
         self.design: Design = design(config)
         d = self.design
+        self._n, self._m = d.n, d.m
         self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma, config.barrier.robustness)
         self._G = self._barrier.G
-        self._qp = Projection(d.W, self._G, **(solver_settings or {}))
+        self._qp = self._projection(solver_settings or {})
         # writable copies of what the kernels take: they are compiled (warm_up) for writable arrays
-        self._limits, self._W, self._u_goal = (d.u_min.copy(), d.u_max.copy()), d.W.copy(), d.u_goal.copy()
-        self._deviation_limits = (d.u_min - d.u_goal, d.u_max - d.u_goal)
-        self._qp.box(*self._deviation_limits)
+        self._W = d.W.copy()
+        self._limits = np.vstack([d.u_min, d.u_max])
         self._safe_state_command = np.clip(d.u_goal, d.u_min, d.u_max)
         rl = config.barrier.rate_limit
-        self._rate = None if rl is None else np.array(rl, dtype=float)
-        self._threshold2 = config.fallback.threshold**2
-        self._decay = 1.0 - config.barrier.gamma  # h(x⁺) ≥ decay · h(x) + band
-        self._band = self._barrier.band
-        self._hysteresis = config.fallback.hysteresis
-        self._refinements = config.barrier.refinements
+        self._rate = np.zeros(0) if rl is None else np.array(rl, dtype=float)
         # Cap of the multiplier λ in the SQP Hessian W + 2λG, so that cond(H) ≤ _MAX_CONDITION.
         w = np.linalg.eigvalsh(d.W)
         g_max = float(np.linalg.eigvalsh(self._barrier.G).max())
-        self._lam_cap = float(max(_MAX_CONDITION * w[0] - w[-1], 0.0) / (2.0 * g_max))
+        lam_cap = float(max(_MAX_CONDITION * w[0] - w[-1], 0.0) / (2.0 * g_max))
+        f = config.fallback
+        self._params = np.array(
+            [
+                d.level.c,
+                f.threshold**2,
+                1.0 - config.barrier.gamma,  # h(x⁺) ≥ (1 − γ) h(x) + band
+                self._barrier.band,
+                lam_cap,
+                f.hysteresis,
+                config.barrier.refinements,
+            ]
+        )
         self._E = _diagonalization(d.W, self._G)
         self._M = _stacked_forms(d)
         self._z_goal = np.concatenate([d.x_goal, d.u_goal])
-        self._y = np.empty(self._M.shape[0])  # step buffers: M z, and the SQP's (below)
-        self._work = np.zeros((6, d.m + 1))  # the projection's buffers (filter.kernels.project)
+        self._y = np.empty(self._M.shape[0])  # step buffers: M z, and the projection's (below)
+        self._work = np.zeros((6, d.m + 1))  # filter.kernels.project
         self._work[4] = 1.0  # the QP's placeholder row
-        self.reset()
+        self._memory = np.zeros(3 + d.m)  # filter.kernels.decide: hysteresis, previous command
+        self._counts = np.zeros(len(MODES) + len(REASONS), dtype=np.int64)
+        self.record = np.full(RECORD_SIZE + 2 * d.m, np.nan)
+        """The last decision (:mod:`filter.decision`); overwritten by the next one."""
 
     @classmethod
     def from_config(cls, path: str | Path) -> SafetyFilter:
@@ -149,163 +111,121 @@ class SafetyFilter:
 
     def reset(self) -> None:
         """Forget the episode: hysteresis, previous command, counters."""
-        self._latched = False
-        self._acceptable_streak = 0
-        self._last_command: np.ndarray | None = None
-        self._mode_counts = dict.fromkeys(Mode, 0)  # every key present: a plain increment per decision
-        self._reason_counts = dict.fromkeys(Reason, 0)
+        self._memory[:] = 0.0
+        self._counts[:] = 0
 
     @property
     def counters(self) -> dict[str, dict[str, int]]:
         """Decisions since the last reset, per mode and per reason."""
+        counts = self._counts.tolist()
+        modes, reasons = counts[: len(MODES)], counts[len(MODES) :]
         return {
-            "mode": {m.value: n for m, n in self._mode_counts.items() if n},
-            "reason": {r.value: n for r, n in self._reason_counts.items() if n},
+            "mode": {m.value: k for m, k in zip(MODES, modes, strict=True) if k},
+            "reason": {r.value: k for r, k in zip(REASONS, reasons, strict=True) if k},
         }
 
     # ------------------------------------------------------------------------------------------
     def filter(self, state, command) -> Decision:
         """Decide the command to apply at ``state`` for the policy's ``command`` (absolute units)."""
         t0 = time.perf_counter_ns()
-        d = self.design
-        x, u_pi = _vector(state, d.n), _vector(command, d.m)
-        lo, hi = self._box()
+        x, u_pi = _vector(state, self._n), _vector(command, self._m)
         if x is None or u_pi is None:
-            v = v_next = dev2 = _NAN
+            self._undecided(MALFORMED, x, u_pi)
         else:
-            forms = step_forms(self._M, self._z_goal, x, u_pi, lo, hi, self._y)
-            v_next, v, dev2, v_lqr, v_free, inside, u_lqr = forms
-        if not (math.isfinite(v) and math.isfinite(v_next) and math.isfinite(dev2)):  # rare: find out which
-            if x is None or not np.isfinite(x).all():
-                return self._finish(t0, self._safe_state_command, _FALLBACK, Reason.BAD_STATE)
-            return self._fallback(t0, x, Reason.BAD_COMMAND)
-        c = d.level.c
-        h, raw_next = c - v, c - v_next
-        if h < 0.0:
-            return self._fallback(t0, x, Reason.OUTSIDE_SET, u_pi, raw_next, h)
-        # inside S the LQR command u_lqr is unsaturated, by construction of the level: it is the fallback
-        lqr_next = c - v_lqr
-        if dev2 > self._threshold2:
-            return self._finish(t0, u_lqr, _FALLBACK, Reason.DEVIATION, h, lqr_next, raw_next, u_pi, u_lqr)
-        if self._latched:
-            self._acceptable_streak += 1
-            if self._acceptable_streak <= self._hysteresis:
-                return self._finish(
-                    t0, u_lqr, _FALLBACK, Reason.HYSTERESIS, h, lqr_next, raw_next, u_pi, u_lqr
-                )
-            self._latched = False
-        bound = self._decay * h + self._band  # the condition: h(x⁺) ≥ bound
-        if inside and raw_next >= bound:
-            return self._finish(t0, u_pi, _PASS, _OK, h, raw_next, raw_next, u_pi, u_lqr, correction=0.0)
-        du_lo, du_hi = self._deviation_box(lo, hi)
-        rho = c - bound  # q(ũ) = V(x̃⁺) − ρ
-        u, q, dist, status, iters = self._project(u_pi - d.u_goal, rho, v_lqr, v_free, du_lo, du_hi)
-        if u is None:
-            return self._finish(
-                t0, u_lqr, _FALLBACK, Reason.SOLVER_FAILURE, h, lqr_next, raw_next, u_pi, u_lqr, status, iters
-            )
-        return self._finish(
-            t0, u, _PROJECT, _PROJECTED, h, bound - q, raw_next, u_pi, u_lqr, status, iters, dist
-        )
+            self.decide(x, u_pi)
+        return self.decision((time.perf_counter_ns() - t0) / 1e3)
+
+    def decide(self, x: np.ndarray, u_pi: np.ndarray) -> np.ndarray:
+        """:meth:`filter` for writable, C-contiguous float64 vectors of the right sizes (e.g. decoded from
+        the wire), without building a :class:`Decision`: returns :attr:`record`."""
+        why = self._decide(x, u_pi)
+        if why < 0:
+            self._undecided(why, x, u_pi)
+        return self.record
 
     def fallback(self, state, reason: Reason) -> Decision:
         """The saturated LQR decision at ``state`` for an external ``reason`` (e.g. a stale command)."""
         t0 = time.perf_counter_ns()
-        x = _vector(state, self.design.n)
+        x = _vector(state, self._n)
         if x is None or not np.isfinite(x).all():
-            return self._finish(t0, self._safe_state_command, _FALLBACK, Reason.BAD_STATE)
-        lo, hi = self._limits
-        _, v, _, v_lqr, _, _, u_lqr = step_forms(self._M, self._z_goal, x, self._u_goal, lo, hi, self._y)
-        c = self.design.level.c
-        if v > c:  # outside S the LQR command may saturate
-            return self._fallback(t0, x, reason, h=c - v)
-        return self._finish(t0, u_lqr, _FALLBACK, reason, c - v, c - v_lqr, _NAN, None, u_lqr)
+            self._record(_BAD_STATE, self._safe_state_command)
+        else:
+            self._fallback(x, reason.code)
+        return self.decision((time.perf_counter_ns() - t0) / 1e3)
 
-    # ------------------------------------------------------------------------------------------
-    def _box(self) -> tuple[np.ndarray, np.ndarray]:
-        """Input bounds this step (absolute units): the limits, tightened by the rate limit."""
-        if self._rate is None or self._last_command is None:
-            return self._limits
-        d, u = self.design, self._last_command
-        return np.maximum(d.u_min, u - self._rate), np.minimum(d.u_max, u + self._rate)
-
-    def _deviation_box(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The box of this step in deviation coordinates, also set in the QP (once, without a rate limit)."""
-        if self._rate is None:
-            return self._deviation_limits
-        du_lo, du_hi = lo - self.design.u_goal, hi - self.design.u_goal
-        self._qp.box(du_lo, du_hi)
-        return du_lo, du_hi
-
-    def _project(self, du_pi, rho: float, v_lqr: float, v_free: float, lo, hi):
-        """SQP on the exact condition, made exact by the closed-form blend (module docstring).
-
-        ``q(ũ) = V(x̃⁺) − ρ``; ``v_lqr``, ``v_free`` are ``V(x̃⁺)`` under the LQR command and
-        under ``ũ = 0``. The start point is the blend from the LQR command toward the command's
-        projection onto the condition's ellipsoid, clipped into the box (exact when the box is
-        inactive there: :func:`filter.kernels.sqp_start`). Each QP minimizes the Lagrangian's
-        quadratic model ``W + 2λG`` subject to the box and the condition linearized at the
-        current point; λ is the previous QP's row multiplier (first: least-squares stationarity
-        at the start), capped so that ``cond(W + 2λG) ≤ 1e4`` (ADMM stalls beyond; the cap only
-        slows convergence). From a
-        boundary point this converges to the KKT point, quadratically while the cap is inactive;
-        for one input the first QP is already exact. One compiled call
-        (:func:`filter.kernels.project`); returns ``(command or None, q(ũ), ‖ũ − ũ_π‖₂, status of
-        the last solved QP, iterations)``.
-        """
-        qp = self._qp
-        code, iters, u, q, dist = project(
-            qp.data, self._G, self._W, self._E, self._y, du_pi, v_lqr - rho, v_free - rho, lo, hi,
-            self._lam_cap, self._refinements, self._work, self._u_goal,
-        )  # fmt: skip
-        if code != SOLVED:
-            return None, q, dist, qp.status(code), iters
-        return u, q, dist, "solved", iters
-
-    def _fallback(self, t0, x, reason, u_pi=None, raw_next=_NAN, h=None):
-        """The saturated LQR command at the (finite) state ``x``, whose barrier value ``h`` may be known
-        (inside S, :meth:`filter` has the unsaturated one at hand and does not come here)."""
-        d = self.design
-        u_lqr = d.lqr(x)
-        h = d.barrier(x) if h is None else h
-        nxt = d.barrier(d.step(x, u_lqr))
-        return self._finish(t0, u_lqr, _FALLBACK, reason, h, nxt, raw_next, u_pi, u_lqr)
-
-    def _finish(
-        self,
-        t0: int,
-        u: np.ndarray,
-        mode: Mode,
-        reason: Reason,
-        h: float = _NAN,
-        nxt: float = _NAN,
-        raw_next: float = _NAN,
-        u_pi: np.ndarray | None = None,
-        u_lqr: np.ndarray | None = None,
-        status: str = "not_run",
-        iters: int = 0,
-        correction: float | None = None,
-    ) -> Decision:
-        self._last_command = u
-        if mode is _FALLBACK and reason is not Reason.HYSTERESIS:
-            self._latched, self._acceptable_streak = True, 0
-        self._mode_counts[mode] += 1
-        self._reason_counts[reason] += 1
-        if correction is None:
-            correction = _NAN if u_pi is None else float(np.linalg.norm(u - u_pi))
+    def decision(self, solve_time_us: float = _NAN) -> Decision:
+        """:attr:`record` as a :class:`Decision` (``solve_time_us``: the decision's wall time, µs)."""
+        r, m = self.record, self._m
+        mode, reason, code, iters, h, nxt, raw_next, correction = r[:RECORD_SIZE].tolist()
         return Decision(  # positional: keyword construction costs microseconds here
-            u,
-            mode,
-            reason,
+            r[RECORD_SIZE : RECORD_SIZE + m].copy(),
+            MODES[int(mode)],
+            REASONS[int(reason)],
             h,
             nxt,
             raw_next,
             correction,
-            u if u_lqr is None else u_lqr,
-            status,
-            iters,
-            (time.perf_counter_ns() - t0) / 1e3,
+            r[RECORD_SIZE + m :].copy(),
+            self.status(int(code)),
+            int(iters),
+            solve_time_us,
         )
+
+    def status(self, code: int) -> str:
+        """The solver status of a record's code: ``not_run`` (no QP), ``solved``, or the failure's text."""
+        if code == NOT_RUN:
+            return "not_run"
+        return "solved" if code == SOLVED else self._qp.status(code)
+
+    # ------------------------------------------------------------------------------------------
+    def _projection(self, settings: dict) -> Projection:
+        """A new solver of the projection's QP (its box: the input limits, in deviation coordinates)."""
+        d = self.design
+        qp = Projection(d.W, self._G, **settings)
+        qp.box(d.u_min - d.u_goal, d.u_max - d.u_goal)
+        return qp
+
+    def _decide(self, x: np.ndarray, u_pi: np.ndarray) -> int:
+        """The compiled decision (:func:`filter.kernels.decide`): pass, deviation, hysteresis, the
+        projection — an SQP on the exact condition, made exact by the closed-form blend (module
+        docstring): it starts at the blend from the LQR command toward the command's projection onto
+        the condition's ellipsoid, clipped into the box (exact when the box is inactive there); each QP
+        minimizes the Lagrangian's model ``W + 2λG`` subject to the box and the linearized condition, λ
+        capped so that ``cond(W + 2λG) ≤ 1e4`` (ADMM stalls beyond; the cap only slows convergence).
+        From a boundary point this converges to the KKT point, quadratically while the cap is inactive;
+        for one input the first QP is already exact."""
+        return decide(
+            self._qp.data, self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate,
+            self._params, self._memory, self._counts, self._y, self._work, x, u_pi, self.record,
+        )  # fmt: skip
+
+    def _undecided(self, why: int, x: np.ndarray | None, u_pi: np.ndarray | None) -> None:
+        """What the compiled decision leaves here: a malformed input (``why`` = MALFORMED: the state, else
+        the command) or a state outside S (OUTSIDE: h and the raw prediction are in the record)."""
+        if x is None or not np.isfinite(x).all():
+            self._record(_BAD_STATE, self._safe_state_command)
+        elif why == MALFORMED or u_pi is None:
+            self._fallback(x, _BAD_COMMAND)
+        else:
+            r = self.record
+            self._fallback(x, _OUTSIDE_SET, u_pi, r[R_RAW_NEXT], r[R_BARRIER])
+
+    def _fallback(self, x, reason: int, u_pi=None, raw_next=_NAN, h=None) -> None:
+        """The saturated LQR command at the (finite) state ``x``, whose barrier value ``h`` may be known
+        (inside S the compiled decision has the unsaturated one at hand and does not come here)."""
+        d = self.design
+        u_lqr = d.lqr(x)
+        h = d.barrier(x) if h is None else h
+        nxt = d.barrier(d.step(x, u_lqr))
+        correction = _NAN if u_pi is None else float(np.linalg.norm(u_lqr - u_pi))
+        self._record(reason, u_lqr, h, nxt, raw_next, correction)
+
+    def _record(self, reason: int, u, h=_NAN, nxt=_NAN, raw_next=_NAN, correction=_NAN) -> None:
+        """Record a fallback decided here (:func:`filter.kernels.record_decision`)."""
+        record_decision(
+            self._memory, self._counts, self.record, _FALLBACK, reason, NOT_RUN, 0, u, u,
+            float(h), float(nxt), float(raw_next), float(correction),
+        )  # fmt: skip
 
 
 def _diagonalization(W: np.ndarray, G: np.ndarray) -> np.ndarray:

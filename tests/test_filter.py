@@ -341,7 +341,7 @@ import numpy as np
 from filter import Mode, SafetyFilter, kernels
 from filter.bench import _closed_loop
 def signatures():
-    return {k.__name__: len(k.signatures) for k in (kernels.step_forms, kernels.project)}
+    return {k.__name__: len(k.signatures) for k in (kernels.decide, kernels.record_decision)}
 f = SafetyFilter.from_config(sys.argv[1])
 print(signatures())  # warmed up at construction
 trace = _closed_loop(f, 300, np.random.default_rng(0))
@@ -358,4 +358,4 @@ def test_no_kernel_compiles_at_a_control_step(config):
     command = [sys.executable, "-c", _SIGNATURES, str(CONFIGS / config)]
     out = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split("\n")[:2] == ["{'step_forms': 1, 'project': 1}"] * 2
+    assert out.stdout.split("\n")[:2] == ["{'decide': 1, 'record_decision': 1}"] * 2
