@@ -43,9 +43,11 @@ import zenoh
 from pydantic import ValidationError
 from zenoh import handlers
 
+from . import wire
 from .config import ConfigError, FilterConfig, ServiceConfig, load_config
-from .safety_filter import Decision, Reason, SafetyFilter
-from .wire import VERSION, ErrorCode, Keys, Kind, WireError, decode_message, encode_reply
+from .decision import R_CODE, Reason
+from .safety_filter import SafetyFilter
+from .wire import VERSION, ErrorCode, Keys, Kind, Message, WireError, decode_message, encode_record
 from .zenoh_config import loopback_config, open_session
 
 log = logging.getLogger(__name__)
@@ -83,6 +85,7 @@ class SidecarCore:
         service: ServiceConfig,
         clock: Callable[[], int] = time.monotonic_ns,
     ):
+        wire.warm_up()
         self.filter = safety_filter
         self.service = service
         self.keys = Keys(service.robot)
@@ -111,12 +114,12 @@ class SidecarCore:
             if isinstance(msg, WireError):
                 self._refused("filter", msg)
                 return False, msg.to_json()
-            d = self._decide(msg.state, msg.command, None)
-            if d is None:
+            body = self._reply(msg, msg.command, None)
+            if body is None:
                 return False, WireError(
                     ErrorCode.INTERNAL, "the filter failed; see the sidecar log", msg.seq
                 ).to_json()
-            return True, encode_reply(msg.seq, msg.t_ns, d)
+            return True, body
 
     def on_command(self, payload: bytes) -> None:
         """Relay: remember the latest command (a malformed one forces LQR until the next valid one)."""
@@ -143,9 +146,7 @@ class SidecarCore:
             self._last_state_ns = now
             self._clear("bad_state")
             self._clear("no_state")
-            reason = self._command_problem(now)
-            d = self._decide(msg.state, self._command, reason)
-            return None if d is None else encode_reply(msg.seq, msg.t_ns, d)
+            return self._reply(msg, self._command, self._command_problem(now))
 
     def on_policy_token(self, key: str, alive: bool) -> None:
         """Relay: a policy liveliness token appeared (``alive``) or disappeared."""
@@ -212,14 +213,19 @@ class SidecarCore:
         self._clear("stale_command")
         return None
 
-    def _decide(
-        self, state: np.ndarray, command: np.ndarray | None, reason: Reason | None
-    ) -> Decision | None:
-        """The filter's decision (or its LQR fallback for ``reason``); None if the filter itself failed."""
+    def _reply(self, msg: Message, command: np.ndarray | None, reason: Reason | None) -> bytes | None:
+        """The reply to ``msg`` (its seq and t_ns): the filter's decision for its state and ``command``, or
+        the LQR fallback for ``reason``; None if the filter itself failed (nothing is applied then)."""
+        t0 = time.perf_counter_ns()
+        f = self.filter
         try:
             if reason is None:
-                return self.filter.filter(state, command)
-            return self.filter.fallback(state, reason)
+                record = f.decide(msg.state, command)
+            else:
+                f.fallback(msg.state, reason)
+                record = f.record
+            status = f.status(int(record[R_CODE]))
+            return encode_record(msg.seq, msg.t_ns, record, status, (time.perf_counter_ns() - t0) / 1e3)
         except Exception:  # a bug in the filter must not stop the service; nothing is applied
             log.exception("the filter raised; no command issued")
             self._raise("internal", "the filter raised an exception; see the sidecar log")

@@ -1,7 +1,8 @@
 """Soak test of the sidecar: a subprocess served at 1 kHz for 10 minutes, RSS at start and end.
 
     python -m filter.soak configs/cartpole.yaml [--seconds 600] [--rate 1000] [--mode relay|request]
-                           [--receive callback|poll] [--report 60] [--json PATH]
+                           [--receive callback|poll] [--low-latency] [--robot-busy-poll]
+                           [--report 60] [--json PATH]
 
 Prints one line per report interval (sidecar RSS, round-trip percentiles, misses of a 2 ms deadline) and
 a summary with the RSS growth. Bounded in time; the sidecar is stopped by its PID at the end.
@@ -39,21 +40,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rate", type=float, default=1000.0, help="Hz (default 1000)")
     parser.add_argument("--mode", choices=["relay", "request"], default="relay")
     parser.add_argument("--receive", choices=["callback", "poll"], default="callback")
+    parser.add_argument(
+        "--low-latency", action="store_true", help="Zenoh's low-latency transport, both sides"
+    )
+    parser.add_argument(
+        "--robot-busy-poll", action="store_true", help="relay: the robot spins on its channel"
+    )
     parser.add_argument("--report", type=float, default=60.0, help="report interval, s (default 60)")
     parser.add_argument("--json", type=Path, help="write the summary here")
     args = parser.parse_args(argv)
 
     cfg = load_config(args.config)
+    cfg = cfg.model_copy(update={"service": cfg.service.model_copy(update={"low_latency": args.low_latency})})
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = spawn(args.config, "--listen", endpoint, "--receive", args.receive, "--log-level", "ERROR")
+    serve_args = ["--listen", endpoint, "--receive", args.receive, "--log-level", "ERROR"]
+    proc = spawn(args.config, *serve_args, *(["--low-latency"] if args.low_latency else []))
     target = None
     try:
-        target = Target(cfg, endpoint, args.mode, timeout=0.1)
+        target = Target(cfg, endpoint, args.mode, timeout=0.1, busy_poll=args.robot_busy_poll)
         target.wait(30)
         paced(target.round_trip, args.rate, 2.0)  # warm-up
         rss = [(0.0, rss_kib(proc.pid))]
         print(
-            f"soak: {args.mode}, receive={args.receive}, {args.rate:g} Hz, {args.seconds:g} s; "
+            f"soak: {args.mode}, receive={args.receive}, low_latency={args.low_latency}, "
+            f"robot_busy_poll={args.robot_busy_poll}, {args.rate:g} Hz, {args.seconds:g} s; "
             f"RSS {rss[0][1]} KiB"
         )
         chunks, t0 = [], time.monotonic()

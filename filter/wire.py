@@ -15,7 +15,9 @@ solver status. ``seq``/``t_ns`` echo the request (request/reply) or the state sa
 ``reason`` are positions in :data:`MODES` and :data:`REASONS` (append-only lists).
 
 Decoders never raise on bad input: they return a :class:`WireError` (code + message), which the service
-sends back as a JSON error reply (see :meth:`WireError.to_json`).
+sends back as a JSON error reply (see :meth:`WireError.to_json`). The sidecar's side of the hot path is
+compiled (numba): :func:`read_vectors` checks and decodes a message in one call, and :func:`encode_record`
+writes a reply straight from the filter's decision record; :func:`warm_up` compiles them.
 """
 
 from __future__ import annotations
@@ -29,16 +31,25 @@ from enum import IntEnum
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
-from .safety_filter import Decision, Mode, Reason
+from .decision import (
+    MODE_CODES,
+    MODES,
+    R_BARRIER,
+    R_ITERS,
+    R_MODE,
+    R_REASON,
+    REASONS,
+    RECORD_SIZE,
+    Decision,
+)
 
 VERSION = 1
-MODES: tuple[Mode, ...] = tuple(Mode)
-REASONS: tuple[Reason, ...] = tuple(Reason)
-_MODE_CODES = {mode: i for i, mode in enumerate(MODES)}
 
 _HEADER = struct.Struct("<BBHHHQq")
 _REPLY = struct.Struct("<BBBBHHIIQqddddd")
+_STAMP = struct.Struct("<Qq")  # seq, t_ns: bytes 8:24 of a request, state or command message
 HEADER_SIZE = _HEADER.size  # 24
 REPLY_HEADER_SIZE = _REPLY.size  # 72
 _F64 = np.dtype("<f8")
@@ -104,8 +115,8 @@ class WireError:
 
 
 class Message(NamedTuple):
-    """A decoded request, state or command message: ``state``/``command`` are read-only float64 views of
-    the payload (empty when absent)."""
+    """A decoded request, state or command message: ``state``/``command`` are float64 vectors (views of one
+    new array; empty when absent), ready for :meth:`filter.safety_filter.SafetyFilter.decide`."""
 
     kind: Kind
     seq: int
@@ -159,25 +170,46 @@ def encode_command(seq: int, t_ns: int, command) -> bytes:
 def encode_reply(seq: int, t_ns: int, d: Decision) -> bytes:
     """A reply (``…/filter``) or safe command (``…/cmd/safe``) carrying decision ``d``."""
     u, u_lqr = _f64(d.command, "command"), _f64(d.lqr_command, "LQR command")
-    status = _ascii(d.solver_status)
-    header = _REPLY.pack(
-        VERSION,
-        _KIND_REPLY,
-        _MODE_CODES[d.mode],
-        d.reason.code,
-        u.size,
-        len(status),
-        min(d.solver_iterations, 0xFFFFFFFF),
-        0,
-        seq & _U64_MAX,
-        t_ns,
-        d.barrier,
-        d.barrier_next,
-        d.raw_barrier_next,
-        d.correction,
-        d.solve_time_us,
-    )
-    return header + u.tobytes() + u_lqr.tobytes() + status
+    head = (MODE_CODES[d.mode], d.reason.code, 0, d.solver_iterations, d.barrier, d.barrier_next)
+    record = np.concatenate([head, (d.raw_barrier_next, d.correction), u, u_lqr])
+    return encode_record(seq, t_ns, record, d.solver_status, d.solve_time_us)
+
+
+def encode_record(seq: int, t_ns: int, record: np.ndarray, status: str, solve_time_us: float) -> bytes:
+    """The reply carrying a decision record (:mod:`filter.decision`, as written by
+    :meth:`filter.safety_filter.SafetyFilter.decide`) and its solver ``status``."""
+    stamp, m = _STAMP.pack(seq & _U64_MAX, t_ns), (record.shape[0] - RECORD_SIZE) // 2
+    return _reply_bytes(stamp, record, m, _ascii(status), float(solve_time_us)).tobytes()
+
+
+@njit(cache=True)
+def _reply_bytes(stamp, record, m, status, solve_time_us):
+    out = np.zeros(REPLY_HEADER_SIZE + 16 * m + len(status), np.uint8)
+    out[0], out[1] = VERSION, _KIND_REPLY
+    out[2], out[3] = int(record[R_MODE]), int(record[R_REASON])
+    _put(out, 4, m, 2)
+    _put(out, 6, len(status), 2)
+    _put(out, 8, min(int(record[R_ITERS]), 0xFFFFFFFF), 4)
+    for i in range(16):
+        out[16 + i] = stamp[i]
+    values = np.empty(5 + 2 * m)
+    values[:4] = record[R_BARRIER : R_BARRIER + 4]  # h, h next, raw h next, correction
+    values[4] = solve_time_us
+    values[5:] = record[RECORD_SIZE : RECORD_SIZE + 2 * m]
+    bits = values.view(np.uint64)
+    for i in range(values.shape[0]):
+        _put(out, 32 + 8 * i, bits[i], 8)
+    for i in range(len(status)):
+        out[REPLY_HEADER_SIZE + 16 * m + i] = status[i]
+    return out
+
+
+@njit(cache=True)
+def _put(out, at, value, size):
+    """``value`` as ``size`` little-endian bytes at ``out[at]``."""
+    v = np.uint64(value)
+    for i in range(size):
+        out[at + i] = (v >> np.uint64(8 * i)) & np.uint64(0xFF)
 
 
 @functools.lru_cache(maxsize=64)
@@ -206,28 +238,53 @@ def decode_message(buf: bytes, kind: Kind, n: int, m: int) -> Message | WireErro
 
     ``n``/``m`` are the robot's sizes; the caller passes 0 for the part the kind does not carry.
     """
-    layout = _message(n + m)
-    if len(buf) == layout.size and buf[0] == VERSION and buf[1] == kind:  # the usual case: one unpack
-        fields = layout.unpack_from(buf)
-        if fields[2] == n and fields[3] == m:
-            return _message_or_error(buf, kind, n, m, fields[5], fields[6], fields[7:])
+    values = np.empty(n + m)
+    if read_vectors(buf, int(kind), n, m, values):  # the usual case: one compiled call
+        seq, t_ns = _STAMP.unpack_from(buf, 8)
+        return Message(kind, seq, t_ns, values[:n], values[n:])
     error = _prefix(buf, kind, HEADER_SIZE)  # something is wrong: find out what, in order
     if error is not None:
         return error
     _, _, got_n, got_m, _, seq, t_ns = _HEADER.unpack_from(buf)
     if (got_n, got_m) != (n, m):
         return WireError(ErrorCode.SIZE, f"sizes n={got_n}, m={got_m}; this robot expects n={n}, m={m}", seq)
-    return WireError(ErrorCode.LENGTH, f"{len(buf)} bytes, expected {layout.size} for n={n}, m={m}", seq)
+    layout = _message(n + m)
+    if len(buf) != layout.size:
+        return WireError(ErrorCode.LENGTH, f"{len(buf)} bytes, expected {layout.size} for n={n}, m={m}", seq)
+    values = layout.unpack_from(buf)[7:]
+    if not all(map(math.isfinite, values[:n])):
+        return WireError(ErrorCode.NON_FINITE_STATE, "state contains NaN or infinity", seq)
+    return WireError(ErrorCode.NON_FINITE_COMMAND, "command contains NaN or infinity", seq)
 
 
-def _message_or_error(buf: bytes, kind: Kind, n: int, m: int, seq: int, t_ns: int, values: tuple):
-    if not math.isfinite(sum(values)):  # a finite sum means all are finite; otherwise look closer
-        if not all(map(math.isfinite, values[:n])):
-            return WireError(ErrorCode.NON_FINITE_STATE, "state contains NaN or infinity", seq)
-        if not all(map(math.isfinite, values[n:])):
-            return WireError(ErrorCode.NON_FINITE_COMMAND, "command contains NaN or infinity", seq)
-    both = np.frombuffer(buf, _F64, n + m, HEADER_SIZE)
-    return Message(kind, seq, t_ns, both[:n], both[n:])
+@njit(cache=True)
+def read_vectors(buf, kind, n, m, out) -> bool:
+    """The state and command of a well-formed message of ``kind`` with sizes (n, m) into ``out``
+    (float64[n + m]); False, with ``out`` untouched, for any other payload (then
+    :func:`decode_message` tells what is wrong)."""
+    k = n + m
+    if len(buf) != HEADER_SIZE + 8 * k or buf[0] != VERSION or buf[1] != kind:
+        return False
+    if _get(buf, 2, 2) != n or _get(buf, 4, 2) != m:
+        return False
+    bits = np.empty(k, np.uint64)
+    for i in range(k):
+        bits[i] = _get(buf, HEADER_SIZE + 8 * i, 8)
+    values = bits.view(np.float64)
+    for i in range(k):
+        if not math.isfinite(values[i]):
+            return False
+    out[:] = values
+    return True
+
+
+@njit(cache=True)
+def _get(buf, at, size):
+    """The little-endian unsigned integer of ``size`` bytes at ``buf[at]``."""
+    v = np.uint64(0)
+    for i in range(size):
+        v |= np.uint64(buf[at + i]) << np.uint64(8 * i)
+    return v
 
 
 @functools.cache
@@ -355,3 +412,12 @@ class Keys:
     def policy_tokens(self) -> str:
         """What the sidecar watches: losing the last policy token sends the relay to LQR at once."""
         return f"{self.prefix}/alive/policy/**"
+
+
+@functools.cache
+def warm_up() -> None:
+    """Compile (or load from the cache) the codec's kernels now, not at the first message. Once per
+    process."""
+    record = np.zeros(RECORD_SIZE + 2)
+    encode_record(0, 0, record, "not_run", 0.0)
+    decode_message(encode_request(0, 0, [0.0], [0.0]), Kind.REQUEST, 1, 1)

@@ -28,12 +28,14 @@ from filter.wire import (
     encode_reply,
     encode_request,
     encode_state,
+    warm_up,
 )
 
 N, M = 4, 1
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 seqs = st.integers(0, 2**64 - 1)
 stamps = st.integers(-(2**63), 2**63 - 1)
+warm_up()  # the codec's kernels compile before hypothesis times its first example
 
 
 @pytest.fixture(scope="module")
