@@ -1,8 +1,9 @@
 """lqr-safety-filter: an LQR-barrier safety filter between a learned policy and a robot."""
 
 from .config import ConfigError, FilterConfig, load_config
+from .decision import Decision, Mode, Reason
 from .design import Design, design
-from .safety_filter import Decision, Mode, Reason, SafetyFilter
+from .safety_filter import SafetyFilter
 
 __all__ = [
     "ConfigError",

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import load_config
-from .safety_filter import Mode, SafetyFilter
+from .decision import Mode
+from .safety_filter import SafetyFilter
 
 __all__ = ["bench_step"]
 
@@ -25,10 +26,10 @@ class FreshSetup(SafetyFilter):
     """The baseline: the same filter, but its QP is set up afresh (a new OSQP solver) for every
     decision (the benchmark compares the projected ones)."""
 
-    def _decide(self, x, u_pi):
+    def _decide(self, x, u_pi, forced):
         self._qp.close()
         self._qp = self._projection({})
-        return super()._decide(x, u_pi)
+        return super()._decide(x, u_pi, forced)
 
 
 @dataclass

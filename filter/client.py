@@ -21,7 +21,7 @@ import zenoh
 from zenoh import handlers
 
 from .config import FilterConfig, ServiceConfig, load_config
-from .safety_filter import Decision
+from .decision import Decision
 from .service import driver_access_control, free_port, spawn, stop_process
 from .wire import (
     ErrorCode,

@@ -419,7 +419,7 @@ def project(qp, G, W, E, y, du_pi, q_lqr, q_free, lo, hi, lam_cap, refinements, 
 
 
 @njit(cache=True)
-def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work, x, u_pi, record):
+def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work, x, u_pi, forced, record):
     """One decision of :class:`filter.safety_filter.SafetyFilter`, for finite ``x`` and ``u_π``.
 
     ``limits`` = ``[u_min; u_max]``; ``rate`` the rate limit (empty: none); ``params`` = ``[c,
@@ -428,9 +428,10 @@ def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work
     across decisions. The box is the limits tightened by the rate limit around the previous
     command; then, in order: deviation → LQR (latches), hysteresis → LQR, the exact condition
     holds inside the box → pass, else the projection (:func:`project`; not solved → LQR).
-    Writes ``record`` (:mod:`filter.decision`) and returns the mode code; returns
-    :data:`MALFORMED` (a non-finite form) or :data:`OUTSIDE` (``h(x) < 0``; h and the raw
-    prediction are in ``record``) without deciding or changing anything.
+    A ``forced`` reason code (≥ 0; an external one, e.g. a stale command) skips all that: the
+    LQR command for that reason. Writes ``record`` (:mod:`filter.decision`) and returns the mode
+    code; returns :data:`MALFORMED` (a non-finite form) or :data:`OUTSIDE` (``h(x) < 0``; h and
+    the raw prediction are in ``record``) without deciding or changing anything.
     """
     n, m = x.shape[0], u_pi.shape[0]
     u_goal = z_goal[n:]
@@ -448,6 +449,11 @@ def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work
     if h < 0.0:
         return OUTSIDE
     # inside S the LQR command u_lqr is unsaturated, by construction of the level: it is the fallback
+    if forced >= 0:
+        return record_decision(
+            memory, counts, record, _FALLBACK, forced, NOT_RUN, 0, u_lqr, u_lqr, h, lqr_next, math.nan,
+            math.nan,
+        )  # fmt: skip
     if dev2 > params[1]:
         return record_decision(
             memory, counts, record, _FALLBACK, _DEVIATION, NOT_RUN, 0, u_lqr, u_lqr, h, lqr_next, raw_next,
@@ -536,6 +542,6 @@ def warm_up() -> None:
     memory, counts, record = np.zeros(4), np.zeros(_N_MODES + len(REASON_CODES), np.int64), np.zeros(11)
     decide(
         qp.data, np.zeros((13, 2)), np.zeros(2), G, G, np.ones((3, 1)), np.vstack(box), np.zeros(0),
-        np.zeros(7), memory, counts, y, work, x, x.copy(), record,
+        np.zeros(7), memory, counts, y, work, x, x.copy(), -1, record,
     )  # fmt: skip
     record_decision(memory, counts, record, _FALLBACK, _OK, NOT_RUN, 0, one, one, 0.0, 0.0, 0.0, 0.0)

@@ -47,7 +47,7 @@ from .design import Design, design
 from .kernels import MALFORMED, decide, record_decision, warm_up
 from .qp import SOLVED, Projection
 
-__all__ = ["Decision", "Mode", "Reason", "SafetyFilter"]
+__all__ = ["SafetyFilter"]
 
 
 _NAN = float("nan")
@@ -72,7 +72,7 @@ class SafetyFilter:
         self._G = self._barrier.G
         self._qp = self._projection(solver_settings or {})
         # writable copies of what the kernels take: they are compiled (warm_up) for writable arrays
-        self._W = d.W.copy()
+        self._W, self._u_goal = d.W.copy(), d.u_goal.copy()
         self._limits = np.vstack([d.u_min, d.u_max])
         self._safe_state_command = np.clip(d.u_goal, d.u_min, d.u_max)
         rl = config.barrier.rate_limit
@@ -130,28 +130,32 @@ class SafetyFilter:
         t0 = time.perf_counter_ns()
         x, u_pi = _vector(state, self._n), _vector(command, self._m)
         if x is None or u_pi is None:
-            self._undecided(MALFORMED, x, u_pi)
+            self._undecided(MALFORMED, x, u_pi, None)
         else:
             self.decide(x, u_pi)
         return self.decision((time.perf_counter_ns() - t0) / 1e3)
-
-    def decide(self, x: np.ndarray, u_pi: np.ndarray) -> np.ndarray:
-        """:meth:`filter` for writable, C-contiguous float64 vectors of the right sizes (e.g. decoded from
-        the wire), without building a :class:`Decision`: returns :attr:`record`."""
-        why = self._decide(x, u_pi)
-        if why < 0:
-            self._undecided(why, x, u_pi)
-        return self.record
 
     def fallback(self, state, reason: Reason) -> Decision:
         """The saturated LQR decision at ``state`` for an external ``reason`` (e.g. a stale command)."""
         t0 = time.perf_counter_ns()
         x = _vector(state, self._n)
-        if x is None or not np.isfinite(x).all():
-            self._record(_BAD_STATE, self._safe_state_command)
+        if x is None:
+            self._undecided(MALFORMED, x, None, reason)
         else:
-            self._fallback(x, reason.code)
+            self.decide(x, None, reason)
         return self.decision((time.perf_counter_ns() - t0) / 1e3)
+
+    def decide(self, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None = None) -> np.ndarray:
+        """:meth:`filter` (or, with ``reason``, :meth:`fallback`; ``u_pi`` is then ignored) for writable,
+        C-contiguous float64 vectors of the right sizes (e.g. decoded from the wire), without building a
+        :class:`Decision`: returns :attr:`record`."""
+        if reason is not None:
+            why = self._decide(x, self._u_goal, reason.code)
+        else:
+            why = MALFORMED if u_pi is None else self._decide(x, u_pi, -1)
+        if why < 0:
+            self._undecided(why, x, u_pi, reason)
+        return self.record
 
     def decision(self, solve_time_us: float = _NAN) -> Decision:
         """:attr:`record` as a :class:`Decision` (``solve_time_us``: the decision's wall time, µs)."""
@@ -185,7 +189,7 @@ class SafetyFilter:
         qp.box(d.u_min - d.u_goal, d.u_max - d.u_goal)
         return qp
 
-    def _decide(self, x: np.ndarray, u_pi: np.ndarray) -> int:
+    def _decide(self, x: np.ndarray, u_pi: np.ndarray, forced: int) -> int:
         """The compiled decision (:func:`filter.kernels.decide`): pass, deviation, hysteresis, the
         projection — an SQP on the exact condition, made exact by the closed-form blend (module
         docstring): it starts at the blend from the LQR command toward the command's projection onto
@@ -193,17 +197,22 @@ class SafetyFilter:
         minimizes the Lagrangian's model ``W + 2λG`` subject to the box and the linearized condition, λ
         capped so that ``cond(W + 2λG) ≤ 1e4`` (ADMM stalls beyond; the cap only slows convergence).
         From a boundary point this converges to the KKT point, quadratically while the cap is inactive;
-        for one input the first QP is already exact."""
+        for one input the first QP is already exact. ``forced``: an external reason's code, or −1."""
         return decide(
             self._qp.data, self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate,
-            self._params, self._memory, self._counts, self._y, self._work, x, u_pi, self.record,
+            self._params, self._memory, self._counts, self._y, self._work, x, u_pi, forced, self.record,
         )  # fmt: skip
 
-    def _undecided(self, why: int, x: np.ndarray | None, u_pi: np.ndarray | None) -> None:
+    def _undecided(
+        self, why: int, x: np.ndarray | None, u_pi: np.ndarray | None, reason: Reason | None
+    ) -> None:
         """What the compiled decision leaves here: a malformed input (``why`` = MALFORMED: the state, else
-        the command) or a state outside S (OUTSIDE: h and the raw prediction are in the record)."""
+        the command) or a state outside S (OUTSIDE: h and the raw prediction are in the record), where an
+        external ``reason`` gets the saturated LQR command too."""
         if x is None or not np.isfinite(x).all():
             self._record(_BAD_STATE, self._safe_state_command)
+        elif reason is not None:
+            self._fallback(x, reason.code)
         elif why == MALFORMED or u_pi is None:
             self._fallback(x, _BAD_COMMAND)
         else:

@@ -13,8 +13,11 @@ Key expressions (:class:`filter.wire.Keys`), all under ``safety/<robot>/``:
 - ``alive/sidecar`` — the sidecar's liveliness token; ``alive/policy/**`` — the policy's tokens (watched).
 
 ``receive: callback`` (default) handles every message in a direct Zenoh callback (``indirect=False``: no
-thread hop; the handler takes 60–115 µs p50 there, measured). ``receive: poll`` is the low-latency option: one
-loop busy-polls ring channels (it burns one core; run at most one busy-polling process per two cores).
+thread hop). The low-latency options: ``receive: poll``, one loop that busy-polls ring channels (it burns
+one core; run at most one busy-polling process per two cores), and ``low_latency: true``, Zenoh's
+low-latency transport (:func:`filter.zenoh_config.loopback_config`; the clients read the same setting).
+The hot path is compiled: decode (:func:`filter.wire.read_vectors`), decide
+(:meth:`filter.safety_filter.SafetyFilter.decide`), encode (:func:`filter.wire.encode_record`).
 Malformed input never stops the service: request/reply answers with an error reply, the relay raises an
 alarm, and neither ever applies an unfiltered command.
 """
@@ -219,11 +222,7 @@ class SidecarCore:
         t0 = time.perf_counter_ns()
         f = self.filter
         try:
-            if reason is None:
-                record = f.decide(msg.state, command)
-            else:
-                f.fallback(msg.state, reason)
-                record = f.record
+            record = f.decide(msg.state, command, reason)
             status = f.status(int(record[R_CODE]))
             return encode_record(msg.seq, msg.t_ns, record, status, (time.perf_counter_ns() - t0) / 1e3)
         except Exception:  # a bug in the filter must not stop the service; nothing is applied

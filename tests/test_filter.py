@@ -303,8 +303,17 @@ def test_rate_limit_is_honoured_when_safe():
 
 def test_external_fallback_and_reason_codes():
     f = cartpole_filter()
-    dec = f.fallback([0.0, 0.0, 0.02, 0.0], Reason.STALE_COMMAND)
-    assert (dec.mode, dec.reason) == (Mode.FALLBACK, Reason.STALE_COMMAND)
+    d = f.design
+    for x in ([0.0, 0.0, 0.02, 0.0], [0.0, 0.0, 0.4, 0.0]):  # inside S, then outside (saturated)
+        dec = f.fallback(x, Reason.STALE_COMMAND)
+        assert (dec.mode, dec.reason) == (Mode.FALLBACK, Reason.STALE_COMMAND)
+        np.testing.assert_allclose(dec.command, d.lqr(np.array(x)), rtol=1e-12)
+        assert dec.barrier == pytest.approx(d.barrier(np.array(x)), rel=1e-12)
+        assert dec.barrier_next == pytest.approx(d.barrier(d.step(np.array(x), dec.command)), rel=1e-9)
+    assert abs(dec.command[0]) == 10.0  # the outside state's LQR command saturates
+    bad = f.fallback([np.nan, 0.0, 0.0, 0.0], Reason.POLICY_LOST)  # no state to regulate: u* (clipped)
+    assert bad.reason is Reason.BAD_STATE and bad.command.tolist() == d.u_goal.tolist()
+    assert f.counters["reason"] == {"stale_command": 2, "bad_state": 1}
     assert [Reason.from_code(r.code) for r in Reason] == list(Reason)
     assert str(Mode.PROJECT) == "project" and Mode("pass") is Mode.PASS
 
