@@ -148,7 +148,10 @@ class SafetyFilter:
     def decide(self, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None = None) -> np.ndarray:
         """:meth:`filter` (or, with ``reason``, :meth:`fallback`; ``u_pi`` is then ignored) for writable,
         C-contiguous float64 vectors of the right sizes (e.g. decoded from the wire), without building a
-        :class:`Decision`: returns :attr:`record`."""
+        :class:`Decision`: returns :attr:`record`. Other sizes raise ValueError (the kernel does not
+        check bounds)."""
+        if x.shape != (self._n,) or (u_pi is not None and u_pi.shape != (self._m,)):
+            raise ValueError(f"decide takes vectors of {self._n} states and {self._m} inputs")
         if reason is not None:
             why = self._decide(x, self._u_goal, reason.code)
         else:

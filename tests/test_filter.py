@@ -284,6 +284,18 @@ def test_outside_set_start_gives_saturated_lqr():
     assert abs(dec.command[0]) <= 10.0
 
 
+def test_decide_writes_the_record_of_filter_and_refuses_other_sizes():
+    f, g = (cartpole_filter(fallback={"threshold": 1e9, "hysteresis": 0}) for _ in range(2))
+    x, u = np.array([0.1, 0.2, 0.05, 0.1]), np.array([-10.0])
+    assert f.decide(x, u) is f.record
+    got, want = f.decision(), g.filter(x, u)
+    assert want.mode is Mode.PROJECT and got.command.tolist() == want.command.tolist()
+    assert (got.mode, got.reason, got.barrier_next) == (want.mode, want.reason, want.barrier_next)
+    for bad in ((x[:3], u), (x, np.array([1.0, 2.0]))):
+        with pytest.raises(ValueError, match="4 states and 1 inputs"):
+            f.decide(*bad)
+
+
 def test_float32_batched_command_is_accepted():
     """A LeRobot action arrives as float32 of shape (1, m)."""
     f = cartpole_filter()
