@@ -1,6 +1,8 @@
 """The sidecar's decisions without Zenoh, on an injected clock: watchdog, policy liveliness, bad input."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -155,3 +157,33 @@ def test_status_is_json(core):
     assert status["robot"] == "cartpole" and status["policy_alive"] is True
     assert status["counters"]["mode"] == {"pass": 1}
     assert status["latency_us"]["relay"]["p50"] == 42.0
+
+
+_CODEC_SIGNATURES = """
+import sys
+from filter import SafetyFilter, load_config, wire
+from filter.service import SidecarCore
+from filter.wire import encode_command, encode_request, encode_state
+def signatures():
+    return {k.__name__: len(k.signatures) for k in (wire.read_vectors, wire._reply_bytes)}
+cfg = load_config(sys.argv[1])
+core = SidecarCore(SafetyFilter(cfg), cfg.service)
+print(signatures())  # warmed up at construction
+n, m = core.n, core.m
+core.on_policy_token("safety/x/alive/policy/p", True)
+assert core.on_request(encode_request(1, 0, [0.0] * n, [0.0] * m))[0]
+assert not core.on_request(encode_request(2, 0, [float("nan")] * n, [0.0] * m))[0]
+core.on_command(encode_command(3, 0, [0.0] * m))
+assert core.on_state(encode_state(4, 0, [0.0] * n)) is not None
+print(signatures())  # and nothing else was compiled by the messages
+"""
+
+
+@pytest.mark.parametrize("config", ["configs/cartpole.yaml", "configs/arm.yaml"])
+def test_no_codec_kernel_compiles_at_a_message(config):
+    """In a fresh process, the codec kernels warmed up with the sidecar are the ones every message uses."""
+    out = subprocess.run(
+        [sys.executable, "-c", _CODEC_SIGNATURES, config], capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:2] == ["{'read_vectors': 1, '_reply_bytes': 1}"] * 2
