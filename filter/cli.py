@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "bench-step",
-        help="per-step latency of the filter (pass / project) vs a fresh OSQP setup per projection",
+        help="per-step latency of the filter (pass / project) vs a fresh OSQP setup per decision",
     )
     p.add_argument("config", nargs="+", help="plant configuration(s) (YAML)")
     p.add_argument("--steps", type=int, default=100_000, help="closed-loop steps per config (default 1e5)")

@@ -335,10 +335,7 @@ def sqp_finish(G, y, offset, p, du_pi, u_goal):
     m = p.shape[0]
     Kx, g = _tail(y, m)[:2]
     du = blend(G, g, offset, -Kx, p) if condition_value(G, g, offset, p) > 0.0 else p
-    dist = 0.0
-    for i in range(m):
-        dist += (du[i] - du_pi[i]) ** 2
-    return u_goal + du, condition_value(G, g, offset, du), math.sqrt(dist)
+    return u_goal + du, condition_value(G, g, offset, du), _distance(du, du_pi)
 
 
 @njit(cache=True)
@@ -455,17 +452,15 @@ def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work
             math.nan,
         )  # fmt: skip
     if dev2 > params[1]:
-        return record_decision(
-            memory, counts, record, _FALLBACK, _DEVIATION, NOT_RUN, 0, u_lqr, u_lqr, h, lqr_next, raw_next,
-            _distance(u_lqr, u_pi),
-        )  # fmt: skip
+        return _lqr_fallback(
+            memory, counts, record, _DEVIATION, NOT_RUN, 0, u_lqr, u_pi, h, lqr_next, raw_next
+        )
     if memory[0] != 0.0:
         memory[1] += 1.0
         if memory[1] <= params[5]:
-            return record_decision(
-                memory, counts, record, _FALLBACK, _HYSTERESIS, NOT_RUN, 0, u_lqr, u_lqr, h, lqr_next,
-                raw_next, _distance(u_lqr, u_pi),
-            )  # fmt: skip
+            return _lqr_fallback(
+                memory, counts, record, _HYSTERESIS, NOT_RUN, 0, u_lqr, u_pi, h, lqr_next, raw_next
+            )
         memory[0] = 0.0
     bound = params[2] * h + params[3]  # the condition: h(x⁺) ≥ bound
     if inside and raw_next >= bound:
@@ -484,19 +479,27 @@ def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work
         qp, G, W, E, y, du_pi, v_lqr - rho, v_free - rho, du_lo, du_hi, lam_cap, refinements, work, u_goal
     )
     if code != SOLVED:
-        return record_decision(
-            memory, counts, record, _FALLBACK, _SOLVER_FAILURE, code, iters, u_lqr, u_lqr, h, lqr_next,
-            raw_next, _distance(u_lqr, u_pi),
-        )  # fmt: skip
+        return _lqr_fallback(
+            memory, counts, record, _SOLVER_FAILURE, code, iters, u_lqr, u_pi, h, lqr_next, raw_next
+        )
     return record_decision(
         memory, counts, record, _PROJECT, _PROJECTED, code, iters, u, u_lqr, h, bound - q, raw_next, dist
     )
 
 
 @njit(cache=True)
+def _lqr_fallback(memory, counts, record, reason, code, iters, u_lqr, u_pi, h, lqr_next, raw_next):
+    """Record the (unsaturated, inside S) LQR command as the fallback for ``reason``."""
+    return record_decision(
+        memory, counts, record, _FALLBACK, reason, code, iters, u_lqr, u_lqr, h, lqr_next, raw_next,
+        _distance(u_lqr, u_pi),
+    )  # fmt: skip
+
+
+@njit(cache=True)
 def record_decision(
     memory, counts, record, mode, reason, code, iters, u, u_lqr, h, nxt, raw_next, correction
-):  # noqa: E501
+):
     """Write a decision into ``record``, count it, remember its command (the rate limit's reference)
     and latch the hysteresis on a fallback other than a hysteresis one (:func:`decide`'s
     ``memory``, ``counts``). Returns ``mode``."""
@@ -517,6 +520,7 @@ def record_decision(
 
 @njit(cache=True)
 def _distance(a: np.ndarray, b: np.ndarray) -> float:
+    """``‖a − b‖₂``."""
     acc = 0.0
     for i in range(a.shape[0]):
         acc += (a[i] - b[i]) ** 2
