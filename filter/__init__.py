@@ -2,7 +2,7 @@
 
 from .config import ConfigError, FilterConfig, load_config
 from .decision import Decision, Mode, Reason
-from .design import Design, design
+from .design import Design
 from .safety_filter import SafetyFilter
 
 __all__ = [
@@ -13,6 +13,5 @@ __all__ = [
     "Mode",
     "Reason",
     "SafetyFilter",
-    "design",
     "load_config",
 ]

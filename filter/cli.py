@@ -1,4 +1,8 @@
-"""``safety-filter``: design a filter, benchmark its step, serve it over Zenoh, ping a sidecar."""
+"""The core's commands of ``safety-filter``: ``design`` and ``bench-step`` (no Zenoh needed).
+
+The console script is :func:`filter.sidecar.cli.main`, which adds the sidecar's ``serve`` and ``ping`` to
+the parser built here.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +13,8 @@ import sys
 
 import numpy as np
 
-from . import ping, service
-from .config import ConfigError, load_config
-from .design import Design, design
+from .config import ConfigError
+from .design import Design
 
 __all__ = ["main"]
 
@@ -49,7 +52,7 @@ def format_design(d: Design) -> str:
 
 
 def _design_main(args: argparse.Namespace) -> int:
-    d = design(load_config(args.config))
+    d = Design.load(args.config)
     print(json.dumps(d.to_dict(), indent=2) if args.json else format_design(d))
     return 0
 
@@ -62,7 +65,8 @@ def _bench_step_main(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
+    """The ``safety-filter`` parser with the core's commands, and its sub-parsers (for more commands)."""
     parser = argparse.ArgumentParser(
         prog="safety-filter",
         description="LQR-barrier safety filter: design, benchmark, serve over Zenoh, ping.",
@@ -84,19 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--memory-steps", type=int, default=0, help="extra steps for the memory check (e.g. 1e6)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the disturbance sequence")
     p.set_defaults(run=_bench_step_main)
-
-    p = sub.add_parser("serve", help="run the filter as a Zenoh sidecar service")
-    service.add_serve_arguments(p)
-    p.set_defaults(run=service.serve_main)
-
-    p = sub.add_parser("ping", help="round-trip latency to a running sidecar vs a bare Zenoh echo")
-    ping.add_ping_arguments(p)
-    p.set_defaults(run=ping.ping_main)
-    return parser
+    return parser, sub
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> int:
+    """Parse ``argv`` and run the chosen command; a bad config or value exits 2 with its message."""
+    args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s"
     )
@@ -105,6 +102,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as e:
         print(f"safety-filter: error: {e}", file=sys.stderr)
         return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``safety-filter`` with the core's commands only."""
+    return run(build_parser()[0], argv)
 
 
 if __name__ == "__main__":

@@ -16,15 +16,12 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .zenoh_config import TlsFiles, check_endpoints
-
 __all__ = [
     "BarrierConfig",
     "Channel",
     "ConfigError",
     "FallbackConfig",
     "FilterConfig",
-    "ServiceConfig",
     "load_config",
 ]
 
@@ -159,56 +156,6 @@ class FallbackConfig(_Strict):
     hysteresis: int = Field(default=10, ge=0, description="consecutive acceptable steps to leave fallback")
 
 
-class ServiceConfig(_Strict):
-    """The Zenoh sidecar: robot key, session mode and loopback endpoints, command deadline, telemetry rate,
-    receive loop, and the secure profile (mTLS identity + the certificate common names allowed per role).
-
-    Endpoints must be ``tcp/`` or ``tls/`` on ``127.0.0.1`` / ``[::1]`` unless ``allow_non_loopback`` is set.
-    Relative TLS paths are taken from the YAML file's directory.
-    """
-
-    robot: str = Field(pattern=r"^[A-Za-z0-9_\-]+$")
-    mode: Literal["peer", "client"] = "peer"
-    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    connect: list[str] = Field(default_factory=list)
-    deadline: float = Field(default=0.02, gt=0, description="max command age, s")
-    status_rate: float = Field(default=5.0, gt=0, le=100, description="telemetry on …/status, Hz")
-    receive: Literal["callback", "poll"] = Field(
-        default="callback", description="poll: busy-polling receive loop (lower latency, burns one core)"
-    )
-    low_latency: bool = Field(
-        default=False,
-        description="Zenoh's low-latency unicast transport (QoS off); set it alike on every session",
-    )
-    lease: float = Field(
-        default=1.0, ge=0.1, le=60, description="Zenoh lease: a hung peer is dropped after it, s"
-    )
-    require_policy_token: bool = Field(
-        default=True, description="relay: without the policy's liveliness token every command is refused"
-    )
-    tls: TlsFiles | None = Field(default=None, description="the sidecar's mTLS identity; enables the ACL")
-    policy_identities: list[str] = Field(default_factory=list, description="cert CNs that may command")
-    robot_identities: list[str] = Field(default_factory=list, description="cert CNs that may send state")
-    monitor_identities: list[str] = Field(default_factory=list, description="cert CNs that may read status")
-    allow_non_loopback: bool = Field(default=False, description="explicit opt-in for non-loopback endpoints")
-
-    @model_validator(mode="after")
-    def _endpoints(self) -> ServiceConfig:
-        if not self.listen and not self.connect:
-            raise ValueError("listen and connect are both empty: the sidecar would be unreachable")
-        for name in ("listen", "connect"):
-            check_endpoints(getattr(self, name), allow_non_loopback=self.allow_non_loopback)
-        if self.tls is not None:
-            plain = [ep for ep in self.listen + self.connect if not ep.startswith("tls/")]
-            if plain:
-                raise ValueError(f"tls is set but these endpoints are not tls/: {plain}")
-            if not self.policy_identities:
-                raise ValueError("tls is set (access control on) but policy_identities is empty")
-        elif self.policy_identities or self.robot_identities or self.monitor_identities:
-            raise ValueError("*_identities are certificate common names: they need tls")
-        return self
-
-
 class FilterConfig(_Strict):
     """A whole plant configuration (see ``configs/cartpole.yaml`` for a commented example)."""
 
@@ -226,7 +173,10 @@ class FilterConfig(_Strict):
     state_limits: Limits | None = None
     barrier: BarrierConfig = BarrierConfig()
     fallback: FallbackConfig
-    service: ServiceConfig
+    service: dict[str, Any] | None = Field(
+        default=None,
+        description="the sidecar's block, validated by filter.sidecar.config (in-process: unused)",
+    )
     source: str | None = Field(default=None, exclude=True, description="the file it was loaded from")
 
     @model_validator(mode="before")

@@ -1,7 +1,7 @@
 """What one control period's decision is: its mode, its reason, and the record the compiled decision writes.
 
 The codes of modes and reasons are their positions in :class:`Mode` and :class:`Reason` (append-only):
-the wire format (:mod:`filter.wire`) and the record below use them.
+the wire format (:mod:`filter.sidecar.wire`) and the record below use them.
 
 **The record** (float64[``RECORD_SIZE + 2m``]) is what :func:`filter.kernels.decide` writes for each
 decision, at the positions named below, followed by the applied command (m) and the LQR command (m):

@@ -8,14 +8,15 @@ function's largest admissible level set (see :mod:`filter.barrier`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from .barrier import Level, admissible_level
-from .config import FilterConfig
+from .config import FilterConfig, load_config
 from .lqr import controllability_rank, discretize, dlqr, spectral_radius
 
-__all__ = ["Design", "design"]
+__all__ = ["Design"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,6 +48,67 @@ class Design:
     state_units: tuple[str, ...]
     input_names: tuple[str, ...]
     input_units: tuple[str, ...]
+
+    @classmethod
+    def from_config(cls, cfg: FilterConfig) -> Design:
+        """Design the LQR barrier filter of ``cfg``; raise ``ValueError`` if the design is not sound."""
+        A, B = cfg.matrices()
+        Q, R, W = cfg.weights()
+        A_d, B_d = discretize(A, B, cfg.dt)
+        K, P, eig = dlqr(A_d, B_d, Q, R)
+        x_goal, u_goal = np.array(cfg.x_goal, float), np.array(cfg.u_goal, float)
+        u_min, u_max = cfg.input_limits.arrays()
+        n = len(x_goal)
+        x_min, x_max = (
+            cfg.state_limits.arrays() if cfg.state_limits else (np.full(n, -np.inf), np.full(n, np.inf))
+        )
+        L_inv = np.linalg.inv(np.linalg.cholesky(P))
+        sigma = float(np.linalg.eigvalsh(L_inv @ (Q + K.T @ R @ K) @ L_inv.T).min())
+        delta, gamma = cfg.barrier.robustness, cfg.barrier.gamma
+        if delta >= min(gamma, sigma):
+            raise ValueError(
+                f"barrier.robustness = {delta} must be below min(gamma, sigma) = {min(gamma, sigma):.6g}: "
+                f"beyond it the LQR command no longer satisfies the condition (sigma = {sigma:.6g} is the "
+                "LQR's guaranteed decrease of V per step, relative to V)"
+            )
+        level = admissible_level(
+            P,
+            K,
+            x_goal=x_goal,
+            u_goal=u_goal,
+            x_limits=(x_min, x_max),
+            u_limits=(u_min, u_max),
+            margin=cfg.barrier.margin,
+            state_names=[c.name for c in cfg.states],
+            input_names=[c.name for c in cfg.inputs],
+        )
+        return cls(
+            plant=cfg.plant,
+            dt=cfg.dt,
+            **{
+                k: _frozen(v)
+                for k, v in dict(A=A, B=B, A_d=A_d, B_d=B_d, Q=Q, R=R, W=W, K=K, P=(P + P.T) / 2).items()
+            },
+            eigenvalues=eig,
+            ctrb_rank=controllability_rank(A_d, B_d),
+            x_goal=_frozen(x_goal),
+            u_goal=_frozen(u_goal),
+            u_min=_frozen(u_min),
+            u_max=_frozen(u_max),
+            x_min=_frozen(x_min),
+            x_max=_frozen(x_max),
+            level=level,
+            decrease_rate=sigma,
+            state_names=tuple(c.name for c in cfg.states),
+            state_units=tuple(c.unit for c in cfg.states),
+            input_names=tuple(c.name for c in cfg.inputs),
+            input_units=tuple(c.unit for c in cfg.inputs),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> Design:
+        """The design of the YAML config at ``path``, without building a filter (no solver, no kernels)."""
+        return cls.from_config(load_config(path))
 
     @property
     def n(self) -> int:
@@ -119,59 +181,3 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)
     return a
-
-
-def design(cfg: FilterConfig) -> Design:
-    """Design the LQR barrier filter of ``cfg``; raise ``ValueError`` if the design is not sound."""
-    A, B = cfg.matrices()
-    Q, R, W = cfg.weights()
-    A_d, B_d = discretize(A, B, cfg.dt)
-    K, P, eig = dlqr(A_d, B_d, Q, R)
-    x_goal, u_goal = np.array(cfg.x_goal, float), np.array(cfg.u_goal, float)
-    u_min, u_max = cfg.input_limits.arrays()
-    n = len(x_goal)
-    x_min, x_max = (
-        cfg.state_limits.arrays() if cfg.state_limits else (np.full(n, -np.inf), np.full(n, np.inf))
-    )
-    L_inv = np.linalg.inv(np.linalg.cholesky(P))
-    sigma = float(np.linalg.eigvalsh(L_inv @ (Q + K.T @ R @ K) @ L_inv.T).min())
-    delta, gamma = cfg.barrier.robustness, cfg.barrier.gamma
-    if delta >= min(gamma, sigma):
-        raise ValueError(
-            f"barrier.robustness = {delta} must be below min(gamma, sigma) = {min(gamma, sigma):.6g}: "
-            f"beyond it the LQR command no longer satisfies the condition (sigma = {sigma:.6g} is the "
-            "LQR's guaranteed decrease of V per step, relative to V)"
-        )
-    level = admissible_level(
-        P,
-        K,
-        x_goal=x_goal,
-        u_goal=u_goal,
-        x_limits=(x_min, x_max),
-        u_limits=(u_min, u_max),
-        margin=cfg.barrier.margin,
-        state_names=[c.name for c in cfg.states],
-        input_names=[c.name for c in cfg.inputs],
-    )
-    return Design(
-        plant=cfg.plant,
-        dt=cfg.dt,
-        **{
-            k: _frozen(v)
-            for k, v in dict(A=A, B=B, A_d=A_d, B_d=B_d, Q=Q, R=R, W=W, K=K, P=(P + P.T) / 2).items()
-        },
-        eigenvalues=eig,
-        ctrb_rank=controllability_rank(A_d, B_d),
-        x_goal=_frozen(x_goal),
-        u_goal=_frozen(u_goal),
-        u_min=_frozen(u_min),
-        u_max=_frozen(u_max),
-        x_min=_frozen(x_min),
-        x_max=_frozen(x_max),
-        level=level,
-        decrease_rate=sigma,
-        state_names=tuple(c.name for c in cfg.states),
-        state_units=tuple(c.unit for c in cfg.states),
-        input_names=tuple(c.name for c in cfg.inputs),
-        input_units=tuple(c.unit for c in cfg.inputs),
-    )

@@ -20,7 +20,7 @@ import functools
 import math
 
 import numpy as np
-from numba import njit, types
+from numba import njit
 
 from .decision import (
     MODE_CODES,
@@ -38,7 +38,17 @@ from .decision import (
     Mode,
     Reason,
 )
-from .qp import INFINITY, ITER_WORD, SOLVED, STATUS_WORD, Projection
+from .osqp_api import (
+    INFINITY,
+    ITER_WORD,
+    SOLVED,
+    STATUS_WORD,
+    osqp_solve,
+    osqp_update_data_mat,
+    osqp_update_data_vec,
+    osqp_warm_start,
+)
+from .qp import Projection
 
 __all__ = [
     "MALFORMED",
@@ -65,15 +75,6 @@ _N_MODES = len(MODE_CODES)
 MALFORMED, OUTSIDE = -1, -2  # what decide leaves to its caller: a non-finite form; a state outside S
 
 _STEP_TOL = 1e-5  # SQP stop: W-norm step relative to the command, above OSQP's eps (1e-7) and its noise
-
-# OSQP's C API (osqp_api_functions.h); pointers as integers, OSQPInt is 32-bit (checked by filter.qp)
-_i32, _ptr = types.int32, types.intp
-_osqp_solve = types.ExternalFunction("osqp_solve", _i32(_ptr))
-_osqp_warm_start = types.ExternalFunction("osqp_warm_start", _i32(_ptr, _ptr, _ptr))
-_osqp_update_data_vec = types.ExternalFunction("osqp_update_data_vec", _i32(_ptr, _ptr, _ptr, _ptr))
-_osqp_update_data_mat = types.ExternalFunction(
-    "osqp_update_data_mat", _i32(_ptr, _ptr, _ptr, _i32, _ptr, _ptr, _i32)
-)
 
 
 @njit(cache=True)
@@ -353,7 +354,7 @@ def qp_solve(qp, lam, f, a, b, x0, y0, warm):
     m = f.shape[0]
     bounds[1, m] = min(b, INFINITY)
     lower = bounds[0].ctypes.data if state[1] != 0.0 else 0
-    error = _osqp_update_data_vec(handle, f.ctypes.data, lower, bounds[1].ctypes.data)
+    error = osqp_update_data_vec(handle, f.ctypes.data, lower, bounds[1].ctypes.data)
     state[1] = 0.0
     changed = lam != state[0]
     for i in range(m):
@@ -365,13 +366,13 @@ def qp_solve(qp, lam, f, a, b, x0, y0, warm):
         values = hess[2]
         for k in range(values.shape[0]):
             values[k] = hess[0, k] + lam * hess[1, k]
-        error = _osqp_update_data_mat(
+        error = osqp_update_data_mat(
             handle, values.ctypes.data, 0, values.shape[0], a.ctypes.data, row_index.ctypes.data, m
         )
     if warm and error == 0:  # after the updates: a matrix update rescales the stored iterate's problem
-        error = _osqp_warm_start(handle, x0.ctypes.data, y0.ctypes.data)
+        error = osqp_warm_start(handle, x0.ctypes.data, y0.ctypes.data)
     if error == 0:
-        error = _osqp_solve(handle)
+        error = osqp_solve(handle)
     if error != 0:
         state[0] = math.nan  # the solver's data is not what state says: send everything next time
         state[1] = 1.0

@@ -43,9 +43,10 @@ from .decision import (
     Mode,
     Reason,
 )
-from .design import Design, design
+from .design import Design
 from .kernels import MALFORMED, decide, record_decision, warm_up
-from .qp import SOLVED, Projection
+from .osqp_api import SOLVED
+from .qp import Projection
 
 __all__ = ["SafetyFilter"]
 
@@ -65,7 +66,7 @@ class SafetyFilter:
         """Design the filter of ``config``; ``solver_settings`` override OSQP's (see :mod:`filter.qp`)."""
         warm_up()  # compile or load the kernels now, not at the first control step
         self.config = config
-        self.design: Design = design(config)
+        self.design: Design = Design.from_config(config)
         d = self.design
         self._n, self._m = d.n, d.m
         self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma, config.barrier.robustness)

@@ -44,11 +44,11 @@ def resolve_config(path: str | Path) -> Path:
 
 
 def load_design(config: str | Path | Design) -> Design:
-    """The filter design of a config file (or the design itself)."""
-    from filter import SafetyFilter
+    """The filter design of a config file (or the design itself); no filter is built."""
+    from filter import Design
 
     if isinstance(config, str | Path):
-        return SafetyFilter.from_config(resolve_config(config)).design
+        return Design.load(resolve_config(config))
     return config
 
 

@@ -22,6 +22,7 @@ import argparse
 import csv
 import json
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -32,7 +33,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .base import ROOT, Policy
+from .base import Policy
 from .demos import PLANTS, DemoSpec, collect_demos, load_frames
 
 __all__ = [
@@ -52,7 +53,8 @@ log = logging.getLogger(__name__)
 POLICY_KINDS = ("act", "diffusion", "mlp")
 PROBES = 8  # probe states stored in training.json
 #: Where ``ensure_trained`` caches checkpoints: ``artifacts/policies/<sim>-<policy>/``.
-ARTIFACTS = ROOT / "artifacts" / "policies"
+ARTIFACTS = Path(os.environ.get("SAFETY_ARTIFACTS", "artifacts")) / "policies"
+"""Trained checkpoints: ``$SAFETY_ARTIFACTS/policies`` (default ``artifacts/`` in the working directory)."""
 
 
 @dataclass(frozen=True)

@@ -46,8 +46,8 @@ import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
 from filter import SafetyFilter
-from filter.client import SidecarProcess
 from filter.design import Design
+from filter.sidecar.process import SidecarProcess
 from policies import LEARNED, POLICY_NAMES, STRESS_POLICIES, Policy, make_policy
 from policies.base import ROOT, resolve_config
 from policies.demos import PLANTS

@@ -1,6 +1,6 @@
 """The Zenoh sidecar (``safety-filter serve CONFIG``): the safety filter as a service, one robot per process.
 
-Key expressions (:class:`filter.wire.Keys`), all under ``safety/<robot>/``:
+Key expressions (:class:`filter.sidecar.keys.Keys`), all under ``safety/<robot>/``:
 
 - ``filter`` — queryable, request/reply: a binary request in, a binary reply (or a JSON error reply) out;
 - ``state`` / ``cmd/raw`` — relay inputs (binary state and command messages); ``cmd/safe`` — relay output,
@@ -15,9 +15,9 @@ Key expressions (:class:`filter.wire.Keys`), all under ``safety/<robot>/``:
 ``receive: callback`` (default) handles every message in a direct Zenoh callback (``indirect=False``: no
 thread hop). The low-latency options: ``receive: poll``, one loop that busy-polls ring channels (it burns
 one core; run at most one busy-polling process per two cores), and ``low_latency: true``, Zenoh's
-low-latency transport (:func:`filter.zenoh_config.loopback_config`; the clients read the same setting).
-The hot path is compiled: decode (:func:`filter.wire.read_vectors`), decide
-(:meth:`filter.safety_filter.SafetyFilter.decide`), encode (:func:`filter.wire.encode_record`).
+low-latency transport (:func:`filter.sidecar.session.loopback_config`; the clients read the same setting).
+The hot path is compiled: decode (:func:`filter.sidecar.wire.read_vectors`), decide
+(:meth:`filter.safety_filter.SafetyFilter.decide`), encode (:func:`filter.sidecar.wire.encode_record`).
 Malformed input never stops the service: request/reply answers with an error reply, the relay raises an
 alarm, and neither ever applies an unfiltered command.
 """
@@ -31,8 +31,6 @@ import json
 import logging
 import os
 import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -41,17 +39,17 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import yaml
 import zenoh
-from pydantic import ValidationError
 from zenoh import handlers
 
+from filter import FilterConfig, Reason, SafetyFilter
+from filter.decision import R_CODE
+
 from . import wire
-from .config import ConfigError, FilterConfig, ServiceConfig, load_config
-from .decision import R_CODE, Reason
-from .safety_filter import SafetyFilter
-from .wire import VERSION, ErrorCode, Keys, Kind, Message, WireError, decode_message, encode_record
-from .zenoh_config import loopback_config, open_session
+from .config import ServiceConfig, configure, service_config
+from .keys import Keys
+from .session import loopback_config, open_session, session_config
+from .wire import VERSION, ErrorCode, Kind, Message, WireError, decode_message, encode_record
 
 log = logging.getLogger(__name__)
 
@@ -246,148 +244,34 @@ class SidecarCore:
             log.info("alarm %s cleared", name)
 
 
-# -- access control ---------------------------------------------------------------------------------
-
-_Rule = tuple[str, list[str], list[str]]  # (flow, messages, key suffixes under safety/<robot>/)
-
-# every authenticated role may see whether the sidecar is alive
-_SEE_SIDECAR: list[_Rule] = [
-    ("ingress", ["liveliness_query", "declare_liveliness_subscriber"], ["alive/sidecar"]),
-    ("egress", ["liveliness_token", "reply"], ["alive/sidecar"]),
-]
-_ROLE_RULES: dict[str, list[_Rule]] = {
-    # as seen by the sidecar: ingress = from that peer, egress = to it
-    "policy": [
-        ("ingress", ["put"], ["cmd/raw"]),
-        ("ingress", ["query"], ["filter", "design", "status"]),
-        ("ingress", ["liveliness_token"], ["alive/policy/**"]),
-        ("ingress", ["declare_subscriber"], ["status"]),
-        ("egress", ["declare_subscriber"], ["cmd/raw"]),
-        ("egress", ["declare_queryable", "reply"], ["filter", "design", "status"]),
-        ("egress", ["put"], ["status"]),
-        ("egress", ["declare_liveliness_subscriber"], ["alive/policy/**"]),
-        *_SEE_SIDECAR,
-    ],
-    "robot": [
-        ("ingress", ["put"], ["state"]),
-        ("ingress", ["declare_subscriber"], ["cmd/safe", "status"]),
-        ("ingress", ["query"], ["design", "status"]),
-        ("egress", ["declare_subscriber"], ["state"]),
-        ("egress", ["put"], ["cmd/safe", "status"]),
-        ("egress", ["declare_queryable", "reply"], ["design", "status"]),
-        *_SEE_SIDECAR,
-    ],
-    "monitor": [
-        ("ingress", ["declare_subscriber"], ["status"]),
-        ("ingress", ["query"], ["design", "status"]),
-        ("egress", ["put"], ["status"]),
-        ("egress", ["declare_queryable", "reply"], ["design", "status"]),
-        *_SEE_SIDECAR,
-    ],
-    # as seen by the robot driver: only the sidecar may put on cmd/safe
-    "sidecar": [
-        ("ingress", ["put"], ["cmd/safe"]),
-        ("ingress", ["declare_subscriber"], ["state"]),
-        ("egress", ["put"], ["state"]),
-        ("egress", ["declare_subscriber"], ["cmd/safe"]),
-        ("ingress", ["liveliness_token", "reply"], ["alive/sidecar"]),
-        ("egress", ["liveliness_query", "declare_liveliness_subscriber"], ["alive/sidecar"]),
-        ("ingress", ["declare_queryable", "reply"], ["design", "status"]),
-        ("egress", ["query"], ["design", "status"]),
-    ],
-}
-
-
-def _access_control(robot: str, identities: dict[str, list[str]]) -> dict:
-    """A default-deny Zenoh ``access_control`` granting each role's rules to its certificate common names."""
-    prefix = Keys(robot).prefix
-    rules, subjects, policies = [], [], []
-    for role, names in identities.items():
-        if not names:
-            continue
-        rule_ids = []
-        for i, (flow, messages, suffixes) in enumerate(_ROLE_RULES[role]):
-            rule_ids.append(f"{role}_{i}")
-            rules.append(
-                {
-                    "id": rule_ids[-1],
-                    "permission": "allow",
-                    "flows": [flow],
-                    "messages": messages,
-                    "key_exprs": [f"{prefix}/{s}" for s in suffixes],
-                }
-            )
-        subjects.append({"id": role, "cert_common_names": list(names)})
-        policies.append({"id": f"{role}_policy", "rules": rule_ids, "subjects": [role]})
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    }
-
-
-def access_control(service: ServiceConfig) -> dict:
-    """The sidecar's ACL: only ``policy_identities`` may put on ``cmd/raw``, query ``filter`` and hold
-    ``alive/policy/**``; only ``robot_identities`` may put on ``state`` and subscribe to ``cmd/safe``;
-    ``monitor_identities`` may read ``status``/``design``; nobody may put on ``cmd/safe``."""
-    return _access_control(
-        service.robot,
-        {
-            "policy": service.policy_identities,
-            "robot": service.robot_identities,
-            "monitor": service.monitor_identities,
-        },
-    )
-
-
-def driver_access_control(robot: str, sidecar_identities: list[str]) -> dict:
-    """The robot driver's own ACL: only ``sidecar_identities`` may put on ``cmd/safe`` (and see its state)."""
-    return _access_control(robot, {"sidecar": sidecar_identities})
-
-
-def session_config(service: ServiceConfig, base_dir: Path | None = None) -> zenoh.Config:
-    """The sidecar's Zenoh config: loopback endpoints, lease, and mTLS + ACL when ``tls`` is set."""
-    tls = None if service.tls is None else service.tls.relative_to(base_dir or Path.cwd())
-    return loopback_config(
-        []
-        if service.mode == "client"
-        else service.listen,  # a client reaches the fleet router, listens nowhere
-        service.connect,
-        service.mode,
-        tls=tls,
-        access_control=None if tls is None else access_control(service),
-        lease_ms=int(service.lease * 1000),
-        low_latency=service.low_latency,
-        allow_non_loopback=service.allow_non_loopback,
-    )
-
-
 # -- the Zenoh side -------------------------------------------------------------------------------
 
 
 class Sidecar:
     """One robot's sidecar: a Zenoh session around a :class:`SidecarCore`; :meth:`run` serves."""
 
-    def __init__(self, config: FilterConfig, safety_filter: SafetyFilter | None = None):
+    def __init__(
+        self,
+        config: FilterConfig,
+        service: ServiceConfig | None = None,
+        safety_filter: SafetyFilter | None = None,
+    ):
         self.config = config
-        self.service = config.service
-        self.core = SidecarCore(safety_filter or SafetyFilter(config), config.service)
+        self.service = service_config(config) if service is None else service
+        self.core = SidecarCore(safety_filter or SafetyFilter(config), self.service)
         self.keys = self.core.keys
         self._design_json = json.dumps(self.core.filter.design.to_dict()).encode()
         self._safe_pub: zenoh.Publisher | None = None
 
     def run(self, stop: threading.Event) -> None:
         """Open the session, declare everything, serve until ``stop`` is set, then close cleanly."""
-        base_dir = Path(self.config.source).parent if self.config.source else None
         poll = self.service.receive == "poll"
 
         def handler(fn: Callable) -> handlers.RingChannel | handlers.Callback:
             return handlers.RingChannel(64) if poll else handlers.Callback(fn, indirect=False)
 
         with open_session(
-            session_config(self.service, base_dir), allow_non_loopback=self.service.allow_non_loopback
+            session_config(self.service), allow_non_loopback=self.service.allow_non_loopback
         ) as s:
             k = self.keys
             self._safe_pub = s.declare_publisher(
@@ -542,52 +426,6 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="INFO", help="Python logging level (default INFO)")
 
 
-_OVERRIDES = {  # command-line dest -> ServiceConfig field
-    "robot": "robot",
-    "zenoh_mode": "mode",
-    "listen": "listen",
-    "connect": "connect",
-    "receive": "receive",
-    "low_latency": "low_latency",
-    "deadline": "deadline",
-}
-
-
-def configure(args: argparse.Namespace) -> FilterConfig:
-    """The config named by ``args`` with the service overrides applied (validated again)."""
-    cfg = load_config(args.config)
-    service = cfg.service.model_dump()
-    if getattr(args, "service", None) is not None:
-        service = load_service_profile(args.service).model_dump()
-    for dest, field in _OVERRIDES.items():
-        value = getattr(args, dest, None)
-        if value is not None:
-            service[field] = value
-    return cfg.model_copy(update={"service": _validated(service, "command-line service settings")})
-
-
-def load_service_profile(path: Path) -> ServiceConfig:
-    """A ``service:`` block from its own YAML file; relative TLS paths start at that file's directory."""
-    try:
-        raw = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError) as e:
-        raise ConfigError(f"cannot read service profile {path}: {e}") from e
-    service = _validated(raw.get("service", raw) if isinstance(raw, dict) else raw, str(path))
-    if service.tls is not None:
-        service = service.model_copy(update={"tls": service.tls.relative_to(Path(path).resolve().parent)})
-    return service
-
-
-def _validated(block, source: str) -> ServiceConfig:
-    try:
-        return ServiceConfig.model_validate(block)
-    except ValidationError as e:
-        problems = "; ".join(
-            f"{'.'.join(map(str, err['loc'])) or 'service'}: {err['msg']}" for err in e.errors()
-        )
-        raise ConfigError(f"{source}: invalid service: {problems}") from None
-
-
 def run_until_signal(sidecar: Sidecar, log_level: str) -> int:
     """Serve ``sidecar`` in this (main) thread until SIGINT/SIGTERM; 0 on a clean stop."""
     logging.basicConfig(format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -603,35 +441,10 @@ def serve_main(args: argparse.Namespace) -> int:
     """``safety-filter serve``: run the sidecar until SIGINT/SIGTERM; 0 on a clean stop, 1 if it cannot
     start."""
     try:
-        return run_until_signal(Sidecar(configure(args)), args.log_level)
+        return run_until_signal(Sidecar(*configure(args)), args.log_level)
     except zenoh.ZError as e:  # e.g. client mode with no router up
         log.error("cannot start the sidecar: %s", e)
         return 1
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def spawn(*args: str | Path, module: str = "filter.service") -> subprocess.Popen:
-    """Start ``python -m <module> ARGS…`` (a sidecar: ``spawn(CONFIG, "--listen", EP)``); stop it with
-    :func:`stop_process`."""
-    return subprocess.Popen([sys.executable, "-m", module, *map(str, args)])
-
-
-def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
-    """Terminate ``proc`` (SIGTERM), wait up to ``timeout`` s, then kill it; returns its exit code."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            return proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            log.warning("pid %d ignored SIGTERM; killing it", proc.pid)
-            proc.kill()
-    return proc.wait(timeout)
 
 
 def router_main(listen: list[str]) -> int:
@@ -645,12 +458,12 @@ def router_main(listen: list[str]) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m filter.service CONFIG [options]`` (the sidecar), or ``… --router ENDPOINT…``."""
+    """``python -m filter.sidecar.service CONFIG [options]`` (the sidecar), or ``… --router ENDPOINT…``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--router"]:
         return router_main(argv[1:])
     parser = argparse.ArgumentParser(
-        prog="python -m filter.service", description="Run the safety-filter sidecar."
+        prog="python -m filter.sidecar.service", description="Run the safety-filter sidecar."
     )
     add_serve_arguments(parser)
     return serve_main(parser.parse_args(argv))

@@ -10,14 +10,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from filter import SafetyFilter
-from filter.wire import (
+from filter.sidecar.keys import Keys
+from filter.sidecar.wire import (
     HEADER_SIZE,
     MODES,
     REASONS,
     REPLY_HEADER_SIZE,
     VERSION,
     ErrorCode,
-    Keys,
     Kind,
     Message,
     Reply,

@@ -5,9 +5,9 @@ import json
 import pytest
 from pydantic import ValidationError
 
-from filter.config import ServiceConfig
-from filter.service import access_control, load_service_profile
-from filter.zenoh_config import EndpointError, check_config, is_loopback_endpoint, loopback_config
+from filter.sidecar.acl import access_control
+from filter.sidecar.config import EndpointError, ServiceConfig, is_loopback_endpoint, load_service_profile
+from filter.sidecar.session import check_config, loopback_config
 
 TLS = {"ca": "ca.pem", "cert": "s.pem", "key": "s.key"}
 

@@ -8,8 +8,16 @@ import numpy as np
 import pytest
 
 from filter import Mode, Reason, SafetyFilter, load_config
-from filter.service import SidecarCore
-from filter.wire import ErrorCode, WireError, decode_reply, encode_command, encode_request, encode_state
+from filter.sidecar.config import service_config
+from filter.sidecar.service import SidecarCore
+from filter.sidecar.wire import (
+    ErrorCode,
+    WireError,
+    decode_reply,
+    encode_command,
+    encode_request,
+    encode_state,
+)
 
 X = [0.0, 0.0, 0.05, 0.0]
 U = [1.0]
@@ -38,7 +46,7 @@ def clock():
 
 @pytest.fixture
 def core(cfg, clock):
-    c = SidecarCore(SafetyFilter(cfg), cfg.service, clock)
+    c = SidecarCore(SafetyFilter(cfg), service_config(cfg), clock)
     c.on_policy_token("safety/cartpole/alive/policy/p1", True)
     return c
 
@@ -68,7 +76,7 @@ def test_malformed_request_is_an_error_reply_and_the_filter_is_untouched(core):
 
 
 def test_stale_command_falls_back_within_one_deadline(core, clock, cfg):
-    deadline = cfg.service.deadline
+    deadline = service_config(cfg).deadline
     core.on_command(encode_command(1, 0, U))
     clock.advance(0.9 * deadline)
     assert relay(core).mode is Mode.PASS
@@ -105,10 +113,10 @@ def test_one_of_two_policy_tokens_lost_is_not_policy_lost(core):
 
 
 def test_without_a_token_commands_are_refused_unless_not_required(cfg, clock):
-    strict = SidecarCore(SafetyFilter(cfg), cfg.service, clock)
+    strict = SidecarCore(SafetyFilter(cfg), service_config(cfg), clock)
     strict.on_command(encode_command(1, 0, U))
     assert relay(strict).reason is Reason.POLICY_LOST
-    lax_service = cfg.service.model_copy(update={"require_policy_token": False})
+    lax_service = service_config(cfg).model_copy(update={"require_policy_token": False})
     lax = SidecarCore(SafetyFilter(cfg), lax_service, clock)
     lax.on_command(encode_command(1, 0, U))
     assert relay(lax).mode is Mode.PASS
@@ -142,7 +150,7 @@ def test_no_state_alarm_after_the_deadline(core, clock, cfg):
     core.tick()
     assert "no_state" not in core.status()["alarms"]  # the relay is not in use yet
     relay(core)
-    clock.advance(2 * cfg.service.deadline)
+    clock.advance(2 * service_config(cfg).deadline)
     core.tick()
     assert "no_state" in core.status()["alarms"]
     relay(core)
@@ -161,13 +169,15 @@ def test_status_is_json(core):
 
 _CODEC_SIGNATURES = """
 import sys
-from filter import SafetyFilter, load_config, wire
-from filter.service import SidecarCore
-from filter.wire import encode_command, encode_request, encode_state
+from filter import SafetyFilter, load_config
+from filter.sidecar import wire
+from filter.sidecar.config import service_config
+from filter.sidecar.service import SidecarCore
+from filter.sidecar.wire import encode_command, encode_request, encode_state
 def signatures():
     return {k.__name__: len(k.signatures) for k in (wire.read_vectors, wire._reply_bytes)}
 cfg = load_config(sys.argv[1])
-core = SidecarCore(SafetyFilter(cfg), cfg.service)
+core = SidecarCore(SafetyFilter(cfg), service_config(cfg))
 print(signatures())  # warmed up at construction
 n, m = core.n, core.m
 core.on_policy_token("safety/x/alive/policy/p", True)

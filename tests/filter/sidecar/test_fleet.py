@@ -6,8 +6,9 @@ import time
 import pytest
 
 from filter import load_config
-from filter.client import SafetyFilterClient
-from filter.service import free_port, spawn, stop_process
+from filter.sidecar.client import SafetyFilterClient
+from filter.sidecar.config import service_config, with_service
+from filter.sidecar.process import free_port, spawn, stop_process
 
 CONFIG = "configs/cartpole.yaml"
 X, U = [0.0, 0.0, 0.05, 0.0], [1.0]
@@ -16,7 +17,7 @@ ROBOTS = ("alpha", "beta")
 
 def as_robot(name, mode="peer"):
     cfg = load_config(CONFIG)
-    return cfg.model_copy(update={"service": cfg.service.model_copy(update={"robot": name, "mode": mode})})
+    return with_service(cfg, service_config(cfg).model_copy(update={"robot": name, "mode": mode}))
 
 
 def wait_for_port(endpoint, seconds=30.0):

@@ -14,10 +14,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from filter import SafetyFilter, load_config
-from filter.cli import build_parser
-from filter.client import RequestRefused, SafetyFilterClient, SidecarProcess
-from filter.ping import format_result, measure, sample_inputs
-from filter.wire import ErrorCode, WireError, encode_request
+from filter.sidecar.cli import build_parser
+from filter.sidecar.client import RequestRefused, SafetyFilterClient
+from filter.sidecar.config import service_config, with_service
+from filter.sidecar.ping import format_result, measure, sample_inputs
+from filter.sidecar.process import SidecarProcess
+from filter.sidecar.wire import ErrorCode, WireError, encode_request
 
 CONFIG = "configs/cartpole.yaml"
 X, U = [0.0, 0.0, 0.05, 0.0], [1.0]
@@ -50,9 +52,9 @@ def raw_request(client, payload: bytes) -> tuple[bool, bytes]:
 @pytest.mark.parametrize(("receive", "low_latency"), [("callback", False), ("poll", False), ("poll", True)])
 def test_remote_decisions_equal_the_in_process_filter(cfg, receive, low_latency):
     served = start("--receive", receive, *(["--low-latency"] if low_latency else []))
-    service = cfg.service.model_copy(update={"low_latency": low_latency})
+    service = service_config(cfg).model_copy(update={"low_latency": low_latency})
     try:
-        with SafetyFilterClient(cfg.model_copy(update={"service": service}), served.endpoint) as client:
+        with SafetyFilterClient(with_service(cfg, service), served.endpoint) as client:
             assert client.status()["low_latency"] is low_latency
             reference = SafetyFilter(cfg)
             modes = set()

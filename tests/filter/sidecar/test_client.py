@@ -2,8 +2,8 @@
 
 import pytest
 
-from filter.client import RobotLink, SafetyFilterClient, SidecarUnavailable
-from filter.service import free_port
+from filter.sidecar.client import RobotLink, SafetyFilterClient, SidecarUnavailable
+from filter.sidecar.process import free_port
 
 CONFIG = "configs/cartpole.yaml"
 

@@ -1,11 +1,12 @@
 """Certificates for the secure (mTLS) profile: one private CA and one certificate per identity.
 
-``python -m filter.tls configs/secure/certs sidecar policy robot monitor`` writes ``ca.pem``/``ca.key`` and
-``<name>.pem``/``<name>.key`` for each name (ECDSA P-256, PKCS#8 PEM, keys mode 0600). The certificate's
-common name is the identity the sidecar's access-control list matches (``cert_common_names``). Every
-certificate carries the SANs ``IP:127.0.0.1``, ``IP:::1`` and ``DNS:localhost`` and both TLS usages, so any
-identity can listen or connect on loopback. An existing CA in the directory is reused, so identities can
-be added later; private keys never belong in git.
+``python -m filter.sidecar.tls configs/secure/certs sidecar policy robot monitor`` writes ``ca.pem``,
+``ca.key`` and ``<name>.pem``, ``<name>.key`` for each name (ECDSA P-256, PKCS#8 PEM, keys mode 0600). The
+certificate's common name is the identity the sidecar's access-control list matches
+(``cert_common_names``). Every certificate carries the SANs ``IP:127.0.0.1``, ``IP:::1`` and
+``DNS:localhost`` and both TLS usages, so any identity can listen or connect on loopback. An existing CA in
+the directory is reused, so identities can be added later; private keys never belong in git. Needs the
+``secure`` extra (cryptography); the rest of the sidecar does not.
 """
 
 from __future__ import annotations
@@ -18,15 +19,20 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+try:
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+except ImportError as e:  # the core install has no cryptography: only issuing certificates needs it
+    raise ImportError(
+        "issuing certificates for the secure profile needs the 'secure' extra: "
+        "pip install 'lqr-safety-filter[secure]'"
+    ) from e
 
-from filter.zenoh_config import TlsFiles
+from .config import CA_NAME, TlsFiles
 
 log = logging.getLogger(__name__)
-CA_NAME = "ca"
 
 
 def _name(common_name: str) -> x509.Name:
@@ -117,18 +123,8 @@ def issue(out_dir: str | Path, common_name: str, *, days: int = 365) -> TlsFiles
     return files
 
 
-def identity(cert_dir: str | Path, common_name: str) -> TlsFiles:
-    """The files ``issue`` wrote for ``common_name`` in ``cert_dir`` (not checked for existence)."""
-    cert_dir = Path(cert_dir)
-    return TlsFiles(
-        ca=cert_dir / f"{CA_NAME}.pem",
-        cert=cert_dir / f"{common_name}.pem",
-        key=cert_dir / f"{common_name}.key",
-    )
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m filter.tls", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m filter.sidecar.tls", description=__doc__.splitlines()[0])
     parser.add_argument("out_dir", type=Path, help="directory for ca.pem/ca.key and <name>.pem/<name>.key")
     parser.add_argument(
         "names", nargs="+", help="certificate common names (identities), e.g. sidecar policy robot"

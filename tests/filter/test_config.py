@@ -9,7 +9,7 @@ import yaml
 
 from filter import ConfigError, load_config
 from filter.cli import main as cli_main
-from filter.design import design
+from filter.design import Design
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 CARTPOLE = CONFIGS / "cartpole.yaml"
@@ -31,7 +31,7 @@ def test_bryson_weights():
 
 
 def test_cartpole_design_is_stable_and_bounded_by_a_limit():
-    d = design(load_config(CARTPOLE))
+    d = Design.from_config(load_config(CARTPOLE))
     assert d.spectral_radius < 1
     assert d.ctrb_rank == 4
     assert d.level.c > 0 and d.level.c == pytest.approx(0.95 * d.level.c_max)
@@ -98,7 +98,7 @@ def test_matrix_model_and_model_file(tmp_path):
     np.testing.assert_allclose(by_file.matrices()[0], A)
     assert by_file.x_goal == [0, 0, 0, 0]
     by_matrix = load_config(_write(tmp_path, model={"kind": "matrices", "A": A.tolist(), "B": B.tolist()}))
-    np.testing.assert_allclose(design(by_matrix).K, design(load_config(CARTPOLE)).K)
+    np.testing.assert_allclose(Design.from_config(by_matrix).K, Design.from_config(load_config(CARTPOLE)).K)
     with pytest.raises(ConfigError, match="model.path"):
         load_config(_write(tmp_path, model={"kind": "file", "path": "nowhere.json"}))
 

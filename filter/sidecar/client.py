@@ -20,12 +20,14 @@ from pathlib import Path
 import zenoh
 from zenoh import handlers
 
-from .config import FilterConfig, ServiceConfig, load_config
-from .decision import Decision
-from .service import driver_access_control, free_port, spawn, stop_process
+from filter import Decision, FilterConfig, load_config
+
+from .acl import driver_access_control
+from .config import ServiceConfig, TlsFiles, service_config
+from .keys import Keys
+from .session import loopback_config, open_session
 from .wire import (
     ErrorCode,
-    Keys,
     Reply,
     WireError,
     decode_reply,
@@ -33,7 +35,6 @@ from .wire import (
     encode_request,
     encode_state,
 )
-from .zenoh_config import TlsFiles, loopback_config, open_session
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +47,7 @@ class SidecarUnavailable(ConnectionError):
 
 
 class RequestRefused(RuntimeError):
-    """The sidecar refused a request; ``error`` is its :class:`~filter.wire.WireError` (code + message)."""
+    """The sidecar refused a request; ``error`` is its :class:`~filter.sidecar.wire.WireError`."""
 
     def __init__(self, error: WireError):
         super().__init__(
@@ -219,7 +220,7 @@ class RobotLink(_Link):
     with a busy-polling sidecar on a two-core machine.
     With ``tls`` and ``sidecar_identities`` (certificate common names) the link enforces, in its own Zenoh
     config, that only those identities may put on ``…/cmd/safe``
-    (:func:`filter.service.driver_access_control`): what a deployment's robot driver must do too."""
+    (:func:`filter.sidecar.acl.driver_access_control`): what a deployment's robot driver must do too."""
 
     def __init__(
         self,
@@ -289,46 +290,6 @@ class RobotLink(_Link):
         return sample.payload.to_bytes()
 
 
-class SidecarProcess:
-    """``safety-filter serve CONFIG ARGS…`` as a subprocess listening on ``endpoint`` (default: a free
-    loopback port), with a connected :class:`SafetyFilterClient` (``.client``); as a context manager it
-    stops both, the process by its PID. :meth:`close` returns the process's exit code (0: clean)."""
-
-    def __init__(
-        self,
-        config: str | Path,
-        *args: str,
-        endpoint: str | None = None,
-        tls: TlsFiles | None = None,
-        timeout: float = 5.0,
-        wait: float = 60.0,
-    ):
-        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-        self.process = spawn("serve", config, "--listen", self.endpoint, *args, module="filter.cli")
-        try:
-            self.client = SafetyFilterClient(config, self.endpoint, tls=tls, timeout=timeout)
-            try:
-                self.client.wait(wait)
-            except BaseException:
-                self.client.close()
-                raise
-        except BaseException:
-            stop_process(self.process)
-            raise
-
-    def close(self) -> int:
-        self.client.close()
-        return stop_process(self.process)
-
-    def __enter__(self) -> SidecarProcess:
-        return self
-
-    def __exit__(self, *_exc) -> None:
-        code = self.close()
-        if code != 0:
-            log.warning("sidecar pid %d exited with %d", self.process.pid, code)
-
-
 def _resolve(config_or_robot: FilterConfig | str | Path) -> tuple[ServiceConfig, tuple[int, int] | None]:
     if isinstance(config_or_robot, FilterConfig):
         cfg = config_or_robot
@@ -336,7 +297,7 @@ def _resolve(config_or_robot: FilterConfig | str | Path) -> tuple[ServiceConfig,
         cfg = load_config(config_or_robot)
     else:
         return ServiceConfig(robot=str(config_or_robot), listen=[DEFAULT_ENDPOINT]), None
-    return cfg.service, (len(cfg.states), len(cfg.inputs))
+    return service_config(cfg), (len(cfg.states), len(cfg.inputs))
 
 
 def _first_ok(replies, unreachable) -> bytes:
@@ -351,4 +312,4 @@ def _first_ok(replies, unreachable) -> bytes:
     raise SidecarUnavailable(unreachable("(no reply)"))
 
 
-__all__ = ["RequestRefused", "RobotLink", "SafetyFilterClient", "SidecarProcess", "SidecarUnavailable"]
+__all__ = ["RequestRefused", "RobotLink", "SafetyFilterClient", "SidecarUnavailable"]

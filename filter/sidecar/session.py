@@ -8,81 +8,19 @@ always written, even when empty.
 
 from __future__ import annotations
 
-import ipaddress
 import json
-import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import zenoh
-from pydantic import BaseModel, ConfigDict
+
+from .acl import access_control
+from .config import EndpointError, ServiceConfig, TlsFiles, check_endpoints
+
+__all__ = ["MODES", "check_config", "loopback_config", "open_session", "session_config"]
 
 MODES = ("peer", "client", "router")
-_ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9-]+)/(?P<host>\[[0-9A-Fa-f:.]+\]|[^:/\[\]]+):(?P<port>\d{1,5})$")
-_LOOPBACK_PROTOCOLS = ("tcp", "tls")
-
-
-class EndpointError(ValueError):
-    """An endpoint that is malformed, or not loopback while non-loopback endpoints are not allowed."""
-
-
-class TlsFiles(BaseModel):
-    """PEM files of one mTLS identity: the CA that signs every identity, and this identity's cert and key."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    ca: Path
-    cert: Path
-    key: Path
-
-    def relative_to(self, base: Path) -> TlsFiles:
-        """The same files with relative paths taken from ``base`` (e.g. the YAML file's directory)."""
-        return TlsFiles(**{name: Path(base) / getattr(self, name) for name in ("ca", "cert", "key")})
-
-    def check(self) -> None:
-        """Raise FileNotFoundError naming the first missing file."""
-        for name in ("ca", "cert", "key"):
-            path = Path(getattr(self, name))
-            if not path.is_file():
-                raise FileNotFoundError(
-                    f"TLS {name} file not found: {path} (generate with: python -m filter.tls)"
-                )
-
-
-def parse_endpoint(endpoint: str) -> tuple[str, str, int]:
-    """Split ``proto/host:port`` into (proto, unbracketed host, port); EndpointError if malformed."""
-    match = _ENDPOINT.match(endpoint)
-    if match is None:
-        raise EndpointError(
-            f"malformed Zenoh endpoint {endpoint!r}: expected proto/host:port, e.g. tcp/127.0.0.1:7447"
-        )
-    port = int(match["port"])
-    if port > 65535:
-        raise EndpointError(f"port out of range in endpoint {endpoint!r}")
-    return match["proto"], match["host"].strip("[]"), port
-
-
-def is_loopback_endpoint(endpoint: str) -> bool:
-    """True for ``tcp/`` or ``tls/`` endpoints on a loopback IP literal; host names do not count."""
-    try:
-        proto, host, _ = parse_endpoint(endpoint)
-        return proto in _LOOPBACK_PROTOCOLS and ipaddress.ip_address(host).is_loopback
-    except (EndpointError, ValueError):
-        return False
-
-
-def check_endpoints(endpoints: Iterable[str], *, allow_non_loopback: bool = False) -> list[str]:
-    """Return the endpoints as a list; raise EndpointError for a malformed one or a non-loopback one."""
-    checked = []
-    for endpoint in endpoints:
-        parse_endpoint(endpoint)
-        if not allow_non_loopback and not is_loopback_endpoint(endpoint):
-            raise EndpointError(
-                f"endpoint {endpoint!r} is not loopback (tcp/ or tls/ on 127.0.0.1 or [::1]); "
-                "set allow_non_loopback to use it"
-            )
-        checked.append(endpoint)
-    return checked
 
 
 def loopback_config(
@@ -100,7 +38,7 @@ def loopback_config(
     """Build a Zenoh config with explicit mode, no multicast scouting, no gossip, and checked endpoints.
 
     ``tls`` turns on mutual TLS with one identity for both listening and connecting (endpoints must then be
-    ``tls/``). ``access_control`` is the Zenoh ``access_control`` object (see ``filter.service.build_acl``).
+    ``tls/``). ``access_control`` is the Zenoh ``access_control`` object (:mod:`filter.sidecar.acl`).
     ``lease_ms`` bounds how long a hung peer goes unnoticed (both sides should use the same value);
     ``retry_ms`` = (first, max) reconnect period in ms. ``low_latency`` selects Zenoh's low-latency unicast
     transport with QoS off (each put is written to the link by the calling thread, without the transmit
@@ -168,3 +106,20 @@ def open_session(config: zenoh.Config, *, allow_non_loopback: bool = False) -> z
     """Check the config and open a session; close it (``with``), or the process hangs at exit."""
     check_config(config, allow_non_loopback=allow_non_loopback)
     return zenoh.open(config)
+
+
+def session_config(service: ServiceConfig) -> zenoh.Config:
+    """The sidecar's Zenoh config: loopback endpoints, lease, and mTLS + ACL when ``tls`` is set."""
+    tls = service.tls
+    return loopback_config(
+        []
+        if service.mode == "client"
+        else service.listen,  # a client reaches the fleet router, listens nowhere
+        service.connect,
+        service.mode,
+        tls=tls,
+        access_control=None if tls is None else access_control(service),
+        lease_ms=int(service.lease * 1000),
+        low_latency=service.low_latency,
+        allow_non_loopback=service.allow_non_loopback,
+    )

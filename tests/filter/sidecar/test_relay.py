@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 
 from filter import Mode, Reason, SafetyFilter, load_config
-from filter.client import RobotLink, SafetyFilterClient, SidecarUnavailable
-from filter.service import free_port, spawn, stop_process
+from filter.sidecar.client import RobotLink, SafetyFilterClient, SidecarUnavailable
+from filter.sidecar.config import service_config
+from filter.sidecar.process import free_port, spawn, stop_process
 
 CONFIG = "configs/cartpole.yaml"
 X, U = [0.0, 0.0, 0.05, 0.0], [1.0]
 POLICY = """
 import sys, time
-from filter.client import SafetyFilterClient
+from filter.sidecar.client import SafetyFilterClient
 with SafetyFilterClient(sys.argv[1], sys.argv[2]) as c:
     while True:
         c.send_command([1.0])
@@ -87,7 +88,7 @@ def test_busy_polling_robot_link_gets_the_same_answers(relay):
 
 def test_stale_command_is_replaced_by_lqr(relay):
     policy, robot = relay
-    deadline = load_config(CONFIG).service.deadline
+    deadline = service_config(load_config(CONFIG)).deadline
     until(robot, lambda d: d.mode is Mode.PASS, policy)
     time.sleep(max(10 * deadline, 0.5))  # no command since (with room for a late delivery on a busy machine)
     d = step(robot)

@@ -1,6 +1,6 @@
 """Soak test of the sidecar: a subprocess served at 1 kHz for 10 minutes, RSS at start and end.
 
-    python -m filter.soak configs/cartpole.yaml [--seconds 600] [--rate 1000] [--mode relay|request]
+    python -m filter.sidecar.soak configs/cartpole.yaml [--seconds 600] [--rate 1000] [--mode relay|request]
                            [--receive callback|poll] [--low-latency] [--robot-busy-poll]
                            [--report 60] [--json PATH]
 
@@ -18,9 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from filter.config import load_config
-from filter.ping import Target, paced, stats
-from filter.service import free_port, spawn, stop_process
+from filter import load_config
+
+from .config import service_config, with_service
+from .ping import Target, paced, stats
+from .process import free_port, spawn, stop_process
 
 DEADLINE_US = 2000.0
 
@@ -51,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     cfg = load_config(args.config)
-    cfg = cfg.model_copy(update={"service": cfg.service.model_copy(update={"low_latency": args.low_latency})})
+    cfg = with_service(cfg, service_config(cfg).model_copy(update={"low_latency": args.low_latency}))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     serve_args = ["--listen", endpoint, "--receive", args.receive, "--log-level", "ERROR"]
     proc = spawn(args.config, *serve_args, *(["--low-latency"] if args.low_latency else []))

@@ -7,11 +7,13 @@ import pytest
 import yaml
 
 from filter import Mode, Reason
-from filter.client import RobotLink, SafetyFilterClient, SidecarProcess, SidecarUnavailable
-from filter.service import free_port, load_service_profile
-from filter.tls import identity, issue
-from filter.wire import Keys, encode_request
-from filter.zenoh_config import loopback_config, open_session
+from filter.sidecar.client import RobotLink, SafetyFilterClient, SidecarUnavailable
+from filter.sidecar.config import identity, load_service_profile
+from filter.sidecar.keys import Keys
+from filter.sidecar.process import SidecarProcess, free_port
+from filter.sidecar.session import loopback_config, open_session
+from filter.sidecar.tls import issue
+from filter.sidecar.wire import encode_request
 
 CONFIG = "configs/cartpole.yaml"
 PROFILE = "configs/secure/cartpole-service.yaml"

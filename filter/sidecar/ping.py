@@ -30,11 +30,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from filter import Design, FilterConfig
+
 from .client import RobotLink, SafetyFilterClient, SidecarUnavailable
-from .config import FilterConfig, ServiceConfig
-from .design import Design, design
-from .service import Sidecar, add_serve_arguments, configure, free_port, run_until_signal, spawn, stop_process
-from .tls import identity
+from .config import ServiceConfig, configure, identity, with_service
+from .process import free_port, spawn, stop_process
+from .service import Sidecar, add_serve_arguments, run_until_signal
 from .wire import encode_reply
 
 log = logging.getLogger(__name__)
@@ -46,8 +47,8 @@ _WARMUP = 200
 class EchoSidecar(Sidecar):
     """The sidecar without the filter: same session, entities and loop; replies are a fixed template."""
 
-    def __init__(self, config: FilterConfig):
-        super().__init__(config)
+    def __init__(self, config: FilterConfig, service: ServiceConfig | None = None):
+        super().__init__(config, service)
         d = self.core.filter.design
         self._template = encode_reply(0, 0, self.core.filter.filter(d.x_goal, d.u_goal))
 
@@ -127,7 +128,7 @@ class Target:
                 self.client.close()  # an open session left behind hangs the interpreter at exit
                 raise
         self.mode, self.timeout = mode, timeout
-        self.inputs = sample_inputs(design(cfg))
+        self.inputs = sample_inputs(Design.from_config(cfg))
 
     def wait(self, timeout: float) -> None:
         self.client.wait(timeout)
@@ -163,8 +164,8 @@ class Target:
 
 def measure(args: argparse.Namespace) -> dict:
     """Interleaved sidecar/echo measurement; returns the summary (also printed by :func:`ping_main`)."""
-    cfg = configure(args)
-    service = cfg.service
+    cfg, service = configure(args)
+    cfg = with_service(cfg, service)
     endpoint = args.endpoint or (service.listen or service.connect)[0]
     tls = robot_tls = None
     if endpoint.startswith("tls/"):
@@ -191,10 +192,10 @@ def measure(args: argparse.Namespace) -> dict:
             lease=service.lease,
             low_latency=service.low_latency,
         )
-        echo_cfg = cfg.model_copy(update={"service": echo_service})
+        echo_cfg = with_service(cfg, echo_service)
         echo_args = ["--listen", echo_ep, "--receive", receive, "--log-level", "ERROR"]
         echo_args += ["--low-latency"] if service.low_latency else []
-        echo_proc = spawn("--echo", args.config, *echo_args, module="filter.ping")
+        echo_proc = spawn("--echo", args.config, *echo_args, module="filter.sidecar.ping")
         targets["echo"] = Target(echo_cfg, echo_ep, args.mode, timeout, busy_poll=args.robot_busy_poll)
         targets["echo"].wait(args.wait)
         for t in targets.values():
@@ -308,19 +309,21 @@ def ping_main(args: argparse.Namespace) -> int:
 
 
 def echo_main(args: argparse.Namespace) -> int:
-    """The echo process (``python -m filter.ping --echo CONFIG --listen EP --receive MODE``)."""
-    cfg = configure(args)
-    service = cfg.service.model_copy(update={"robot": cfg.service.robot + ECHO_SUFFIX})
-    return run_until_signal(EchoSidecar(cfg.model_copy(update={"service": service})), args.log_level)
+    """The echo process (``python -m filter.sidecar.ping --echo CONFIG --listen EP --receive MODE``)."""
+    cfg, service = configure(args)
+    service = service.model_copy(update={"robot": service.robot + ECHO_SUFFIX})
+    return run_until_signal(EchoSidecar(cfg, service), args.log_level)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--echo"]:
-        parser = argparse.ArgumentParser(prog="python -m filter.ping --echo")
+        parser = argparse.ArgumentParser(prog="python -m filter.sidecar.ping --echo")
         add_serve_arguments(parser)
         return echo_main(parser.parse_args(argv[1:]))
-    parser = argparse.ArgumentParser(prog="python -m filter.ping", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m filter.sidecar.ping", description=__doc__.splitlines()[0]
+    )
     add_ping_arguments(parser)
     return ping_main(parser.parse_args(argv))
 
