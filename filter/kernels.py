@@ -38,6 +38,44 @@ from .decision import (
     Mode,
     Reason,
 )
+from .layout import (
+    F_DEVIATION,
+    F_FREE,
+    F_LQR_NEXT,
+    F_NEXT,
+    F_VALUE,
+    FORMS,
+    M_HAS_PREVIOUS,
+    M_LATCHED,
+    M_PREVIOUS,
+    M_STREAK,
+    P_BAND,
+    P_DECAY,
+    P_HYSTERESIS,
+    P_LAMBDA_CAP,
+    P_LEVEL,
+    P_REFINEMENTS,
+    P_SIZE,
+    P_THRESHOLD2,
+    QP_BOUNDS,
+    QP_HANDLE,
+    QP_HESSIAN,
+    QP_INFO,
+    QP_ROW_INDEX,
+    QP_STATE,
+    QP_X,
+    QP_Y,
+    S_BOX_CHANGED,
+    S_LAMBDA,
+    S_ROW,
+    W_DUAL,
+    W_LINEAR,
+    W_POINT,
+    W_RESIDUAL,
+    W_ROW,
+    W_ROWS,
+    W_WEIGHTED,
+)
 from .osqp_api import (
     INFINITY,
     ITER_WORD,
@@ -152,8 +190,8 @@ def step_forms(M: np.ndarray, z_goal: np.ndarray, x: np.ndarray, u: np.ndarray, 
         for j in range(N):
             acc += M[i, j] * z[j]
         y[i] = acc
-    f = np.zeros(5)
-    for k in range(5):
+    f = np.zeros(FORMS)
+    for k in range(FORMS):
         for j in range(N):
             f[k] += y[k * N + j] * z[j]
     inside = True
@@ -161,8 +199,8 @@ def step_forms(M: np.ndarray, z_goal: np.ndarray, x: np.ndarray, u: np.ndarray, 
     for j in range(m):
         if not (lo[j] <= u[j] <= hi[j]):
             inside = False
-        u_lqr[j] = z_goal[n + j] - y[5 * N + j]
-    return f[0], f[1], f[2], f[3], f[4], inside, u_lqr
+        u_lqr[j] = z_goal[n + j] - y[FORMS * N + j]
+    return f[F_NEXT], f[F_VALUE], f[F_DEVIATION], f[F_LQR_NEXT], f[F_FREE], inside, u_lqr
 
 
 @njit(cache=True)
@@ -347,22 +385,23 @@ def qp_solve(qp, lam, f, a, b, x0, y0, warm):
 
     Returns ``(code, iterations)``: ``code`` is OSQP's status value (``SOLVED`` = 1), or minus
     its error code when a call failed (a rejected update: the solver then holds no valid
-    problem, and its status is stale). The solution is in the views ``qp[4]`` (primal) and
-    ``qp[5]`` (duals).
+    problem, and its status is stale). The solution is in the views ``qp[QP_X]`` (primal) and
+    ``qp[QP_Y]`` (duals).
     """
-    handle, hess, bounds, row_index, _, _, info, state = qp
+    handle, hess, bounds, row_index = qp[QP_HANDLE], qp[QP_HESSIAN], qp[QP_BOUNDS], qp[QP_ROW_INDEX]
+    info, state = qp[QP_INFO], qp[QP_STATE]
     m = f.shape[0]
     bounds[1, m] = min(b, INFINITY)
-    lower = bounds[0].ctypes.data if state[1] != 0.0 else 0
+    lower = bounds[0].ctypes.data if state[S_BOX_CHANGED] != 0.0 else 0
     error = osqp_update_data_vec(handle, f.ctypes.data, lower, bounds[1].ctypes.data)
-    state[1] = 0.0
-    changed = lam != state[0]
+    state[S_BOX_CHANGED] = 0.0
+    changed = lam != state[S_LAMBDA]
     for i in range(m):
-        if a[i] != state[2 + i]:
+        if a[i] != state[S_ROW + i]:
             changed = True
-            state[2 + i] = a[i]
+            state[S_ROW + i] = a[i]
     if changed and error == 0:
-        state[0] = lam
+        state[S_LAMBDA] = lam
         values = hess[2]
         for k in range(values.shape[0]):
             values[k] = hess[0, k] + lam * hess[1, k]
@@ -374,8 +413,8 @@ def qp_solve(qp, lam, f, a, b, x0, y0, warm):
     if error == 0:
         error = osqp_solve(handle)
     if error != 0:
-        state[0] = math.nan  # the solver's data is not what state says: send everything next time
-        state[1] = 1.0
+        state[S_LAMBDA] = math.nan  # the solver's data is not what state says: send everything next time
+        state[S_BOX_CHANGED] = 1.0
         return -error, 0
     return info[STATUS_WORD], info[ITER_WORD]
 
@@ -394,10 +433,11 @@ def project(qp, G, W, E, y, du_pi, q_lqr, q_free, lo, hi, lam_cap, refinements, 
     (:func:`qp_solve`), and the command ``u_goal`` when it is not solved.
     """
     m = work.shape[1] - 1
-    p, r, Wu, f, a, dual = work[0, :m], work[1, :m], work[2, :m], work[3, :m], work[4, :m], work[5]
-    x_qp, y_qp, state = qp[4], qp[5], qp[7]
+    p, r, Wu = work[W_POINT, :m], work[W_RESIDUAL, :m], work[W_WEIGHTED, :m]
+    f, a, dual = work[W_LINEAR, :m], work[W_ROW, :m], work[W_DUAL]
+    x_qp, y_qp, state = qp[QP_X], qp[QP_Y], qp[QP_STATE]
     q, lam, norm, b, tol2 = sqp_start(
-        G, W, E, y, du_pi, q_lqr, q_free, lo, hi, state[0], lam_cap, p, r, Wu, f, a, dual
+        G, W, E, y, du_pi, q_lqr, q_free, lo, hi, state[S_LAMBDA], lam_cap, p, r, Wu, f, a, dual
     )
     iterations = 0
     for k in range(refinements):
@@ -408,7 +448,7 @@ def project(qp, G, W, E, y, du_pi, q_lqr, q_free, lo, hi, lam_cap, refinements, 
                 return code, iterations, u_goal.copy(), math.nan, math.nan
             break
         q, lam, norm, b, converged = sqp_step(
-            G, W, y, x_qp, y_qp[m], norm, q, tol2, lo, hi, state[0], lam_cap, p, r, Wu, f, a
+            G, W, y, x_qp, y_qp[m], norm, q, tol2, lo, hi, state[S_LAMBDA], lam_cap, p, r, Wu, f, a
         )
         if converged:
             break
@@ -420,10 +460,10 @@ def project(qp, G, W, E, y, du_pi, q_lqr, q_free, lo, hi, lam_cap, refinements, 
 def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work, x, u_pi, forced, record):
     """One decision of :class:`filter.safety_filter.SafetyFilter`, for finite ``x`` and ``u_π``.
 
-    ``limits`` = ``[u_min; u_max]``; ``rate`` the rate limit (empty: none); ``params`` = ``[c,
-    threshold², 1 − γ, band, λ cap, hysteresis, refinements]``; ``memory`` = ``[latched, streak,
-    has previous, previous command (m)]`` and ``counts`` (per mode, then per reason) persist
-    across decisions. The box is the limits tightened by the rate limit around the previous
+    ``limits`` = ``[u_min; u_max]``; ``rate`` the rate limit (empty: none); ``params`` the
+    filter's constants and ``memory`` what persists across decisions (layouts ``P_*`` and ``M_*``
+    of :mod:`filter.layout`), ``counts`` the decisions per mode, then per reason.
+    The box is the limits tightened by the rate limit around the previous
     command; then, in order: deviation → LQR (latches), hysteresis → LQR, the exact condition
     holds inside the box → pass, else the projection (:func:`project`; not solved → LQR).
     A ``forced`` reason code (≥ 0; an external one, e.g. a stale command) skips all that: the
@@ -434,14 +474,14 @@ def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work
     n, m = x.shape[0], u_pi.shape[0]
     u_goal = z_goal[n:]
     lo, hi = limits[0].copy(), limits[1].copy()
-    if rate.shape[0] > 0 and memory[2] != 0.0:
+    if rate.shape[0] > 0 and memory[M_HAS_PREVIOUS] != 0.0:
         for j in range(m):
-            lo[j] = max(lo[j], memory[3 + j] - rate[j])
-            hi[j] = min(hi[j], memory[3 + j] + rate[j])
+            lo[j] = max(lo[j], memory[M_PREVIOUS + j] - rate[j])
+            hi[j] = min(hi[j], memory[M_PREVIOUS + j] + rate[j])
     v_next, v, dev2, v_lqr, v_free, inside, u_lqr = step_forms(M, z_goal, x, u_pi, lo, hi, y)
     if not (math.isfinite(v) and math.isfinite(v_next) and math.isfinite(dev2)):
         return MALFORMED
-    c = params[0]
+    c = params[P_LEVEL]
     h, raw_next, lqr_next = c - v, c - v_next, c - v_lqr
     record[R_BARRIER], record[R_RAW_NEXT] = h, raw_next
     if h < 0.0:
@@ -452,30 +492,30 @@ def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work
             memory, counts, record, _FALLBACK, forced, NOT_RUN, 0, u_lqr, u_lqr, h, lqr_next, math.nan,
             math.nan,
         )  # fmt: skip
-    if dev2 > params[1]:
+    if dev2 > params[P_THRESHOLD2]:
         return _lqr_fallback(
             memory, counts, record, _DEVIATION, NOT_RUN, 0, u_lqr, u_pi, h, lqr_next, raw_next
         )
-    if memory[0] != 0.0:
-        memory[1] += 1.0
-        if memory[1] <= params[5]:
+    if memory[M_LATCHED] != 0.0:
+        memory[M_STREAK] += 1.0
+        if memory[M_STREAK] <= params[P_HYSTERESIS]:
             return _lqr_fallback(
                 memory, counts, record, _HYSTERESIS, NOT_RUN, 0, u_lqr, u_pi, h, lqr_next, raw_next
             )
-        memory[0] = 0.0
-    bound = params[2] * h + params[3]  # the condition: h(x⁺) ≥ bound
+        memory[M_LATCHED] = 0.0
+    bound = params[P_DECAY] * h + params[P_BAND]  # the condition: h(x⁺) ≥ bound
     if inside and raw_next >= bound:
         return record_decision(
             memory, counts, record, _PASS, _OK, NOT_RUN, 0, u_pi, u_lqr, h, raw_next, raw_next, 0.0
         )
     du_pi, du_lo, du_hi = u_pi - u_goal, lo - u_goal, hi - u_goal
     if rate.shape[0] > 0:  # this step's box, in the QP too
-        bounds, state = qp[2], qp[7]
+        bounds, state = qp[QP_BOUNDS], qp[QP_STATE]
         bounds[0, :m] = du_lo
         bounds[1, :m] = du_hi
-        state[1] = 1.0
+        state[S_BOX_CHANGED] = 1.0
     rho = c - bound  # q(ũ) = V(x̃⁺) − ρ
-    lam_cap, refinements = params[4], int(params[6])
+    lam_cap, refinements = params[P_LAMBDA_CAP], int(params[P_REFINEMENTS])
     code, iters, u, q, dist = project(
         qp, G, W, E, y, du_pi, v_lqr - rho, v_free - rho, du_lo, du_hi, lam_cap, refinements, work, u_goal
     )
@@ -510,10 +550,10 @@ def record_decision(
     for j in range(m):
         record[RECORD_SIZE + j] = u[j]
         record[RECORD_SIZE + m + j] = u_lqr[j]
-        memory[3 + j] = u[j]
-    memory[2] = 1.0
+        memory[M_PREVIOUS + j] = u[j]
+    memory[M_HAS_PREVIOUS] = 1.0
     if mode == _FALLBACK and reason != _HYSTERESIS:
-        memory[0], memory[1] = 1.0, 0.0
+        memory[M_LATCHED], memory[M_STREAK] = 1.0, 0.0
     counts[mode] += 1
     counts[_N_MODES + reason] += 1
     return mode
@@ -540,13 +580,15 @@ def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, for the argument types the filter passes
     (C-contiguous float64 arrays, floats, a solver's ``data``), so that no
     control step pays for it. Once per process."""
-    one, box = np.ones(1), (-np.ones(1), np.ones(1))
-    G, y, x = np.eye(1), np.zeros(13), np.zeros(1)
-    work = np.zeros((6, 2))
+    one, box = np.ones(1), (-np.ones(1), np.ones(1))  # a plant of one state and one input: N = n + m = 2
+    rows = FORMS * 2 + 3  # the stacked forms and the linear rows Kx̃, g, r_lqr
+    G, y, x = np.eye(1), np.zeros(rows), np.zeros(1)
+    work = np.zeros((W_ROWS, 2))
     qp = Projection(G, G)  # referenced until the call returns: collecting it frees the solver
-    memory, counts, record = np.zeros(4), np.zeros(_N_MODES + len(REASON_CODES), np.int64), np.zeros(11)
+    memory, counts = np.zeros(M_PREVIOUS + 1), np.zeros(_N_MODES + len(REASON_CODES), np.int64)
+    record = np.zeros(RECORD_SIZE + 2)
     decide(
-        qp.data, np.zeros((13, 2)), np.zeros(2), G, G, np.ones((3, 1)), np.vstack(box), np.zeros(0),
-        np.zeros(7), memory, counts, y, work, x, x.copy(), -1, record,
+        qp.data, np.zeros((rows, 2)), np.zeros(2), G, G, np.ones((3, 1)), np.vstack(box), np.zeros(0),
+        np.zeros(P_SIZE), memory, counts, y, work, x, x.copy(), -1, record,
     )  # fmt: skip
     record_decision(memory, counts, record, _FALLBACK, _OK, NOT_RUN, 0, one, one, 0.0, 0.0, 0.0, 0.0)

@@ -35,6 +35,19 @@ import weakref
 import numpy as np
 
 from . import osqp_api as api
+from .layout import (
+    QP_BOUNDS,
+    QP_HANDLE,
+    QP_HESSIAN,
+    QP_INFO,
+    QP_ROW_INDEX,
+    QP_STATE,
+    QP_X,
+    QP_Y,
+    S_BOX_CHANGED,
+    S_LAMBDA,
+    S_ROW,
+)
 
 __all__ = ["Projection"]
 
@@ -51,7 +64,7 @@ class Projection:
 
     ``settings`` override :data:`filter.osqp_api.SETTINGS` (names of OSQP's C settings, e.g. ``max_iter``).
     ``data`` is what the kernels take of it (a plain tuple: numba unboxes one in a fraction of the
-    time of a named one): ``(handle, hess, bounds, row_index, x, y, info, state)`` — ``hess``
+    time of a named one), indexed by the ``QP_*`` names of :mod:`filter.layout` — ``hess``
     rows ``W`` and ``2G`` in the Hessian's CSC order, then the values last sent to OSQP;
     ``bounds`` the rows' bounds ``[lo, −∞; hi, b]``; ``row_index`` the positions of the row
     ``aᵀ`` among the constraint matrix's values; ``x``, ``y``, ``info`` views of the solver's
@@ -79,24 +92,21 @@ class Projection:
             raise ValueError(f"OSQP setup failed: {api.error_message(code)}")
         self._finalizer = weakref.finalize(self, api.cleanup, handle)
         x, y, words, self._info = api.solver_views(handle, m, m + 1)
-        self.data = (
-            handle,
-            hess,
-            bounds,
-            np.arange(1, 2 * m, 2, dtype=np.int32),
-            x,
-            y,
-            words,
-            np.concatenate([[0.0, 0.0], np.ones(m)]),
-        )
-        self._state = self.data[-1]
+        state = np.empty(S_ROW + m)
+        state[S_LAMBDA], state[S_BOX_CHANGED], state[S_ROW:] = 0.0, 0.0, 1.0
+        data: list = [None] * (QP_STATE + 1)
+        data[QP_HANDLE], data[QP_HESSIAN], data[QP_BOUNDS] = handle, hess, bounds
+        data[QP_ROW_INDEX] = np.arange(1, 2 * m, 2, dtype=np.int32)
+        data[QP_X], data[QP_Y], data[QP_INFO], data[QP_STATE] = x, y, words, state
+        self.data = tuple(data)
+        self._state = state
 
     def box(self, lo: np.ndarray, hi: np.ndarray) -> None:
         """Set the (finite) box ``lo ≤ ũ ≤ hi`` for the solves that follow."""
-        bounds = self.data[2]
+        bounds = self.data[QP_BOUNDS]
         bounds[0, : self.m] = lo
         bounds[1, : self.m] = hi
-        self._state[1] = 1.0
+        self._state[S_BOX_CHANGED] = 1.0
 
     def status(self, code: int) -> str:
         """The text of a code of :func:`filter.kernels.qp_solve`: OSQP's status of the last solve

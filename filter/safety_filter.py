@@ -45,6 +45,19 @@ from .decision import (
 )
 from .design import Design
 from .kernels import MALFORMED, decide, record_decision, warm_up
+from .layout import (
+    M_PREVIOUS,
+    P_BAND,
+    P_DECAY,
+    P_HYSTERESIS,
+    P_LAMBDA_CAP,
+    P_LEVEL,
+    P_REFINEMENTS,
+    P_SIZE,
+    P_THRESHOLD2,
+    W_ROW,
+    W_ROWS,
+)
 from .osqp_api import SOLVED
 from .qp import Projection
 
@@ -82,25 +95,21 @@ class SafetyFilter:
         w = np.linalg.eigvalsh(d.W)
         g_max = float(np.linalg.eigvalsh(self._barrier.G).max())
         lam_cap = float(max(_MAX_CONDITION * w[0] - w[-1], 0.0) / (2.0 * g_max))
-        f = config.fallback
-        self._params = np.array(
-            [
-                d.level.c,
-                f.threshold**2,
-                1.0 - config.barrier.gamma,  # h(x⁺) ≥ (1 − γ) h(x) + band
-                self._barrier.band,
-                lam_cap,
-                f.hysteresis,
-                config.barrier.refinements,
-            ]
-        )
+        self._params = np.empty(P_SIZE)
+        self._params[P_LEVEL] = d.level.c
+        self._params[P_THRESHOLD2] = config.fallback.threshold**2
+        self._params[P_DECAY] = 1.0 - config.barrier.gamma  # h(x⁺) ≥ (1 − γ) h(x) + band
+        self._params[P_BAND] = self._barrier.band
+        self._params[P_LAMBDA_CAP] = lam_cap
+        self._params[P_HYSTERESIS] = config.fallback.hysteresis
+        self._params[P_REFINEMENTS] = config.barrier.refinements
         self._E = _diagonalization(d.W, self._G)
         self._M = _stacked_forms(d)
         self._z_goal = np.concatenate([d.x_goal, d.u_goal])
         self._y = np.empty(self._M.shape[0])  # step buffers: M z, and the projection's (below)
-        self._work = np.zeros((6, d.m + 1))  # filter.kernels.project
-        self._work[4] = 1.0  # the QP's placeholder row
-        self._memory = np.zeros(3 + d.m)  # filter.kernels.decide: hysteresis, previous command
+        self._work = np.zeros((W_ROWS, d.m + 1))  # filter.kernels.project
+        self._work[W_ROW] = 1.0  # the QP's placeholder row
+        self._memory = np.zeros(M_PREVIOUS + d.m)  # filter.kernels.decide: hysteresis, previous command
         self._counts = np.zeros(len(MODES) + len(REASONS), dtype=np.int64)
         self.record = np.full(RECORD_SIZE + 2 * d.m, np.nan)
         """The last decision (:mod:`filter.decision`); overwritten by the next one."""
@@ -251,7 +260,8 @@ def _diagonalization(W: np.ndarray, G: np.ndarray) -> np.ndarray:
 
 
 def _stacked_forms(d: Design) -> np.ndarray:
-    """The fast path's forms, stacked so that one product and five dots give them all.
+    """The fast path's forms, stacked so that one product and five dots give them all (in the order
+    of the ``F_*`` names of :mod:`filter.layout`).
 
     With ``z = [x̃; ũ_π]`` (length N = n + m), five N×N quadratic forms: ``V(x̃⁺)`` under ``ũ_π``,
     ``V(x̃)``, the squared deviation from the unsaturated LQR command ``‖ũ_π + Kx̃‖²_W``, ``V(x̃⁺)``
