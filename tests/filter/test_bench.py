@@ -1,11 +1,9 @@
 """The step benchmark runs, and its fresh-setup baseline reaches the same decisions."""
 
 import re
-from pathlib import Path
 
 from filter.cli import main as cli_main
-
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+from tests.conftest import CONFIGS
 
 
 def test_bench_step_reports_modes_and_identical_baseline(capsys):

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import yaml
 
-from filter import ConfigError, load_config
+from filter import ConfigError, SafetyFilter, load_config
 from filter.cli import main as cli_main
 from filter.design import Design
+from tests.conftest import CONFIGS
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 CARTPOLE = CONFIGS / "cartpole.yaml"
 
 
@@ -70,7 +70,6 @@ def _write(tmp_path, **changes) -> Path:
         ({"state_limits__lower": [-2.4, None, -0.8]}, "state_limits", "lower has 3 entries but upper has 4"),
         ({"input_limits__lower": [11.0]}, "input_limits", "not below upper"),
         ({"colour": "blue"}, "colour", "Extra inputs"),
-        ({"service__robot": "a/b"}, "service.robot", "pattern"),
     ],
 )
 def test_bad_config_names_its_field(tmp_path, changes, field, fragment):
@@ -118,3 +117,14 @@ def test_design_cli_text_and_json(capsys):
 def test_design_cli_refuses_bad_config(tmp_path, capsys):
     assert cli_main(["design", str(_write(tmp_path, dt=0))]) == 2
     assert "dt" in capsys.readouterr().err
+
+
+def test_service_block_is_optional_in_process(tmp_path):
+    """An in-process user needs no service: block; the core never validates it."""
+    raw = yaml.safe_load(CARTPOLE.read_text())
+    del raw["service"]
+    path = tmp_path / "no_service.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    f = SafetyFilter.from_config(path)
+    assert f.config.service is None
+    assert f.filter(np.zeros(4), np.zeros(1)).mode == "pass"

@@ -2,7 +2,6 @@
 
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +11,8 @@ from hypothesis import strategies as st
 from scipy.optimize import nnls
 
 from filter import FilterConfig, Mode, Reason, SafetyFilter, load_config
+from tests.conftest import CONFIGS
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TOL = 1e-9
 
 
