@@ -34,6 +34,8 @@ _ROLE_RULES: dict[str, list[_Rule]] = {
     ],
     "robot": [
         ("ingress", ["put"], ["state"]),
+        ("ingress", ["liveliness_token"], ["alive/robot/**"]),
+        ("egress", ["declare_liveliness_subscriber"], ["alive/robot/**"]),
         ("ingress", ["declare_subscriber"], ["cmd/safe", "status"]),
         ("ingress", ["query"], ["design", "status"]),
         ("egress", ["declare_subscriber"], ["state"]),
@@ -53,6 +55,8 @@ _ROLE_RULES: dict[str, list[_Rule]] = {
         ("ingress", ["put"], ["cmd/safe"]),
         ("ingress", ["declare_subscriber"], ["state"]),
         ("egress", ["put"], ["state"]),
+        ("egress", ["liveliness_token"], ["alive/robot/**"]),
+        ("ingress", ["declare_liveliness_subscriber"], ["alive/robot/**"]),
         ("egress", ["declare_subscriber"], ["cmd/safe"]),
         ("ingress", ["liveliness_token", "reply"], ["alive/sidecar"]),
         ("egress", ["liveliness_query", "declare_liveliness_subscriber"], ["alive/sidecar"]),

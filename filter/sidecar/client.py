@@ -14,6 +14,7 @@ import os
 import queue
 import random
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 
@@ -27,10 +28,12 @@ from .config import ServiceConfig, TlsFiles, service_config
 from .keys import Keys
 from .session import loopback_config, open_session
 from .wire import (
+    FLAG_RESET,
     ErrorCode,
     Reply,
     WireError,
     decode_reply,
+    digest,
     encode_command,
     encode_request,
     encode_state,
@@ -81,6 +84,9 @@ class _Link:
         self.keys = Keys(service.robot)
         self.timeout = timeout
         self._seq = itertools.count(random.getrandbits(48))  # distinct from other links on the same key
+        self.sender = random.getrandbits(64)
+        """This link's requester id (the ``sender`` of its messages): the sidecar keeps its filter memory."""
+        self._flags = 0  # FLAG_RESET once reset() was called, until the next message carries it
         config = loopback_config(
             (),
             [self.endpoint],
@@ -152,6 +158,22 @@ class _Link:
     def _stamp(self) -> tuple[int, int]:
         return next(self._seq), time.monotonic_ns()
 
+    def reset(self) -> None:
+        """Start a new episode: the next request (client) or state (robot link) carries
+        :data:`~filter.sidecar.wire.FLAG_RESET`, and the sidecar decides it with a fresh filter
+        (hysteresis, previous command, solver warm start and counters as a new in-process
+        :class:`~filter.SafetyFilter`)."""
+        self._flags |= FLAG_RESET
+
+    def _take_flags(self) -> int:
+        flags, self._flags = self._flags, 0
+        return flags
+
+    def _source(self, publisher: zenoh.Publisher, seq: int) -> zenoh.SourceInfo:
+        """The source info put with every state and command: the sidecar takes states only from the
+        robot's session and commands only from a policy's (plain profile: self-declared, see README)."""
+        return zenoh.SourceInfo(publisher.id, seq)
+
     # lifetime ------------------------------------------------------------------------------------
     def close(self) -> None:
         if not self.session.is_closed():
@@ -185,30 +207,37 @@ class SafetyFilterClient(_Link):
     def filter(self, state, command) -> Decision:
         """The applied command for ``state`` and the policy's ``command`` (absolute units), decided remotely.
 
-        Raises SidecarUnavailable (no sidecar, or no reply within the timeout) or RequestRefused (the sidecar
-        refused the message, e.g. a NaN or a size mismatch). Never returns an unchecked command."""
+        A bad state or command (NaN, wrong size) is answered with the safe fallback (``bad_state``: u*;
+        ``bad_command``: LQR), returned like any decision. Raises SidecarUnavailable (no sidecar, or no
+        reply within the timeout) or RequestRefused (an error reply, or a reply that does not answer this
+        request: seq, sender or digest differ). Never returns an unchecked command."""
         return self.request(state, command).decision
 
     def request(self, state, command) -> Reply:
-        """Like :meth:`filter`, with the echoed sequence number and timestamp."""
+        """Like :meth:`filter`, with the echoed sequence number, timestamp, digest and error code."""
         seq, t_ns = self._stamp()
-        payload = encode_request(seq, t_ns, state, command)
+        payload = encode_request(seq, t_ns, state, command, sender=self.sender, flags=self._flags)
         if not self._querier.matching_status.matching:
             raise SidecarUnavailable(self._unreachable("(no queryable on " + self.keys.filter + ")"))
-        body = _first_ok(self._querier.get(payload=payload), self._unreachable)
-        reply = decode_reply(body, self.m)
+        replies = self._querier.get(payload=payload)
+        self._flags = 0  # sent: a reset applies to this request whatever its reply
+        reply = decode_reply(_first_ok(replies, self._unreachable), self.m)
         if isinstance(reply, WireError):
             raise RequestRefused(reply)
-        if reply.seq != seq:
+        expected = int.from_bytes(digest(payload), "little")
+        if (reply.seq, reply.sender, reply.digest) != (seq, self.sender, expected):
             raise RequestRefused(
-                WireError(ErrorCode.CODE, f"reply for seq {reply.seq}, sent {seq}", reply.seq)
+                WireError(ErrorCode.BINDING, f"reply for seq {reply.seq} does not answer seq {seq}", seq)
             )
         return reply
 
     def send_command(self, command) -> int:
         """Relay: publish the policy's command on ``…/cmd/raw``; returns its sequence number."""
         seq, t_ns = self._stamp()
-        self._cmd_pub.put(encode_command(seq, t_ns, command))
+        self._cmd_pub.put(
+            encode_command(seq, t_ns, command, sender=self.sender),
+            source_info=self._source(self._cmd_pub, seq),
+        )
         return seq
 
 
@@ -251,6 +280,10 @@ class RobotLink(_Link):
             else handlers.Callback(lambda sample: self._safe.put(sample.payload.to_bytes()), indirect=False)
         )
         self._safe_sub = s.declare_subscriber(self.keys.cmd_safe, handler)
+        self._sent: OrderedDict[int, int] = OrderedDict()  # seq -> digest of the state sent, the last 64
+        self.rejected = 0
+        """Messages on ``…/cmd/safe`` skipped because they answer no state of this link, or are malformed."""
+        self._token = s.liveliness().declare_token(self.keys.robot_token(str(s.zid())))
 
     @property
     def matching(self) -> bool:
@@ -260,21 +293,32 @@ class RobotLink(_Link):
     def send_state(self, state) -> int:
         """Publish a state sample; returns its sequence number (echoed in the safe command)."""
         seq, t_ns = self._stamp()
-        self._state_pub.put(encode_state(seq, t_ns, state))
+        payload = encode_state(seq, t_ns, state, sender=self.sender, flags=self._take_flags())
+        self._sent[seq] = int.from_bytes(digest(payload), "little")
+        while len(self._sent) > 64:
+            self._sent.popitem(last=False)
+        self._state_pub.put(payload, source_info=self._source(self._state_pub, seq))
         return seq
 
     def recv(self, seq: int | None = None, timeout: float | None = None) -> Reply | None:
-        """The safe command for ``seq`` (the next one if None), or None after ``timeout`` s. Replies to other
-        states (late ones, or another link's) are skipped.
+        """The safe command for ``seq`` (for any state of this link if None), or None after ``timeout`` s.
 
-        A malformed message raises RequestRefused (it is never returned as a command)."""
+        Only a reply bound to a state this link sent (same seq, sender and digest of the state message) is
+        returned; anything else on ``…/cmd/safe`` (another link's, forged, malformed) is skipped and counted
+        in :attr:`rejected`, and is never returned as a command."""
         end = time.monotonic() + (self.timeout if timeout is None else timeout)
         while (body := self._next(end)) is not None:
             reply = decode_reply(body, self.m)
-            if isinstance(reply, WireError):
-                raise RequestRefused(reply)
-            if seq is None or reply.seq == seq:
-                return reply
+            if (
+                isinstance(reply, Reply)
+                and reply.sender == self.sender
+                and self._sent.get(reply.seq) == reply.digest
+            ):
+                if seq is None or reply.seq == seq:
+                    return reply
+                continue  # a late reply to an earlier state of this link
+            self.rejected += 1
+            log.debug("skipped a message on %s that answers no state of this link", self.keys.cmd_safe)
         return None
 
     def _next(self, end: float) -> bytes | None:

@@ -139,6 +139,9 @@ class ServiceConfig(BaseModel):
     require_policy_token: bool = Field(
         default=True, description="relay: without the policy's liveliness token every command is refused"
     )
+    max_requesters: int = Field(
+        default=16, ge=1, le=1024, description="request/reply: filter memories kept, one per requester id"
+    )
     tls: TlsFiles | None = Field(default=None, description="the sidecar's mTLS identity; enables the ACL")
     policy_identities: list[str] = Field(default_factory=list, description="cert CNs that may command")
     robot_identities: list[str] = Field(default_factory=list, description="cert CNs that may send state")

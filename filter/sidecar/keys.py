@@ -56,6 +56,16 @@ class Keys:
         """Liveliness token held by one policy session (relay): ``…/alive/policy/<session id>``."""
         return f"{self.prefix}/alive/policy/{session_id}"
 
+    def robot_token(self, session_id: str) -> str:
+        """Liveliness token held by the robot's session (relay): ``…/alive/robot/<session id>``; the
+        sidecar accepts states only from the session of the first such token it sees."""
+        return f"{self.prefix}/alive/robot/{session_id}"
+
+    @property
+    def robot_tokens(self) -> str:
+        """What the sidecar watches to learn the robot's session id."""
+        return f"{self.prefix}/alive/robot/**"
+
     @property
     def policy_tokens(self) -> str:
         """What the sidecar watches: losing the last policy token sends the relay to LQR at once."""

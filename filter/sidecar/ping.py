@@ -36,7 +36,7 @@ from .client import RobotLink, SafetyFilterClient, SidecarUnavailable
 from .config import ServiceConfig, configure, identity, with_service
 from .process import free_port, spawn, stop_process
 from .service import Sidecar, add_serve_arguments, run_until_signal
-from .wire import encode_reply
+from .wire import encode_reply, reply_stamp
 
 log = logging.getLogger(__name__)
 
@@ -50,11 +50,11 @@ class EchoSidecar(Sidecar):
     def __init__(self, config: FilterConfig, service: ServiceConfig | None = None):
         super().__init__(config, service)
         d = self.core.filter.design
-        self._template = encode_reply(0, 0, self.core.filter.filter(d.x_goal, d.u_goal))
+        self._template = encode_reply(bytes(32), self.core.filter.filter(d.x_goal, d.u_goal))
 
     def _echo(self, request: bytes) -> bytes:
-        """The template with the request's seq and t_ns (request bytes 8:24 -> reply bytes 16:32)."""
-        return self._template[:16] + request[8:24] + self._template[32:]
+        """The template bound to the request (its seq, t_ns, sender and digest: reply bytes 16:48)."""
+        return self._template[:16] + reply_stamp(request) + self._template[48:]
 
     def _on_filter(self, query: zenoh.Query) -> None:
         query.reply(self.keys.filter, self._echo(query.payload.to_bytes()))

@@ -34,7 +34,7 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 
@@ -49,12 +49,23 @@ from . import wire
 from .config import ServiceConfig, configure, service_config
 from .keys import Keys
 from .session import loopback_config, open_session, session_config
-from .wire import VERSION, ErrorCode, Kind, Message, WireError, decode_message, encode_record
+from .wire import (
+    FLAG_RESET,
+    VERSION,
+    ErrorCode,
+    Kind,
+    Message,
+    WireError,
+    decode_message,
+    encode_record,
+    encode_reply,
+)
 
 log = logging.getLogger(__name__)
 
 _IDLE_SPIN_NS = 50_000_000  # poll loop: spin this long after the last message, then nap
 _IDLE_NAP_S = 0.0002
+_FALLBACK_CODES = (ErrorCode.SIZE, ErrorCode.NON_FINITE_STATE, ErrorCode.NON_FINITE_COMMAND)
 
 
 class LatencyWindow:
@@ -77,29 +88,48 @@ class LatencyWindow:
         return {"count": self._count, "p50": p50, "p90": p90, "p99": p99, "max": float(window.max())}
 
 
+class _Requester:
+    """One requester's filter memory (request/reply): its own filter, and the last seq accepted from it."""
+
+    __slots__ = ("filter", "seq")
+
+    def __init__(self, safety_filter: SafetyFilter):
+        self.filter = safety_filter
+        self.seq = -1
+
+
 class SidecarCore:
-    """What the sidecar decides, without Zenoh: thread-safe; ``clock`` returns monotonic ns."""
+    """What the sidecar decides, without Zenoh: thread-safe; ``clock`` returns monotonic ns (the clock the
+    senders stamp ``t_ns`` with). ``safety_filter`` serves the relay (the robot's control loop);
+    ``make_filter`` builds a fresh filter, for each requester and for every reset (default: the same
+    config)."""
 
     def __init__(
         self,
         safety_filter: SafetyFilter,
         service: ServiceConfig,
         clock: Callable[[], int] = time.monotonic_ns,
+        make_filter: Callable[[], SafetyFilter] | None = None,
     ):
         wire.warm_up()
         self.filter = safety_filter
         self.service = service
         self.keys = Keys(service.robot)
         self.n, self.m = safety_filter.design.n, safety_filter.design.m
+        self._make_filter = make_filter or functools.partial(SafetyFilter, safety_filter.config)
         self._deadline_ns = int(service.deadline * 1e9)
         self._clock = clock
         self._lock = threading.Lock()
         self._started_ns = clock()
+        self._requesters: OrderedDict[int, _Requester] = OrderedDict()  # least recently used first
         self._command: np.ndarray | None = None
-        self._command_ns = 0
+        self._command_ns = 0  # the command's t_ns (the sender's clock)
         self._command_bad = False
+        self._command_seqs: OrderedDict[tuple[str | None, int], int] = OrderedDict()
         self._policy_tokens: set[str] = set()
         self._policy_seen = False
+        self._robot_tokens: list[str] = []  # session ids, in order of appearance: the first is the robot
+        self._state_seq = -1
         self._last_state_ns: int | None = None
         self._alarms: dict[str, dict] = {}
         self._errors: Counter[str] = Counter()
@@ -109,56 +139,135 @@ class SidecarCore:
 
     # -- inputs --------------------------------------------------------------------------------
     def on_request(self, payload: bytes) -> tuple[bool, bytes]:
-        """Request/reply: ``(True, reply)`` or ``(False, JSON error)`` for ``payload``."""
-        msg = decode_message(payload, Kind.REQUEST, self.n, self.m)
-        with self._lock:
-            if isinstance(msg, WireError):
+        """Request/reply: ``(True, reply)`` or ``(False, JSON error)`` for ``payload``.
+
+        A request with a bad state or command (non-finite, wrong size) gets the safe fallback as a reply
+        (its ``error`` field set); one that cannot be framed, a replay (seq not above the requester's last)
+        or a failure of the filter gets a JSON error. A request older than the deadline gets the LQR
+        fallback (``stale_command``, ``error`` = STALE)."""
+        now = self._clock()
+        msg, error = decode_message(payload, Kind.REQUEST, self.n, self.m), 0
+        if isinstance(msg, WireError):
+            loose = wire.decode_unchecked(payload, Kind.REQUEST) if msg.code in _FALLBACK_CODES else None
+            with self._lock:
                 self._refused("filter", msg)
+            if loose is None:
                 return False, msg.to_json()
-            body = self._reply(msg, msg.command, None)
+            msg, error = loose, int(msg.code)
+        with self._lock:
+            requester = self._requester(msg.sender, bool(msg.flags & FLAG_RESET))
+            if msg.seq <= requester.seq:
+                refusal = WireError(ErrorCode.REPLAY, f"seq {msg.seq} not above {requester.seq}", msg.seq)
+                self._refused("filter", refusal)
+                return False, refusal.to_json()
+            requester.seq = msg.seq
+            f = requester.filter
+            if error:
+                return True, encode_reply(msg.stamp, f.filter(msg.state, msg.command), error)
+            if self._stale(msg.t_ns, now):
+                self._refused(
+                    "filter", WireError(ErrorCode.STALE, "request older than the deadline", msg.seq)
+                )
+                body = self._reply(f, msg, None, Reason.STALE_COMMAND, int(ErrorCode.STALE))
+            else:
+                body = self._reply(f, msg, msg.command, None)
             if body is None:
                 return False, WireError(
                     ErrorCode.INTERNAL, "the filter failed; see the sidecar log", msg.seq
                 ).to_json()
             return True, body
 
-    def on_command(self, payload: bytes) -> None:
-        """Relay: remember the latest command (a malformed one forces LQR until the next valid one)."""
+    def on_command(self, payload: bytes, source: str | None = None) -> None:
+        """Relay: remember the latest command from a policy session (``source``: the sample's session id);
+        a malformed one forces LQR until the next valid one. Commands from other sessions (when a policy
+        token is required), replays and stale commands are refused and change nothing."""
         now = self._clock()
         msg = decode_message(payload, Kind.COMMAND, 0, self.m)
         with self._lock:
+            if self.service.require_policy_token and source not in self._policy_tokens:
+                self._refused("cmd/raw", WireError(ErrorCode.SOURCE, f"command from session {source}"))
+                return
             if isinstance(msg, WireError):
                 self._refused("cmd/raw", msg)
                 self._command_bad = True
                 self._raise("bad_command", f"malformed command: {msg.message}")
                 return
-            self._command, self._command_ns, self._command_bad = msg.command, now, False
+            key = (source, msg.sender)
+            if msg.seq <= self._command_seqs.get(key, -1):
+                self._refused("cmd/raw", WireError(ErrorCode.REPLAY, "command replayed", msg.seq))
+                return
+            _remember(self._command_seqs, key, msg.seq, 4 * self.service.max_requesters)
+            if self._stale(msg.t_ns, now):
+                self._refused(
+                    "cmd/raw", WireError(ErrorCode.STALE, "command older than the deadline", msg.seq)
+                )
+                return
+            self._command, self._command_ns, self._command_bad = msg.command, msg.t_ns, False
             self._clear("bad_command")
 
-    def on_state(self, payload: bytes) -> bytes | None:
-        """Relay: the safe-command message for a state sample, or None (malformed state: alarm)."""
+    def on_state(self, payload: bytes, source: str | None = None) -> bytes | None:
+        """Relay: the safe-command message for a state sample from the robot's session (``source``), or
+        None: a state from another session, a replay or a stale state is dropped (counted in ``errors``);
+        a malformed one raises an alarm. Flag :data:`~filter.sidecar.wire.FLAG_RESET` starts a new
+        episode (a fresh relay filter) before deciding."""
         now = self._clock()
         msg = decode_message(payload, Kind.STATE, self.n, 0)
         with self._lock:
+            if source is None or source != (self._robot_tokens[:1] or [None])[0]:
+                self._refused("state", WireError(ErrorCode.SOURCE, f"state from session {source}"))
+                return None
             if isinstance(msg, WireError):
                 self._refused("state", msg)
                 self._raise("bad_state", f"malformed state: {msg.message}")
                 return None
+            if msg.seq <= self._state_seq:
+                self._refused("state", WireError(ErrorCode.REPLAY, "state replayed", msg.seq))
+                return None
+            self._state_seq = msg.seq
+            if self._stale(msg.t_ns, now):
+                self._refused("state", WireError(ErrorCode.STALE, "state older than the deadline", msg.seq))
+                return None
+            if msg.flags & FLAG_RESET:
+                self.filter = self._make_filter()
             self._last_state_ns = now
             self._clear("bad_state")
             self._clear("no_state")
-            return self._reply(msg, self._command, self._command_problem(now))
+            return self._reply(self.filter, msg, self._command, self._command_problem(now))
+
+    def on_robot_token(self, key: str, alive: bool) -> None:
+        """Relay: a robot liveliness token (``…/alive/robot/<session id>``) appeared or disappeared. The
+        session of the oldest live one is the robot; its sequence numbers start again with a new one."""
+        session = key.rsplit("/", 1)[-1]
+        with self._lock:
+            robot = self._robot_tokens[:1]
+            if alive and session not in self._robot_tokens:
+                self._robot_tokens.append(session)
+            elif not alive and session in self._robot_tokens:
+                self._robot_tokens.remove(session)
+            if self._robot_tokens[:1] != robot:
+                self._state_seq = -1
+                log.info("robot session: %s", self._robot_tokens[0] if self._robot_tokens else None)
+            if len(self._robot_tokens) > 1:
+                self._raise(
+                    "second_robot",
+                    f"robot tokens of {len(self._robot_tokens)} sessions; states "
+                    f"are taken only from {self._robot_tokens[0]}",
+                )
+            else:
+                self._clear("second_robot")
 
     def on_policy_token(self, key: str, alive: bool) -> None:
-        """Relay: a policy liveliness token appeared (``alive``) or disappeared."""
+        """Relay: a policy liveliness token (``…/alive/policy/<session id>``) appeared (``alive``) or
+        disappeared; commands are taken only from sessions holding one."""
+        session = key.rsplit("/", 1)[-1]
         with self._lock:
             if alive:
-                self._policy_tokens.add(key)
+                self._policy_tokens.add(session)
                 self._policy_seen = True
                 self._clear("policy_lost")
                 log.info("policy token %s: alive", key)
                 return
-            self._policy_tokens.discard(key)
+            self._policy_tokens.discard(session)
             level = logging.WARNING if self._last_state_ns is not None else logging.INFO  # relay in use?
             if not self._policy_tokens:
                 self._command = None  # a returning policy must send a fresh command
@@ -192,7 +301,9 @@ class SidecarCore:
                 "uptime_s": (now - self._started_ns) / 1e9,
                 "receive": self.service.receive,
                 "low_latency": self.service.low_latency,
-                "counters": {k: dict(v) for k, v in self.filter.counters.items()},
+                "counters": self._counters(),
+                "requesters": len(self._requesters),
+                "robot_session": self._robot_tokens[0] if self._robot_tokens else None,
                 "errors": dict(self._errors),
                 "last_error": self._last_error,
                 "latency_us": {k: v.summary() for k, v in self._latency.items()},
@@ -203,30 +314,57 @@ class SidecarCore:
             }
 
     # -- internals (lock held) ----------------------------------------------------------------
+    def _stale(self, t_ns: int, now: int) -> bool:
+        """True if a message stamped ``t_ns`` is older than the deadline, or as far ahead of ``now``."""
+        return abs(now - t_ns) > self._deadline_ns
+
+    def _requester(self, sender: int, reset: bool) -> _Requester:
+        """The memory of requester ``sender`` (a fresh one if new or ``reset``; the least recently used is
+        evicted beyond ``max_requesters``)."""
+        requester = self._requesters.pop(sender, None)
+        if requester is None or reset:
+            seq = -1 if requester is None else requester.seq
+            requester = _Requester(self._make_filter())
+            requester.seq = seq
+        self._requesters[sender] = requester
+        while len(self._requesters) > self.service.max_requesters:
+            evicted, _ = self._requesters.popitem(last=False)
+            log.info("requester %d evicted (more than %d)", evicted, self.service.max_requesters)
+        return requester
+
     def _command_problem(self, now: int) -> Reason | None:
         if not self._policy_tokens and (self.service.require_policy_token or self._policy_seen):
             return Reason.POLICY_LOST
         if self._command_bad:
             return Reason.BAD_COMMAND
-        if self._command is None or now - self._command_ns > self._deadline_ns:
+        if self._command is None or self._stale(self._command_ns, now):
             self._raise("stale_command", f"no command younger than {self.service.deadline * 1e3:.1f} ms")
             return Reason.STALE_COMMAND
         self._clear("stale_command")
         return None
 
-    def _reply(self, msg: Message, command: np.ndarray | None, reason: Reason | None) -> bytes | None:
-        """The reply to ``msg`` (its seq and t_ns): the filter's decision for its state and ``command``, or
-        the LQR fallback for ``reason``; None if the filter itself failed (nothing is applied then)."""
+    def _reply(
+        self, f: SafetyFilter, msg: Message, command: np.ndarray | None, reason: Reason | None, error: int = 0
+    ) -> bytes | None:
+        """The reply to ``msg``: ``f``'s decision for its state and ``command``, or the LQR fallback for
+        ``reason``; None if the filter itself failed (nothing is applied then)."""
         t0 = time.perf_counter_ns()
-        f = self.filter
         try:
             record = f.decide(msg.state, command, reason)
             status = f.status(int(record[R_CODE]))
-            return encode_record(msg.seq, msg.t_ns, record, status, (time.perf_counter_ns() - t0) / 1e3)
+            return encode_record(msg.stamp, record, status, (time.perf_counter_ns() - t0) / 1e3, error)
         except Exception:  # a bug in the filter must not stop the service; nothing is applied
             log.exception("the filter raised; no command issued")
             self._raise("internal", "the filter raised an exception; see the sidecar log")
             return None
+
+    def _counters(self) -> dict[str, dict[str, int]]:
+        """Decisions per mode and reason, summed over the relay's filter and every requester's."""
+        total: dict[str, Counter[str]] = {"mode": Counter(), "reason": Counter()}
+        for f in (self.filter, *(r.filter for r in self._requesters.values())):
+            for kind, counts in f.counters.items():
+                total[kind].update(counts)
+        return {k: dict(v) for k, v in total.items()}
 
     def _refused(self, channel: str, error: WireError) -> None:
         self._errors[f"{channel}/{error.code.name.lower()}"] += 1
@@ -293,6 +431,11 @@ class Sidecar:
                     k.policy_tokens,
                     self._on_policy_token,
                 ),
+                (
+                    functools.partial(s.liveliness().declare_subscriber, history=True),
+                    k.robot_tokens,
+                    self._on_robot_token,
+                ),
             ):
                 fn = _guarded(fn)
                 served.append((declare(key, handler(fn)), fn))
@@ -357,16 +500,19 @@ class Sidecar:
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         t0 = time.perf_counter_ns()
-        out = self.core.on_state(sample.payload.to_bytes())
+        out = self.core.on_state(sample.payload.to_bytes(), _source(sample))
         if out is not None:
             self._safe_pub.put(out)
             self.core.record_latency("relay", (time.perf_counter_ns() - t0) / 1e3)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
-        self.core.on_command(sample.payload.to_bytes())
+        self.core.on_command(sample.payload.to_bytes(), _source(sample))
 
     def _on_policy_token(self, sample: zenoh.Sample) -> None:
         self.core.on_policy_token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_robot_token(self, sample: zenoh.Sample) -> None:
+        self.core.on_robot_token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
     def _on_design(self, query: zenoh.Query) -> None:
         query.reply(self.keys.design, self._design_json)
@@ -378,6 +524,20 @@ class Sidecar:
 
     def _status_json(self) -> bytes:
         return json.dumps(self.core.status(), default=_json_default).encode()
+
+
+def _source(sample: zenoh.Sample) -> str | None:
+    """The session id (ZID, hex) in a sample's source info, None without one."""
+    info = sample.source_info
+    return None if info is None else str(info.source_id.zid)
+
+
+def _remember(table: OrderedDict, key, value, limit: int) -> None:
+    """``table[key] = value`` as the most recent entry, dropping the oldest beyond ``limit``."""
+    table.pop(key, None)
+    table[key] = value
+    while len(table) > limit:
+        table.popitem(last=False)
 
 
 def _guarded(fn: Callable[[object], None]) -> Callable[[object], None]:

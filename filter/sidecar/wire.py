@@ -1,28 +1,47 @@
-"""The sidecar's wire format: versioned little-endian binary messages on the hot path, JSON elsewhere.
+"""The sidecar's wire format (version 2): versioned little-endian binary messages on the hot path, JSON
+elsewhere.
 
 Every binary message starts with ``u8 version`` (= :data:`VERSION`) and ``u8 kind`` (:class:`Kind`).
 
-Request, state and command messages (kinds 1, 3, 4) share a 24-byte header, ``struct`` format ``<BBHHHQq``:
-``version, kind, n, m, flags, seq, t_ns`` followed by ``float64[n]`` state and ``float64[m]`` command.
-A state message has ``m = 0``, a command message ``n = 0``. ``flags`` is reserved (send 0; ignored).
-``t_ns`` is the sender's clock in ns; the sidecar echoes it and never interprets it (command age is
-measured on the sidecar's clock, at arrival).
+Request, state and command messages (kinds 1, 3, 4) share a 32-byte header, ``struct`` format
+``<BBHHHQqQ``: ``version, kind, n, m, flags, seq, t_ns, sender`` followed by ``float64[n]`` state and
+``float64[m]`` command. A state message has ``m = 0``, a command message ``n = 0``.
 
-A reply (kind 2) has a 72-byte header, ``<BBBBHHIIQqddddd``: ``version, kind, mode, reason, m, status_len,
-solver_iterations, reserved, seq, t_ns, barrier, barrier_next, raw_barrier_next, correction, solve_time_us``,
-followed by ``float64[m]`` applied command, ``float64[m]`` LQR command and ``status_len`` bytes of ASCII
-solver status. ``seq``/``t_ns`` echo the request (request/reply) or the state sample (relay). ``mode`` and
-``reason`` are positions in :data:`MODES` and :data:`REASONS` (append-only lists).
+- ``flags``: bit 0 (:data:`FLAG_RESET`) = episode start: the sidecar resets this requester's filter (a
+  request) or the relay's (a state) to a freshly built one before deciding. Other bits: reserved, send 0.
+- ``seq``: the sender's sequence number; the sidecar accepts only a ``seq`` above the last one it accepted
+  from the same sender (replays and reordering are refused).
+- ``t_ns``: the sender's ``CLOCK_MONOTONIC`` in ns (``time.monotonic_ns()``, shared by all processes on one
+  host): the sidecar measures the age of states, commands and requests from it, not from arrival.
+- ``sender``: the requester id (request/reply: the sidecar keeps one filter memory per requester id), any
+  64-bit value fixed for the lifetime of a client; states and commands carry it too (0 is allowed).
+
+A reply (kind 2) has an 88-byte header, ``<BBBBHHIHHQqQQddddd``: ``version, kind, mode, reason, m,
+status_len, solver_iterations, flags, error, seq, t_ns, sender, digest, barrier, barrier_next,
+raw_barrier_next, correction, solve_time_us``, followed by ``float64[m]`` applied command, ``float64[m]``
+LQR command and ``status_len`` bytes of ASCII solver status.
+
+- ``seq``, ``t_ns``, ``sender`` echo the request (request/reply) or the state sample (relay), and
+  ``digest`` is :func:`digest` of that whole message (the first 8 bytes of BLAKE2b, as a little-endian
+  u64): a client applies a reply only if it answers the exact bytes it sent.
+- ``flags``: bit 0 (:data:`FLAG_CERTIFIED`) is reserved for ``Decision.certified`` (sent 0 until the core
+  has it); other bits reserved, 0.
+- ``error``: 0, or the :class:`ErrorCode` of a refused input when the reply is the safe fallback for it
+  (a non-finite or wrongly sized state: ``u*`` with ``bad_state``; a bad command: LQR with
+  ``bad_command``).
+- ``mode`` and ``reason`` are positions in :data:`MODES` and :data:`REASONS` (append-only lists).
 
 Decoders never raise on bad input: they return a :class:`WireError` (code + message), which the service
-sends back as a JSON error reply (see :meth:`WireError.to_json`). The sidecar's side of the hot path is
-compiled (numba): :func:`read_vectors` checks and decodes a message in one call, and :func:`encode_record`
-writes a reply straight from the filter's decision record; :func:`warm_up` compiles them.
+sends back as a JSON error reply (see :meth:`WireError.to_json`) when a message cannot even be framed. The
+sidecar's side of the hot path is compiled (numba): :func:`read_vectors` checks and decodes a message in one
+call, and :func:`encode_record` writes a reply straight from the filter's decision record;
+:func:`warm_up` compiles them.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import math
 import struct
@@ -45,16 +64,20 @@ from filter.decision import (
     Decision,
 )
 
-VERSION = 1
+VERSION = 2
 
-_HEADER = struct.Struct("<BBHHHQq")
-_REPLY = struct.Struct("<BBBBHHIIQqddddd")
-_STAMP = struct.Struct("<Qq")  # seq, t_ns: bytes 8:24 of a request, state or command message
-HEADER_SIZE = _HEADER.size  # 24
-REPLY_HEADER_SIZE = _REPLY.size  # 72
+_HEADER = struct.Struct("<BBHHHQqQ")
+_REPLY = struct.Struct("<BBBBHHIHHQqQQddddd")
+_STAMP = struct.Struct("<QqQ")  # seq, t_ns, sender: bytes 8:32 of a request, state or command message
+HEADER_SIZE = _HEADER.size  # 32
+REPLY_HEADER_SIZE = _REPLY.size  # 88
+_REPLY_VALUES = 13  # index of the first double in a _REPLY unpack
+_REPLY_COMMANDS = _REPLY_VALUES + 5  # ... and of the first command entry
 _F64 = np.dtype("<f8")
 _NONE = np.empty(0)
 _U64_MAX = 2**64 - 1
+FLAG_RESET = 1  # request / state flags: episode start, reset the filter memory before deciding
+FLAG_CERTIFIED = 1  # reply flags: reserved for Decision.certified (0 until the core provides it)
 
 
 class Kind(IntEnum):
@@ -73,7 +96,7 @@ _KIND_REQUEST, _KIND_REPLY, _KIND_STATE, _KIND_COMMAND = map(
 
 
 class ErrorCode(IntEnum):
-    """Why a message was refused (JSON ``code``; the name, lower case, is ``error``)."""
+    """Why a message was refused (JSON ``code``, or a reply's ``error``; the lower-case name: ``error``)."""
 
     LENGTH = 1  # shorter than its header, or the length does not match the header's sizes
     VERSION = 2  # unknown format version
@@ -84,6 +107,10 @@ class ErrorCode(IntEnum):
     CODE = 7  # mode or reason code out of range, or a non-ASCII solver status (replies)
     INTERNAL = 8  # the sidecar failed to decide (the request was well-formed); never expected
     BAD_JSON = 9  # a JSON control-plane payload that cannot be parsed
+    REPLAY = 10  # seq not above the last one accepted from this sender
+    STALE = 11  # t_ns older than the deadline (or ahead of the sidecar's clock by more)
+    SOURCE = 12  # not from the robot's session (states) or a policy's session (commands)
+    BINDING = 13  # (client side) a reply whose seq, sender or digest is not the request's
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,21 +143,40 @@ class WireError:
 
 class Message(NamedTuple):
     """A decoded request, state or command message: ``state``/``command`` are float64 vectors (views of one
-    new array; empty when absent), ready for :meth:`filter.safety_filter.SafetyFilter.decide`."""
+    new array; empty when absent), ready for :meth:`filter.safety_filter.SafetyFilter.decide`. ``stamp`` is
+    what a reply to it carries (:func:`reply_stamp`)."""
 
     kind: Kind
     seq: int
     t_ns: int
+    sender: int
+    flags: int
+    stamp: bytes
     state: np.ndarray
     command: np.ndarray
 
 
 class Reply(NamedTuple):
-    """A decoded reply: the decision plus the echoed ``seq`` and ``t_ns``."""
+    """A decoded reply: the decision, the echoed ``seq``, ``t_ns``, ``sender``, the request's ``digest``, the
+    reply ``flags`` and ``error`` (0, or the :class:`ErrorCode` of the refused input it falls back for)."""
 
     seq: int
     t_ns: int
+    sender: int
+    digest: int
+    flags: int
+    error: int
     decision: Decision
+
+
+def digest(message: bytes) -> bytes:
+    """The 8-byte digest a reply carries of the message it answers: BLAKE2b-64 of the whole message."""
+    return hashlib.blake2b(message, digest_size=8).digest()
+
+
+def reply_stamp(message: bytes) -> bytes:
+    """Bytes 16:48 of a reply to ``message`` (32 bytes or more): its seq, t_ns and sender, then its digest."""
+    return message[8:32] + digest(message)
 
 
 # -- encoding -------------------------------------------------------------------------------------
@@ -146,51 +192,57 @@ def _f64(values, name: str) -> np.ndarray:
     return a
 
 
-def _encode(kind: int, seq: int, t_ns: int, state, command) -> bytes:
+def _encode(kind: int, seq: int, t_ns: int, state, command, sender: int, flags: int) -> bytes:
     x, u = _f64(state, "state"), _f64(command, "command")
-    header = _HEADER.pack(VERSION, kind, x.size, u.size, 0, seq & _U64_MAX, t_ns)
+    header = _HEADER.pack(VERSION, kind, x.size, u.size, flags, seq & _U64_MAX, t_ns, sender & _U64_MAX)
     return header + x.tobytes() + u.tobytes()
 
 
-def encode_request(seq: int, t_ns: int, state, command) -> bytes:
-    """A request for ``…/filter``: state (n) and the policy's command (m), absolute units."""
-    return _encode(_KIND_REQUEST, seq, t_ns, state, command)
+def encode_request(seq: int, t_ns: int, state, command, *, sender: int = 0, flags: int = 0) -> bytes:
+    """A request for ``…/filter``: state (n) and the policy's command (m), absolute units; ``t_ns``
+    monotonic ns, ``sender`` the requester id, ``flags`` e.g. :data:`FLAG_RESET`."""
+    return _encode(_KIND_REQUEST, seq, t_ns, state, command, sender, flags)
 
 
-def encode_state(seq: int, t_ns: int, state) -> bytes:
+def encode_state(seq: int, t_ns: int, state, *, sender: int = 0, flags: int = 0) -> bytes:
     """A state sample for ``…/state`` (relay)."""
-    return _encode(_KIND_STATE, seq, t_ns, state, _NONE)
+    return _encode(_KIND_STATE, seq, t_ns, state, _NONE, sender, flags)
 
 
-def encode_command(seq: int, t_ns: int, command) -> bytes:
+def encode_command(seq: int, t_ns: int, command, *, sender: int = 0) -> bytes:
     """A raw policy command for ``…/cmd/raw`` (relay)."""
-    return _encode(_KIND_COMMAND, seq, t_ns, _NONE, command)
+    return _encode(_KIND_COMMAND, seq, t_ns, _NONE, command, sender, 0)
 
 
-def encode_reply(seq: int, t_ns: int, d: Decision) -> bytes:
-    """A reply (``…/filter``) or safe command (``…/cmd/safe``) carrying decision ``d``."""
+def encode_reply(stamp: bytes, d: Decision, error: int = 0) -> bytes:
+    """A reply (``…/filter``) or safe command (``…/cmd/safe``) carrying decision ``d``; ``stamp`` is
+    :func:`reply_stamp` of the message it answers, ``error`` the :class:`ErrorCode` of a refused input."""
     u, u_lqr = _f64(d.command, "command"), _f64(d.lqr_command, "LQR command")
     head = (MODE_CODES[d.mode], d.reason.code, 0, d.solver_iterations, d.barrier, d.barrier_next)
     record = np.concatenate([head, (d.raw_barrier_next, d.correction), u, u_lqr])
-    return encode_record(seq, t_ns, record, d.solver_status, d.solve_time_us)
+    return encode_record(stamp, record, d.solver_status, d.solve_time_us, error)
 
 
-def encode_record(seq: int, t_ns: int, record: np.ndarray, status: str, solve_time_us: float) -> bytes:
+def encode_record(
+    stamp: bytes, record: np.ndarray, status: str, solve_time_us: float, error: int = 0
+) -> bytes:
     """The reply carrying a decision record (:mod:`filter.decision`, as written by
-    :meth:`filter.safety_filter.SafetyFilter.decide`) and its solver ``status``."""
-    stamp, m = _STAMP.pack(seq & _U64_MAX, t_ns), (record.shape[0] - RECORD_SIZE) // 2
-    return _reply_bytes(stamp, record, m, _ascii(status), float(solve_time_us)).tobytes()
+    :meth:`filter.safety_filter.SafetyFilter.decide`) and its solver ``status``; ``stamp`` as in
+    :func:`encode_reply`."""
+    m = (record.shape[0] - RECORD_SIZE) // 2
+    return _reply_bytes(stamp, record, m, _ascii(status), float(solve_time_us), error).tobytes()
 
 
 @njit(cache=True)
-def _reply_bytes(stamp, record, m, status, solve_time_us):
+def _reply_bytes(stamp, record, m, status, solve_time_us, error):
     out = np.zeros(REPLY_HEADER_SIZE + 16 * m + len(status), np.uint8)
     out[0], out[1] = VERSION, _KIND_REPLY
     out[2], out[3] = int(record[R_MODE]), int(record[R_REASON])
     _put(out, 4, m, 2)
     _put(out, 6, len(status), 2)
     _put(out, 8, min(int(record[R_ITERS]), 0xFFFFFFFF), 4)
-    for i in range(16):
+    _put(out, 14, error, 2)  # flags (bytes 12:14) stay 0: FLAG_CERTIFIED is reserved
+    for i in range(32):
         out[16 + i] = stamp[i]
     values = np.empty(5 + 2 * m)
     values[:4] = record[R_BARRIER : R_BARRIER + 4]  # h, h next, raw h next, correction
@@ -198,7 +250,7 @@ def _reply_bytes(stamp, record, m, status, solve_time_us):
     values[5:] = record[RECORD_SIZE : RECORD_SIZE + 2 * m]
     bits = values.view(np.uint64)
     for i in range(values.shape[0]):
-        _put(out, 32 + 8 * i, bits[i], 8)
+        _put(out, 48 + 8 * i, bits[i], 8)
     for i in range(len(status)):
         out[REPLY_HEADER_SIZE + 16 * m + i] = status[i]
     return out
@@ -235,26 +287,40 @@ def _prefix(buf: bytes, kind: Kind, header_size: int) -> WireError | None:
 
 def decode_message(buf: bytes, kind: Kind, n: int, m: int) -> Message | WireError:
     """Decode a request (n, m), state (n, 0) or command (0, m) message; never raises on bad bytes.
+    (Freshness, replays and sources are the service's checks, not the codec's.)
 
     ``n``/``m`` are the robot's sizes; the caller passes 0 for the part the kind does not carry.
     """
     values = np.empty(n + m)
     if read_vectors(buf, int(kind), n, m, values):  # the usual case: one compiled call
-        seq, t_ns = _STAMP.unpack_from(buf, 8)
-        return Message(kind, seq, t_ns, values[:n], values[n:])
+        seq, t_ns, sender = _STAMP.unpack_from(buf, 8)
+        flags = buf[6] | buf[7] << 8
+        return Message(kind, seq, t_ns, sender, flags, reply_stamp(buf), values[:n], values[n:])
     error = _prefix(buf, kind, HEADER_SIZE)  # something is wrong: find out what, in order
     if error is not None:
         return error
-    _, _, got_n, got_m, _, seq, t_ns = _HEADER.unpack_from(buf)
+    _, _, got_n, got_m, _, seq, _, _ = _HEADER.unpack_from(buf)
     if (got_n, got_m) != (n, m):
         return WireError(ErrorCode.SIZE, f"sizes n={got_n}, m={got_m}; this robot expects n={n}, m={m}", seq)
     layout = _message(n + m)
     if len(buf) != layout.size:
         return WireError(ErrorCode.LENGTH, f"{len(buf)} bytes, expected {layout.size} for n={n}, m={m}", seq)
-    values = layout.unpack_from(buf)[7:]
+    values = layout.unpack_from(buf)[8:]
     if not all(map(math.isfinite, values[:n])):
         return WireError(ErrorCode.NON_FINITE_STATE, "state contains NaN or infinity", seq)
     return WireError(ErrorCode.NON_FINITE_COMMAND, "command contains NaN or infinity", seq)
+
+
+def decode_unchecked(buf: bytes, kind: Kind) -> Message | None:
+    """A ``kind`` message whose framing is consistent with its own ``n``, ``m`` (values unchecked: maybe
+    non-finite, sizes maybe not the robot's), for a fallback reply to it; None if even that fails."""
+    if _prefix(buf, kind, HEADER_SIZE) is not None:
+        return None
+    _, _, n, m, flags, seq, t_ns, sender = _HEADER.unpack_from(buf)
+    if len(buf) != HEADER_SIZE + 8 * (n + m):
+        return None
+    values = np.frombuffer(buf, _F64, n + m, HEADER_SIZE).copy()
+    return Message(kind, seq, t_ns, sender, flags, reply_stamp(buf), values[:n], values[n:])
 
 
 @njit(cache=True)
@@ -313,26 +379,28 @@ def decode_reply(buf: bytes, m: int) -> Reply | WireError:
             and buf[3] < len(REASONS)
         ):
             fields = layout.unpack_from(buf)
-            if math.isfinite(sum(fields[15:-1])) and fields[-1].isascii():  # a finite sum: all finite
+            if (
+                math.isfinite(sum(fields[_REPLY_COMMANDS:-1])) and fields[-1].isascii()
+            ):  # a finite sum: all finite
                 return _reply_of(fields, m)
     return _reply_problem(buf, m)
 
 
 def _reply_of(fields: tuple, m: int) -> Reply:
     """The reply of a checked ``_reply`` unpack."""
-    values = np.array(fields[15:-1])
+    values = np.array(fields[_REPLY_COMMANDS:-1])
     # positional, in Decision's field order: keyword construction costs microseconds on the hot path
     decision = Decision(
         values[:m],
         MODES[fields[2]],
         REASONS[fields[3]],
-        *fields[10:14],
+        *fields[_REPLY_VALUES : _REPLY_VALUES + 4],
         values[m:],
         fields[-1].decode("ascii"),
         fields[6],
-        fields[14],
+        fields[_REPLY_VALUES + 4],
     )
-    return Reply(fields[8], fields[9], decision)
+    return Reply(*fields[9:13], fields[7], fields[8], decision)
 
 
 def _reply_problem(buf: bytes, m: int) -> Reply | WireError:
@@ -340,7 +408,7 @@ def _reply_problem(buf: bytes, m: int) -> Reply | WireError:
     error = _prefix(buf, Kind.REPLY, REPLY_HEADER_SIZE)
     if error is not None:
         return error
-    _, _, mode, reason, got_m, status_len, _, _, seq = _REPLY.unpack_from(buf)[:9]
+    _, _, mode, reason, got_m, status_len, _, _, _, seq = _REPLY.unpack_from(buf)[:10]
     if got_m != m:
         return WireError(ErrorCode.SIZE, f"m={got_m}; this robot expects m={m}", seq)
     expected = REPLY_HEADER_SIZE + 16 * m + status_len
@@ -349,7 +417,7 @@ def _reply_problem(buf: bytes, m: int) -> Reply | WireError:
     if mode >= len(MODES) or reason >= len(REASONS):
         return WireError(ErrorCode.CODE, f"mode code {mode} or reason code {reason} out of range", seq)
     fields = _reply(m, status_len).unpack_from(buf)
-    if not all(map(math.isfinite, fields[15:-1])):
+    if not all(map(math.isfinite, fields[_REPLY_COMMANDS:-1])):
         return WireError(ErrorCode.NON_FINITE_COMMAND, "reply command contains NaN or infinity", seq)
     if not fields[-1].isascii():
         return WireError(ErrorCode.CODE, "solver status is not ASCII", seq)
@@ -361,5 +429,5 @@ def warm_up() -> None:
     """Compile (or load from the cache) the codec's kernels now, not at the first message. Once per
     process."""
     record = np.zeros(RECORD_SIZE + 2)
-    encode_record(0, 0, record, "not_run", 0.0)
+    encode_record(bytes(32), record, "not_run", 0.0)
     decode_message(encode_request(0, 0, [0.0], [0.0]), Kind.REQUEST, 1, 1)

@@ -1,5 +1,6 @@
 """Wire format: round trips, the pinned code tables, and decoders that never raise on bad bytes."""
 
+import hashlib
 import json
 import math
 import struct
@@ -12,6 +13,7 @@ from hypothesis import strategies as st
 from filter import SafetyFilter
 from filter.sidecar.keys import Keys
 from filter.sidecar.wire import (
+    FLAG_RESET,
     HEADER_SIZE,
     MODES,
     REASONS,
@@ -24,12 +26,15 @@ from filter.sidecar.wire import (
     WireError,
     decode_message,
     decode_reply,
+    digest,
     encode_command,
     encode_reply,
     encode_request,
     encode_state,
+    reply_stamp,
     warm_up,
 )
+from tests.conftest import CARTPOLE
 
 N, M = 4, 1
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -40,13 +45,13 @@ warm_up()  # the codec's kernels compile before hypothesis times its first examp
 
 @pytest.fixture(scope="module")
 def safety_filter():
-    return SafetyFilter.from_config("configs/cartpole.yaml")
+    return SafetyFilter.from_config(CARTPOLE)
 
 
 def test_code_tables_are_the_documented_ones():
     # The README's table; reordering these breaks every client in the field.
     assert [m.value for m in MODES] == ["pass", "project", "fallback"]
-    assert [r.value for r in REASONS] == [
+    assert [r.value for r in REASONS][:10] == [  # append-only: new reasons come after these
         "ok",
         "projected",
         "deviation",
@@ -58,13 +63,22 @@ def test_code_tables_are_the_documented_ones():
         "stale_command",
         "policy_lost",
     ]
-    assert (HEADER_SIZE, REPLY_HEADER_SIZE, VERSION) == (24, 72, 1)
+    assert (HEADER_SIZE, REPLY_HEADER_SIZE, VERSION) == (32, 88, 2)
 
 
 def test_request_layout_is_little_endian_and_documented():
-    buf = encode_request(0x0102, -5, [1.0, 2.0, 3.0, 4.0], [0.5])
-    assert buf[:24] == struct.pack("<BBHHHQq", 1, 1, 4, 1, 0, 0x0102, -5)
-    assert struct.unpack("<5d", buf[24:]) == (1.0, 2.0, 3.0, 4.0, 0.5)
+    buf = encode_request(0x0102, -5, [1.0, 2.0, 3.0, 4.0], [0.5], sender=9, flags=FLAG_RESET)
+    assert buf[:32] == struct.pack("<BBHHHQqQ", 2, 1, 4, 1, 1, 0x0102, -5, 9)
+    assert struct.unpack("<5d", buf[32:]) == (1.0, 2.0, 3.0, 4.0, 0.5)
+
+
+def test_a_reply_is_bound_to_the_message_it_answers(safety_filter):
+    buf = encode_request(3, 4, [0.0] * 4, [0.0], sender=5)
+    reply = decode_reply(encode_reply(reply_stamp(buf), safety_filter.filter([0.0] * 4, [0.0])), M)
+    assert (reply.seq, reply.t_ns, reply.sender, reply.flags, reply.error) == (3, 4, 5, 0, 0)
+    assert reply.digest == int.from_bytes(hashlib.blake2b(buf, digest_size=8).digest(), "little")
+    other = encode_request(3, 4, [0.0, 0.0, 0.3, 0.0], [0.0], sender=5)  # same seq, another state
+    assert reply_stamp(other)[:24] == reply_stamp(buf)[:24] and digest(other) != digest(buf)
 
 
 @given(
@@ -74,8 +88,8 @@ def test_request_layout_is_little_endian_and_documented():
     command=st.lists(finite, min_size=M, max_size=M),
 )
 def test_request_state_command_round_trip(seq, t_ns, state, command):
-    msg = decode_message(encode_request(seq, t_ns, state, command), Kind.REQUEST, N, M)
-    assert isinstance(msg, Message) and (msg.seq, msg.t_ns) == (seq, t_ns)
+    msg = decode_message(encode_request(seq, t_ns, state, command, sender=seq), Kind.REQUEST, N, M)
+    assert isinstance(msg, Message) and (msg.seq, msg.t_ns, msg.sender) == (seq, t_ns, seq)
     assert msg.state.tolist() == state and msg.command.tolist() == command
     assert decode_message(encode_state(seq, t_ns, state), Kind.STATE, N, 0).state.tolist() == state
     assert decode_message(encode_command(seq, t_ns, command), Kind.COMMAND, 0, M).command.tolist() == command
@@ -90,8 +104,10 @@ def test_request_state_command_round_trip(seq, t_ns, state, command):
 )
 def test_reply_round_trip_is_exact(safety_filter, seq, t_ns, state, command):
     d = safety_filter.filter(state, command)
-    reply = decode_reply(encode_reply(seq, t_ns, d), M)
-    assert isinstance(reply, Reply) and (reply.seq, reply.t_ns) == (seq, t_ns)
+    stamp = reply_stamp(encode_request(seq, t_ns, state, command, sender=7))
+    reply = decode_reply(encode_reply(stamp, d, int(ErrorCode.STALE)), M)
+    assert isinstance(reply, Reply) and (reply.seq, reply.t_ns, reply.sender) == (seq, t_ns, 7)
+    assert reply.error == ErrorCode.STALE
     got = reply.decision
     assert got.command.tolist() == d.command.tolist() and got.lqr_command.tolist() == d.lqr_command.tolist()
     assert (got.mode, got.reason, got.solver_status, got.solver_iterations) == (
@@ -116,8 +132,9 @@ GOOD = encode_request(7, 123, [0.0, 0.0, 0.1, 0.0], [1.0])
         (GOOD[: HEADER_SIZE - 1], ErrorCode.LENGTH),
         (GOOD[:-1], ErrorCode.LENGTH),
         (GOOD + b"\0", ErrorCode.LENGTH),
-        (bytes([2]) + GOOD[1:], ErrorCode.VERSION),
+        (bytes([3]) + GOOD[1:], ErrorCode.VERSION),
         (GOOD[:1] + bytes([Kind.STATE]) + GOOD[2:], ErrorCode.KIND),
+        (bytes([1]) + GOOD[1:], ErrorCode.VERSION),  # version 1 (24-byte header) is not read
         (encode_request(7, 0, [0.0] * 3, [1.0]), ErrorCode.SIZE),
         (encode_request(7, 0, [0.0] * 4, [1.0, 2.0]), ErrorCode.SIZE),
         (encode_request(7, 0, [0.0, math.nan, 0.0, 0.0], [1.0]), ErrorCode.NON_FINITE_STATE),
@@ -141,10 +158,11 @@ def test_decoders_never_raise_on_random_bytes(payload):
 
 
 def test_bad_replies_are_structured_errors(safety_filter):
-    good = encode_reply(1, 2, safety_filter.filter([0.0] * 4, [0.0]))
+    good = encode_reply(bytes(32), safety_filter.filter([0.0] * 4, [0.0]))
     assert decode_reply(good[:-1], M).code == ErrorCode.LENGTH
     assert decode_reply(good, 2).code == ErrorCode.SIZE
     assert decode_reply(good[:2] + bytes([9]) + good[3:], M).code == ErrorCode.CODE
+    assert decode_reply(good[:3] + bytes([len(REASONS)]) + good[4:], M).code == ErrorCode.CODE
     nan_command = good[:REPLY_HEADER_SIZE] + struct.pack("<d", math.nan) + good[REPLY_HEADER_SIZE + 8 :]
     assert decode_reply(nan_command, M).code == ErrorCode.NON_FINITE_COMMAND
     assert decode_reply(GOOD, M).code == ErrorCode.KIND
@@ -158,6 +176,10 @@ def test_from_json_never_raises():
 def test_keys():
     k = Keys("arm-2")
     keys = [k.filter, k.state, k.cmd_raw, k.cmd_safe, k.status, k.design, k.sidecar_token, k.policy_tokens]
+    assert (k.robot_token("ab"), k.robot_tokens) == (
+        "safety/arm-2/alive/robot/ab",
+        "safety/arm-2/alive/robot/**",
+    )
     assert keys == [
         "safety/arm-2/filter",
         "safety/arm-2/state",
