@@ -2,6 +2,7 @@
 (:class:`~policies.base.Policy`: ``reset(seed)``, ``act(state) -> command``, ``name``):
 
 - ``lqr``: the saturated LQR expert of the filter design (:mod:`policies.base`);
+- ``push_expert``: the scripted tabletop-push expert, on the task's observation (:mod:`policies.push_expert`);
 - ``act`` / ``diffusion``: small LeRobot policies (:mod:`policies.lerobot`, trained by :mod:`policies.train`);
 - ``mlp``: a plain torch behaviour-cloning baseline (:mod:`policies.mlp`);
 - ``noisy``, ``biased``, ``delayed``, ``frozen``, ``sign_flip``, ``bang_bang``, ``adversarial``, ``nan``:
@@ -23,7 +24,7 @@ __all__ = ["LEARNED", "POLICY_NAMES", "LQRPolicy", "Policy", "load_policy", "mak
 #: Learned policy kinds (need a checkpoint from ``safety-train``).
 LEARNED = ("act", "diffusion", "mlp")
 #: Every name :func:`make_policy` accepts.
-POLICY_NAMES = ("lqr", *LEARNED, *STRESS_POLICIES)
+POLICY_NAMES = ("lqr", "push_expert", *LEARNED, *STRESS_POLICIES)
 
 
 def load_policy(directory: str | Path, name: str | None = None) -> Policy:
@@ -46,6 +47,8 @@ def make_policy(name: str, config_path: str | Path, **kw: Any) -> Policy:
 
     - ``lqr``: no options (``seed`` is accepted and unused, as for learned policies: they take their
       seed at ``reset(seed=...)``).
+    - ``push_expert``: the options of :class:`~policies.push_expert.PushExpert` (``seed`` is accepted
+      and unused: the expert is deterministic).
     - stress names: ``seed`` and the class's options (e.g. ``sigma=0.3`` for ``noisy``).
     - learned names: ``path=DIR`` loads that checkpoint; otherwise ``artifacts/policies/<plant>-<name>``
       is used and, with ``train_if_missing=True``, trained first with the defaults.
@@ -53,6 +56,11 @@ def make_policy(name: str, config_path: str | Path, **kw: Any) -> Policy:
     if name == "lqr":
         kw.pop("seed", None)
         return LQRPolicy(config_path, **kw)
+    if name == "push_expert":
+        from .push_expert import PushExpert
+
+        kw.pop("seed", None)
+        return PushExpert(config_path, **kw)
     if name in STRESS_POLICIES:
         return STRESS_POLICIES[name](config_path, **kw)
     if name in LEARNED:

@@ -1,0 +1,309 @@
+"""The tabletop push task's observation layout, the arm's rigid-body model and its scripted expert.
+
+**Observation** of ``SafetyFilter/ArmPush-v0`` (27 float64 entries, SI units; positions and orientations in
+the robot *base frame*: axis-aligned with the world, origin at the base, which sits on the table top, so
+the table surface is the plane z = 0):
+
+=========================  =======  ============================================================
+slice                      unit     content
+=========================  =======  ============================================================
+``OBS_Q`` 0:7              rad      joint angles q1…q7
+``OBS_QD`` 7:14            rad/s    joint rates
+``OBS_TOOL_POSITION``      m        the tool point (centre of link 7's flange face)
+``OBS_TOOL_ORIENTATION``   –        link 7's orientation, unit quaternion (x, y, z, w)
+``OBS_CUBE_POSITION``      m        the cube's centre
+``OBS_CUBE_YAW`` 24        rad      the cube's yaw modulo its 90° symmetry, in [−π/4, π/4)
+``OBS_TARGET`` 25:27       m        the target (x, y) on the table
+=========================  =======  ============================================================
+
+The environment (``sim.envs.arm_push``) imports this layout; ``policies/`` never imports ``sim/``.
+
+**Expert** (:class:`PushExpert`): operational-space control on the Pinocchio model of the URDF the
+environment simulates (``kuka_iiwa/model.urdf``, inertias from the file): a desired tool acceleration
+(position and orientation, velocity-limited PD) mapped through the dynamically consistent pseudo-inverse
+of the tool Jacobian, a joint posture in its null space, and ``τ = M(q) q̈ + C(q, q̇) q̇ + g(q)``. It is a
+function of the observation alone (no hidden phase), so a learner can imitate it: each step it picks
+a phase from the geometry — go above the pre-push point behind the cube (on the line cube → target),
+descend to push height, push along the line while steering the contact point against lateral error,
+and, once the cube is at the target, lift and return to the config's goal posture ``q*`` in joint space.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pinocchio as pin
+import pybullet_data
+
+from .base import load_design
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from filter.design import Design
+
+__all__ = [
+    "OBS_CUBE_POSITION",
+    "OBS_CUBE_YAW",
+    "OBS_NAMES",
+    "OBS_Q",
+    "OBS_QD",
+    "OBS_SIZE",
+    "OBS_TARGET",
+    "OBS_TOOL_ORIENTATION",
+    "OBS_TOOL_POSITION",
+    "OBS_UNITS",
+    "TOOL_OFFSET",
+    "URDF",
+    "ArmModel",
+    "Phase",
+    "PushExpert",
+]
+
+log = logging.getLogger(__name__)
+
+OBS_Q = slice(0, 7)
+OBS_QD = slice(7, 14)
+OBS_TOOL_POSITION = slice(14, 17)
+OBS_TOOL_ORIENTATION = slice(17, 21)
+OBS_CUBE_POSITION = slice(21, 24)
+OBS_CUBE_YAW = 24
+OBS_TARGET = slice(25, 27)
+OBS_SIZE = 27
+OBS_NAMES = (
+    *(f"q{j}" for j in range(1, 8)),
+    *(f"q{j}_dot" for j in range(1, 8)),
+    "tool_x",
+    "tool_y",
+    "tool_z",
+    "tool_qx",
+    "tool_qy",
+    "tool_qz",
+    "tool_qw",
+    "cube_x",
+    "cube_y",
+    "cube_z",
+    "cube_yaw",
+    "target_x",
+    "target_y",
+)
+"""Observation channel names, in order."""
+OBS_UNITS = ("rad",) * 7 + ("rad/s",) * 7 + ("m",) * 3 + ("1",) * 4 + ("m",) * 3 + ("rad",) + ("m",) * 2
+"""Observation channel units, in order."""
+
+URDF = Path(pybullet_data.getDataPath()) / "kuka_iiwa" / "model.urdf"
+"""The arm's URDF (pybullet_data's KUKA iiwa)."""
+TOOL_LINK = "lbr_iiwa_link_7"
+TOOL_OFFSET = 0.045
+"""The tool point: the centre of link 7's flange face, this far along link 7's z axis (m)."""
+
+
+class ArmModel:
+    """The iiwa's rigid-body model from the URDF (Pinocchio), in the robot base frame, with a ``tool``
+    frame at :data:`TOOL_OFFSET` on link 7. Joint order q1…q7; SI units.
+    """
+
+    def __init__(self, urdf: str | Path = URDF) -> None:
+        self.model = pin.buildModelFromUrdf(str(urdf))
+        parent = self.model.frames[self.model.getFrameId(TOOL_LINK)]
+        placement = parent.placement * pin.SE3(np.eye(3), np.array([0.0, 0.0, TOOL_OFFSET]))
+        self.tool = self.model.addFrame(
+            pin.Frame("tool", parent.parentJoint, self.model.getFrameId(TOOL_LINK), placement, pin.OP_FRAME)
+        )
+        self.data = self.model.createData()
+
+    def mass_matrix(self, q: ArrayLike) -> np.ndarray:
+        """Joint-space mass matrix M(q), kg·m² (symmetric 7 × 7)."""
+        upper = pin.crba(self.model, self.data, np.asarray(q, float))
+        return np.triu(upper) + np.triu(upper, 1).T
+
+    def gravity(self, q: ArrayLike) -> np.ndarray:
+        """Gravity torque g(q), N·m: the torque that holds the arm still at q."""
+        return pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, float)).copy()
+
+    def tool_pose(self, q: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """The tool point (m) and link 7's rotation matrix, base frame."""
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, float))
+        frame = self.data.oMf[self.tool]
+        return frame.translation.copy(), frame.rotation.copy()
+
+    def dynamics(
+        self, q: ArrayLike, qd: ArrayLike
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Everything operational-space control needs at (q, q̇): M (kg·m²), the bias torque
+        C(q, q̇) q̇ + g(q) (N·m), the tool's 6 × 7 Jacobian (linear rows first, base-frame axes), the
+        tool point (m) and link 7's rotation."""
+        q, qd = np.asarray(q, float), np.asarray(qd, float)
+        pin.computeAllTerms(self.model, self.data, q, qd)
+        pin.updateFramePlacements(self.model, self.data)
+        M = np.triu(self.data.M) + np.triu(self.data.M, 1).T
+        J = pin.getFrameJacobian(self.model, self.data, self.tool, pin.LOCAL_WORLD_ALIGNED)
+        frame = self.data.oMf[self.tool]
+        return M, self.data.nle.copy(), J.copy(), frame.translation.copy(), frame.rotation.copy()
+
+    def linearization(self, q: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """Continuous linear model at rest at q under gravity compensation, state ``[q − q*, q̇]``
+        (rad, rad/s), input ``τ − g(q*)`` (N·m): ``A = [[0, I], [−M⁻¹ ∂g/∂q, 0]]``, ``B = [[0], [M⁻¹]]``
+        (the Coriolis terms are quadratic in q̇ and vanish at rest)."""
+        q = np.asarray(q, float)
+        n = self.model.nv
+        dg = pin.computeGeneralizedGravityDerivatives(self.model, self.data, q)
+        Minv = np.linalg.inv(self.mass_matrix(q))
+        A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ dg, np.zeros((n, n))]])
+        B = np.vstack([np.zeros((n, n)), Minv])
+        return A, B
+
+
+class Phase(enum.StrEnum):
+    """What the expert does this step."""
+
+    APPROACH = "approach"  # fly at the safe height to the pre-push point behind the cube
+    DESCEND = "descend"  # lower the tool to push height at the pre-push point
+    PUSH = "push"  # push the cube along the line to the target
+    LIFT = "lift"  # raise the tool straight up (done, or misaligned while low)
+    HOME = "home"  # joint-space return to the goal posture q*
+
+
+class PushExpert:
+    """Scripted push expert: ``act(observation) -> torques`` (N·m, 7, float64, inside the config's input
+    limits); the observation is :data:`OBS_NAMES` (see the module docstring). Deterministic and stateless
+    between steps: ``reset`` has nothing to draw. ``phase`` is the phase of the last ``act``.
+
+    Parameters
+    ----------
+    config
+        The filter config of the task (``configs/arm_push.yaml``): its goal state gives ``q*`` (the posture
+        the expert returns to and settles at, rad) and its input limits clip the torques (N·m).
+    push_speed
+        Tool speed along the push line, m/s (slowed linearly within ``slow_distance`` of the target).
+    travel_speed
+        Largest tool speed while flying and lifting, m/s.
+    joint_speed
+        Largest joint rate on the way home, rad/s.
+    push_height, safe_height
+        Tool point heights above the table while pushing and while flying, m.
+    contact_distance
+        Tool point to cube centre (horizontal) at contact, m: half the cube plus link 7's radius there.
+    standoff
+        Extra distance behind the contact point where the descent happens, m.
+    done_distance
+        The push stops once the cube centre is this close to the target, m (success needs 0.02 m).
+    slow_distance
+        Within this distance of the target (m) the push slows down, stops steering and tolerates up to
+        twice ``lateral_tolerance``.
+    steer_gain, max_offset
+        Steering: the contact point is offset sideways from the cube centre by ``steer_gain`` (m/rad) times
+        the angle from the pushed face's normal to the line to the target, at most ``max_offset`` (m).
+    lateral_tolerance
+        Largest sideways error of the tool from its contact point while pushing (m); beyond it the tool
+        lifts and approaches again.
+    """
+
+    name = "push_expert"
+
+    def __init__(
+        self,
+        config: str | Path | Design,
+        *,
+        push_speed: float = 0.1,
+        travel_speed: float = 0.25,
+        joint_speed: float = 0.6,
+        push_height: float = 0.016,
+        safe_height: float = 0.09,
+        contact_distance: float = 0.07,
+        standoff: float = 0.04,
+        done_distance: float = 0.015,
+        slow_distance: float = 0.05,
+        steer_gain: float = 0.05,
+        max_offset: float = 0.015,
+        lateral_tolerance: float = 0.02,
+    ) -> None:
+        self.design = load_design(config)
+        self.q_goal = np.asarray(self.design.x_goal[:7], float)
+        self.push_speed, self.travel_speed, self.joint_speed = push_speed, travel_speed, joint_speed
+        self.push_height, self.safe_height = push_height, safe_height
+        self.contact_distance, self.standoff = contact_distance, standoff
+        self.done_distance, self.slow_distance = done_distance, slow_distance
+        self.steer_gain, self.max_offset, self.lateral_tolerance = steer_gain, max_offset, lateral_tolerance
+        self.arm = ArmModel()
+        _, self.rotation_goal = self.arm.tool_pose(self.q_goal)
+        self.phase = Phase.APPROACH
+        # Gains, 1/s: velocity loops (kd) and position-to-velocity loops (kp); posture in the null space.
+        self.kd, self.kp, self.kd_rot, self.kp_rot = 40.0, 6.0, 40.0, 6.0
+        self.kd_joint, self.kp_joint = 30.0, 4.0
+        self.kd_null, self.kp_null = 10.0, 2.0
+
+    def reset(self, seed: int | None = None) -> None:
+        """Nothing to reset: the expert is a deterministic function of the observation."""
+        self.phase = Phase.APPROACH
+
+    def act(self, observation: np.ndarray) -> np.ndarray:
+        obs = np.asarray(observation, dtype=np.float64)
+        q, qd = obs[OBS_Q], obs[OBS_QD]
+        M, bias, J, tool, rotation = self.arm.dynamics(q, qd)
+        self.phase, v_des = self._plan(obs, tool)
+        if self.phase is Phase.HOME:
+            qd_des = _clip_norm(self.kp_joint * (self.q_goal - q), self.joint_speed)
+            qdd = self.kd_joint * (qd_des - qd)
+        else:
+            twist = J @ qd
+            w_des = _clip_norm(self.kp_rot * pin.log3(self.rotation_goal @ rotation.T), 1.0)
+            a_task = np.r_[self.kd * (v_des - twist[:3]), self.kd_rot * (w_des - twist[3:])]
+            Minv = np.linalg.inv(M)
+            lam = np.linalg.inv(J @ Minv @ J.T)
+            J_bar = Minv @ J.T @ lam  # dynamically consistent pseudo-inverse
+            posture = self.kp_null * (self.q_goal - q) - self.kd_null * qd
+            qdd = J_bar @ a_task + (np.eye(7) - J_bar @ J) @ posture
+        tau = M @ qdd + bias
+        return np.clip(tau, self.design.u_min, self.design.u_max)
+
+    def _plan(self, obs: np.ndarray, tool: np.ndarray) -> tuple[Phase, np.ndarray]:
+        """The phase and the desired tool velocity (m/s, base frame) for this observation."""
+        cube, target = obs[OBS_CUBE_POSITION][:2], obs[OBS_TARGET]
+        to_target = target - cube
+        distance = float(np.linalg.norm(to_target))
+        height = float(tool[2])
+        low = height < self.safe_height - 0.01
+        if distance < self.done_distance:
+            if low:
+                return Phase.LIFT, self._fly(tool, np.r_[tool[:2], self.safe_height])
+            return Phase.HOME, np.zeros(3)
+        d = to_target / distance
+        n = np.array([-d[1], d[0]])  # left of the push line
+        rel = tool[:2] - cube
+        along, lateral = float(rel @ d), float(rel @ n)
+        # The cube slides along the normal of the face pushed (the tool-cube friction is low): to turn its
+        # motion toward the target, push off-centre on the side away from the turn (pushing right of the
+        # centre turns the cube left), in proportion to the angle from the face normal to the push line.
+        turn = (math.atan2(d[1], d[0]) - float(obs[OBS_CUBE_YAW]) + math.pi / 4) % (math.pi / 2) - math.pi / 4
+        # Near the target the line to it swings with any residual error: stop steering, tolerate more.
+        near = 1.0 - min(1.0, distance / self.slow_distance)
+        offset = float(np.clip(-self.steer_gain * turn, -self.max_offset, self.max_offset)) * (1.0 - near)
+        tolerance = self.lateral_tolerance * (1.0 + near)
+        aligned = abs(lateral - offset) < tolerance and along < -(self.contact_distance - 0.02)
+        pre = cube + offset * n - (self.contact_distance + self.standoff) * d
+        if not low:
+            if np.linalg.norm(tool[:2] - pre) > 0.01:
+                return Phase.APPROACH, self._fly(tool, np.r_[pre, self.safe_height])
+            return Phase.DESCEND, self._fly(tool, np.r_[pre, self.push_height])
+        if not aligned:
+            return Phase.LIFT, self._fly(tool, np.r_[tool[:2], self.safe_height])
+        if height > self.push_height + 0.01:
+            return Phase.DESCEND, self._fly(tool, np.r_[pre, self.push_height])
+        speed = self.push_speed * min(1.0, distance / self.slow_distance)
+        v_lateral = self.kp * (offset - lateral) * n
+        v_z = self.kp * (self.push_height - height)
+        return Phase.PUSH, np.r_[speed * d + v_lateral, v_z]
+
+    def _fly(self, tool: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        return _clip_norm(self.kp * (goal - tool), self.travel_speed)
+
+
+def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
+    norm = float(np.linalg.norm(v))
+    return v if norm <= limit else v * (limit / norm)
