@@ -12,6 +12,8 @@ import numpy as np
 import scipy.linalg as la
 
 __all__ = [
+    "check_stabilizable_detectable",
+    "check_weight",
     "controllability_rank",
     "discretize",
     "dlqr",
@@ -44,19 +46,37 @@ def _check_design(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) ->
         B = B.T if B.shape[1] == n else B
     B = _as_matrix("B", B, (n, B.shape[1]))
     m = B.shape[1]
-    Q = _as_matrix("Q", Q, (n, n))
-    R = _as_matrix("R", R, (m, m))
-    if not np.allclose(Q, Q.T, atol=1e-12, rtol=1e-9):
-        raise ValueError("Q must be symmetric")
-    if np.min(la.eigvalsh(Q)) < -1e-10 * max(1.0, np.abs(Q).max()):
-        raise ValueError(
-            f"Q must be positive semi-definite (smallest eigenvalue {np.min(la.eigvalsh(Q)):.3g})"
-        )
-    if not np.allclose(R, R.T, atol=1e-12, rtol=1e-9):
-        raise ValueError("R must be symmetric")
-    if np.min(la.eigvalsh(R)) <= 0:
-        raise ValueError(f"R must be positive definite (smallest eigenvalue {np.min(la.eigvalsh(R)):.3g})")
-    return A, B, (Q + Q.T) / 2, (R + R.T) / 2
+    Q = check_weight("Q", _as_matrix("Q", Q, (n, n)), definite=False)
+    R = check_weight("R", _as_matrix("R", R, (m, m)), definite=True)
+    return A, B, Q, R
+
+
+def check_weight(name: str, W: np.ndarray, *, definite: bool) -> np.ndarray:
+    """``W`` symmetrized, after checking that it is symmetric and positive (semi-)definite.
+
+    Parameters
+    ----------
+    name : str
+        The weight's name in messages (``Q``, ``R``, ``weight``).
+    W : ndarray, shape (k, k)
+        The weight matrix, finite.
+    definite : bool
+        Require positive definite (``R``, a QP metric) rather than semi-definite (``Q``).
+
+    Raises
+    ------
+    ValueError
+        Naming the weight and its smallest eigenvalue, or its asymmetry.
+    """
+    if not np.allclose(W, W.T, atol=1e-12, rtol=1e-9):
+        raise ValueError(f"{name} must be symmetric (largest |W - Wᵀ| = {np.abs(W - W.T).max():.3g})")
+    W = (W + W.T) / 2
+    smallest = float(np.min(la.eigvalsh(W)))
+    if definite and smallest <= 1e-12 * max(1.0, float(np.abs(W).max())):
+        raise ValueError(f"{name} must be positive definite (smallest eigenvalue {smallest:.3g})")
+    if not definite and smallest < -1e-10 * max(1.0, float(np.abs(W).max())):
+        raise ValueError(f"{name} must be positive semi-definite (smallest eigenvalue {smallest:.3g})")
+    return W
 
 
 def pbh_uncontrollable_modes(A: np.ndarray, B: np.ndarray, *, discrete: bool) -> list[complex]:
@@ -84,7 +104,9 @@ def _mode_text(modes: list[complex]) -> str:
     return ", ".join(f"{z.real:.6g}{z.imag:+.6g}j" if abs(z.imag) > 0 else f"{z.real:.6g}" for z in modes)
 
 
-def _check_stabilizable_detectable(A, B, Q, *, discrete: bool) -> None:
+def check_stabilizable_detectable(A: np.ndarray, B: np.ndarray, Q: np.ndarray, *, discrete: bool) -> None:
+    """Raise ``ValueError`` naming the mode(s) unless ``(A, B)`` is stabilizable and ``(A, Q^½)``
+    detectable (PBH tests), the conditions for a stabilizing Riccati solution."""
     bad = pbh_uncontrollable_modes(A, B, discrete=discrete)
     if bad:
         raise ValueError(
@@ -138,7 +160,7 @@ def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):
     pair that is not stabilizable / detectable, naming the offending mode.
     """
     A, B, Q, R = _check_design(A, B, Q, R)
-    _check_stabilizable_detectable(A, B, Q, discrete=False)
+    check_stabilizable_detectable(A, B, Q, discrete=False)
     P = la.solve_continuous_are(A, B, Q, R)
     K = la.solve(R, B.T @ P, assume_a="pos")
     return K, P, la.eigvals(A - B @ K)
@@ -150,7 +172,7 @@ def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):
     Returns ``(K, P, eigenvalues of A − BK)``; all eigenvalues lie inside the unit circle.
     """
     A, B, Q, R = _check_design(A, B, Q, R)
-    _check_stabilizable_detectable(A, B, Q, discrete=True)
+    check_stabilizable_detectable(A, B, Q, discrete=True)
     P = la.solve_discrete_are(A, B, Q, R)
     K = la.solve(R + B.T @ P @ B, B.T @ P @ A, assume_a="pos")
     eig = la.eigvals(A - B @ K)

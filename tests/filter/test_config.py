@@ -128,3 +128,43 @@ def test_service_block_is_optional_in_process(tmp_path):
     f = SafetyFilter.from_config(path)
     assert f.config.service is None
     assert f.filter(np.zeros(4), np.zeros(1)).mode == "pass"
+
+
+@pytest.mark.parametrize(
+    ("changes", "fragment"),
+    [
+        ({"R": [-1.0]}, "R must be positive definite"),
+        ({"Q": [-1.0, 1.0, 1.0, 1.0]}, "Q must be positive semi-definite"),
+        ({"Q": [[1, 1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "Q must be symmetric"),
+        ({"weight": [0.0]}, "weight must be positive definite"),
+        ({"weight": [-2.0]}, "weight must be positive definite"),
+        (
+            {
+                "model": {
+                    "kind": "matrices",
+                    "A": [[0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, ".nan"]],
+                    "B": [[0], [1], [0], [1]],
+                }
+            },
+            "finite",
+        ),
+        (
+            {
+                "model": {
+                    "kind": "matrices",
+                    "A": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+                    "B": [[0], [0], [0], [1]],
+                }
+            },
+            "not stabilizable",
+        ),
+    ],
+)
+def test_unsound_weights_and_models_are_refused_at_load(tmp_path, changes, fragment):
+    """Refused by load_config, with the field and the reason, before any filter is built."""
+    raw = yaml.safe_load(CARTPOLE.read_text())
+    raw.update(changes)
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(raw).replace("'.nan'", ".nan"))
+    with pytest.raises(ConfigError, match=fragment):
+        load_config(path)

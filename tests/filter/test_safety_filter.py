@@ -295,12 +295,14 @@ def test_decide_writes_the_record_of_filter_and_refuses_other_sizes():
             f.decide(*bad)
 
 
-def test_float32_batched_command_is_accepted():
-    """A LeRobot action arrives as float32 of shape (1, m)."""
+def test_float32_command_is_accepted_and_a_batch_is_refused():
+    """A float32 action of shape (m,) is decided in float64; a batch of shape (1, m) is not reinterpreted
+    (the LeRobot step flattens its one action itself)."""
     f = cartpole_filter()
     x = np.array([0.0, 0.0, 0.01, 0.0])
-    dec = f.filter(x.astype(np.float32), np.array([[0.5]], dtype=np.float32))
+    dec = f.filter(x.astype(np.float32), np.array([0.5], dtype=np.float32))
     assert dec.mode is Mode.PASS and dec.command.dtype == np.float64 and dec.command.shape == (1,)
+    assert f.filter(x, np.array([[0.5]], dtype=np.float32)).reason == "bad_command"
 
 
 def test_rate_limit_is_honoured_when_safe():
@@ -379,3 +381,32 @@ def test_no_kernel_compiles_at_a_control_step(config):
     out = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split("\n")[:2] == ["{'decide': 1, 'record_decision': 1}"] * 2
+
+
+@pytest.mark.parametrize(
+    "state",
+    [
+        np.zeros((2, 2)),
+        np.zeros((4, 1)),
+        np.zeros((1, 4)),
+        "abcd",
+        [True] * 4,
+        ["1", "2", "3", "4"],
+        [1e200, 0, 0, 0],
+    ],
+)
+def test_malformed_or_unregulable_state_is_bad_state(state):
+    """Other shapes, booleans and strings are refused, not reinterpreted; a state whose V(x) overflows is
+    a bad state (not a bad command); the answer is u* clipped, never the raw command."""
+    f = SafetyFilter.from_config(CONFIGS / "cartpole.yaml")
+    d = f.filter(state, np.array([3.0]))
+    assert (d.mode, d.reason) == ("fallback", "bad_state")
+    np.testing.assert_array_equal(d.command, [0.0])
+
+
+@pytest.mark.parametrize("command", [np.zeros((1, 1)), "x", [True], np.array([[3.0]])])
+def test_malformed_command_is_bad_command(command):
+    f = SafetyFilter.from_config(CONFIGS / "cartpole.yaml")
+    d = f.filter(np.array([0.1, 0.0, 0.02, 0.0]), command)
+    assert (d.mode, d.reason) == ("fallback", "bad_command")
+    np.testing.assert_allclose(d.command, d.lqr_command)
