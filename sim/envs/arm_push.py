@@ -77,8 +77,8 @@ CUBE_HALF_SIZE = 0.025
 """Half the edge of ``cube_small.urdf``, m."""
 SUCCESS_DISTANCE = 0.02
 """Success: the cube centre within this horizontal distance of the target at the end, m."""
-MAX_EPISODE_STEPS = 1920
-"""Default episode length: 8 s at 240 Hz."""
+MAX_EPISODE_STEPS = 2400
+"""Default episode length: 10 s at 240 Hz (the expert needs 6 to 10 s to push, return and settle)."""
 MIN_TARGET_DISTANCE = 0.15
 """Start and target regions must be at least this far apart, m."""
 
@@ -93,7 +93,7 @@ class ArmPushEnv(ArmEnv):
     bounding box of an arm link reaches below the table surface), ``table_contact`` (the arm presses on
     the table with more than ``contact_force_limit`` N in total, normal force), ``workspace`` (the tool
     point outside ``workspace``). ``joint_position`` and ``link_below_table`` end the episode by default.
-    Truncation after ``max_episode_steps`` (default 1920, 8 s). ``info`` adds ``cube_distance``
+    Truncation after ``max_episode_steps`` (default 2400, 10 s). ``info`` adds ``cube_distance``
     (m, horizontal, cube centre to target), ``target`` (m, world), ``unsafe_steps`` (this episode so far)
     and, on the last step only (terminated or truncated), ``success``: the cube within
     ``SUCCESS_DISTANCE`` of the target and no unsafe step in the episode. Plus ArmEnv's
