@@ -172,7 +172,7 @@ class _Link:
     def _source(self, publisher: zenoh.Publisher, seq: int) -> zenoh.SourceInfo:
         """The source info put with every state and command: the sidecar takes states only from the
         robot's session and commands only from a policy's (plain profile: self-declared, see README)."""
-        return zenoh.SourceInfo(publisher.id, seq)
+        return zenoh.SourceInfo(publisher.id, seq & 0xFFFFFFFF)  # source_sn is a u32
 
     # lifetime ------------------------------------------------------------------------------------
     def close(self) -> None:

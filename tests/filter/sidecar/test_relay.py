@@ -7,13 +7,18 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from filter import Mode, Reason, SafetyFilter, load_config
+from filter.sidecar import process
 from filter.sidecar.client import RobotLink, SafetyFilterClient, SidecarUnavailable
 from filter.sidecar.config import service_config
-from filter.sidecar.process import free_port, spawn, stop_process
+from filter.sidecar.process import stop_process
+from filter.sidecar.session import loopback_config, open_session
+from filter.sidecar.wire import encode_state
+from tests.conftest import CARTPOLE
 
-CONFIG = "configs/cartpole.yaml"
+CONFIG = str(CARTPOLE)
 X, U = [0.0, 0.0, 0.05, 0.0], [1.0]
 POLICY = """
 import sys, time
@@ -25,7 +30,7 @@ with SafetyFilterClient(sys.argv[1], sys.argv[2]) as c:
 """
 
 
-def start(endpoint, *args):
+def start(endpoint, *args, spawn=process.spawn):
     return spawn(CONFIG, "--listen", endpoint, "--log-level", "WARNING", *args)
 
 
@@ -50,7 +55,7 @@ def until(robot, predicate, policy=None, seconds=15.0):
 
 @pytest.fixture(scope="module")
 def relay():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{process.free_port()}"
     proc = start(endpoint)
     try:
         with (
@@ -75,9 +80,13 @@ def test_fresh_command_passes_with_the_state_sequence_number(relay):
     assert reply.decision.mode is Mode.PASS and reply.decision.command.tolist() == U
 
 
-def test_busy_polling_robot_link_gets_the_same_answers(relay):
-    policy, robot = relay
-    with RobotLink(CONFIG, robot.endpoint, busy_poll=True, timeout=5.0) as spinning:
+def test_busy_polling_robot_link_gets_the_same_answers(spawn, free_port):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # its own sidecar: one robot session per sidecar
+    start(endpoint, spawn=spawn)
+    with (
+        SafetyFilterClient(CONFIG, endpoint, timeout=5.0) as policy,
+        RobotLink(CONFIG, endpoint, busy_poll=True, timeout=5.0) as spinning,
+    ):
         spinning.wait(30)
         d = until(spinning, lambda d: d.mode is Mode.PASS, policy)
         assert d.mode is Mode.PASS and d.command.tolist() == U
@@ -121,7 +130,85 @@ def test_no_state_raises_an_alarm(relay):
     assert "no_state" in policy.status()["alarms"]
 
 
-def test_killed_policy_process_sends_the_relay_to_lqr():
+def test_spoofed_states_are_neither_answered_nor_applied(relay):
+    """An intruder session learns the robot's seq on cmd/safe and puts states with the next seqs."""
+    policy, robot = relay
+    until(robot, lambda d: d.mode is Mode.PASS, policy)
+    learned = []
+    sub = policy.session.declare_subscriber(
+        robot.keys.cmd_safe, lambda s: learned.append(s.payload.to_bytes())
+    )
+    before = policy.status()["errors"].get("state/source", 0)
+    applied, fakes = [], 0
+    try:
+        with process_session(robot.endpoint) as intruder:
+            forged = intruder.declare_publisher(robot.keys.state)
+            for _ in range(100):
+                policy.send_command(U)
+                seq = robot.send_state(X)
+                if learned:  # the next seqs, a 0.3 rad tilt; half with the intruder's source info
+                    last = int.from_bytes(learned[-1][16:24], "little")
+                    for k in (1, 2):
+                        fake = encode_state(last + k, time.monotonic_ns(), [0.0, 0.0, 0.3, 0.0])
+                        info = zenoh.SourceInfo(forged.id, 0) if k == 1 else None
+                        forged.put(fake, source_info=info)
+                        fakes += 1
+                reply = robot.recv(seq, 0.5)
+                if reply is not None:
+                    applied.append(reply.decision)
+                time.sleep(0.005)
+    finally:
+        sub.undeclare()
+    assert fakes >= 150
+    assert policy.status()["errors"]["state/source"] - before >= fakes  # none was answered
+    assert len(applied) >= 50 and all(d.command.tolist() == U for d in applied)  # the robot's own, at rest
+
+
+def process_session(endpoint):
+    return open_session(loopback_config((), [endpoint]))
+
+
+def test_a_stalled_sidecar_does_not_apply_an_old_command_as_fresh(spawn, free_port):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start(endpoint, spawn=spawn)
+    with (
+        SafetyFilterClient(CONFIG, endpoint, timeout=5.0) as policy,
+        RobotLink(CONFIG, endpoint) as robot,
+    ):
+        policy.wait(30)
+        robot.wait(30)
+        assert until(robot, lambda d: d.mode is Mode.PASS, policy).mode is Mode.PASS
+        proc.send_signal(signal.SIGSTOP)
+        try:
+            policy.send_command(U)
+            seq = robot.send_state(X)
+            time.sleep(0.75)
+        finally:
+            proc.send_signal(signal.SIGCONT)
+        reply = robot.recv(seq, 2.0)
+        assert reply is None or reply.decision.mode is Mode.FALLBACK  # never the 0.75 s old command
+        assert policy.status()["errors"].get("cmd/raw/stale", 0) >= 1
+        assert until(robot, lambda d: d.mode is Mode.PASS, policy).mode is Mode.PASS  # then serves on
+
+
+def test_reset_over_the_wire_equals_a_fresh_filter(relay):
+    policy, robot = relay
+    cfg = load_config(CONFIG)
+    rng = np.random.default_rng(2)
+    d = SafetyFilter(cfg).design
+    fresh = SafetyFilter(cfg)
+    robot.reset()
+    for _ in range(20):
+        x = d.x_goal + rng.normal(0, 0.05, d.n)
+        policy.send_command(U)
+        time.sleep(0.003)
+        got = step(robot, x)
+        want = fresh.filter(x, U)
+        assert got is not None and got.command.tolist() == want.command.tolist()
+        assert (got.mode, got.reason, got.barrier_next) == (want.mode, want.reason, want.barrier_next)
+
+
+def test_killed_policy_process_sends_the_relay_to_lqr(free_port):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = start(endpoint, "--deadline", "30")  # a stale command cannot explain what follows
     policy = subprocess.Popen([sys.executable, "-c", POLICY, CONFIG, endpoint])
@@ -140,7 +227,7 @@ def test_killed_policy_process_sends_the_relay_to_lqr():
 
 
 @pytest.mark.slow
-def test_clients_recover_when_the_sidecar_restarts():
+def test_clients_recover_when_the_sidecar_restarts(free_port):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = start(endpoint)
     try:
