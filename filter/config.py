@@ -16,6 +16,8 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .lqr import check_stabilizable_detectable, check_weight, discretize
+
 __all__ = [
     "BarrierConfig",
     "Channel",
@@ -24,6 +26,9 @@ __all__ = [
     "FilterConfig",
     "load_config",
 ]
+
+
+_MAX_GROWTH = 1e6  # largest |A_d| entry accepted: beyond it the per-step arithmetic loses its digits
 
 
 class ConfigError(ValueError):
@@ -139,13 +144,28 @@ class BarrierConfig(_Strict):
     gamma: float = Field(default=0.2, gt=0, le=1, description="decay rate per step, 0 < γ ≤ 1")
     margin: float = Field(default=0.95, gt=0, le=1, description="fraction of the largest admissible level")
     robustness: float = Field(
-        default=0.0, ge=0, lt=1, description="δ: demand h(x⁺) ≥ (1 − γ)h(x) + δc; must be < min(γ, σ)"
+        default=1e-6,
+        ge=0,
+        lt=1,
+        description="δ: demand h(x⁺) ≥ (1 − γ)h(x) + δc; must be < min(γ, σ) and above the rounding error",
     )
     refinements: int = Field(
         default=12, ge=1, le=50, description="max SQP iterations (QP solves) per projected step"
     )
     rate_limit: list[Annotated[float, Field(gt=0)]] | None = Field(
         default=None, description="optional |u_k − u_(k−1)| bound per input, input units per step"
+    )
+    horizon: int = Field(
+        default=0, ge=0, le=400, description="predictive filter's free inputs N (0: the one-step filter only)"
+    )
+    hold: int = Field(
+        default=1, ge=1, le=100, description="control periods each planned input after the first is held"
+    )
+    tightening: float = Field(
+        default=0.0,
+        ge=0,
+        lt=0.5,
+        description="predictive plans keep each state this fraction of its half-range inside its limits",
     )
 
 
@@ -218,6 +238,8 @@ class FilterConfig(_Strict):
             raise ValueError(f"model.A has shape {A.shape} but {n} states are declared")
         if B.shape != (n, m):
             raise ValueError(f"model.B has shape {B.shape} but ({n}, {m}) is expected")
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+            raise ValueError("model: A and B must have finite entries")
         for name, size in (("x_goal", n), ("u_goal", m)):
             v = getattr(self, name)
             if v is None:
@@ -233,6 +255,7 @@ class FilterConfig(_Strict):
                 raise ValueError(f"{name} must be {size}x{size} (or {size} diagonal entries), got {W.shape}")
             if not np.all(np.isfinite(W)):
                 raise ValueError(f"{name} has non-finite entries")
+            check_weight(name, W, definite=name != "Q")  # Q ⪰ 0; R and the QP metric ≻ 0
         lo, hi = self.input_limits.arrays()
         if len(lo) != m or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)):
             raise ValueError(f"input_limits must give {m} finite lower and upper bounds")
@@ -247,6 +270,18 @@ class FilterConfig(_Strict):
         rl = self.barrier.rate_limit
         if rl is not None and len(rl) != m:
             raise ValueError(f"barrier.rate_limit must have {m} entries, got {len(rl)}")
+        A_d, B_d = discretize(A, B, self.dt)
+        growth = float(np.abs(A_d).max())
+        if growth > _MAX_GROWTH:
+            raise ValueError(
+                f"model: the discretized A_d has entries up to {growth:.3g} at dt = {self.dt:g} s (the plant "
+                f"grows by more than {_MAX_GROWTH:.0e} in one control period): its condition cannot be "
+                "evaluated accurately in floating point; use a shorter dt"
+            )
+        try:
+            check_stabilizable_detectable(A_d, B_d, _weight_matrix(self.Q), discrete=True)
+        except ValueError as e:
+            raise ValueError(f"model (discretized at dt = {self.dt:g} s) with Q: {e}") from None
         return self
 
     # Matrices in the configured units -------------------------------------------------------
@@ -286,5 +321,7 @@ def load_config(path: str | Path) -> FilterConfig:
         for err in e.errors():
             value = err.get("input")
             shown = "" if isinstance(value, dict) else f" (value: {value!r})"
-            lines.append(f"{_field_path(err['loc'])}: {err['msg']}{shown}")
+            message = err["msg"].removeprefix("Value error, ")
+            where = _field_path(err["loc"])
+            lines.append(f"{message}{shown}" if where == "(file)" else f"{where}: {message}{shown}")
         raise ConfigError(f"{path}: invalid configuration\n  " + "\n  ".join(lines)) from None

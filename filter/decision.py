@@ -38,6 +38,8 @@ class Reason(StrEnum):
     HYSTERESIS = "hysteresis"
     STALE_COMMAND = "stale_command"
     POLICY_LOST = "policy_lost"
+    BACKUP_PLAN = "backup_plan"  # predictive: the verified backup plan's next input (no move toward u_π verifies)
+    RECOVERY = "recovery"  # predictive: no verified plan; the least predicted violation (ℓ1 QP or saturated LQR)
 
     @property
     def code(self) -> int:
@@ -55,7 +57,11 @@ class Decision:
     ``barrier`` is h(x); ``barrier_next`` the predicted h(x⁺) under ``command`` on the discrete
     model, ``raw_barrier_next`` the same under the raw command (nan if malformed or if the state
     is); ``correction = ‖command − u_π‖₂`` (nan for a malformed command); ``solve_time_us`` is the
-    whole decision's wall time in µs. Treat it as read-only (not frozen only for speed).
+    whole decision's wall time in µs. ``certified``: the applied command carries a verified
+    certificate (inside S the one-step condition, outside S a plan verified on the model,
+    :mod:`filter.predictive`); ``horizon`` the predictive filter's N (0: none) and ``plan_margin``
+    the worst normalized predicted margin of the certifying plan (nan without one). Treat it as
+    read-only (not frozen only for speed).
     """
 
     command: np.ndarray
@@ -69,6 +75,9 @@ class Decision:
     solver_status: str
     solver_iterations: int
     solve_time_us: float
+    certified: bool = False
+    horizon: int = 0
+    plan_margin: float = float("nan")
 
     @property
     def intervened(self) -> bool:

@@ -19,6 +19,16 @@ condition; if it fails, the segment from the LQR command (in ``C`` for every sta
 in the box, and the closed-form root of ``q`` on that segment gives a point of ``C``. The command
 returned is always one that was *checked* against the exact condition — never an unverified QP
 output.
+
+**Predictive extension** (``barrier.horizon: N > 0``, :mod:`filter.predictive`). Inside S nothing
+changes. Outside S (where the one-step filter could only apply saturated LQR) the predictive engine
+decides: the policy's command with the backup plan's tail verified on the model → pass (bit for
+bit); else the exact line search toward it → project (``projected``; ``backup_plan`` when no move
+toward u_π verifies and the backup's next input is applied); deviation, hysteresis, a malformed
+command or an external reason → the backup plan's next input (mode fallback, that reason); no
+verified plan at all → ``recovery``. ``Decision.certified`` says whether the applied command carries a
+verified certificate (the one-step condition inside S, a verified plan outside). The rate limit is
+enforced by the one-step filter only. With N = 0 the filter is the one-step filter, bit for bit.
 """
 
 from __future__ import annotations
@@ -59,6 +69,7 @@ from .layout import (
     W_ROWS,
 )
 from .osqp_api import SOLVED
+from .predictive import PredictiveFilter
 from .qp import Projection
 
 __all__ = ["SafetyFilter"]
@@ -68,6 +79,11 @@ _NAN = float("nan")
 _FALLBACK = MODE_CODES[Mode.FALLBACK]
 _BAD_STATE, _BAD_COMMAND, _OUTSIDE_SET = (
     REASON_CODES[r] for r in (Reason.BAD_STATE, Reason.BAD_COMMAND, Reason.OUTSIDE_SET)
+)
+_PASS_CODE, _PROJECT_CODE = MODE_CODES[Mode.PASS], MODE_CODES[Mode.PROJECT]
+_OK, _PROJECTED, _DEVIATION, _HYSTERESIS, _BACKUP_PLAN, _RECOVERY = (
+    REASON_CODES[r]
+    for r in (Reason.OK, Reason.PROJECTED, Reason.DEVIATION, Reason.HYSTERESIS, Reason.BACKUP_PLAN, Reason.RECOVERY)
 )
 _MAX_CONDITION = 1e4  # ADMM stalls on worse-conditioned Hessians (measured on the arm: 5.6e4 → max_iter)
 
@@ -113,6 +129,13 @@ class SafetyFilter:
         self._counts = np.zeros(len(MODES) + len(REASONS), dtype=np.int64)
         self.record = np.full(RECORD_SIZE + 2 * d.m, np.nan)
         """The last decision (:mod:`filter.decision`); overwritten by the next one."""
+        b = config.barrier
+        self.horizon = b.horizon
+        self.predictive = PredictiveFilter(d, b.horizon, b.hold, b.tightening) if b.horizon > 0 else None
+        """The predictive engine outside S (:mod:`filter.predictive`), or None (``horizon: 0``)."""
+        self.certified = False
+        """Whether the last decision's command carries a verified certificate."""
+        self.plan_margin = _NAN
 
     @classmethod
     def from_config(cls, path: str | Path) -> SafetyFilter:
@@ -123,6 +146,8 @@ class SafetyFilter:
         """Forget the episode: hysteresis, previous command, counters."""
         self._memory[:] = 0.0
         self._counts[:] = 0
+        if self.predictive is not None:
+            self.predictive.reset()
 
     @property
     def counters(self) -> dict[str, dict[str, int]]:
@@ -139,7 +164,7 @@ class SafetyFilter:
         """Decide the command to apply at ``state`` for the policy's ``command`` (absolute units)."""
         t0 = time.perf_counter_ns()
         x, u_pi = _vector(state, self._n), _vector(command, self._m)
-        if x is None or u_pi is None:
+        if x is None or (u_pi is None and self.predictive is None):
             self._undecided(MALFORMED, x, u_pi, None)
         else:
             self.decide(x, u_pi)
@@ -166,8 +191,13 @@ class SafetyFilter:
             why = self._decide(x, self._u_goal, reason.code)
         else:
             why = MALFORMED if u_pi is None else self._decide(x, u_pi, -1)
-        if why < 0:
+        if why >= 0:  # decided inside S by the kernel: the one-step condition (or LQR there) holds
+            self.certified, self.plan_margin = True, _NAN
+        elif self.predictive is not None and np.isfinite(x).all() and self.design.barrier(x) < 0.0:
+            self._predictive(x, u_pi, reason)
+        else:
             self._undecided(why, x, u_pi, reason)
+            self.certified, self.plan_margin = bool(self.record[R_BARRIER] >= 0.0), _NAN
         return self.record
 
     def decision(self, solve_time_us: float = _NAN) -> Decision:
@@ -186,6 +216,9 @@ class SafetyFilter:
             self.status(int(code)),
             int(iters),
             solve_time_us,
+            self.certified,
+            self.horizon,
+            self.plan_margin,
         )
 
     def status(self, code: int) -> str:
@@ -216,13 +249,52 @@ class SafetyFilter:
             self._params, self._memory, self._counts, self._y, self._work, x, u_pi, forced, self.record,
         )  # fmt: skip
 
+    def _predictive(self, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None) -> None:
+        """A decision outside S by the predictive engine (module docstring)."""
+        d, p, mem = self.design, self.predictive, self._memory
+        e = x - d.x_goal
+        u_lqr = d.lqr(x)
+        valid = u_pi is not None and bool(np.isfinite(u_pi).all())
+        forced = reason.code if reason is not None else (-1 if valid else _BAD_COMMAND)
+        du_pi = u_pi - d.u_goal if valid and reason is None else None
+        if du_pi is not None:
+            dev = u_pi - u_lqr
+            if float(dev @ self._W @ dev) > self._params[1]:
+                forced, du_pi = _DEVIATION, None
+            elif mem[0] != 0.0:
+                mem[1] += 1.0
+                if mem[1] <= self._params[5]:
+                    forced, du_pi = _HYSTERESIS, None
+                else:
+                    mem[0] = 0.0
+        outcome = p.step(e, du_pi, None if (du_pi is not None or not valid) else None)
+        u = d.u_goal + p.u
+        if outcome == p.PASS:
+            mode, why = _PASS_CODE, _OK
+            u = u_pi  # bit for bit (p.u = u_pi − u*; adding u* back could round)
+        elif outcome == p.PROJECT:
+            mode, why = _PROJECT_CODE, (_BACKUP_PLAN if p.alpha == 0.0 else _PROJECTED)
+        elif outcome == p.BACKUP:
+            mode, why = _FALLBACK, forced
+        else:
+            mode, why = _FALLBACK, _RECOVERY
+        self.certified = outcome != p.RECOVERY
+        self.plan_margin = p.margin
+        h = d.barrier(x)
+        raw_next = d.barrier(d.step(x, u_pi)) if valid else _NAN
+        correction = float(np.linalg.norm(u - u_pi)) if valid else _NAN
+        record_decision(
+            mem, self._counts, self.record, mode, why, NOT_RUN, p.qp_iterations if outcome == p.RECOVERY else 0,
+            u, u_lqr, float(h), float(d.barrier(d.step(x, u))), float(raw_next), correction,
+        )  # fmt: skip
+
     def _undecided(
         self, why: int, x: np.ndarray | None, u_pi: np.ndarray | None, reason: Reason | None
     ) -> None:
         """What the compiled decision leaves here: a malformed input (``why`` = MALFORMED: the state, else
         the command) or a state outside S (OUTSIDE: h and the raw prediction are in the record), where an
         external ``reason`` gets the saturated LQR command too."""
-        if x is None or not np.isfinite(x).all():
+        if x is None or not np.isfinite(x).all() or not np.isfinite(self._value(x)):
             self._record(_BAD_STATE, self._safe_state_command)
         elif reason is not None:
             self._fallback(x, reason.code)
@@ -231,6 +303,11 @@ class SafetyFilter:
         else:
             r = self.record
             self._fallback(x, _OUTSIDE_SET, u_pi, r[R_RAW_NEXT], r[R_BARRIER])
+
+    def _value(self, x: np.ndarray) -> float:
+        """``V(x)``, inf where it overflows (a finite state too far out to regulate is a bad state)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self.design.value(x)
 
     def _fallback(self, x, reason: int, u_pi=None, raw_next=_NAN, h=None) -> None:
         """The saturated LQR command at the (finite) state ``x``, whose barrier value ``h`` may be known
@@ -296,11 +373,13 @@ def _stacked_forms(d: Design) -> np.ndarray:
 
 
 def _vector(v, size: int) -> np.ndarray | None:
-    """``v`` copied as a float vector of ``size`` entries (``(1, size)`` batches too), or None."""
+    """``v`` copied as a float64 vector if it is a one-dimensional array of ``size`` real numbers, else
+    None: other shapes (``(1, size)``, ``(size, 1)``, …), booleans, strings and objects are refused, not
+    reinterpreted."""
     try:
-        a = np.array(v, dtype=float)
+        a = np.asarray(v)
     except (TypeError, ValueError):
         return None
-    if a.ndim != 1:
-        a = a.reshape(-1)
-    return a if a.shape[0] == size else None
+    if a.dtype.kind not in "iuf" or a.shape != (size,):
+        return None
+    return np.array(a, dtype=float)

@@ -1,0 +1,598 @@
+"""The predictive safety filter: certify the states from which *some* admissible plan stays safe.
+
+References: K. P. Wabersich, M. N. Zeilinger, "Linear model predictive safety certification for
+learning-based control", CDC 2018; "A predictive safety filter for learning-based control of
+constrained nonlinear dynamical systems", Automatica 129, 2021. Move blocking: R. Cagienard et al.,
+"Move blocking strategies in receding horizon control", J. Process Control 17, 2007. Exact ℓ1
+penalties: Kerrigan & Maciejowski, "Soft constraints and exact penalty functions in MPC", UKACC 2000.
+
+**Formulation** (deviation coordinates ``x̃ = x − x*``, ``ũ = u − u*``, discrete model
+``x̃_{k+1} = A_d x̃_k + B_d ũ_k`` at the control period). A *plan* is a sequence of ``T`` inputs on
+the control-period grid, stored as a ``(T, m)`` array. With horizon ``N`` and ``hold`` ``k`` the
+planner's plans have N free inputs: ``ũ_0`` applied one period, each later one held ``k`` periods
+(move blocking), so ``T = 1 + (N − 1) k``. A plan is *verified* from ``x̃_0`` (:func:`verify`) iff
+its forward rollout on the model satisfies, exactly in IEEE arithmetic:
+
+- every input within the input box, ``ũ_min ≤ ũ_j ≤ ũ_max`` (j = 0 … T − 1);
+- every state within the state limits tightened by the band, ``x̃_j ∈ X ⊖ τ`` (j = 1 … T);
+- the terminal state in S by the exact quadratic test ``x̃_Tᵀ P x̃_T ≤ c`` (x̃_T formed first).
+
+**Recursive feasibility.** S = {x̃ᵀPx̃ ≤ c} lies inside the tightened state box (checked at
+construction) and inside S the unsaturated LQR law is admissible and decreases V by the factor
+``1 − σ`` (:mod:`filter.barrier`). So if a plan is verified from x̃_0, then after applying its first
+input the *shifted* plan — its inputs 1 … T − 1 followed by the LQR input ``−K x̃_T`` — is verified from
+the model's next state x̃_1: the same states up to x̃_T, then x̃_{T+1} = (A − BK) x̃_T ∈ S, strictly
+inside (V shrinks by 1 − σ, far above rounding). This shifted plan is the *backup*: a certificate
+for the next step that exists whatever the policy does. On the real plant the state differs from
+the prediction, so the backup is re-verified from the measured state at every step.
+
+**Verify first, then an exact line search.** Each step the candidate is (ũ_π, tail of the backup).
+If it verifies it is applied bit for bit (no QP). Else the first input moves on the segment
+``ũ_0(α) = b_0 + α (ũ_π − b_0)`` with the tail fixed; every predicted state is affine in α,
+``x̃_j(α) = x̃_j^b + α s_j`` with ``s_1 = B d``, ``s_{j+1} = A s_j``, so each linear limit bounds α in
+closed form and the terminal test is the scalar quadratic ``a α² + 2 b α + (V_b − c) ≤ 0``
+(``a = s_TᵀPs_T``, ``b = s_TᵀP x̃_T^b``) whose larger root ``α = (c − V_b) / (b + √(b² + a (c − V_b)))``
+is taken in the cancellation-free form. The feasible α form an interval containing 0 (the
+backup is verified); the largest one is the exact projection along the segment. The result is
+verified again (rounding at the boundary is handled by backing α off; α = 0 is the backup itself).
+
+**Planning QP** (when no verified plan exists: no backup, or the measured state invalidated it):
+a sparse OSQP problem set up once (fixed sparsity; per step only ``q``, ``l``, ``u`` and the terminal
+row's values change), over the N free inputs, the block-start states and ℓ1 slacks:
+
+    min ‖ũ_0 − ũ_π‖²_W + w_r Σ_{i≥1} ‖ũ_i‖²_W + w_x Σ_b ‖x̃_b‖²_{P/c} + ρ₁ (Σ σ)
+    s.t. x̃_0 = x̃, block dynamics, ũ_i ∈ U, every control-period state of block b within
+         X ⊖ (τ + τ_qp) up to the slack σ_{b,i} (per block and channel), σ ≥ 0, and the tangent
+         half-space of S_{c'} (c' < c) at the radial (P-metric) projection of the predicted terminal
+         state, up to its slack, and an inner polytope of S_{c'} (the cube |(Lᵀx̃_N)_i| ≤ √(c'/n),
+         P = LLᵀ, in whose coordinates S is a ball), up to the same slack.
+
+With ρ₁ large the ℓ1 penalty is exact: it returns zero slacks whenever the hard problem is feasible
+(Kerrigan & Maciejowski). The cube lies inside S_{c'} ⊂ S, so a converged QP's terminal state is in S;
+but ADMM's answer is only accurate to its tolerance (hence the margins τ_qp and c' = 0.9c), so the QP
+output is only a *candidate*: it is used as a plan only if it verifies; else the tangent is moved to
+the new terminal state and the QP re-solved (a few times at most). Measured: without the cube the
+tangent alone let the terminal state slide far along the plane (V/c up to 10⁴), 35 % of the
+cart-pole box certified; with it 52 %, as a conic solver's estimate of the same problem.
+
+**Recovery.** If no plan verifies, the QP's slacks minimize the predicted state-limit violation
+(exact ℓ1 penalty) and steer toward S. Its first input is applied only if its predicted total
+violation (:func:`violation`) is no larger than that of the saturated-LQR rollout; else saturated
+LQR. Once any rollout verifies, it becomes the backup plan.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.sparse as sp
+from numba import njit
+
+__all__ = ["PredictiveFilter", "lqr_rollout", "line_search", "verify", "violation"]
+
+_INF = 1e30  # OSQP's infinity
+
+
+# ----------------------------------------------------------------------------------------------
+# compiled kernels (plain IEEE arithmetic, no fastmath)
+@njit(cache=True)
+def _step(A, B, x, u, out):
+    n, m = B.shape
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += A[i, j] * x[j]
+        for j in range(m):
+            acc += B[i, j] * u[j]
+        out[i] = acc
+
+
+@njit(cache=True)
+def _quad(P, e):
+    """``eᵀPe`` for the already formed deviation ``e``."""
+    n = e.shape[0]
+    acc = 0.0
+    for i in range(n):
+        row = 0.0
+        for j in range(n):
+            row += P[i, j] * e[j]
+        acc += e[i] * row
+    return acc
+
+
+@njit(cache=True)
+def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs):
+    """Roll ``plan`` (T × m) forward from ``x0`` on the model and check it (module docstring).
+
+    ``xs`` ((T + 1) × n) receives the predicted states. Returns ``(ok, margin)``: ``margin`` is the
+    worst normalized slack — inputs relative to their half-range, states to their tightened
+    half-width (unbounded channels skipped), the terminal test as ``(c − V) / c`` — and ``ok`` is
+    True iff every test holds (then ``margin ≥ 0``). Non-finite data never verify."""
+    T, m = plan.shape
+    n = x0.shape[0]
+    margin = math.inf
+    ok = True
+    for i in range(n):
+        xs[0, i] = x0[i]
+        if not math.isfinite(x0[i]):
+            ok = False
+    for k in range(T):
+        for j in range(m):
+            u = plan[k, j]
+            half = 0.5 * (uhi[j] - ulo[j])
+            s = min(u - ulo[j], uhi[j] - u)
+            if not (s >= 0.0):  # also catches NaN
+                ok = False
+            margin = min(margin, s / half)
+        _step(A, B, xs[k], plan[k], xs[k + 1])
+        for i in range(n):
+            v = xs[k + 1, i]
+            if not math.isfinite(v):
+                ok = False
+                continue
+            if xhi[i] < _INF:
+                half = 0.5 * (xhi[i] - xlo[i])
+                s = min(v - xlo[i], xhi[i] - v)
+                if s < 0.0:
+                    ok = False
+                margin = min(margin, s / half)
+    V = _quad(P, xs[T])
+    s = (c - V) / c
+    if not (s >= 0.0):
+        ok = False
+    margin = min(margin, s)
+    if not ok:
+        margin = min(margin, -0.0)
+    return ok, margin
+
+
+@njit(cache=True)
+def violation(P, c, ulo, uhi, xlo, xhi, xs, plan):
+    """Total predicted violation of a rollout ``xs`` of ``plan``: Σ over states j ≥ 1 and finite
+    channels of the excess beyond the (tightened) limits relative to the half-width, plus the
+    terminal excess ``max(0, V − c) / c`` (inputs are clipped by construction)."""
+    T = plan.shape[0]
+    n = xs.shape[1]
+    total = 0.0
+    for k in range(1, T + 1):
+        for i in range(n):
+            if xhi[i] < _INF:
+                half = 0.5 * (xhi[i] - xlo[i])
+                v = xs[k, i]
+                total += (max(v - xhi[i], 0.0) + max(xlo[i] - v, 0.0)) / half
+    V = _quad(P, xs[T])
+    total += max(V - c, 0.0) / c
+    return total
+
+
+@njit(cache=True)
+def lqr_rollout(A, B, K, ulo, uhi, x0, plan, xs):
+    """The saturated-LQR plan from ``x0``: ``ũ_j = clip(−K x̃_j)``, written into ``plan``, ``xs``."""
+    T, m = plan.shape
+    n = x0.shape[0]
+    for i in range(n):
+        xs[0, i] = x0[i]
+    for k in range(T):
+        for j in range(m):
+            acc = 0.0
+            for i in range(n):
+                acc -= K[j, i] * xs[k, i]
+            plan[k, j] = min(max(acc, ulo[j]), uhi[j])
+        _step(A, B, xs[k], plan[k], xs[k + 1])
+
+
+@njit(cache=True)
+def shift(K, ulo, uhi, plan, xs):
+    """The backup after applying ``plan[0]``: inputs 1 … T − 1, then the LQR input at x̃_T
+    (unsaturated inside S; clipped only as a guard), in place."""
+    T, m = plan.shape
+    n = xs.shape[1]
+    for k in range(T - 1):
+        for j in range(m):
+            plan[k, j] = plan[k + 1, j]
+    for j in range(m):
+        acc = 0.0
+        for i in range(n):
+            acc -= K[j, i] * xs[T, i]
+        plan[T - 1, j] = min(max(acc, ulo[j]), uhi[j])
+
+
+@njit(cache=True)
+def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf):
+    """The largest α ∈ [0, 1] for which ``(b_0 + α(ũ_π − b_0), backup tail)`` passes every test of
+    :func:`verify`, in closed form (module docstring). ``xs_b``: the verified rollout of ``backup``."""
+    T, m = backup.shape
+    n = xs_b.shape[1]
+    alpha = 1.0
+    d = np.empty(m)
+    for j in range(m):
+        d[j] = u_pi[j] - backup[0, j]
+        if d[j] > 0.0:
+            alpha = min(alpha, (uhi[j] - backup[0, j]) / d[j])
+        elif d[j] < 0.0:
+            alpha = min(alpha, (ulo[j] - backup[0, j]) / d[j])
+    # s_1 = B d, s_{k+1} = A s_k
+    for i in range(n):
+        acc = 0.0
+        for j in range(m):
+            acc += B[i, j] * d[j]
+        s_buf[1, i] = acc
+    for k in range(1, T + 1):
+        if k > 1:
+            for i in range(n):
+                acc = 0.0
+                for j in range(n):
+                    acc += A[i, j] * s_buf[k - 1, j]
+                s_buf[k, i] = acc
+        for i in range(n):
+            if xhi[i] < _INF:
+                s = s_buf[k, i]
+                if s > 0.0:
+                    alpha = min(alpha, (xhi[i] - xs_b[k, i]) / s)
+                elif s < 0.0:
+                    alpha = min(alpha, (xlo[i] - xs_b[k, i]) / s)
+    sT = s_buf[T]
+    a = _quad(P, sT)
+    b = 0.0
+    for i in range(n):
+        row = 0.0
+        for j in range(n):
+            row += P[i, j] * xs_b[T, j]
+        b += sT[i] * row
+    slack = c - _quad(P, xs_b[T])  # ≥ 0: the backup is verified
+    if a > 0.0:
+        den = b + math.sqrt(max(b * b + a * max(slack, 0.0), 0.0))
+        if den > 0.0:
+            alpha = min(alpha, max(slack, 0.0) / den)
+    return max(alpha, 0.0)
+
+
+@njit(cache=True)
+def blend_first(backup, u_pi, alpha, out):
+    """``out`` = backup with its first input moved to ``b_0 + α(ũ_π − b_0)``."""
+    T, m = backup.shape
+    for k in range(1, T):
+        for j in range(m):
+            out[k, j] = backup[k, j]
+    for j in range(m):
+        out[0, j] = backup[0, j] + alpha * (u_pi[j] - backup[0, j])
+
+
+# ----------------------------------------------------------------------------------------------
+class PredictiveFilter:
+    """The predictive engine of one design (deviation coordinates throughout; not thread-safe).
+
+    ``step`` outcomes (:attr:`PASS` …): the applied deviation input is in :attr:`u`, the plan that
+    certifies it (if any) in :attr:`plan`, its worst predicted margin in :attr:`margin`."""
+
+    PASS, PROJECT, BACKUP, RECOVERY = range(4)
+
+    def __init__(
+        self,
+        design,
+        horizon: int,
+        hold: int = 1,
+        tightening: float = 0.0,
+        *,
+        qp_tightening: float = 0.01,
+        terminal_shrink: float = 0.9,
+        relinearizations: int = 3,
+        settings: dict | None = None,
+    ):
+        if horizon < 1 or hold < 1:
+            raise ValueError(f"horizon ({horizon}) and hold ({hold}) must be ≥ 1")
+        d = design
+        self.n, self.m = n, m = d.n, d.m
+        self.N, self.hold = horizon, hold
+        self.T = T = 1 + (horizon - 1) * hold
+        self.A, self.B = np.array(d.A_d, float), np.array(d.B_d, float)
+        self.K, self.P = np.array(d.K, float), np.array(d.P, float)
+        self.c = float(d.level.c)
+        self.W = np.array(d.W, float)
+        self.ulo, self.uhi = np.array(d.u_min - d.u_goal), np.array(d.u_max - d.u_goal)
+        lo, hi = np.array(d.x_min - d.x_goal), np.array(d.x_max - d.x_goal)
+        finite = np.isfinite(lo) & np.isfinite(hi)
+        if np.any(np.isfinite(lo) != np.isfinite(hi)):
+            raise ValueError("the predictive filter needs state limits on both sides or neither")
+        self.finite = np.flatnonzero(finite)
+        half = np.where(finite, 0.5 * (hi - lo), 1.0)
+        self.xlo = np.where(finite, lo + tightening * half, -_INF)
+        self.xhi = np.where(finite, hi - tightening * half, _INF)
+        # S must lie inside the tightened box (recursive feasibility)
+        extent = np.sqrt(self.c * np.diag(np.linalg.inv(self.P)))
+        bad = finite & ((extent > self.xhi) | (-extent < self.xlo))
+        if bad.any():
+            raise ValueError(
+                f"barrier.tightening = {tightening} leaves S outside the tightened state box on channel(s) "
+                f"{np.flatnonzero(bad).tolist()}: lower the tightening or the barrier margin"
+            )
+        self._half = half
+        self.plan = np.zeros((T, m))
+        self.has_plan = False
+        self.u = np.zeros(m)
+        self.margin = math.nan
+        self.qp_iterations = 0
+        self.qp_status = "not_run"
+        self.alpha = math.nan
+        self._qp_ok = False
+        self._last_margin = self._plan_margin = math.nan
+        self._xs = np.zeros((T + 1, n))
+        self._xs2 = np.zeros((T + 1, n))
+        self._s = np.zeros((T + 1, n))
+        self._cand = np.zeros((T, m))
+        self._lqr_plan = np.zeros((T, m))
+        self._xs_lqr = np.zeros((T + 1, n))
+        self._qp_tightening, self._shrink, self._relin = qp_tightening, terminal_shrink, relinearizations
+        self._settings = dict(
+            eps_abs=1e-3, eps_rel=1e-3, rho=0.1, max_iter=4000, polishing=False, verbose=False,
+            adaptive_rho_interval=25, warm_starting=True, check_termination=10,
+        )  # fmt: skip
+        self._settings.update(settings or {})
+        self._qp = None
+        self._qp_setup()  # once: fixed sparsity; per step only vectors and the tangent's values change
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compile (or load) the kernels now, not at the first control step outside S."""
+        z = np.zeros(self.n)
+        self.lqr_plan(z)
+        line_search(self.A, self.B, self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi,
+                    self._lqr_plan, self._xs_lqr, np.zeros(self.m), self._s)  # fmt: skip
+        blend_first(self._lqr_plan, np.zeros(self.m), 0.5, self._cand)
+        violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_lqr, self._lqr_plan)
+        shift(self.K, self.ulo, self.uhi, self._cand, self._xs_lqr)
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the plan and the QP's warm start."""
+        self.has_plan = False
+        self.margin = math.nan
+        if self._qp is not None:
+            self._qp_setup()
+
+    def verify(self, x0: np.ndarray, plan: np.ndarray, xs: np.ndarray | None = None) -> tuple[bool, float]:
+        """:func:`verify` of ``plan`` from the deviation state ``x0``."""
+        xs = self._xs2 if xs is None else xs
+        ok, self._last_margin = verify(self.A, self.B, self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi,
+                      np.ascontiguousarray(x0, float), np.ascontiguousarray(plan, float), xs)  # fmt: skip
+        return ok, self._last_margin
+
+    def lqr_plan(self, e: np.ndarray) -> tuple[bool, float]:
+        """The saturated-LQR rollout from ``e`` into the engine's buffers; verified?"""
+        lqr_rollout(self.A, self.B, self.K, self.ulo, self.uhi, e, self._lqr_plan, self._xs_lqr)
+        return self.verify(e, self._lqr_plan, self._xs_lqr)
+
+    def find_plan(self, e: np.ndarray, du_target: np.ndarray) -> bool:
+        """Make sure a verified backup from ``e`` exists (the backup, else LQR's rollout, else the
+        planning QP); on success :attr:`plan`, ``_xs`` hold it and its rollout."""
+        if self.has_plan:
+            ok, margin = self.verify(e, self.plan, self._xs)
+            if ok:
+                self._plan_margin = margin
+                return True
+        ok, _ = self.lqr_plan(e)
+        if ok:
+            self.plan[:] = self._lqr_plan
+            self._xs[:] = self._xs_lqr
+            self._plan_margin = self._last_margin
+            self.has_plan = True
+            return True
+        ok = self._plan_qp(e, du_target)
+        self.has_plan = ok
+        return ok
+
+    def step(self, e: np.ndarray, du_pi: np.ndarray | None, target: np.ndarray | None = None) -> int:
+        """One decision from the deviation state ``e`` for the policy's deviation command ``du_pi``
+        (None: apply the backup — deviation, hysteresis, external reasons). ``target``: the input the
+        planning QP should approach when there is no ``du_pi`` (default: saturated LQR).
+        Returns the outcome; :attr:`u` is the input to apply, then the plan is shifted."""
+        goal = du_pi if du_pi is not None else (target if target is not None else self._lqr_first(e))
+        if not self.find_plan(e, goal):
+            return self._recover(e)
+        if du_pi is None:
+            return self._apply(self.BACKUP)
+        cand = self._cand
+        cand[:] = self.plan
+        cand[0] = du_pi
+        ok, margin = self.verify(e, cand, self._xs2)
+        if ok:
+            self.plan, self._cand = cand, self.plan
+            self._xs, self._xs2 = self._xs2, self._xs
+            self._plan_margin = margin
+            return self._apply(self.PASS)
+        alpha = line_search(self.A, self.B, self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi,
+                            self.plan, self._xs, du_pi, self._s)  # fmt: skip
+        for _ in range(60):
+            if alpha <= 0.0:
+                break
+            blend_first(self.plan, du_pi, alpha, cand)
+            ok, margin = self.verify(e, cand, self._xs2)
+            if ok:
+                self.plan, self._cand = cand, self.plan
+                self._xs, self._xs2 = self._xs2, self._xs
+                self._plan_margin = margin
+                self.alpha = alpha
+                return self._apply(self.PROJECT)
+            alpha = alpha * (1.0 - 1e-12) if alpha > 0.999999 else alpha - max(alpha * 1e-9, 1e-15)
+            alpha = alpha if _ < 3 else alpha * 0.5
+        self.alpha = 0.0
+        return self._apply(self.PROJECT)  # α = 0: the backup itself (verified above)
+
+    # ------------------------------------------------------------------------------------------
+    def _lqr_first(self, e: np.ndarray) -> np.ndarray:
+        return np.clip(-self.K @ e, self.ulo, self.uhi)
+
+    def _apply(self, outcome: int) -> int:
+        """Apply the verified plan's first input and shift it into the next backup."""
+        self.u = self.plan[0].copy()
+        self.margin = float(self._plan_margin)
+        shift(self.K, self.ulo, self.uhi, self.plan, self._xs)
+        return outcome
+
+    def _recover(self, e: np.ndarray) -> int:
+        """No verified plan: the QP's (softened) plan if its predicted violation is no worse than
+        saturated LQR's, else saturated LQR (module docstring)."""
+        lqr_rollout(self.A, self.B, self.K, self.ulo, self.uhi, e, self._lqr_plan, self._xs_lqr)
+        v_lqr = violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_lqr, self._lqr_plan)
+        self.u = self._lqr_plan[0].copy()
+        if self._qp_ok:
+            v_qp = violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs, self.plan)
+            if v_qp <= v_lqr:
+                self.u = self.plan[0].copy()
+        self.has_plan = False
+        self.margin = -math.inf
+        return self.RECOVERY
+
+    # the planning / recovery QP -----------------------------------------------------------------
+    def _blocks(self):
+        return [1] + [self.hold] * (self.N - 1)
+
+    def _qp_setup(self) -> None:
+        import osqp
+
+        n, m, N = self.n, self.m, self.N
+        F = self.finite
+        nf = len(F)
+        nv, nx, ns = N * m, (N + 1) * n, N * nf + 1
+        iv, ix, isg = 0, nv, nv + nx
+        nz = nv + nx + ns
+        self._layout = (iv, ix, isg, nz)
+        rows, cols, vals = [], [], []
+        lo_l, up_l = [], []
+        r = 0
+
+        def add(block, r0, c0):
+            ii, jj = np.nonzero(block)
+            rows.extend((ii + r0).tolist())
+            cols.extend((jj + c0).tolist())
+            vals.extend(block[ii, jj].tolist())
+
+        # x_0 = e
+        add(np.eye(n), r, ix)
+        self._r_x0 = r
+        lo_l += [0.0] * n
+        up_l += [0.0] * n
+        r += n
+        powers = [np.eye(n)]
+        gammas = [np.zeros((n, m))]
+        for _ in range(self.hold):
+            gammas.append(self.A @ gammas[-1] + self.B)
+            powers.append(self.A @ powers[-1])
+        for b, L in enumerate(self._blocks()):
+            add(powers[L], r, ix + b * n)
+            add(gammas[L], r, iv + b * m)
+            add(-np.eye(n), r, ix + (b + 1) * n)
+            lo_l += [0.0] * n
+            up_l += [0.0] * n
+            r += n
+        add(np.eye(nv), r, iv)
+        self._r_u = r
+        lo_l += np.tile(self.ulo, N).tolist()
+        up_l += np.tile(self.uhi, N).tolist()
+        r += nv
+        tight = self._qp_tightening
+        xhi_q = self.xhi - tight * self._half
+        xlo_q = self.xlo + tight * self._half
+        for b, L in enumerate(self._blocks()):
+            for j in range(1, L + 1):
+                Mx = powers[j][F] / self._half[F, None]
+                Mu = gammas[j][F] / self._half[F, None]
+                for sign in (1.0, -1.0):
+                    add(sign * Mx, r, ix + b * n)
+                    add(sign * Mu, r, iv + b * m)
+                    add(-np.eye(nf), r, isg + b * nf)
+                    bound = (xhi_q[F] if sign > 0 else -xlo_q[F]) / self._half[F]
+                    lo_l += [-_INF] * nf
+                    up_l += bound.tolist()
+                    r += nf
+        # an inner polytope of S_{c'}: the cube |(Lᵀx̃)_i| ≤ √(c'/n) in the coordinates where S is a ball
+        Lt = np.linalg.cholesky(self.P).T / math.sqrt(self.c)
+        for sign in (1.0, -1.0):
+            add(sign * Lt, r, ix + N * n)
+            add(-np.ones((n, 1)), r, isg + ns - 1)
+            lo_l += [-_INF] * n
+            up_l += [math.sqrt(self._shrink / n)] * n
+            r += n
+        add(np.eye(ns), r, isg)
+        lo_l += [0.0] * ns
+        up_l += [_INF] * ns
+        r += ns
+        self._r_term = r
+        add(np.ones((1, n)), r, ix + N * n)  # placeholder values: the tangent's row, set per step
+        add(-np.ones((1, 1)), r, isg + ns - 1)
+        lo_l.append(-_INF)
+        up_l.append(self._shrink)
+        r += 1
+        Acon = sp.csc_matrix((vals, (rows, cols)), shape=(r, nz))
+        Acon.sort_indices()
+        term_idx = []
+        for col in range(ix + N * n, ix + (N + 1) * n):
+            seg = slice(Acon.indptr[col], Acon.indptr[col + 1])
+            term_idx.append(Acon.indptr[col] + int(np.flatnonzero(Acon.indices[seg] == self._r_term)[0]))
+        self._term_idx = np.array(term_idx)
+        self._Ax = Acon.data.copy()
+        # cost
+        Pc = sp.lil_matrix((nz, nz))
+        wr, wx = 1e-2, 1e-2
+        Pc[iv : iv + m, iv : iv + m] = self.W
+        for b in range(1, N):
+            Pc[iv + b * m : iv + (b + 1) * m, iv + b * m : iv + (b + 1) * m] = wr * self.W
+        Pn = self.P / self.c
+        for b in range(1, N + 1):
+            Pc[ix + b * n : ix + (b + 1) * n, ix + b * n : ix + (b + 1) * n] = wx * Pn
+        Pc = sp.triu(Pc.tocsc(), format="csc")
+        scale = float(np.sum(np.diag(self.W) * (self.uhi - self.ulo) ** 2))
+        self._rho1 = getattr(self, "_rho1_scale", 1.0) * max(scale, 1e-6)
+        q = np.zeros(nz)
+        q[isg:] = self._rho1
+        self._q = q
+        self._l, self._u = np.array(lo_l), np.array(up_l)
+        self._qp = osqp.OSQP()
+        self._qp.setup(P=Pc, q=q, A=Acon, l=self._l, u=self._u, **self._settings)
+        self._Wsym = self.W
+
+    def _plan_qp(self, e: np.ndarray, du_target: np.ndarray) -> bool:
+        """Solve the planning QP from ``e`` (relinearizing the terminal tangent), keep a plan; True iff
+        it verifies. ``_qp_ok``: a solved QP's plan is in :attr:`plan` (for recovery)."""
+        import osqp
+
+        iv, ix, isg, nz = self._layout
+        n, m, N = self.n, self.m, self.N
+        self._l[self._r_x0 : self._r_x0 + n] = e
+        self._u[self._r_x0 : self._r_x0 + n] = e
+        q = self._q
+        q[iv : iv + m] = -self.W @ du_target
+        # the tangent at the projection of the saturated-LQR rollout's terminal state
+        lqr_rollout(self.A, self.B, self.K, self.ulo, self.uhi, e, self._lqr_plan, self._xs_lqr)
+        xT = self._xs_lqr[-1].copy()
+        self._qp_ok = False
+        self.qp_iterations = 0
+        ok = False
+        for _ in range(self._relin):
+            V = float(xT @ self.P @ xT)
+            if not (V > 0.0 and math.isfinite(V)):
+                xT = np.ones(n) * 1e-6
+                V = float(xT @ self.P @ xT)
+            p = xT * math.sqrt(self._shrink * self.c / V)  # on the boundary of S_{c'}
+            g = self.P @ p / self.c  # row: gᵀx ≤ c'/c  ⇔  pᵀPx ≤ pᵀPp
+            self._Ax[self._term_idx] = g
+            self._u[self._r_term] = float(g @ p)
+            self._qp.update(q=q, l=self._l, u=self._u, Ax=self._Ax)
+            res = self._qp.solve(raise_error=False)
+            self.qp_iterations += int(res.info.iter)
+            self.qp_status = str(res.info.status)
+            if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
+                break
+            v = res.x[iv : iv + N * m].reshape(N, m)
+            v = np.clip(v, self.ulo, self.uhi)
+            self.plan[:] = np.repeat(v, self._blocks(), axis=0)
+            self._qp_ok = True
+            ok, _ = self.verify(e, self.plan, self._xs)
+            if ok:
+                self._plan_margin = self._last_margin
+                return True
+            xT = self._xs[-1].copy()
+        if self._qp_ok:  # keep the last QP plan's rollout for the recovery comparison
+            self.verify(e, self.plan, self._xs)
+        return False
