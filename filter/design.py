@@ -44,6 +44,8 @@ class Design:
     x_max: np.ndarray
     level: Level
     decrease_rate: float
+    evaluation_error: float
+    """Bound on the rounding error of the barrier condition on S, relative to c (:func:`evaluation_error`)."""
     state_names: tuple[str, ...]
     state_units: tuple[str, ...]
     input_names: tuple[str, ...]
@@ -71,6 +73,7 @@ class Design:
                 f"beyond it the LQR command no longer satisfies the condition (sigma = {sigma:.6g} is the "
                 "LQR's guaranteed decrease of V per step, relative to V)"
             )
+        P = (P + P.T) / 2
         level = admissible_level(
             P,
             K,
@@ -82,13 +85,18 @@ class Design:
             state_names=[c.name for c in cfg.states],
             input_names=[c.name for c in cfg.inputs],
         )
+        error = evaluation_error(A_d, B_d, P, level.c, u_min - u_goal, u_max - u_goal)
+        if error > 0.1 * delta:
+            raise ValueError(
+                f"the barrier condition cannot be evaluated to the accuracy the design needs: its rounding "
+                f"error on S can reach {error:.3g}·c (|A_d| up to {np.abs(A_d).max():.3g}, cond(P) = "
+                f"{np.linalg.cond(P):.3g}, c = {level.c:.3g}), above a tenth of barrier.robustness = "
+                f"{delta:g}; raise barrier.robustness above ten times that error, or rescale the plant"
+            )
         return cls(
             plant=cfg.plant,
             dt=cfg.dt,
-            **{
-                k: _frozen(v)
-                for k, v in dict(A=A, B=B, A_d=A_d, B_d=B_d, Q=Q, R=R, W=W, K=K, P=(P + P.T) / 2).items()
-            },
+            **{k: _frozen(v) for k, v in dict(A=A, B=B, A_d=A_d, B_d=B_d, Q=Q, R=R, W=W, K=K, P=P).items()},
             eigenvalues=eig,
             ctrb_rank=controllability_rank(A_d, B_d),
             x_goal=_frozen(x_goal),
@@ -99,6 +107,7 @@ class Design:
             x_max=_frozen(x_max),
             level=level,
             decrease_rate=sigma,
+            evaluation_error=error,
             state_names=tuple(c.name for c in cfg.states),
             state_units=tuple(c.unit for c in cfg.states),
             input_names=tuple(c.name for c in cfg.inputs),
@@ -174,6 +183,7 @@ class Design:
             "level_max": self.level.c_max,
             "binding": self.level.binding,
             "decrease_rate": self.decrease_rate,
+            "evaluation_error": self.evaluation_error,
         }
 
 
@@ -181,3 +191,37 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)
     return a
+
+
+def evaluation_error(
+    A_d: np.ndarray, B_d: np.ndarray, P: np.ndarray, c: float, du_min: np.ndarray, du_max: np.ndarray
+) -> float:
+    """A bound on the rounding error, relative to ``c``, of the one-step condition as the kernels
+    evaluate it: the quadratic form ``zᵀMz`` with ``z = [x̃; ũ]``, ``M = [A_d B_d]ᵀP[A_d B_d]``, over
+    ``x̃ ∈ S`` and ``ũ`` in the input box.
+
+    A dot-product evaluation of ``zᵀMz`` errs by at most ``(n + m) ε |z|ᵀ|M||z|`` (ε the unit roundoff;
+    Higham, *Accuracy and Stability of Numerical Algorithms*, §3.1), and ``|z|ᵀ|M||z| ≤ ‖|M|‖₂ ‖z‖²``
+    with ``‖z‖² ≤ c / λ_min(P) + ‖ũ‖²_max``.
+
+    Parameters
+    ----------
+    A_d, B_d : ndarray, shapes (n, n), (n, m)
+        The discrete model.
+    P : ndarray, shape (n, n)
+        The Riccati solution (symmetric positive definite).
+    c : float
+        The barrier level, in units of ``V``.
+    du_min, du_max : ndarray, shape (m,)
+        The input box in deviation coordinates, input units.
+
+    Returns
+    -------
+    float
+        The bound, as a fraction of ``c``.
+    """
+    AB = np.hstack([A_d, B_d])
+    M = AB.T @ P @ AB
+    du = np.maximum(np.abs(du_min), np.abs(du_max))
+    z2 = c / float(np.linalg.eigvalsh(P).min()) + float(du @ du)
+    return float((AB.shape[1]) * np.finfo(float).eps * np.linalg.norm(np.abs(M), 2) * z2 / c)

@@ -482,7 +482,8 @@ def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work
     if not (math.isfinite(v) and math.isfinite(v_next) and math.isfinite(dev2)):
         return MALFORMED
     c = params[P_LEVEL]
-    h, raw_next, lqr_next = c - v, c - v_next, c - v_lqr
+    # V ≥ 0: a rounding-level negative value must not report h(x⁺) > c
+    h, raw_next, lqr_next = c - v, c - max(v_next, 0.0), c - max(v_lqr, 0.0)
     record[R_BARRIER], record[R_RAW_NEXT] = h, raw_next
     if h < 0.0:
         return OUTSIDE

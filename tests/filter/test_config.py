@@ -168,3 +168,45 @@ def test_unsound_weights_and_models_are_refused_at_load(tmp_path, changes, fragm
     path.write_text(yaml.safe_dump(raw).replace("'.nan'", ".nan"))
     with pytest.raises(ConfigError, match=fragment):
         load_config(path)
+
+
+def _unstable_plant(tmp_path, dt: float, robustness: float = 1e-6):
+    """The 2-state plant A = [[15, 1], [0, 7.5]], B = [0, 1]ᵀ of the hardening issue."""
+    raw = {
+        "plant": "fast",
+        "dt": dt,
+        "states": [{"name": "x1", "unit": "m"}, {"name": "x2", "unit": "m"}],
+        "inputs": [{"name": "u", "unit": "N"}],
+        "model": {"kind": "matrices", "A": [[15.0, 1.0], [0.0, 7.5]], "B": [[0.0], [1.0]]},
+        "x_goal": [0.0, 0.0],
+        "u_goal": [0.0],
+        "Q": [1.0, 1.0],
+        "R": [1.0],
+        "input_limits": {"lower": [-1.0], "upper": [1.0]},
+        "barrier": {"gamma": 0.2, "robustness": robustness},
+        "fallback": {"threshold": 1e6},
+    }
+    path = tmp_path / f"fast-{dt}.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def test_designs_that_cannot_be_evaluated_accurately_are_refused(tmp_path):
+    """A plant that grows 3e6-fold per period is refused at load; at dt = 0.5 s the condition's rounding
+    error (0.06 c) exceeds the band and the design is refused naming it; at dt = 0.1 s it is accepted
+    with a bound far below the band."""
+    with pytest.raises(ConfigError, match="grows by more than"):
+        load_config(_unstable_plant(tmp_path, 1.0))
+    with pytest.raises(ValueError, match="cannot be evaluated to the accuracy"):
+        Design.load(_unstable_plant(tmp_path, 0.5))
+    d = Design.load(_unstable_plant(tmp_path, 0.1))
+    assert 0.0 < d.evaluation_error < 1e-7 and d.to_dict()["evaluation_error"] == d.evaluation_error
+
+
+def test_predicted_barrier_never_exceeds_the_level(tmp_path):
+    """h(x⁺) = c − V(x⁺) ≤ c whatever rounding does to V near x*."""
+    f = SafetyFilter.from_config(_unstable_plant(tmp_path, 0.1))
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        d = f.filter(rng.normal(0, 1e-9, 2), rng.normal(0, 1e-9, 1))
+        assert d.barrier_next <= f.design.level.c and d.raw_barrier_next <= f.design.level.c
