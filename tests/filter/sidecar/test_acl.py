@@ -1,7 +1,6 @@
 """The secure profile: mTLS on loopback; access control by certificate CN in the sidecar and the driver."""
 
 import time
-from pathlib import Path
 
 import pytest
 import yaml
@@ -14,9 +13,10 @@ from filter.sidecar.process import SidecarProcess, free_port
 from filter.sidecar.session import loopback_config, open_session
 from filter.sidecar.tls import issue
 from filter.sidecar.wire import encode_request
+from tests.conftest import CARTPOLE, CONFIGS
 
-CONFIG = "configs/cartpole.yaml"
-PROFILE = "configs/secure/cartpole-service.yaml"
+CONFIG = str(CARTPOLE)
+PROFILE = CONFIGS / "secure" / "cartpole-service.yaml"
 X, U = [0.0, 0.0, 0.05, 0.0], [1.0]
 
 
@@ -32,7 +32,7 @@ def certs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def secure(certs):
     """The shipped profile on a free port, with this module's certificates."""
-    raw = yaml.safe_load(Path(PROFILE).read_text())
+    raw = yaml.safe_load(PROFILE.read_text())
     profile = certs / "service.yaml"
     profile.write_text(yaml.safe_dump(raw))  # the shipped profile, relative paths now under ``certs``
     endpoint = f"tls/127.0.0.1:{free_port()}"

@@ -3,13 +3,13 @@
 import pytest
 
 from filter.sidecar.client import RobotLink, SafetyFilterClient, SidecarUnavailable
-from filter.sidecar.process import free_port
+from tests.conftest import CARTPOLE
 
-CONFIG = "configs/cartpole.yaml"
+CONFIG = str(CARTPOLE)
 
 
 @pytest.fixture
-def nobody():
+def nobody(free_port):
     return f"tcp/127.0.0.1:{free_port()}"  # nothing listens here
 
 

@@ -8,6 +8,7 @@ from pydantic import ValidationError
 from filter.sidecar.acl import access_control
 from filter.sidecar.config import EndpointError, ServiceConfig, is_loopback_endpoint, load_service_profile
 from filter.sidecar.session import check_config, loopback_config
+from tests.conftest import CONFIGS
 
 TLS = {"ca": "ca.pem", "cert": "s.pem", "key": "s.key"}
 
@@ -77,7 +78,7 @@ def test_low_latency_selects_zenohs_lowlatency_transport_without_qos():
 
 
 def test_shipped_secure_profile_and_its_acl():
-    service = load_service_profile("configs/secure/cartpole-service.yaml")
+    service = load_service_profile(CONFIGS / "secure" / "cartpole-service.yaml")
     assert service.tls.ca.is_absolute() and service.tls.ca.name == "ca.pem"
     assert all(ep.startswith("tls/127.0.0.1:") for ep in service.listen)
     acl = access_control(service)

@@ -8,9 +8,10 @@ import pytest
 from filter import load_config
 from filter.sidecar.client import SafetyFilterClient
 from filter.sidecar.config import service_config, with_service
-from filter.sidecar.process import free_port, spawn, stop_process
+from filter.sidecar.process import stop_process
+from tests.conftest import CARTPOLE
 
-CONFIG = "configs/cartpole.yaml"
+CONFIG = str(CARTPOLE)
 X, U = [0.0, 0.0, 0.05, 0.0], [1.0]
 ROBOTS = ("alpha", "beta")
 
@@ -40,7 +41,7 @@ def check_each_answers_for_itself(clients):
         assert client.status()["robot"] == name
 
 
-def test_two_sidecars_side_by_side():
+def test_two_sidecars_side_by_side(free_port, spawn):
     endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in ROBOTS}
     procs = [
         spawn(CONFIG, "--robot", name, "--listen", ep, "--log-level", "WARNING")
@@ -59,7 +60,7 @@ def test_two_sidecars_side_by_side():
 
 
 @pytest.mark.slow
-def test_fleet_through_a_router():
+def test_fleet_through_a_router(free_port, spawn):
     router_ep = f"tcp/127.0.0.1:{free_port()}"
     router = spawn("--router", router_ep)
     procs, clients = [], {}

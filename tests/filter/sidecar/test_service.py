@@ -4,7 +4,6 @@ import itertools
 import json
 import math
 import signal
-import struct
 import time
 
 import numpy as np
@@ -13,15 +12,16 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from filter import SafetyFilter, load_config
+from filter import Mode, Reason, SafetyFilter, load_config
 from filter.sidecar.cli import build_parser
-from filter.sidecar.client import RequestRefused, SafetyFilterClient
+from filter.sidecar.client import SafetyFilterClient
 from filter.sidecar.config import service_config, with_service
 from filter.sidecar.ping import format_result, measure, sample_inputs
 from filter.sidecar.process import SidecarProcess
-from filter.sidecar.wire import ErrorCode, WireError, encode_request
+from filter.sidecar.wire import ErrorCode, WireError, decode_reply, encode_request
+from tests.conftest import CARTPOLE
 
-CONFIG = "configs/cartpole.yaml"
+CONFIG = str(CARTPOLE)
 X, U = [0.0, 0.0, 0.05, 0.0], [1.0]
 
 
@@ -36,7 +36,7 @@ def start(*args):
 
 @pytest.fixture(scope="module")
 def sidecar():
-    served = start()
+    served = start("--deadline", "1")  # no request goes stale on a loaded machine (exact comparisons)
     yield served.client
     assert served.close() == 0
 
@@ -51,16 +51,20 @@ def raw_request(client, payload: bytes) -> tuple[bool, bytes]:
 
 @pytest.mark.parametrize(("receive", "low_latency"), [("callback", False), ("poll", False), ("poll", True)])
 def test_remote_decisions_equal_the_in_process_filter(cfg, receive, low_latency):
-    served = start("--receive", receive, *(["--low-latency"] if low_latency else []))
+    # a 1 s deadline: on a loaded machine a request can be older than 20 ms on arrival (then: LQR, stale)
+    served = start("--receive", receive, "--deadline", "1", *(["--low-latency"] if low_latency else []))
     service = service_config(cfg).model_copy(update={"low_latency": low_latency})
     try:
         with SafetyFilterClient(with_service(cfg, service), served.endpoint) as client:
             assert client.status()["low_latency"] is low_latency
-            reference = SafetyFilter(cfg)
+            references = {client: SafetyFilter(cfg), served.client: SafetyFilter(cfg)}  # one memory each
             modes = set()
-            for i, (x, u) in enumerate(itertools.islice(sample_inputs(reference.design, seed=1), 150)):
+            for i, (x, u) in enumerate(
+                itertools.islice(sample_inputs(SafetyFilter(cfg).design, seed=1), 150)
+            ):
                 # every 10th through the fixture's client, whose transport is the default one
-                got, want = (served.client if i % 10 == 0 else client).filter(x, u), reference.filter(x, u)
+                who = served.client if i % 10 == 0 else client
+                got, want = who.filter(x, u), references[who].filter(x, u)
                 modes.add(want.mode)
                 assert got.command.tolist() == want.command.tolist()
                 assert (got.mode, got.reason, got.solver_status) == (
@@ -74,26 +78,34 @@ def test_remote_decisions_equal_the_in_process_filter(cfg, receive, low_latency)
         assert served.close() == 0
 
 
-payloads = st.one_of(
-    st.binary(max_size=120),
-    st.integers(0, 63).map(lambda k: encode_request(1, 0, X, U)[:k]),
-    st.integers(0, 255).filter(lambda v: v != 1).map(lambda v: bytes([v]) + encode_request(1, 0, X, U)[1:]),
+SEQ = itertools.count(1)
+GOOD = encode_request(1, 0, X, U)
+unframed = st.one_of(  # cannot be framed: a JSON error reply
+    st.binary(max_size=120).filter(lambda b: b[:2] != GOOD[:2]),
+    st.integers(0, 71).map(lambda k: GOOD[:k]),
+    st.integers(0, 255).filter(lambda v: v != 2).map(lambda v: bytes([v]) + GOOD[1:]),
+)
+
+
+def with_bad(i: int, value: float) -> tuple[list, list]:
+    values = X + U
+    values[i] = value
+    return values[:4], values[4:]
+
+
+bad_values = st.one_of(  # framed, but a bad state or command: the safe fallback as a reply
     st.tuples(st.integers(0, 8), st.integers(0, 3))
     .filter(lambda nm: nm != (4, 1))
-    .map(lambda nm: encode_request(1, 0, [0.0] * nm[0], [0.0] * nm[1])),
+    .map(lambda nm: ([0.0] * nm[0], [0.0] * nm[1])),
     st.tuples(st.integers(0, 4), st.sampled_from([math.nan, math.inf, -math.inf])).map(
-        lambda iv: (
-            encode_request(1, 0, X, U)[: 24 + 8 * iv[0]]
-            + struct.pack("<d", iv[1])
-            + encode_request(1, 0, X, U)[32 + 8 * iv[0] :]
-        )
+        lambda iv: with_bad(*iv)
     ),
 )
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(payload=payloads)
-def test_fuzzed_payloads_get_error_replies_and_service_keeps_answering(sidecar, payload):
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(payload=unframed)
+def test_unframed_payloads_get_error_replies_and_service_keeps_answering(sidecar, payload):
     ok, body = raw_request(sidecar, payload)
     assert not ok
     error = WireError.from_json(body)
@@ -103,12 +115,46 @@ def test_fuzzed_payloads_get_error_replies_and_service_keeps_answering(sidecar, 
     assert np.isfinite(d.command).all()
 
 
-def test_client_raises_on_refusal(sidecar):
-    with pytest.raises(RequestRefused, match="non_finite_state") as info:
-        sidecar.filter([0.0, math.nan, 0.0, 0.0], U)
-    assert info.value.error.code == ErrorCode.NON_FINITE_STATE
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(values=bad_values)
+def test_bad_states_and_commands_get_the_safe_fallback(sidecar, values):
+    state, command = values
+    d = sidecar.filter(state, command)  # returned, not raised
+    assert d.mode is Mode.FALLBACK and d.reason in (Reason.BAD_STATE, Reason.BAD_COMMAND)
+    assert np.isfinite(d.command).all()
+    assert sidecar.filter(X, U).mode is not Mode.PROJECT  # answered (in hysteresis after the fallback)
+
+
+def test_a_request_that_cannot_be_framed_raises(sidecar):
+    ok, body = raw_request(sidecar, GOOD[:-1])
+    assert not ok and WireError.from_json(body).code == ErrorCode.LENGTH
     with pytest.raises(ValueError, match="65535"):
         sidecar.filter(np.zeros(70000), U)
+
+
+def test_a_replayed_request_is_refused(sidecar):
+    request = encode_request(next(SEQ) + 2**40, time.monotonic_ns(), X, U, sender=4242)
+    ok, body = raw_request(sidecar, request)
+    assert ok and decode_reply(body, 1).decision.mode is Mode.PASS
+    ok, body = raw_request(sidecar, request)
+    assert not ok and WireError.from_json(body).code == ErrorCode.REPLAY
+
+
+def test_reset_over_the_wire_equals_a_fresh_filter(sidecar, cfg):
+    inputs = list(itertools.islice(sample_inputs(SafetyFilter(cfg).design, seed=4), 60))
+    for x, u in inputs:
+        sidecar.filter(x, u)
+    sidecar.reset()
+    fresh = SafetyFilter(cfg)
+    for x, u in inputs:
+        got, want = sidecar.filter(x, u), fresh.filter(x, u)
+        assert got.command.tolist() == want.command.tolist()
+        assert (got.mode, got.reason, got.barrier, got.barrier_next) == (
+            want.mode,
+            want.reason,
+            want.barrier,
+            want.barrier_next,
+        )
 
 
 def test_design_and_status(sidecar, cfg):
@@ -116,7 +162,7 @@ def test_design_and_status(sidecar, cfg):
     assert design == json.loads(json.dumps(SafetyFilter(cfg).design.to_dict()))
     sidecar.filter(X, U)
     status = sidecar.status()
-    assert status["robot"] == "cartpole" and status["wire_version"] == 1
+    assert status["robot"] == "cartpole" and status["wire_version"] == 2
     assert status["latency_us"]["filter"]["count"] >= 1
     assert sum(status["counters"]["mode"].values()) >= 1
 
