@@ -4,8 +4,9 @@ Key expressions (:class:`filter.sidecar.keys.Keys`), all under ``safety/<robot>/
 
 - ``filter`` — queryable, request/reply: a binary request in, a binary reply (or a JSON error reply) out;
 - ``state`` / ``cmd/raw`` — relay inputs (binary state and command messages); ``cmd/safe`` — relay output,
-  one binary reply per fresh state sample (the state stream is the control clock). The command used is
-  the latest valid one no older than ``deadline`` (measured at arrival on the sidecar's monotonic clock);
+  one binary reply per fresh state sample from the robot's session (the state stream is the control clock).
+  The command used is the latest valid one from a policy session no older than ``deadline`` (by the
+  sender's ``t_ns``, monotonic ns on this host; replays refused);
   otherwise the saturated LQR command (``stale_command``, ``bad_command``, or ``policy_lost`` when the
   policy's liveliness token is gone). Without fresh state nothing is published and ``no_state`` is raised;
 - ``status`` — JSON telemetry at ``status_rate`` (and at once when an alarm is raised); also a queryable;
