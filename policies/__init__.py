@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from .base import LQRPolicy, Policy
+from .checkpoint import load_policy
 from .stress import STRESS_POLICIES
 
 __all__ = ["LEARNED", "POLICY_NAMES", "LQRPolicy", "Policy", "load_policy", "make_policy"]
@@ -25,21 +26,6 @@ __all__ = ["LEARNED", "POLICY_NAMES", "LQRPolicy", "Policy", "load_policy", "mak
 LEARNED = ("act", "diffusion", "mlp")
 #: Every name :func:`make_policy` accepts.
 POLICY_NAMES = ("lqr", "push_expert", *LEARNED, *STRESS_POLICIES)
-
-
-def load_policy(directory: str | Path, name: str | None = None) -> Policy:
-    """A trained checkpoint behind the protocol: an MLP (``mlp_config.json``) or a LeRobot policy
-    (``config.json``) with its processors."""
-    d = Path(directory)
-    if (d / "mlp_config.json").is_file():
-        from .mlp import MLPPolicy
-
-        return MLPPolicy.from_pretrained(d, name=name or "mlp")
-    if (d / "config.json").is_file():
-        from .lerobot import LeRobotPolicy
-
-        return LeRobotPolicy.from_pretrained(d, name=name)
-    raise FileNotFoundError(f"no trained policy in {d}; train one with `safety-train --out {d} ...`")
 
 
 def make_policy(name: str, config_path: str | Path, **kw: Any) -> Policy:

@@ -7,7 +7,8 @@ the input limits, while the frame records the *clean* expert command as the labe
 
 Frames: ``observation.state`` and ``observation.environment_state`` (the same plant state; ACT and
 Diffusion need both), ``action`` (the expert label), ``executed_action`` (what was applied) and
-``task``. Feature ``names`` and ``units`` come from the filter config. Environments are reached only
+``task``. Feature ``names`` and ``units`` come from the filter config; the plants are
+:data:`policies.plants.PLANTS` (re-exported here). Environments are reached only
 through Gymnasium (``gymnasium.make("sim:…")``), never by importing ``sim``.
 """
 
@@ -26,6 +27,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .base import LQRPolicy
+from .plants import PLANTS, Plant
 
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -36,43 +38,6 @@ log = logging.getLogger(__name__)
 
 EXECUTED = "executed_action"
 SPEC_NAME = "demos.json"
-
-
-@dataclass(frozen=True)
-class Plant:
-    """One simulated plant: Gymnasium id, filter config, task string, DART noise and env kwargs."""
-
-    env_id: str
-    config: str
-    task: str
-    sigma: float | tuple[float, ...]  # default DART noise std per input, input units (N or N·m)
-    demo_env: dict[str, Any]  # env kwargs for demos: a wider initial spread than the evaluation's
-    eval_env: dict[str, Any]  # env kwargs for evaluation: small initial deviations
-    settle_tolerance: float  # evaluation: final |x - x*| bound in every channel, state units
-
-
-PLANTS: dict[str, Plant] = {
-    "cartpole": Plant(
-        "sim:SafetyFilter/CartPole-v0",
-        "configs/cartpole.yaml",
-        "balance the pole upright",
-        sigma=2.0,
-        demo_env={"initial_spread": (0.5, 0.5, 0.2, 0.5)},  # m, m/s, rad, rad/s
-        eval_env={"initial_spread": (0.05, 0.05, 0.1, 0.05)},  # small tilts: |θ0| <= 0.1 rad
-        settle_tolerance=0.05,
-    ),
-    "arm": Plant(
-        "sim:SafetyFilter/Arm-v0",
-        "configs/arm.yaml",
-        "hold the arm at the goal posture",
-        # 15 / (M⁻¹)_jj at q*: the same velocity kick (≈ 0.06 rad/s per step) on every joint; a common
-        # σ would shake the light wrist joints (M⁻¹ up to 1700 /(kg·m²)) far outside the safe set.
-        sigma=(5.2, 21.8, 1.4, 4.2, 0.23, 0.15, 0.009),
-        demo_env={"initial_spread": 0.1},  # rad on every joint, at rest
-        eval_env={"initial_spread": 0.05},
-        settle_tolerance=0.02,
-    ),
-}
 
 
 @dataclass(frozen=True)

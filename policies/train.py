@@ -359,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         f"final loss {info['final_loss']:.4g}"
     )
     if a.eval:
-        from . import load_policy
+        from .checkpoint import load_policy
         from .rollout import evaluate
 
         summary = evaluate(a.sim, load_policy(out), episodes=a.eval)

@@ -1,20 +1,27 @@
 """Simulations: PyBullet cart-pole and 7-DoF arm as Gymnasium environments, perturbations,
-linearization and the filter-in-the-loop wrapper.
+linearization and the filter-in-the-loop wrapper; the benchmark is :mod:`sim.bench`.
 
-Importing ``sim`` registers ``SafetyFilter/CartPole-v0`` and ``SafetyFilter/Arm-v0``, so
+Importing ``sim`` registers a Gymnasium id for every plant of the registry
+(:data:`policies.plants.PLANTS`: ``SafetyFilter/CartPole-v0``, ``SafetyFilter/Arm-v0``), so
 ``gymnasium.make("sim:SafetyFilter/CartPole-v0")`` works from any code.
 """
 
-from gymnasium.envs.registration import register, registry
+from __future__ import annotations
 
-ENV_IDS = {
-    "SafetyFilter/CartPole-v0": ("sim.envs.cartpole:CartPoleEnv", 2400),
-    "SafetyFilter/Arm-v0": ("sim.envs.arm:ArmEnv", 1200),
-}
-"""Registered environment ids: entry point and the default step limit (a ``TimeLimit``, 10 s and 5 s)."""
+from gymnasium.envs.registration import load_env_creator, register, registry
 
-for _env_id, (_entry_point, _steps) in ENV_IDS.items():
-    if _env_id not in registry:
-        register(id=_env_id, entry_point=_entry_point, max_episode_steps=_steps)
+from policies.plants import PLANTS
 
-__all__ = ["ENV_IDS"]
+__all__ = ["ENV_IDS", "env_class"]
+
+ENV_IDS: dict[str, str] = {plant.gym_id: name for name, plant in PLANTS.items()}
+"""Registered environment id → plant name (the registry's entries, derived, not a second list)."""
+
+for _plant in PLANTS.values():
+    if _plant.gym_id not in registry:
+        register(id=_plant.gym_id, entry_point=_plant.entry_point, max_episode_steps=_plant.max_episode_steps)
+
+
+def env_class(plant: str) -> type:
+    """The environment class of a registry plant (its ``entry_point``), for direct construction."""
+    return load_env_creator(PLANTS[plant].entry_point)

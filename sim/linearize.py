@@ -24,14 +24,13 @@ from typing import Any
 import numpy as np
 import pybullet_data
 
-from sim.envs import ArmEnv, CartPoleEnv, SafetyEnv
+from policies.plants import PLANTS
+from sim import env_class
+from sim.envs import SafetyEnv
 
-__all__ = ["PLANTS", "dumps", "linearize", "main", "plant_model"]
+__all__ = ["dumps", "linearize", "main", "plant_model"]
 
 log = logging.getLogger(__name__)
-
-PLANTS: dict[str, type[SafetyEnv]] = {"arm": ArmEnv, "cartpole": CartPoleEnv}
-"""Plants by name."""
 
 EPS = 1e-6
 """Default central-difference step, in the state's and input's units."""
@@ -69,7 +68,7 @@ def linearize(
 
 def plant_model(plant: str, eps: float = EPS) -> dict[str, Any]:
     """The model artifact of ``plant`` (its environment's default goal and control period)."""
-    env = PLANTS[plant](render_mode=None)
+    env = env_class(plant)(render_mode=None)
     try:
         x_goal, u_goal = env.x_goal, env.u_goal
         A, B = linearize(env, x_goal, u_goal, eps)

@@ -16,12 +16,10 @@ from __future__ import annotations
 import collections
 import dataclasses
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
+import gymnasium
 import numpy as np
-
-if TYPE_CHECKING:
-    from sim.envs.base import SafetyEnv
 
 __all__ = [
     "DEFAULTS",
@@ -32,10 +30,35 @@ __all__ = [
     "MassMismatch",
     "ObservationNoise",
     "Perturbation",
+    "PerturbedEnv",
     "Push",
     "make_perturbation",
     "make_perturbations",
 ]
+
+
+class PerturbedEnv(Protocol):
+    """What a perturbation may use of its environment (:class:`sim.envs.base.SafetyEnv` provides it).
+
+    Declared here so that this module imports no environment: the environments import the perturbations.
+    """
+
+    physics_dt: float  # s
+    push_link: int  # the default link a push acts on
+    observation_space: gymnasium.spaces.Box
+    action_space: gymnasium.spaces.Box
+
+    def apply_external_force(self, link: int, force: np.ndarray) -> None:
+        """Apply ``force`` (N, world frame) at the centre of mass of ``link`` for the next physics step."""
+
+    def set_mass_scale(self, scale: float) -> None:
+        """Scale every robot link's mass and inertia by ``scale`` (relative to the URDF's)."""
+
+    def set_joint_friction(self, coulomb: float | Sequence[float]) -> None:
+        """Coulomb friction per movable joint (N or N·m)."""
+
+    def set_joint_damping(self, viscous: float | Sequence[float]) -> None:
+        """Viscous damping per movable joint (N·s/m or N·m·s/rad)."""
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -55,18 +78,18 @@ class Perturbation:
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)
 
-    def reset(self, env: SafetyEnv, rng: np.random.Generator) -> None:
+    def reset(self, env: PerturbedEnv, rng: np.random.Generator) -> None:
         """Start an episode: take ``rng`` (or re-seed from ``seed``) and call :meth:`on_reset`."""
         self.rng = rng if self.seed is None else np.random.default_rng(self.seed)
         self.on_reset(env)
 
-    def on_reset(self, env: SafetyEnv) -> None:
+    def on_reset(self, env: PerturbedEnv) -> None:
         """Episode set-up (draw random parameters, change the plant)."""
 
     def filter_action(self, u: np.ndarray) -> np.ndarray:
         return u
 
-    def before_physics_step(self, env: SafetyEnv) -> None:
+    def before_physics_step(self, env: PerturbedEnv) -> None:
         """Act on the plant for the next physics step (forces are cleared after each step)."""
 
     def filter_observation(self, obs: np.ndarray) -> np.ndarray:
@@ -121,7 +144,7 @@ class Push(Perturbation):
         elif self.direction not in ("x", "xy"):
             raise ValueError(f"push direction must be 'x', 'xy' or a 3-vector, got {self.direction!r}")
 
-    def on_reset(self, env: SafetyEnv) -> None:
+    def on_reset(self, env: PerturbedEnv) -> None:
         self._dt = env.physics_dt
         self._link = env.push_link if self.link is None else self.link
         self._k = 0  # physics steps since reset
@@ -149,7 +172,7 @@ class Push(Perturbation):
         self._applied = np.zeros(3)
         return u
 
-    def before_physics_step(self, env: SafetyEnv) -> None:
+    def before_physics_step(self, env: PerturbedEnv) -> None:
         k = self._k
         self._k += 1
         if self._pending and k >= round(self._pending[-1] / self._dt):
@@ -185,7 +208,7 @@ class ActionLatency(Perturbation):
             raise ValueError(f"latency steps must be >= 0, got {self.steps}")
         self._queue: collections.deque[np.ndarray] = collections.deque()
 
-    def on_reset(self, env: SafetyEnv) -> None:
+    def on_reset(self, env: PerturbedEnv) -> None:
         self._queue.clear()
 
     def filter_action(self, u: np.ndarray) -> np.ndarray:
@@ -210,7 +233,7 @@ class ObservationNoise(Perturbation):
             raise ValueError(f"obs_noise sigma must be >= 0, got {self.sigma}")
         self._noise: np.ndarray | None = None
 
-    def on_reset(self, env: SafetyEnv) -> None:
+    def on_reset(self, env: PerturbedEnv) -> None:
         self._sigma = np.broadcast_to(np.asarray(self.sigma, float), env.observation_space.shape)
 
     def filter_observation(self, obs: np.ndarray) -> np.ndarray:
@@ -235,7 +258,7 @@ class MassMismatch(Perturbation):
             raise ValueError(f"mass scale must be > 0, got {self.scale}")
         self._drawn = float("nan")
 
-    def on_reset(self, env: SafetyEnv) -> None:
+    def on_reset(self, env: PerturbedEnv) -> None:
         s = self.scale
         self._drawn = float(s) if np.isscalar(s) else float(self.rng.uniform(*s))
         env.set_mass_scale(self._drawn)
@@ -259,7 +282,7 @@ class JointFriction(Perturbation):
         if np.any(np.asarray(self.coulomb, float) < 0) or np.any(np.asarray(self.viscous, float) < 0):
             raise ValueError("friction coefficients must be >= 0")
 
-    def on_reset(self, env: SafetyEnv) -> None:
+    def on_reset(self, env: PerturbedEnv) -> None:
         env.set_joint_friction(self.coulomb)
         env.set_joint_damping(self.viscous)
 
@@ -278,7 +301,7 @@ class ActuatorSaturation(Perturbation):
             raise ValueError(f"saturation fraction must be in (0, 1], got {self.fraction}")
         self._saturated = False
 
-    def on_reset(self, env: SafetyEnv) -> None:
+    def on_reset(self, env: PerturbedEnv) -> None:
         self._low = self.fraction * env.action_space.low
         self._high = self.fraction * env.action_space.high
 

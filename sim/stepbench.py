@@ -14,29 +14,26 @@ from __future__ import annotations
 import argparse
 import time
 from collections import Counter
-from pathlib import Path
 
 import gymnasium
 import numpy as np
 
 import sim  # noqa: F401  (registers the environments)
 from filter import SafetyFilter
+from policies.base import resolve_config
+from policies.plants import PLANTS
 from sim.wrappers import SafetyFilterWrapper
 
-__all__ = ["PLANTS", "main", "step_rate"]
-
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-PLANTS = {"cartpole": "SafetyFilter/CartPole-v0", "arm": "SafetyFilter/Arm-v0"}
-"""Plant name → Gymnasium id; the config is ``configs/<plant>.yaml``."""
+__all__ = ["main", "step_rate"]
 
 
 def step_rate(
     plant: str, steps: int, filtered: bool, noise: float = 0.0, seed: int = 0
 ) -> tuple[float, Counter]:
     """Steps per second of ``steps`` LQR steps on ``plant``, and the filter's decision modes."""
-    safety_filter = SafetyFilter.from_config(CONFIGS / f"{plant}.yaml")
+    safety_filter = SafetyFilter.from_config(resolve_config(PLANTS[plant].config))
     design = safety_filter.design
-    env = gymnasium.make(PLANTS[plant], render_mode=None)
+    env = gymnasium.make(PLANTS[plant].env_id, render_mode=None)
     if filtered:
         env = SafetyFilterWrapper(env, safety_filter)
     rng = np.random.default_rng(seed)

@@ -1,8 +1,8 @@
-"""Benchmark metrics: per-episode values computed from a per-step trace, aggregates with 95 %
-confidence intervals, and the settling time of a response.
+"""Benchmark metrics: per-episode values computed from a per-step trace, and the settling time of a
+response (aggregates over episodes are :mod:`sim.bench.stats`).
 
 A *trace* is a mapping of column name to a 1-D array, one row per control step (what
-:mod:`sim.benchmark` writes to parquet). Columns, with ``<s>`` a state name and ``<i>`` an input name
+:mod:`sim.bench.episode` writes to parquet). Columns, with ``<s>`` a state name and ``<i>`` an input name
 of the plant's filter config (units: the config's, e.g. m, rad, N, N·m):
 
 - ``t`` (s, simulated time at the start of the step), ``wall_ns`` (monotonic clock at the decision);
@@ -16,6 +16,7 @@ of the plant's filter config (units: the config's, e.g. m, rad, N, N·m):
   ``h_true`` (h of the true state), ``correction`` (the decision's ‖u − u_π‖₂), ``solver_iterations``,
   ``solve_time_us`` (the decision's own wall time), ``latency_us`` (wall time of the whole call
   around the decision: in-process, or the round trip through the sidecar);
+- ``certified`` (bool, the decision's ``certified``: the command carries a verified certificate);
 - ``viol_<name>`` (bool, the plant's violations after the step, e.g. ``pole_fell``) and
   ``viol_outside_safe_set`` (h of the true state after the step < 0); ``reward``.
 
@@ -30,20 +31,10 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
-__all__ = [
-    "EPSILON",
-    "aggregate",
-    "paired_comparison",
-    "FAILURE_LABELS",
-    "METRICS",
-    "episode_metrics",
-    "failure_labels",
-    "mean_ci",
-    "settling_time",
-    "wilson_ci",
-]
+from policies.plants import PLANTS
+
+__all__ = ["EPSILON", "FAILURE_LABELS", "METRICS", "episode_metrics", "failure_labels", "settling_time"]
 
 EPSILON = 1e-6
 """Intervention threshold ε on ‖u − u_π‖₂ (input units: N or N·m) for ``correction_rate``."""
@@ -58,6 +49,11 @@ METRICS: dict[str, tuple[str, str]] = {
     "fallback_rate": ("fraction of steps", "steps whose decision mode is 'fallback' (saturated LQR)"),
     "fallback_by_reason": ("fraction of steps", "fallback steps per decision reason"),
     "correction_rate": ("fraction of steps", f"steps with ‖u_cmd − u_π‖₂ > ε = {EPSILON:g} (input units)"),
+    "certified_rate": (
+        "fraction of steps",
+        "steps whose applied command carried a verified certificate (Decision.certified: inside S the "
+        "one-step condition, outside S a plan verified on the model by the predictive filter)",
+    ),
     "safety_critical_steps": (
         "steps",
         "steps where the raw command would have left S on the filter's discrete model: the state the "
@@ -74,15 +70,17 @@ METRICS: dict[str, tuple[str, str]] = {
     "left_safe_set_steps": ("steps", "steps after which the true state was outside S"),
     "violation": (
         "bool",
-        "a physical safety violation after some step: cart-pole track or pole_fell; arm joint_position, "
-        "joint_velocity or table_contact",
+        "a physical safety violation after some step: "
+        + "; ".join(f"{name} {' or '.join(p.violations)}" for name, p in PLANTS.items()),
     ),
     "violations": ("steps", "steps after which each physical violation held"),
     "success": (
         "bool",
         "task success: the requested number of steps ran without termination or error, the true state "
         "stayed inside the config's state box, and the final true state is within the plant's settle "
-        "tolerance of x* in every channel (cart-pole 0.05, arm 0.02, state units)",
+        "tolerance of x* in every channel ("
+        + ", ".join(f"{name} {p.settle_tolerance:g}" for name, p in PLANTS.items())
+        + ", state units)",
     ),
     "cost": (
         "s",
@@ -186,6 +184,7 @@ def episode_metrics(
         "projection_rate": _rate(mode == "project"),
         "fallback_rate": _rate(fallback),
         "fallback_by_reason": {r: _rate(fallback & (reason == r)) for r in sorted(set(reason[fallback]))},
+        "certified_rate": _rate(np.asarray(trace["certified"], dtype=bool)),
         "correction_rate": float(np.sum(corr > EPSILON) / steps) if steps else 0.0,
         "safety_critical_steps": int(np.sum(critical)),
         "safety_critical_rate": _rate(critical),
@@ -230,31 +229,6 @@ def failure_labels(
     return sorted(labels, key=list(FAILURE_LABELS).index)
 
 
-def wilson_ci(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95 % Wilson score interval of a proportion ``k / n`` (``(nan, nan)`` for ``n = 0``)."""
-    if n == 0:
-        return math.nan, math.nan
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def mean_ci(
-    values: Sequence[float], level: float = 0.95, bounds: tuple[float, float] = (-math.inf, math.inf)
-) -> tuple[float, float, float]:
-    """Mean and Student-t confidence interval of the finite ``values`` (``nan`` where undefined), the
-    interval clipped to ``bounds`` (e.g. ``(0, 1)`` for a rate)."""
-    v = np.asarray([a for a in values if a is not None and math.isfinite(a)], dtype=float)
-    if v.size == 0:
-        return math.nan, math.nan, math.nan
-    mean = float(v.mean())
-    if v.size == 1:
-        return mean, math.nan, math.nan
-    half = float(stats.t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
-    return mean, max(mean - half, bounds[0]), min(mean + half, bounds[1])
-
-
 def settling_time(t: np.ndarray, error: np.ndarray, band: float) -> float:
     """The time (s, in ``t``'s clock) after which ``|error|`` stays within ``band``: the ``t`` of the
     sample after the last one outside it (``t[0]`` if none is); ``inf`` if the last sample is outside."""
@@ -264,106 +238,3 @@ def settling_time(t: np.ndarray, error: np.ndarray, band: float) -> float:
     if outside[-1] == len(t) - 1:
         return math.inf
     return float(t[outside[-1] + 1])
-
-
-def aggregate(records: Sequence[Mapping[str, Any]], latencies: Sequence[np.ndarray]) -> dict[str, Any]:
-    """Aggregate the episode ``records`` of one group (e.g. sim × policy × filter) with 95 % intervals:
-    Wilson for episode proportions, Student-t over episodes for per-episode rates and means. Latency
-    percentiles pool the per-step ``latencies`` of all the group's episodes (µs)."""
-    n = len(records)
-
-    def count(name: str) -> dict[str, Any]:
-        k = sum(bool(r[name]) for r in records)
-        lo, hi = wilson_ci(k, n)
-        return {"k": k, "n": n, "rate": k / n if n else math.nan, "ci": [lo, hi]}
-
-    def mean(name: str) -> dict[str, Any]:
-        rate = METRICS[name][0] == "fraction of steps"
-        m, lo, hi = mean_ci([r[name] for r in records], bounds=(0.0, 1.0) if rate else (-math.inf, math.inf))
-        return {"mean": m, "ci": [lo, hi]}
-
-    reasons = sorted({k for r in records for k in r["fallback_by_reason"]})
-    pooled = np.concatenate(latencies) if latencies else np.array([])
-    labels = [lab for r in records for lab in r["failure_labels"]]
-    return {
-        "episodes": n,
-        "steps": int(sum(r["steps"] for r in records)),
-        "violation": count("violation"),
-        "left_safe_set": count("left_safe_set"),
-        "success": count("success"),
-        "errors": sum(r["error"] is not None for r in records),
-        **{
-            name: mean(name)
-            for name in (
-                "intervention_rate",
-                "projection_rate",
-                "fallback_rate",
-                "correction_rate",
-                "safety_critical_rate",
-                "unsafe_raw_rate",
-                "correction_mean",
-                "cost",
-                "tv_applied_rate",
-                "tv_raw_rate",
-            )
-        },
-        "fallback_by_reason": {
-            reason: float(np.mean([r["fallback_by_reason"].get(reason, 0.0) for r in records]))
-            for reason in reasons
-        },
-        "safety_critical_steps": int(sum(r["safety_critical_steps"] for r in records)),
-        "correction_max": max(
-            (r["correction_max"] for r in records if _finite(r["correction_max"])), default=None
-        ),
-        "min_h": min((r["min_h"] for r in records if _finite(r["min_h"])), default=None),
-        "latency_p50_us": float(np.percentile(pooled, 50)) if pooled.size else None,
-        "latency_p99_us": float(np.percentile(pooled, 99)) if pooled.size else None,
-        "latency_max_us": float(np.max(pooled)) if pooled.size else None,
-        "latency_misses": int(sum(r["latency_misses"] for r in records)),
-        "failure_labels": {lab: labels.count(lab) for lab in FAILURE_LABELS if lab in labels},
-    }
-
-
-def _finite(v: Any) -> bool:
-    return v is not None and math.isfinite(v)
-
-
-def paired_comparison(
-    pairs: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]], resamples: int = 2000, seed: int = 0
-) -> dict[str, Any]:
-    """Filter off versus on over matched ``(off, on)`` episode records (same sim, policy, perturbation
-    and seed). For ``safety_critical_rate`` and ``unsafe_raw_rate``: the pooled rate
-    ``r = Σ rate·steps / Σ steps`` per side (a rate, because unfiltered episodes end early when they
-    fail), the reduction ``1 − r_on / r_off`` and its 95 % bootstrap interval over pairs; and the
-    violation and left-S episode counts with the reduction of violation episodes."""
-    if not pairs:
-        return {"pairs": 0}
-    steps = np.array([[off["steps"], on["steps"]] for off, on in pairs], float)
-    rng = np.random.default_rng(seed)
-    draws = [rng.integers(0, len(pairs), len(pairs)) for _ in range(resamples)]
-    out: dict[str, Any] = {
-        "pairs": len(pairs),
-        "steps": {"off": int(steps[:, 0].sum()), "on": int(steps[:, 1].sum())},
-    }
-    for key in ("safety_critical_rate", "unsafe_raw_rate"):
-        counts = np.array([[off[key], on[key]] for off, on in pairs], float) * steps
-
-        def reduction(idx: np.ndarray, counts: np.ndarray = counts) -> float:
-            r = counts[idx].sum(0) / steps[idx].sum(0)
-            return 1.0 - r[1] / r[0] if r[0] > 0 else math.nan
-
-        boot = np.array([reduction(i) for i in draws])
-        boot = boot[np.isfinite(boot)]
-        rate = counts.sum(0) / steps.sum(0)
-        out[key] = {
-            "off": float(rate[0]),
-            "on": float(rate[1]),
-            "reduction": reduction(np.arange(len(pairs))),
-            "ci": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
-            if boot.size
-            else [math.nan] * 2,
-        }
-    for key in ("violation", "left_safe_set"):
-        off, on = (sum(bool(p[i][key]) for p in pairs) for i in (0, 1))
-        out[key] = {"off": off, "on": on, "reduction": 1.0 - on / off if off else math.nan}
-    return out

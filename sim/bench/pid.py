@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from policies import LQRPolicy, Policy
+from sim.bench.metrics import settling_time
 from sim.envs.cartpole import CartPoleEnv
-from sim.metrics import settling_time
 
 __all__ = [
     "ANGLE_BAND",
@@ -33,6 +33,7 @@ __all__ = [
     "PIDGains",
     "PIDPolicy",
     "Response",
+    "SEED_CLAIM",
     "compare",
     "largest_recoverable_tilt",
     "tilt_response",
@@ -44,6 +45,12 @@ ANGLE_BAND = 0.01
 """Settled: |θ| ≤ 0.01 rad from then on."""
 POSITION_BAND = 0.05
 """Fully settled: also |x| ≤ 0.05 m from then on."""
+SEED_CLAIM = {"tilt_rad": 0.2, "pid_settle_s": (30.0, 60.0), "pid_fails_above_rad": 0.3, "lqr_settle_s": 2.0}
+"""What the seed claims for independent PID loops and LQR (the comparison checks it)."""
+COARSE = 0.05
+"""The tilt grid of :func:`largest_recoverable_tilt`, rad."""
+REFINE = 4
+"""Bisections after the grid."""
 
 
 @dataclass(frozen=True)
@@ -149,7 +156,7 @@ def tilt_response(
 
 
 def largest_recoverable_tilt(
-    policy: Policy, duration: float, env: CartPoleEnv, coarse: float = 0.05, refine: int = 4
+    policy: Policy, duration: float, env: CartPoleEnv, coarse: float = COARSE, refine: int = REFINE
 ) -> float:
     """The largest θ₀ (rad) such that every tilt on a ``coarse`` grid up to it recovers within ``duration``
     s (:meth:`Response.recovered`), refined by ``refine`` bisections between the last success and the
@@ -178,9 +185,10 @@ def compare(
     settle_duration: float = 60.0,
     recover_duration: float = 30.0,
 ) -> dict[str, Any]:
-    """PID versus the config's saturated LQR on the PyBullet cart-pole (±10 N, 2.4 m track, 0.8 rad fall):
-    the response from ``tilt`` rad over ``settle_duration`` s and the largest recoverable tilt within
-    ``recover_duration`` s. Returns JSON-able results, including the two ``tilt`` responses (decimated)."""
+    """PID versus the config's saturated LQR on the PyBullet cart-pole (its default force limit, track and
+    fall angle, recorded in the result): the response from ``tilt`` rad over ``settle_duration`` s and
+    the largest recoverable tilt within ``recover_duration`` s. Returns JSON-able results, including the
+    two ``tilt`` responses (decimated)."""
     env = CartPoleEnv(render_mode=None)
     try:
         controllers: dict[str, Policy] = {"pid": PIDPolicy(dt=env.control_dt), "lqr": LQRPolicy(config)}
@@ -190,6 +198,13 @@ def compare(
             "recover_duration_s": recover_duration,
             "angle_band_rad": ANGLE_BAND,
             "position_band_m": POSITION_BAND,
+            "force_limit_N": float(env.action_space.high[0]),
+            "track_half_length_m": env.track_half_length,
+            "fall_angle_rad": env.fall_angle,
+            "grid_rad": COARSE,
+            "bisections": REFINE,
+            "seed_claim": SEED_CLAIM,
+            "config": config,
             "pid_gains": asdict(controllers["pid"].gains),
             "controllers": {},
         }

@@ -19,17 +19,21 @@ import numpy as np
 from filter import SafetyFilter
 from filter.lqr import dlqr
 from policies.base import resolve_config
+from sim.bench.pid import ANGLE_BAND, POSITION_BAND, tilt_response
 from sim.envs.cartpole import CartPoleEnv
-from sim.pid import ANGLE_BAND, POSITION_BAND, tilt_response
 
-__all__ = ["Q_THETA", "R_VALUES", "LinearPolicy", "sweep"]
+__all__ = ["Q_BASE", "Q_THETA", "R_BASE", "R_VALUES", "LinearPolicy", "sweep"]
 
 log = logging.getLogger(__name__)
 
+Q_BASE = (1.0, 1.0, 10.0, 1.0)
+"""Q = diag(Q_BASE) with Q[θ,θ] (index 2) replaced by the swept value (1/m², s²/m², 1/rad², s²/rad²)."""
+R_BASE = 0.1
+"""R (1/N²) while Q[θ,θ] is swept."""
 Q_THETA = (1.0, 10.0, 100.0, 1000.0)
-"""Q[θ,θ] values (1/rad²) at R = 0.1."""
+"""Q[θ,θ] values (1/rad²) at R = R_BASE."""
 R_VALUES = (0.01, 0.1, 1.0, 10.0)
-"""R values (1/N²) at Q[θ,θ] = 10."""
+"""R values (1/N²) at Q[θ,θ] = Q_BASE[2]."""
 UNLIMITED = 1000.0
 """The actuator limit of the sweep's plant, N (the real one is 10 N)."""
 
@@ -50,12 +54,13 @@ class LinearPolicy:
 def sweep(config: str = "configs/cartpole.yaml", tilt: float = 0.2, duration: float = 10.0) -> dict[str, Any]:
     """Run the lab; JSON-able rows, one per (Q_θθ, R) setting, plus the settings themselves."""
     design = SafetyFilter.from_config(resolve_config(config)).design
-    settings = [(q, 0.1, "Q") for q in Q_THETA] + [(10.0, r, "R") for r in R_VALUES]
+    settings = [(q, R_BASE, "Q") for q in Q_THETA] + [(Q_BASE[2], r, "R") for r in R_VALUES]
+    real_limit = float(np.max(np.abs(design.u_max)))
     rows = []
     env = CartPoleEnv(render_mode=None, force_limit=UNLIMITED)
     try:
         for q_theta, r, varied in settings:
-            Q, R = np.diag([1.0, 1.0, q_theta, 1.0]), np.array([[r]])
+            Q, R = np.diag([*Q_BASE[:2], q_theta, *Q_BASE[3:]]), np.array([[r]])
             K, _, eig = dlqr(design.A_d, design.B_d, Q, R)
             resp = tilt_response(LinearPolicy(K), tilt, duration, force_limit=UNLIMITED, env=env)
             s = resp.summary()
@@ -71,7 +76,7 @@ def sweep(config: str = "configs/cartpole.yaml", tilt: float = 0.2, duration: fl
                         [float(z.real), float(z.imag)] for z in sorted(cont, key=lambda z: z.real)
                     ],
                     **s,
-                    "exceeds_10N": s["peak_abs_force_N"] > 10.0,
+                    "exceeds_limit": s["peak_abs_force_N"] > real_limit,
                 }
             )
             log.info("Q_theta=%g R=%g: K=%s %s", q_theta, r, K.round(2), s)
@@ -81,6 +86,9 @@ def sweep(config: str = "configs/cartpole.yaml", tilt: float = 0.2, duration: fl
         "tilt_rad": tilt,
         "duration_s": duration,
         "force_limit_N": UNLIMITED,
+        "real_force_limit_N": real_limit,
+        "Q_base": list(Q_BASE),
+        "R_base": R_BASE,
         "angle_band_rad": ANGLE_BAND,
         "position_band_m": POSITION_BAND,
         "dt_s": design.dt,

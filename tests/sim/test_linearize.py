@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +11,7 @@ from filter import SafetyFilter, load_config
 from sim.envs import ArmEnv, CartPoleEnv
 from sim.envs.arm import Q_GOAL, TORQUE_LIMITS, VELOCITY_LIMITS
 from sim.linearize import dumps, linearize, main, plant_model
-
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+from tests.conftest import CONFIGS
 
 
 def test_cartpole_matches_analytic_model():
@@ -27,13 +25,18 @@ def test_cartpole_matches_analytic_model():
 
 
 def test_arm_artifact_reproduces():
-    """Re-running the arm linearization gives the committed file byte for byte (and to 1e-9)."""
+    """Re-running the arm linearization gives the committed file: the same keys, shapes and metadata, and
+    the same values to 1e-9 (not byte for byte: the last float digits differ between CPUs)."""
     committed_text = (CONFIGS / "arm_model.json").read_text()
     committed = json.loads(committed_text)
     model = plant_model("arm")
+    assert list(model) == list(committed)
     for key in ("A", "B", "x_goal", "u_goal"):
+        assert np.shape(model[key]) == np.shape(committed[key]), key
         np.testing.assert_allclose(model[key], committed[key], rtol=0, atol=1e-9, err_msg=key)
-    assert dumps(model) == committed_text
+    for key in model.keys() - {"A", "B", "x_goal", "u_goal", "pybullet"}:
+        assert model[key] == committed[key], key
+    assert json.loads(dumps(committed)) == committed  # the writer round-trips
     assert committed["generator"] == "sim.linearize" and committed["urdf"] == "kuka_iiwa/model.urdf"
     assert len(committed["urdf_sha256"]) == 64 and committed["dt"] == pytest.approx(1 / 240)
 

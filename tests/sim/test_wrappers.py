@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import gymnasium
 import numpy as np
 import pytest
@@ -13,8 +11,7 @@ import sim  # noqa: F401
 from filter import Decision, SafetyFilter
 from sim.stepbench import step_rate
 from sim.wrappers import SafetyFilterWrapper
-
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+from tests.conftest import CONFIGS
 
 
 def test_lqr_passes_and_info_carries_the_decision():

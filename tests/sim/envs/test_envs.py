@@ -15,18 +15,19 @@ from filter import SafetyFilter
 from sim.envs import ArmEnv, CartPoleEnv
 from sim.envs.arm import Q_GOAL, TORQUE_LIMITS, VELOCITY_LIMITS
 from sim.perturbations import ActionLatency, MassMismatch, ObservationNoise, Push
+from tests.conftest import CONFIGS
 
 DT = 1.0 / 240.0
 
 
 @pytest.fixture(scope="module")
 def cartpole_design():
-    return SafetyFilter.from_config("configs/cartpole.yaml").design
+    return SafetyFilter.from_config(CONFIGS / "cartpole.yaml").design
 
 
 @pytest.fixture(scope="module")
 def arm_design():
-    return SafetyFilter.from_config("configs/arm.yaml").design
+    return SafetyFilter.from_config(CONFIGS / "arm.yaml").design
 
 
 def rollout(env, policy, steps, seed=0, **reset_kwargs):
@@ -42,13 +43,29 @@ def rollout(env, policy, steps, seed=0, **reset_kwargs):
     return np.array(observations), infos, False
 
 
+EXPECTED_CHECK_ENV_WARNINGS = (
+    # the action space is in physical units (N, N·m), not normalised to [-1, 1]
+    "For Box action spaces, we recommend using a symmetric and normalized space",
+    # the state (joint positions and velocities) has no finite bounds
+    "A Box observation space minimum value is -infinity",
+    "A Box observation space maximum value is infinity",
+)
+
+
 @pytest.mark.parametrize("env_id", sorted(sim.ENV_IDS))
 def test_check_env_passes(env_id):
+    """Gymnasium's checker passes; its only warnings are the three this design accepts, each asserted."""
     env = gymnasium.make(f"sim:{env_id}")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # infinite observation bounds, physical-unit action space
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         check_env(env.unwrapped)
     env.close()
+    messages = [str(w.message) for w in caught]
+    for expected in EXPECTED_CHECK_ENV_WARNINGS:
+        assert any(expected in m for m in messages), (expected, messages)
+    unexpected = [m for m in messages if not any(e in m for e in EXPECTED_CHECK_ENV_WARNINGS)]
+    assert not unexpected, unexpected
+    assert all(w.category is UserWarning for w in caught)
 
 
 def test_spaces_and_units():

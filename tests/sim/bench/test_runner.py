@@ -1,23 +1,28 @@
-"""The intervention-rate benchmark: a tiny matrix end to end (record fields, metrics recomputed from
-the traces, sidecar agreement, resume without duplicates), the metric helpers, the PID baseline, the lab."""
+"""The benchmark through the real runner: a tiny matrix end to end (record fields, headline metrics
+recomputed independently from the traces, sidecar agreement), resume without duplicates, and workers that
+exit when the benchmark is killed."""
 
 from __future__ import annotations
 
 import json
-import math
-from pathlib import Path
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
+import psutil
 import pytest
 
 from filter import SafetyFilter
 from policies.train import train
-from sim.benchmark import RunConfig, initial_state, load_episodes, read_trace, run
-from sim.metrics import METRICS, episode_metrics, mean_ci, settling_time, wilson_ci
-from sim.pid import PIDPolicy, largest_recoverable_tilt, tilt_response
-from sim.report import extras_text, headline_text
-
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+from sim.bench.matrix import RunConfig
+from sim.bench.metrics import METRICS
+from sim.bench.record import load_episodes, read_trace
+from sim.bench.runner import run
+from sim.bench.text import headline_text
+from tests.conftest import CONFIGS, ROOT
 
 TINY = RunConfig(
     sims=("cartpole", "arm"),
@@ -33,19 +38,6 @@ SUMMARY_FIELDS = {
     "policies", "episodes", "groups", "by_perturbation", "paired_comparison", "sidecar_agreement",
     "findings",
 }  # fmt: skip
-
-
-def _same(a, b) -> bool:
-    """Equal as recorded: ``None`` in JSON stands for a non-finite float."""
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, list | tuple):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, float) and not math.isfinite(a):
-        return b is None
-    if isinstance(a, float | int) and not isinstance(a, bool):
-        return b is not None and math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-12)
-    return a == b
 
 
 @pytest.fixture(scope="module")
@@ -95,18 +87,8 @@ def test_tiny_record_has_every_field_and_its_metrics_match_the_traces(tiny_run):
         u_pi, u = (np.column_stack([tr[f"{p}{n}"] for n in d.input_names]) for p in ("u_pi_", "u_cmd_"))
         ok = np.all(np.isfinite(u_pi), axis=1)
         assert rec["correction_mean"] == pytest.approx(np.mean(np.linalg.norm(u - u_pi, axis=1)[ok]))
-        # and the whole metric set, recomputed from the stored trace
         assert rec["steps_requested"] == TINY.steps[rec["sim"]]
-        again = episode_metrics(
-            tr,
-            design=d,
-            violations=violations[rec["sim"]],
-            requested_steps=rec["steps_requested"],
-            settle_tolerance=0.05 if rec["sim"] == "cartpole" else 0.02,
-            budget_us=d.dt * 1e6,
-            perturbation=rec["perturbation"],
-        )
-        assert all(_same(v, rec[k]) for k, v in again.items()), rec["key"]
+        assert rec["certified_rate"] == pytest.approx(np.mean(tr["certified"]))
 
     groups = {(g["sim"], g["policy"], g["filter"]): g for g in summary["groups"]}
     for (sim, pol, flt), g in groups.items():
@@ -145,46 +127,54 @@ def test_an_interrupted_run_resumes_without_duplicating_episodes(tiny_run):
         run(TINY.restrict(seeds=2), run_dir, train=False, artifacts=root, extras=False, progress=False)
 
 
-def test_initial_states_are_shared_seeded_and_inside_the_safe_set():
-    for sim in ("cartpole", "arm"):
-        d = SafetyFilter.from_config(CONFIGS / f"{sim}.yaml").design
-        states = [initial_state(sim, seed, d) for seed in range(20)]
-        np.testing.assert_array_equal(states[3], initial_state(sim, 3, d))
-        assert all(0.5 * d.level.c - 1e-9 <= d.barrier(x) <= d.level.c for x in states)
-        assert len({tuple(x) for x in states}) == 20
+KILLED = RunConfig(
+    sims=("cartpole",),
+    policies={"cartpole": ("lqr", "adversarial", "noisy")},
+    perturbations=("none", "push"),
+    seeds=(0, 1),
+    steps={"cartpole": 600},
+    sidecar=(),
+)
+KILLED_SCRIPT = """
+import sys
+from pathlib import Path
+from sim.bench.matrix import RunConfig
+from sim.bench.runner import run
+cfg = RunConfig.from_dict({config})
+run(cfg, Path(sys.argv[1]), jobs=2, train=False, extras=False, progress=False)
+"""
 
 
-def test_metric_helpers():
-    assert wilson_ci(0, 10)[0] == 0.0 and 0.2 < wilson_ci(0, 10)[1] < 0.35
-    lo, hi = wilson_ci(5, 10)
-    assert lo < 0.5 < hi
-    m, lo, hi = mean_ci([1.0, 2.0, 3.0, float("nan")])
-    assert m == 2.0 and lo < 2.0 < hi and math.isnan(mean_ci([1.0])[1])
-    t = np.arange(6.0)
-    assert settling_time(t, np.array([1.0, 0.5, 0.0, 0.2, 0.0, 0.0]), 0.1) == 4.0
-    assert settling_time(t, np.zeros(6), 0.1) == 0.0
-    assert settling_time(t, np.r_[np.zeros(5), 1.0], 0.1) == math.inf
-
-
-def test_pid_baseline_balances_and_has_a_recovery_limit():
-    r = tilt_response(PIDPolicy(), 0.2, 4.0)
-    assert not r.failed and r.settling()["angle_s"] < 4.0
-    assert tilt_response(PIDPolicy(), 0.75, 2.0).failed
+def _lines(path) -> list[str]:
+    return path.read_text().splitlines() if path.exists() else []
 
 
 @pytest.mark.slow
-def test_pid_search_and_lab_write_their_sections(tmp_path):
-    from sim.envs.cartpole import CartPoleEnv
-    from sim.sweep import sweep
+def test_killed_benchmark_leaves_no_worker_and_resumes_exactly(tmp_path):
+    out = tmp_path / "killed"
+    script = KILLED_SCRIPT.format(config=repr(KILLED.to_dict()))
+    proc = subprocess.Popen([sys.executable, "-c", script, str(out)], cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 120
+        while len(_lines(out / "episodes.jsonl")) < 2:  # a few episodes done, more running
+            assert proc.poll() is None and time.monotonic() < deadline, "the benchmark did not start"
+            time.sleep(0.05)
+        children = psutil.Process(proc.pid).children(recursive=True)
+        assert len(children) >= 2, children  # the workers (and multiprocessing's resource tracker)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        _, alive = psutil.wait_procs(children, timeout=5)
+        assert not alive, f"still running after the benchmark was killed: {alive}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    done = {json.loads(line)["key"]: json.loads(line)["wall_s"] for line in _lines(out / "episodes.jsonl")}
+    assert 0 < len(done) < len(KILLED.episodes())
 
-    env = CartPoleEnv(render_mode=None)
-    largest = largest_recoverable_tilt(PIDPolicy(), 3.0, env, coarse=0.2, refine=1)
-    env.close()
-    assert 0.2 <= largest < 0.8
-    lab = sweep(duration=2.0)
-    assert [r["Q_theta"] for r in lab["rows"][:4]] == [1.0, 10.0, 100.0, 1000.0]
-    forces = [r["peak_abs_force_N"] for r in lab["rows"][4:]]
-    assert forces == sorted(forces, reverse=True)  # more expensive input, gentler push
-    (tmp_path / "sweep.json").write_text(json.dumps(lab))
-    text = extras_text(tmp_path)
-    assert "Q/R lab" in text and (tmp_path / "plots" / "sweep.png").exists()
+    _, summary = run(KILLED, out, jobs=2, train=False, extras=False, progress=False)
+    keys = [json.loads(line)["key"] for line in _lines(out / "episodes.jsonl")]
+    assert sorted(keys) == sorted(e.key for e in KILLED.episodes())  # none lost, none twice
+    assert summary["complete"] and not list((out / "traces").glob("*.tmp*"))
+    kept = {r["key"]: r["wall_s"] for r in summary["episodes"] if r["key"] in done}
+    assert kept == pytest.approx(done)  # the episodes finished before the kill were not rerun

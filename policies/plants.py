@@ -1,0 +1,69 @@
+"""The plant registry: every simulated plant, once.
+
+:data:`PLANTS` is the one list of plants. ``import sim`` registers a Gymnasium id for each entry (from
+``env_id``, ``entry_point`` and ``max_episode_steps``); the demonstrations, the training, the rollouts and
+the benchmark read their per-plant facts from it. The registry lives here, in ``policies/``, because
+the layers go ``sim → policies → filter``: ``sim`` may import it, ``policies`` never imports ``sim`` (the
+entry point is a string, resolved by Gymnasium or :func:`sim.env_class`). This module imports nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["PLANTS", "Plant"]
+
+
+@dataclass(frozen=True)
+class Plant:
+    """One simulated plant: Gymnasium id and entry point, filter config, physical violations, task,
+    DART noise, env kwargs for demonstrations and evaluation and the settle tolerance."""
+
+    env_id: str  # the Gymnasium id, "sim:" prefix included (Gymnasium imports sim from it)
+    entry_point: str  # "module:Class" of the environment
+    max_episode_steps: int  # the registered TimeLimit
+    config: str  # the plant's filter config (resolved by policies.base.resolve_config)
+    violations: tuple[str, ...]  # the names of the env's info["violations"], in order
+    task: str
+    sigma: float | tuple[float, ...]  # default DART noise std per input, input units (N or N·m)
+    demo_env: dict[str, Any]  # env kwargs for demos: a wider initial spread than the evaluation's
+    eval_env: dict[str, Any]  # env kwargs for evaluation: small initial deviations
+    settle_tolerance: float  # evaluation: final |x - x*| bound in every channel, state units
+
+    @property
+    def gym_id(self) -> str:
+        """The id without the ``sim:`` module prefix, as registered."""
+        return self.env_id.split(":", 1)[-1]
+
+
+PLANTS: dict[str, Plant] = {
+    "cartpole": Plant(
+        "sim:SafetyFilter/CartPole-v0",
+        "sim.envs.cartpole:CartPoleEnv",
+        2400,  # 10 s at 240 Hz
+        "configs/cartpole.yaml",
+        ("track", "pole_fell"),
+        "balance the pole upright",
+        sigma=2.0,
+        demo_env={"initial_spread": (0.5, 0.5, 0.2, 0.5)},  # m, m/s, rad, rad/s
+        eval_env={"initial_spread": (0.05, 0.05, 0.1, 0.05)},  # small tilts: |θ0| <= 0.1 rad
+        settle_tolerance=0.05,
+    ),
+    "arm": Plant(
+        "sim:SafetyFilter/Arm-v0",
+        "sim.envs.arm:ArmEnv",
+        1200,  # 5 s at 240 Hz
+        "configs/arm.yaml",
+        ("joint_position", "joint_velocity", "table_contact"),
+        "hold the arm at the goal posture",
+        # 15 / (M⁻¹)_jj at q*: the same velocity kick (≈ 0.06 rad/s per step) on every joint; a common
+        # σ would shake the light wrist joints (M⁻¹ up to 1700 /(kg·m²)) far outside the safe set.
+        sigma=(5.2, 21.8, 1.4, 4.2, 0.23, 0.15, 0.009),
+        demo_env={"initial_spread": 0.1},  # rad on every joint, at rest
+        eval_env={"initial_spread": 0.05},
+        settle_tolerance=0.02,
+    ),
+    # "arm_push": Plant("sim:SafetyFilter/ArmPush-v0", "sim.envs.arm_push:ArmPushEnv", ...),  # push task
+}
+"""Plant name → :class:`Plant`."""

@@ -1,0 +1,188 @@
+"""One benchmark episode (runs in a worker process): build the plant, the policy and the filter, step
+the loop, write the per-step trace and return the episode's record.
+
+- filter ``off`` applies the raw command but still evaluates the filter on the side (decisions
+  computed, not applied), so the counterfactual counts exist for unfiltered runs too; ``on`` applies
+  the in-process filter; ``sidecar`` gets every decision from a real sidecar subprocess over loopback
+  Zenoh, to show that the service path decides exactly as the in-process filter;
+- the initial state is drawn from ``(sim, seed)`` only (:func:`sim.bench.matrix.initial_state`); the
+  environment, the perturbations and the stress policies are seeded with the episode seed.
+
+The trace's columns are documented in :mod:`sim.bench.metrics`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from filter import Decision, SafetyFilter
+from filter.design import Design
+from filter.sidecar.process import SidecarProcess
+from policies import LEARNED, STRESS_POLICIES, Policy, make_policy
+from policies.plants import PLANTS
+from sim import env_class
+from sim.bench.matrix import EpisodeSpec, RunConfig, config_file, initial_state
+from sim.bench.metrics import episode_metrics
+from sim.bench.pid import PIDPolicy
+from sim.bench.record import write_trace
+from sim.perturbations import make_perturbations
+
+__all__ = ["run_episode", "trace_columns"]
+
+log = logging.getLogger(__name__)
+
+_POLICY_CACHE: dict[tuple[str, str], Policy] = {}
+
+
+def _policy(spec: EpisodeSpec, design: Design, checkpoint: str | None) -> Policy:
+    config = config_file(spec.sim)
+    if spec.policy == "pid":
+        return PIDPolicy(dt=design.dt)
+    if spec.policy in LEARNED:
+        key = (spec.sim, spec.policy)
+        if key not in _POLICY_CACHE:
+            _POLICY_CACHE[key] = make_policy(spec.policy, config, path=checkpoint)
+        return _POLICY_CACHE[key]
+    if spec.policy in STRESS_POLICIES:
+        return make_policy(spec.policy, config, seed=spec.seed)
+    return make_policy(spec.policy, config)
+
+
+def trace_columns(design: Design, violations: Sequence[str]) -> list[str]:
+    """The trace's column names for a plant's design and violation names."""
+    s, i = design.state_names, design.input_names
+    return [
+        "t",
+        "wall_ns",
+        *(f"x_{n}" for n in s),
+        *(f"x_next_{n}" for n in s),
+        *(f"obs_{n}" for n in s),
+        *(f"u_pi_{n}" for n in i),
+        *(f"u_cmd_{n}" for n in i),
+        *(f"u_applied_{n}" for n in i),
+        *(f"u_lqr_{n}" for n in i),
+        "mode",
+        "reason",
+        "solver_status",
+        "h",
+        "h_next",
+        "h_raw_next",
+        "h_true",
+        "correction",
+        "solver_iterations",
+        "solve_time_us",
+        "latency_us",
+        "certified",
+        *(f"viol_{v}" for v in violations),
+        "viol_outside_safe_set",
+        "reward",
+    ]
+
+
+def run_episode(
+    spec: EpisodeSpec, run_dir: str | Path, checkpoint: str | None = None, cfg: RunConfig | None = None
+) -> dict[str, Any]:
+    """Run one episode, write its trace to ``run_dir/traces`` (atomically) and return its record: the
+    spec, the initial state, the error (if it raised), wall time and
+    :func:`~sim.bench.metrics.episode_metrics`. ``cfg`` is the run's matrix (its initial spreads)."""
+    t_wall = time.perf_counter()
+    plant = PLANTS[spec.sim]
+    config = config_file(spec.sim)
+    safety_filter = SafetyFilter.from_config(config)
+    design = safety_filter.design
+    x0 = initial_state(spec.sim, spec.seed, design, cfg)
+    columns = trace_columns(design, plant.violations)
+    rows: list[tuple] = []
+    error = None
+    env = env_class(spec.sim)(
+        render_mode=None, perturbations=make_perturbations(spec.perturbation, spec.sim, seed=spec.seed)
+    )
+    try:
+        policy = _policy(spec, design, checkpoint)
+        policy.reset(seed=spec.seed)
+        served = spec.filter == "sidecar"
+        with (
+            SidecarProcess(config, "--log-level", "WARNING")
+            if served
+            else contextlib.nullcontext() as sidecar
+        ):
+            decide: Callable[..., Decision] = sidecar.client.filter if served else safety_filter.filter
+            obs, info = env.reset(seed=spec.seed, options={"initial_state": x0})
+            for _ in range(spec.steps):
+                x = info["state"]
+                u_pi = np.asarray(policy.act(obs), dtype=float).reshape(design.m)
+                wall = time.perf_counter_ns()
+                dec = decide(obs, u_pi)
+                latency = (time.perf_counter_ns() - wall) / 1e3
+                u_cmd = u_pi if spec.filter == "off" else np.asarray(dec.command, dtype=float)
+                obs_next, reward, terminated, truncated, info = env.step(u_cmd)
+                x_next = info["state"]
+                v = info["violations"]
+                rows.append(
+                    (
+                        float(info["time"]) - design.dt,
+                        wall,
+                        *x,
+                        *x_next,
+                        *obs,
+                        *u_pi,
+                        *u_cmd,
+                        *info["applied_action"],
+                        *dec.lqr_command,
+                        str(dec.mode),
+                        str(dec.reason),
+                        dec.solver_status,
+                        dec.barrier,
+                        dec.barrier_next,
+                        dec.raw_barrier_next,
+                        design.barrier(x),
+                        dec.correction,
+                        int(dec.solver_iterations),
+                        dec.solve_time_us,
+                        latency,
+                        bool(dec.certified),
+                        *(bool(v[n]) for n in plant.violations),
+                        bool(design.barrier(x_next) < 0.0),
+                        float(reward),
+                    )
+                )
+                obs = obs_next
+                if terminated or truncated:
+                    break
+    except Exception as exc:  # an evaluation error: recorded, labelled, and the run goes on
+        log.exception("episode %s raised", spec.key)
+        error = f"{type(exc).__name__}: {exc}"
+    finally:
+        env.close()
+    trace = write_trace(Path(run_dir) / "traces" / spec.trace_name, columns, rows)
+    metrics = episode_metrics(
+        trace,
+        design=design,
+        violations=plant.violations,
+        requested_steps=spec.steps,
+        settle_tolerance=plant.settle_tolerance,
+        budget_us=design.dt * 1e6,
+        perturbation=spec.perturbation,
+        error=error,
+    )
+    return {
+        "key": spec.key,
+        **{k: v for k, v in dataclasses.asdict(spec).items() if k != "steps"},
+        "steps_requested": spec.steps,
+        "trace": f"traces/{spec.trace_name}",
+        "checkpoint": checkpoint,
+        "initial_state": x0.tolist(),
+        "error": error,
+        "wall_s": time.perf_counter() - t_wall,
+        "load_average": os.getloadavg()[0],  # 1-min load at the end: latency tails depend on it
+        **metrics,
+    }
