@@ -487,24 +487,29 @@ def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work
     record[R_BARRIER], record[R_RAW_NEXT] = h, raw_next
     if h < 0.0:
         return OUTSIDE
-    # inside S the LQR command u_lqr is unsaturated, by construction of the level: it is the fallback
+    bound = params[P_DECAY] * h + params[P_BAND]  # the condition: h(x⁺) ≥ bound
+    rho = c - bound  # q(ũ) = V(x̃⁺) − ρ
+    # inside S the LQR command u_lqr is unsaturated, by construction of the level: it is the fallback,
+    # moved toward this step's rate-limited box as far as the condition allows
+    u_fb, fb_next = u_lqr, lqr_next
+    if rate.shape[0] > 0 and memory[M_HAS_PREVIOUS] != 0.0:
+        u_fb, fb_next = _rate_limited(G, y, v_free - rho, bound, u_lqr, lo, hi, u_goal)
     if forced >= 0:
         return record_decision(
-            memory, counts, record, _FALLBACK, forced, NOT_RUN, 0, u_lqr, u_lqr, h, lqr_next, math.nan,
+            memory, counts, record, _FALLBACK, forced, NOT_RUN, 0, u_fb, u_lqr, h, fb_next, math.nan,
             math.nan,
         )  # fmt: skip
     if dev2 > params[P_THRESHOLD2]:
         return _lqr_fallback(
-            memory, counts, record, _DEVIATION, NOT_RUN, 0, u_lqr, u_pi, h, lqr_next, raw_next
+            memory, counts, record, _DEVIATION, NOT_RUN, 0, u_fb, u_lqr, u_pi, h, fb_next, raw_next
         )
     if memory[M_LATCHED] != 0.0:
         memory[M_STREAK] += 1.0
         if memory[M_STREAK] <= params[P_HYSTERESIS]:
             return _lqr_fallback(
-                memory, counts, record, _HYSTERESIS, NOT_RUN, 0, u_lqr, u_pi, h, lqr_next, raw_next
+                memory, counts, record, _HYSTERESIS, NOT_RUN, 0, u_fb, u_lqr, u_pi, h, fb_next, raw_next
             )
         memory[M_LATCHED] = 0.0
-    bound = params[P_DECAY] * h + params[P_BAND]  # the condition: h(x⁺) ≥ bound
     if inside and raw_next >= bound:
         return record_decision(
             memory, counts, record, _PASS, _OK, NOT_RUN, 0, u_pi, u_lqr, h, raw_next, raw_next, 0.0
@@ -515,14 +520,13 @@ def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work
         bounds[0, :m] = du_lo
         bounds[1, :m] = du_hi
         state[S_BOX_CHANGED] = 1.0
-    rho = c - bound  # q(ũ) = V(x̃⁺) − ρ
     lam_cap, refinements = params[P_LAMBDA_CAP], int(params[P_REFINEMENTS])
     code, iters, u, q, dist = project(
         qp, G, W, E, y, du_pi, v_lqr - rho, v_free - rho, du_lo, du_hi, lam_cap, refinements, work, u_goal
     )
     if code != SOLVED:
         return _lqr_fallback(
-            memory, counts, record, _SOLVER_FAILURE, code, iters, u_lqr, u_pi, h, lqr_next, raw_next
+            memory, counts, record, _SOLVER_FAILURE, code, iters, u_fb, u_lqr, u_pi, h, fb_next, raw_next
         )
     return record_decision(
         memory, counts, record, _PROJECT, _PROJECTED, code, iters, u, u_lqr, h, bound - q, raw_next, dist
@@ -530,12 +534,27 @@ def decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work
 
 
 @njit(cache=True)
-def _lqr_fallback(memory, counts, record, reason, code, iters, u_lqr, u_pi, h, lqr_next, raw_next):
-    """Record the (unsaturated, inside S) LQR command as the fallback for ``reason``."""
+def _lqr_fallback(memory, counts, record, reason, code, iters, u, u_lqr, u_pi, h, nxt, raw_next):
+    """Record ``u``, the (unsaturated, inside S) LQR command ``u_lqr`` or its rate-limited blend, as the
+    fallback for ``reason``."""
     return record_decision(
-        memory, counts, record, _FALLBACK, reason, code, iters, u_lqr, u_lqr, h, lqr_next, raw_next,
-        _distance(u_lqr, u_pi),
-    )  # fmt: skip
+        memory, counts, record, _FALLBACK, reason, code, iters, u, u_lqr, h, nxt, raw_next, _distance(u, u_pi)
+    )
+
+
+@njit(cache=True)
+def _rate_limited(G, y, offset, bound, u_lqr, lo, hi, u_goal):
+    """The LQR command moved toward its clip into this step's box ``[lo, hi]`` (input limits tightened by
+    the rate limit) as far as the condition ``q ≤ 0`` allows (:func:`blend`; the LQR command satisfies it
+    in S). Returns the command and its predicted ``h(x⁺) = bound − q``."""
+    m = u_lqr.shape[0]
+    inside = u_lqr - u_goal
+    target = np.empty(m)
+    for j in range(m):
+        target[j] = _clip(u_lqr[j], lo[j], hi[j]) - u_goal[j]
+    g = _tail(y, m)[1]
+    du = blend(G, g, offset, inside, target)
+    return u_goal + du, bound - condition_value(G, g, offset, du)
 
 
 @njit(cache=True)

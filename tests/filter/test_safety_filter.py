@@ -410,3 +410,33 @@ def test_malformed_command_is_bad_command(command):
     d = f.filter(np.array([0.1, 0.0, 0.02, 0.0]), command)
     assert (d.mode, d.reason) == ("fallback", "bad_command")
     np.testing.assert_allclose(d.command, d.lqr_command)
+
+
+def test_fallback_respects_the_rate_limit_wherever_the_barrier_allows():
+    """A deviating policy (fallback every step) at states inside S: each fallback command moves at most
+    the rate limit from the previous command, unless the condition is active (the blend stopped at
+    h(x⁺) = bound), and it always satisfies the condition."""
+    rate = 0.2
+    f = cartpole_filter(barrier={"rate_limit": [rate]}, fallback={"hysteresis": 3})
+    d, gamma, delta = f.design, f.config.barrier.gamma, f.config.barrier.robustness
+    rng = np.random.default_rng(3)
+    limited = active = 0
+    for episode in range(20):
+        f.reset()
+        z = rng.normal(size=4)
+        x = d.x_goal + z / np.sqrt(z @ d.P @ z) * np.sqrt(d.level.c) * 0.9
+        previous = None
+        for _ in range(30):
+            dec = f.filter(x, d.lqr(x) + 40.0 * rng.choice([-1.0, 1.0]))
+            assert dec.mode == "fallback" and dec.reason in ("deviation", "hysteresis")
+            bound = (1 - gamma) * dec.barrier + delta * d.level.c
+            assert dec.barrier_next >= bound - 1e-9 * d.level.c
+            if previous is not None:
+                if abs(dec.command[0] - previous) <= rate * (1 + 1e-9):
+                    limited += 1
+                else:
+                    assert dec.barrier_next == pytest.approx(bound, rel=1e-6, abs=1e-9 * d.level.c)
+                    active += 1
+            previous = dec.command[0]
+            x = d.step(x, dec.command)
+    assert limited > 0
