@@ -178,3 +178,21 @@ def test_killed_benchmark_leaves_no_worker_and_resumes_exactly(tmp_path):
     assert summary["complete"] and not list((out / "traces").glob("*.tmp*"))
     kept = {r["key"]: r["wall_s"] for r in summary["episodes"] if r["key"] in done}
     assert kept == pytest.approx(done)  # the episodes finished before the kill were not rerun
+
+
+@pytest.mark.slow
+def test_report_prose_follows_the_run_config(tiny_run):
+    import dataclasses
+
+    from sim.bench.text import markdown
+
+    run_dir, summary, _ = tiny_run
+    md = (run_dir / "report.md").read_text()
+    assert "cartpole 240 Hz, arm 240 Hz" in md and "scaled onto V = 0.5 c" in md
+    assert (
+        "cartpole ±(0.05 m, 0.05 m/s, 0.1 rad, 0.05 rad/s)" in md and "arm ±(0.01 rad ×7, 0 rad/s ×7)" in md
+    )
+    assert "cartpole 120 steps (0.5 s), arm 40 steps (0.2 s)" in md  # TINY's episode lengths
+    other = dataclasses.replace(TINY, fill=0.3, initial_spread={"cartpole": (0.2,) * 4, "arm": (0.03,) * 14})
+    md = markdown(summary, other, {"latency": "plots/latency.png"})
+    assert "scaled onto V = 0.3 c" in md and "cartpole ±(0.2 m, 0.2 m/s, 0.2 rad, 0.2 rad/s)" in md
