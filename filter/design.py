@@ -21,7 +21,38 @@ __all__ = ["Design"]
 
 @dataclass(frozen=True, eq=False)
 class Design:
-    """Everything the filter needs, in the configured units (arrays are read-only)."""
+    """The filter design of one plant: discrete model, LQR gain, barrier level (arrays read-only).
+
+    Units are the config's: states in their channels' units (e.g. m, m/s, rad, rad/s), inputs in
+    theirs (N, N·m); ``dt`` in s. Deviation coordinates ``x̃ = x − x*``, ``ũ = u − u*``.
+
+    Attributes
+    ----------
+    A, B : ndarray, shapes (n, n), (n, m)
+        The continuous linearization at ``(x*, u*)``.
+    A_d, B_d : ndarray, shapes (n, n), (n, m)
+        Its zero-order-hold discretization at ``dt``.
+    Q, R, W : ndarray, shapes (n, n), (m, m), (m, m)
+        LQR weights and the projection's metric.
+    K : ndarray, shape (m, n)
+        The discrete LQR gain; the law is ``u = clip(u* − K x̃)``.
+    P : ndarray, shape (n, n)
+        The DARE solution; ``V(x) = x̃ᵀPx̃``.
+    eigenvalues : ndarray, shape (n,)
+        Of ``A_d − B_d K`` (``|λ| < 1``).
+    x_goal, u_goal : ndarray, shapes (n,), (m,)
+        The goal configuration x* and its equilibrium input u*.
+    u_min, u_max, x_min, x_max : ndarray
+        Input and state limits (``±inf`` where unbounded).
+    level : Level
+        The barrier level ``c`` of ``S = {V ≤ c}`` and the limit that binds it.
+    decrease_rate : float
+        σ: ``V(x⁺) ≤ (1 − σ)V(x)`` under the LQR law in S.
+    evaluation_error : float
+        Bound on the condition's rounding error on S, relative to ``c``.
+
+    Build it with :meth:`from_config` or :meth:`load` (no solver and no kernels are set up).
+    """
 
     plant: str
     dt: float
@@ -53,7 +84,23 @@ class Design:
 
     @classmethod
     def from_config(cls, cfg: FilterConfig) -> Design:
-        """Design the LQR barrier filter of ``cfg``; raise ``ValueError`` if the design is not sound."""
+        """Design the LQR barrier filter of ``cfg``.
+
+        Parameters
+        ----------
+        cfg : FilterConfig
+            A validated plant configuration (:func:`filter.config.load_config`).
+
+        Returns
+        -------
+        Design
+
+        Raises
+        ------
+        ValueError
+            If the design is not sound: an unstabilizable pair, a robustness band δ ≥ min(γ, σ), or a
+            condition that cannot be evaluated to the accuracy the band needs.
+        """
         A, B = cfg.matrices()
         Q, R, W = cfg.weights()
         A_d, B_d = discretize(A, B, cfg.dt)

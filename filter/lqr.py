@@ -142,7 +142,29 @@ def spectral_radius(eigenvalues: np.ndarray) -> float:
 
 
 def discretize(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretization ``(A_d, B_d)`` of ``ẋ = A x + B u`` at period ``dt`` [s]."""
+    """Zero-order-hold discretization of ``ẋ = A x + B u`` (what ``scipy.signal.cont2discrete(...,
+    method="zoh")`` computes): ``A_d = e^{A dt}``, ``B_d = ∫₀^dt e^{Aτ} dτ B``.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        Continuous state matrix, 1/s.
+    B : ndarray, shape (n, m)
+        Continuous input matrix (state units per second per input unit).
+    dt : float
+        Sampling (control) period, s; positive and finite.
+
+    Returns
+    -------
+    A_d : ndarray, shape (n, n)
+    B_d : ndarray, shape (n, m)
+        The discrete model ``x_{k+1} = A_d x_k + B_d u_k`` with ``u`` held over each period.
+
+    Raises
+    ------
+    ValueError
+        On a non-positive or non-finite ``dt``, or non-finite matrices.
+    """
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a positive period in seconds, got {dt}")
     A = _as_matrix("A", A)
@@ -154,10 +176,32 @@ def discretize(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.
 
 
 def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):
-    """Continuous-time LQR: ``K = R⁻¹BᵀP`` with ``AᵀP + PA − PBR⁻¹BᵀP + Q = 0``.
+    """Continuous-time LQR: ``K = R⁻¹BᵀP`` with ``AᵀP + PA − PBR⁻¹BᵀP + Q = 0`` (the CARE).
 
-    Returns ``(K, P, eigenvalues of A − BK)``. Raises ``ValueError`` on malformed weights or a
-    pair that is not stabilizable / detectable, naming the offending mode.
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        State matrix of ``ẋ = Ax + Bu``, 1/s.
+    B : ndarray, shape (n, m)
+        Input matrix.
+    Q : ndarray, shape (n, n)
+        State weight, symmetric positive semi-definite (in 1/state-unit²; Bryson's rule: ``1/max²``).
+    R : ndarray, shape (m, m)
+        Input weight, symmetric positive definite (1/input-unit²).
+
+    Returns
+    -------
+    K : ndarray, shape (m, n)
+        Gain of the law ``u = −Kx``.
+    P : ndarray, shape (n, n)
+        The stabilizing CARE solution.
+    eigenvalues : ndarray, shape (n,)
+        Of the closed loop ``A − BK`` (all with negative real part).
+
+    Raises
+    ------
+    ValueError
+        On malformed weights, or a pair that is not stabilizable / detectable (naming the mode).
     """
     A, B, Q, R = _check_design(A, B, Q, R)
     check_stabilizable_detectable(A, B, Q, discrete=False)
@@ -167,9 +211,33 @@ def lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):
 
 
 def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):
-    """Discrete-time LQR: ``K = (R + BᵀPB)⁻¹BᵀPA`` with P the DARE solution.
+    """Discrete-time LQR: ``K = (R + BᵀPB)⁻¹BᵀPA`` with ``P = Q + AᵀPA − AᵀPB(R + BᵀPB)⁻¹BᵀPA``.
 
-    Returns ``(K, P, eigenvalues of A − BK)``; all eigenvalues lie inside the unit circle.
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        Discrete state matrix of ``x_{k+1} = Ax_k + Bu_k`` (e.g. from :func:`discretize`).
+    B : ndarray, shape (n, m)
+        Discrete input matrix.
+    Q : ndarray, shape (n, n)
+        State weight, symmetric positive semi-definite (1/state-unit²).
+    R : ndarray, shape (m, m)
+        Input weight, symmetric positive definite (1/input-unit²).
+
+    Returns
+    -------
+    K : ndarray, shape (m, n)
+        Gain of the law ``u = −Kx``.
+    P : ndarray, shape (n, n)
+        The stabilizing DARE solution (the LQR cost-to-go ``xᵀPx``).
+    eigenvalues : ndarray, shape (n,)
+        Of the closed loop ``A − BK``, all with ``|λ| < 1``.
+
+    Raises
+    ------
+    ValueError
+        On malformed weights, a pair that is not stabilizable / detectable (naming the mode), or a
+        closed loop that is not stable.
     """
     A, B, Q, R = _check_design(A, B, Q, R)
     check_stabilizable_detectable(A, B, Q, discrete=True)
