@@ -60,11 +60,31 @@ class RequestRefused(RuntimeError):
 
 
 class _Link:
-    """A session connected to one robot's sidecar. ``config_or_robot``: a FilterConfig, a YAML path, or a
-    robot name (then the sizes come from the sidecar's ``…/design`` and the endpoint defaults to
-    :data:`DEFAULT_ENDPOINT`). ``endpoint`` overrides the config's first listen endpoint; ``tls`` is this
-    client's own mTLS identity (required for a ``tls/`` endpoint); ``timeout`` bounds each reply, s;
-    ``access_control`` maps the robot name to this session's own Zenoh ACL."""
+    """A Zenoh session connected to one robot's sidecar (it listens nowhere); close it, or use ``with``.
+
+    Parameters
+    ----------
+    config_or_robot : FilterConfig, str or Path
+        The plant config (its ``service:`` block gives the robot key, mode, endpoints and transport), a
+        YAML path, or a bare robot name (then the sizes come from the sidecar's ``…/design`` and the
+        endpoint defaults to :data:`DEFAULT_ENDPOINT`).
+    endpoint : str, optional
+        ``tcp/127.0.0.1:PORT`` or ``tls/127.0.0.1:PORT``; overrides the config's first listen endpoint.
+    tls : TlsFiles, optional
+        This side's own mTLS identity; required for a ``tls/`` endpoint.
+    timeout : float
+        Bound on each reply, s.
+    access_control : callable, optional
+        Maps the robot name to this session's own Zenoh ACL (a robot driver's, see
+        :func:`filter.sidecar.acl.driver_access_control`).
+
+    Raises
+    ------
+    SidecarUnavailable
+        When the session cannot connect (client mode with no router up).
+    ValueError
+        For a ``tls/`` endpoint without ``tls``.
+    """
 
     def __init__(
         self,
