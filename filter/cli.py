@@ -1,4 +1,4 @@
-"""The core's commands of ``safety-filter``: ``design`` and ``bench-step`` (no Zenoh needed).
+"""The core's commands of ``safety-filter``: ``design``, ``coverage`` and ``bench-step`` (no Zenoh needed).
 
 The console script is :func:`filter.sidecar.cli.main`, which adds the sidecar's ``serve`` and ``ping`` to
 the parser built here.
@@ -65,6 +65,19 @@ def _bench_step_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _coverage_main(args: argparse.Namespace) -> int:
+    from .config import load_config
+    from .coverage import coverage, dumps, format_coverage, plot_slice
+
+    cfg = load_config(args.config)
+    box = None if args.box is None else [float(v) for v in args.box.strip("[]").split(",")]
+    r = coverage(cfg, box=box, samples=args.samples, horizon=args.horizon, hold=args.hold, seed=args.seed)
+    print(dumps(r) if args.json else format_coverage(r))
+    if args.plot:
+        plot_slice(cfg, args.plot, r["horizon"], r["hold"], box=box)
+    return 0
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     """The ``safety-filter`` parser with the core's commands, and its sub-parsers (for more commands)."""
     parser = argparse.ArgumentParser(
@@ -88,6 +101,20 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
     p.add_argument("--memory-steps", type=int, default=0, help="extra steps for the memory check (e.g. 1e6)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the disturbance sequence")
     p.set_defaults(run=_bench_step_main)
+
+    p = sub.add_parser(
+        "coverage",
+        help="fractions of a state box in S, certified by the predictive filter, and N-step controllable (LP)",
+    )
+    p.add_argument("config", help="plant configuration (YAML)")
+    p.add_argument("--box", help="half-widths around x*, e.g. 2.4,2,0.8,2 (default: the state limits, ±2 if unbounded)")
+    p.add_argument("--samples", type=int, default=1000, help="uniform samples of the box (default 1000)")
+    p.add_argument("--horizon", type=int, help="predictive horizon N (default: the config's, else 25)")
+    p.add_argument("--hold", type=int, help="periods each later planned input is held (default: the config's)")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed")
+    p.add_argument("--json", action="store_true", help="one JSON object (keys in_S, certified, controllable)")
+    p.add_argument("--plot", metavar="PNG", help="a slice of the three sets (needs matplotlib: the [sim] extra)")
+    p.set_defaults(run=_coverage_main)
     return parser, sub
 
 

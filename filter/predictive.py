@@ -434,7 +434,9 @@ class PredictiveFilter:
         """No verified plan: the QP's (softened) plan if its predicted violation is no worse than
         saturated LQR's, else saturated LQR (module docstring)."""
         lqr_rollout(self.A, self.B, self.K, self.ulo, self.uhi, e, self._lqr_plan, self._xs_lqr)
-        v_lqr = violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_lqr, self._lqr_plan)
+        v_lqr = violation(
+            self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_lqr, self._lqr_plan
+        )
         self.u = self._lqr_plan[0].copy()
         if self._qp_ok:
             v_qp = violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs, self.plan)
@@ -582,7 +584,10 @@ class PredictiveFilter:
             res = self._qp.solve(raise_error=False)
             self.qp_iterations += int(res.info.iter)
             self.qp_status = str(res.info.status)
-            if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
+            if res.info.status_val not in (
+                osqp.SolverStatus.OSQP_SOLVED,
+                osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+            ):
                 break
             v = res.x[iv : iv + N * m].reshape(N, m)
             v = np.clip(v, self.ulo, self.uhi)
