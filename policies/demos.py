@@ -1,19 +1,22 @@
 """Expert demonstrations as a local LeRobotDataset, collected DART-style in the PyBullet sims.
 
-The expert is the saturated LQR law of the plant's filter design. At every control period the env
+The expert is the plant's demonstrator (``Plant.expert``: the saturated LQR law of the filter design, or
+the scripted push expert on the push task's observation). At every control period the env
 executes the expert's command plus Gaussian noise (std ``sigma`` per input, input units), clipped to
 the input limits, while the frame records the *clean* expert command as the label (DART: Laskey et al.
 2017), so the learned policy sees, and is taught, recoveries from the states its own errors lead to.
 
-Frames: ``observation.state`` and ``observation.environment_state`` (the same plant state; ACT and
-Diffusion need both), ``action`` (the expert label), ``executed_action`` (what was applied) and
-``task``. Feature ``names`` and ``units`` come from the filter config; the plants are
+Frames: ``observation.state`` and ``observation.environment_state`` (the same vector, ACT and Diffusion
+need both: the plant state, or the task observation of ``Plant.observation``, e.g. the push task's 27
+entries of :mod:`policies.push_expert`), ``action`` (the expert label), ``executed_action`` (what was
+applied) and ``task``. Feature ``names`` and ``units`` come from the filter config; the plants are
 :data:`policies.plants.PLANTS` (re-exported here). Environments are reached only
 through Gymnasium (``gymnasium.make("sim:…")``), never by importing ``sim``.
 """
 
 from __future__ import annotations
 
+import importlib
 import json
 import logging
 import shutil
@@ -26,13 +29,13 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-from .base import LQRPolicy
+from .base import Policy
 from .plants import PLANTS, Plant
 
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-__all__ = ["PLANTS", "DemoSpec", "Plant", "collect_demos", "load_frames", "make_env"]
+__all__ = ["PLANTS", "DemoSpec", "Plant", "collect_demos", "load_frames", "make_env", "observation_layout"]
 
 log = logging.getLogger(__name__)
 
@@ -56,13 +59,19 @@ def make_env(sim: str, **kwargs: Any) -> gym.Env:
     return gym.make(PLANTS[sim].env_id, **kwargs)
 
 
-def _features(design) -> dict[str, dict]:
-    state = {
-        "dtype": "float32",
-        "shape": (design.n,),
-        "names": list(design.state_names),
-        "units": list(design.state_units),
-    }
+def observation_layout(sim: str, design) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Names and units of what the plant's env observes: the filter state, or the task observation
+    (``OBS_NAMES``/``OBS_UNITS`` of the module ``Plant.observation``)."""
+    module = PLANTS[sim].observation
+    if module is None:
+        return tuple(design.state_names), tuple(design.state_units)
+    layout = importlib.import_module(module)
+    return tuple(layout.OBS_NAMES), tuple(layout.OBS_UNITS)
+
+
+def _features(sim: str, design) -> dict[str, dict]:
+    names, units = observation_layout(sim, design)
+    state = {"dtype": "float32", "shape": (len(names),), "names": list(names), "units": list(units)}
     action = {
         "dtype": "float32",
         "shape": (design.m,),
@@ -97,13 +106,15 @@ def collect_demos(
         return LeRobotDataset(repo_id, root=root)
     if root.exists():
         shutil.rmtree(root)
+    from . import make_policy
+
     plant = PLANTS[spec.sim]
-    expert = LQRPolicy(plant.config)
+    expert = make_policy(plant.expert, plant.config)
     d = expert.design
     own_env = env is None
     env = make_env(spec.sim, **plant.demo_env) if own_env else env
     ds = LeRobotDataset.create(
-        repo_id=repo_id, fps=round(1.0 / d.dt), features=_features(d), root=root, use_videos=False
+        repo_id=repo_id, fps=round(1.0 / d.dt), features=_features(spec.sim, d), root=root, use_videos=False
     )
     disable_progress_bar()  # the datasets library draws a bar per saved episode
     try:
@@ -121,12 +132,13 @@ def collect_demos(
     return LeRobotDataset(repo_id, root=root)  # reloaded from disk: the writer's frames are not readable
 
 
-def _record(ds: LeRobotDataset, env: gym.Env, expert: LQRPolicy, spec: DemoSpec, progress: bool) -> None:
+def _record(ds: LeRobotDataset, env: gym.Env, expert: Policy, spec: DemoSpec, progress: bool) -> None:
     d, task = expert.design, PLANTS[spec.sim].task
     sigma = np.broadcast_to(np.asarray(spec.sigma, dtype=np.float64), (d.m,))
     rng = np.random.default_rng(spec.seed)
     for e in tqdm(range(spec.episodes), desc=f"demos {spec.sim}", unit="ep", disable=not progress):
         x, _ = env.reset(seed=spec.seed + e)
+        expert.reset(seed=spec.seed + e)
         for _ in range(spec.steps):
             x = np.asarray(x, dtype=np.float64)
             label = expert.act(x)

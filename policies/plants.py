@@ -18,7 +18,8 @@ __all__ = ["PLANTS", "Plant"]
 @dataclass(frozen=True)
 class Plant:
     """One simulated plant: Gymnasium id and entry point, filter config, physical violations, task,
-    DART noise, env kwargs for demonstrations and evaluation and the settle tolerance."""
+    DART noise, env kwargs for demonstrations and evaluation, the settle tolerance, the demonstrator and
+    the observation's layout (when the env observes more than the filter's state, as the push task does)."""
 
     env_id: str  # the Gymnasium id, "sim:" prefix included (Gymnasium imports sim from it)
     entry_point: str  # "module:Class" of the environment
@@ -30,6 +31,8 @@ class Plant:
     demo_env: dict[str, Any]  # env kwargs for demos: a wider initial spread than the evaluation's
     eval_env: dict[str, Any]  # env kwargs for evaluation: small initial deviations
     settle_tolerance: float  # evaluation: final |x - x*| bound in every channel, state units
+    expert: str = "lqr"  # the demonstrator, a policies.make_policy name
+    observation: str | None = None  # module with OBS_NAMES/OBS_UNITS of a task observation (None: the state)
 
     @property
     def gym_id(self) -> str:
@@ -64,6 +67,28 @@ PLANTS: dict[str, Plant] = {
         eval_env={"initial_spread": 0.05},
         settle_tolerance=0.02,
     ),
-    # "arm_push": Plant("sim:SafetyFilter/ArmPush-v0", "sim.envs.arm_push:ArmPushEnv", ...),  # push task
+    "arm_push": Plant(
+        "sim:SafetyFilter/ArmPush-v0",
+        "sim.envs.arm_push:ArmPushEnv",
+        2400,  # 10 s at 240 Hz
+        "configs/arm_push.yaml",
+        (
+            "joint_position",
+            "joint_velocity",
+            "table_contact",
+            "joint_torque",
+            "link_below_table",
+            "workspace",
+        ),
+        "push the cube to the target",
+        # As for the arm, 15 / (M⁻¹)_jj at q* (the URDF inertias the push env simulates); the expert still
+        # pushes every cube home under it, and twice this noise makes it fail.
+        sigma=(8.4, 24.0, 2.6, 5.8, 0.16, 0.12, 0.014),
+        demo_env={},  # the env draws the cube, target and a ±0.02 rad start posture itself
+        eval_env={},
+        settle_tolerance=0.05,  # unused: the env reports info["success"] (cube within 2 cm, no unsafe step)
+        expert="push_expert",
+        observation="policies.push_expert",
+    ),
 }
 """Plant name → :class:`Plant`."""

@@ -1,8 +1,8 @@
 """Behaviour cloning from DART expert demos: small LeRobot ACT / Diffusion, or a plain torch MLP, on CPU.
 
-``safety-train --sim cartpole|arm --policy act|diffusion|mlp --out DIR`` (or :func:`train`) records the
-demos as a LeRobotDataset under ``DIR/dataset`` (reused when it matches), trains with a tqdm progress
-bar, and writes to ``DIR``:
+``safety-train --sim cartpole|arm|arm_push --policy act|diffusion|mlp --out DIR`` (or :func:`train`)
+records the demos as a LeRobotDataset under ``DIR/dataset`` (reused when it matches), trains with a tqdm
+progress bar, and writes to ``DIR``:
 
 - LeRobot: ``config.json``, ``model.safetensors`` (``save_pretrained``) and the pre/post processor
   pipelines (``policy_preprocessor.json``, ``policy_postprocessor.json`` + their stats);
@@ -52,6 +52,10 @@ log = logging.getLogger(__name__)
 
 POLICY_KINDS = ("act", "diffusion", "mlp")
 PROBES = 8  # probe states stored in training.json
+#: Smallest observation std the LeRobot normalizers divide by, observation units (1 cm, 0.01 rad, …):
+#: channels that barely vary in the demos (the push task's cube height, the tool's tilt: std ~1e-4)
+#: would otherwise turn sub-millimetre deviations at run time into tens of standard deviations.
+STD_FLOOR = 1e-2
 #: Where ``ensure_trained`` caches checkpoints: ``artifacts/policies/<sim>-<policy>/``.
 ARTIFACTS = Path(os.environ.get("SAFETY_ARTIFACTS", "artifacts")) / "policies"
 """Trained checkpoints: ``$SAFETY_ARTIFACTS/policies`` (default ``artifacts/`` in the working directory)."""
@@ -80,6 +84,10 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("arm", "act"): {"episodes": 20, "episode_steps": 480, "n_action_steps": 1},
     ("arm", "diffusion"): {"episodes": 20, "episode_steps": 480},
     ("arm", "mlp"): {"episodes": 20, "episode_steps": 480, "steps": 4000, "batch_size": 256},
+    # The push: whole 10 s episodes (approach, push, return, settle), the same fast wrist as the arm.
+    ("arm_push", "act"): {"episodes": 30, "episode_steps": 2400, "steps": 8000, "n_action_steps": 1},
+    ("arm_push", "diffusion"): {"episodes": 30, "episode_steps": 2400, "steps": 5000, "n_action_steps": 4},
+    ("arm_push", "mlp"): {"episodes": 30, "episode_steps": 2400, "steps": 8000, "batch_size": 256},
 }
 
 
@@ -153,6 +161,16 @@ class _Windows:
         return torch.minimum(torch.maximum(raw, lo), hi), (raw < lo) | (raw > hi)
 
 
+def _floored(stats: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Dataset statistics with every observation std raised to at least :data:`STD_FLOOR`."""
+    return {
+        key: {**value, "std": np.maximum(np.asarray(value["std"]), STD_FLOOR)}
+        if key.startswith("observation.")
+        else value
+        for key, value in stats.items()
+    }
+
+
 def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], n_action_steps: int | None):
     """(model, loss_fn(idx), save_fn(dir)) for a LeRobot policy trained on the dataset's frames."""
     from lerobot.datasets.utils import dataset_to_policy_features
@@ -163,7 +181,7 @@ def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], n_acti
     inputs = {k: feats[k] for k in (OBS_STATE, OBS_ENV_STATE)}
     cfg = _lerobot_config(policy_kind, inputs, {ACTION: feats[ACTION]}, n_action_steps)
     model = get_policy_class(cfg.type)(cfg)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=_floored(ds.meta.stats))
     states = torch.as_tensor(frames["state"], dtype=torch.float32)
     actions = torch.as_tensor(frames["action"], dtype=torch.float32)
     windows = _Windows(frames["episode"])

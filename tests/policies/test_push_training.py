@@ -1,0 +1,150 @@
+"""The push task's learning pipeline on the real ``SafetyFilter/ArmPush-v0`` (PyBullet) and real LeRobot
+classes: DART demonstrations of the push expert as a LeRobotDataset, a few training steps of ACT and
+Diffusion saved and reloaded with their processors (offline), and the rollout's success flag."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from policies import load_policy, make_policy
+from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames, make_env
+from policies.push_expert import OBS_NAMES, OBS_SIZE, OBS_UNITS, PushExpert
+from policies.rollout import evaluate
+from policies.train import probe, train
+from tests.conftest import CONFIGS, ROOT
+
+CONFIG = CONFIGS / "arm_push.yaml"
+SPEC = DemoSpec(sim="arm_push", episodes=2, steps=100, sigma=PLANTS["arm_push"].sigma, seed=5)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    """Two 100-step DART episodes of the push expert (shared by the tests of this module)."""
+    return collect_demos(SPEC, tmp_path_factory.mktemp("push") / "demos", progress=False)
+
+
+def test_push_demos_are_a_lerobot_dataset_of_dart_expert_labels(demos):
+    again = LeRobotDataset("local/arm_push_expert", root=demos.root)  # reloaded from disk
+    assert again.meta.total_episodes == 2 and again.meta.total_frames == 200
+    feats = again.meta.features
+    expert = PushExpert(CONFIG)
+    d = expert.design
+    for key in ("observation.state", "observation.environment_state"):
+        assert tuple(feats[key]["shape"]) == (OBS_SIZE,)
+        assert feats[key]["names"] == list(OBS_NAMES) and feats[key]["units"] == list(OBS_UNITS)
+    assert feats["action"]["names"] == list(d.input_names) and tuple(feats["action"]["shape"]) == (7,)
+    assert again.meta.tasks.index[0] == PLANTS["arm_push"].task
+    assert np.asarray(again.meta.stats["observation.state"]["mean"]).shape == (OBS_SIZE,)
+
+    frames = load_frames(again)
+    table = again.hf_dataset.with_format("numpy")[:]
+    executed = np.stack(table["executed_action"]).reshape(200, 7)
+    # Labels are the expert's clean torque at the recorded observation (float32-stored: to a tolerance).
+    labels = np.array([expert.act(x) for x in frames["state"]])
+    np.testing.assert_allclose(frames["action"], labels, rtol=1e-4, atol=1e-3)
+    noise = (executed - frames["action"]).std(axis=0)
+    assert np.all(noise > 0.6 * np.asarray(SPEC.sigma)) and np.all(noise < 1.4 * np.asarray(SPEC.sigma))
+
+    # A real closed-loop push episode: its seeded reset, and the executed torques replay its observations.
+    env = make_env("arm_push")
+    obs, _ = env.reset(seed=SPEC.seed)
+    np.testing.assert_allclose(frames["state"][0], obs, atol=1e-6)
+    for t in range(99):
+        obs, *_ = env.step(executed[t].astype(np.float64))
+        np.testing.assert_allclose(frames["state"][t + 1], obs, rtol=1e-4, atol=1e-4, err_msg=str(t))
+    env.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["act", "diffusion"])
+def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
+    out = train(
+        "arm_push",
+        kind,
+        tmp_path / kind,
+        dataset=demos.root,
+        steps=5,
+        episodes=2,
+        episode_steps=100,
+        seed=5,
+        progress=False,
+    )
+    names = {p.name for p in out.iterdir()}
+    assert {
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    } <= names
+    info = json.loads((out / "training.json").read_text())
+    assert info["frames"] == 200 and len(info["probe"]["states"][0]) == OBS_SIZE
+
+    policy = load_policy(out)
+    states = np.array(info["probe"]["states"])
+    np.testing.assert_array_equal(probe(policy, states), np.array(info["probe"]["actions"]))
+    # The reloaded preprocessor normalizes with the dataset's statistics.
+    norm = next(s for s in policy.preprocessor.steps if type(s).__name__ == "NormalizerProcessorStep")
+    mean = norm.stats["observation.state"]["mean"]
+    np.testing.assert_allclose(np.asarray(mean), demos.meta.stats["observation.state"]["mean"], rtol=1e-5)
+
+    env = make_env("arm_push")
+    obs, _ = env.reset(seed=0)
+    policy.reset(seed=0)
+    for _ in range(5):
+        u = policy.act(obs)
+        assert u.shape == (7,) and u.dtype == np.float64 and np.all(np.isfinite(u))
+        obs, *_ = env.step(u)
+    env.close()
+
+
+@pytest.mark.slow
+def test_cli_trains_offline_with_an_empty_hub_cache(tmp_path):
+    """``safety-train`` with no network: HF_HUB_OFFLINE=1 and an empty HF_HOME, so any download fails."""
+    out = tmp_path / "act"
+    args = "--sim arm_push --policy act --steps 3 --episodes 1 --episode-steps 40".split()
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_HOME": str(tmp_path / "hf"),
+        "SAFETY_ARTIFACTS": str(tmp_path),
+    }
+    code = f"from policies.train import main; raise SystemExit(main({[*args, '--out', str(out)]!r}))"
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "saved" in run.stdout
+    p = load_policy(out)
+    assert p.act(np.zeros(OBS_SIZE)).shape == (7,)
+
+
+def test_evaluate_reports_the_push_success_flag():
+    expert = make_policy("push_expert", CONFIG)
+    done = evaluate("arm_push", expert, episodes=1, seed=7)
+    assert done["steps"] == PLANTS["arm_push"].max_episode_steps
+    assert done["successes"] == 1 and done["criterion"] == "the env's info['success'] at the last step"
+    assert done["unsafe_steps"] == [0] and done["cube_distance"][0] <= 0.02
+    # Without torques the arm falls onto the table: the env ends the episode, and the flag says failure.
+    limp = evaluate("arm_push", _Limp(), episodes=1, seed=7)
+    assert limp["successes"] == 0 and limp["unsafe_steps"][0] > 0 and limp["cube_distance"][0] > 0.1
+
+
+class _Limp:
+    name = "limp"
+
+    def reset(self, seed=None):
+        pass
+
+    def act(self, observation):
+        return np.zeros(7)
