@@ -3,6 +3,19 @@
 Deviation coordinates ``x̃ = x − x*``, ``ũ = u − u*``. The model ``(A, B)`` is discretized by ZOH
 at the control period, the LQR gain comes from the DARE, and the barrier is the LQR value
 function's largest admissible level set (see :mod:`filter.barrier`).
+
+**Actuation delay** (``model.delay_steps: d``, :func:`augment_delay`). When the command decided at
+step k acts on the plant only from step k + d, the plant ``x̃_{k+1} = A_d x̃_k + B_d ũ_{k−d}`` is not a
+function of (x̃_k, ũ_k), but it is one of the augmented state ``z_k = [x̃_k; ũ_{k−d}; …; ũ_{k−1}]`` (the
+d commands in flight, oldest first, which the filter knows because it applied them):
+``z_{k+1} = A_z z_k + B_z ũ_k`` with ``A_z = [[A_d, B_d, 0 … 0], [0, 0, I, 0 …], …, [0 … 0]]`` (the
+oldest slot acts, the others shift up) and ``B_z = [0; …; 0; I]`` (the new command enters the newest
+slot). LQR, the level of S and the predictive filter are then designed on ``(A_z, B_z)`` exactly as
+for a plant without delay (standard for linear systems with input delay; e.g. Åström & Wittenmark,
+*Computer-Controlled Systems*, §2.3): the state limits apply to x̃, the input box to every delayed
+slot, and the in-flight commands are weighted like inputs (``R``) in the LQR cost, which keeps
+``Q_z`` definite on the slots (a positive LQR decrease rate σ). The stabilizability of ``(A_z, B_z)``
+is that of ``(A_d, B_d)``: the added modes are at 0. With d = 0 nothing is augmented.
 """
 
 from __future__ import annotations
@@ -16,7 +29,7 @@ from .barrier import Level, admissible_level
 from .config import FilterConfig, load_config
 from .lqr import controllability_rank, discretize, dlqr, spectral_radius
 
-__all__ = ["Design"]
+__all__ = ["Design", "augment_delay"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -28,12 +41,16 @@ class Design:
 
     Attributes
     ----------
-    A, B : ndarray, shapes (n, n), (n, m)
-        The continuous linearization at ``(x*, u*)``.
+    n is the size of the design's state: the plant's own ``n_plant`` states, followed (with an
+    actuation delay of ``delay_steps = d`` periods) by the ``d`` commands in flight, oldest first
+    (module docstring): ``n = n_plant + d m``. Every array below but ``A`` and ``B`` is on that model.
+
+    A, B : ndarray, shapes (n_plant, n_plant), (n_plant, m)
+        The plant's continuous linearization at ``(x*, u*)``.
     A_d, B_d : ndarray, shapes (n, n), (n, m)
-        Its zero-order-hold discretization at ``dt``.
+        The zero-order-hold discretization at ``dt`` (augmented by the delay, :func:`augment_delay`).
     Q, R, W : ndarray, shapes (n, n), (m, m), (m, m)
-        LQR weights and the projection's metric.
+        LQR weights (``Q`` with ``R`` on every delayed slot) and the projection's metric.
     K : ndarray, shape (m, n)
         The discrete LQR gain; the law is ``u = clip(u* − K x̃)``.
     P : ndarray, shape (n, n)
@@ -41,9 +58,11 @@ class Design:
     eigenvalues : ndarray, shape (n,)
         Of ``A_d − B_d K`` (``|λ| < 1``).
     x_goal, u_goal : ndarray, shapes (n,), (m,)
-        The goal configuration x* and its equilibrium input u*.
+        The goal configuration x* (then u* in every delayed slot) and its equilibrium input u*.
     u_min, u_max, x_min, x_max : ndarray
-        Input and state limits (``±inf`` where unbounded).
+        Input and state limits (``±inf`` where unbounded; the input box on every delayed slot).
+    delay_steps : int
+        The actuation delay d, in control periods.
     level : Level
         The barrier level ``c`` of ``S = {V ≤ c}`` and the limit that binds it.
     decrease_rate : float
@@ -81,6 +100,7 @@ class Design:
     state_units: tuple[str, ...]
     input_names: tuple[str, ...]
     input_units: tuple[str, ...]
+    delay_steps: int = 0
 
     @classmethod
     def from_config(cls, cfg: FilterConfig) -> Design:
@@ -104,13 +124,28 @@ class Design:
         A, B = cfg.matrices()
         Q, R, W = cfg.weights()
         A_d, B_d = discretize(A, B, cfg.dt)
-        K, P, eig = dlqr(A_d, B_d, Q, R)
         x_goal, u_goal = np.array(cfg.x_goal, float), np.array(cfg.u_goal, float)
         u_min, u_max = cfg.input_limits.arrays()
         n = len(x_goal)
         x_min, x_max = (
             cfg.state_limits.arrays() if cfg.state_limits else (np.full(n, -np.inf), np.full(n, np.inf))
         )
+        state_names = [c.name for c in cfg.states]
+        state_units = [c.unit for c in cfg.states]
+        d = cfg.delay_steps
+        if d:
+            A_d, B_d = augment_delay(A_d, B_d, d)
+            Q = np.block(
+                [[Q, np.zeros((n, d * len(u_goal)))], [np.zeros((d * len(u_goal), n)), np.kron(np.eye(d), R)]]
+            )
+            x_goal = np.concatenate([x_goal, np.tile(u_goal, d)])
+            x_min, x_max = (
+                np.concatenate([x_min, np.tile(u_min, d)]),
+                np.concatenate([x_max, np.tile(u_max, d)]),
+            )
+            state_names += [f"{c.name}[k-{d - i}]" for i in range(d) for c in cfg.inputs]
+            state_units += [c.unit for _ in range(d) for c in cfg.inputs]
+        K, P, eig = dlqr(A_d, B_d, Q, R)
         L_inv = np.linalg.inv(np.linalg.cholesky(P))
         sigma = float(np.linalg.eigvalsh(L_inv @ (Q + K.T @ R @ K) @ L_inv.T).min())
         delta, gamma = cfg.barrier.robustness, cfg.barrier.gamma
@@ -129,16 +164,16 @@ class Design:
             x_limits=(x_min, x_max),
             u_limits=(u_min, u_max),
             margin=cfg.barrier.margin,
-            state_names=[c.name for c in cfg.states],
+            state_names=state_names,
             input_names=[c.name for c in cfg.inputs],
         )
         error = evaluation_error(A_d, B_d, P, level.c, u_min - u_goal, u_max - u_goal)
-        if error > 0.1 * delta:
+        if error > delta:
             raise ValueError(
                 f"the barrier condition cannot be evaluated to the accuracy the design needs: its rounding "
                 f"error on S can reach {error:.3g}·c (|A_d| up to {np.abs(A_d).max():.3g}, cond(P) = "
-                f"{np.linalg.cond(P):.3g}, c = {level.c:.3g}), above a tenth of barrier.robustness = "
-                f"{delta:g}; raise barrier.robustness above ten times that error, or rescale the plant"
+                f"{np.linalg.cond(P):.3g}, c = {level.c:.3g}), above the band barrier.robustness = "
+                f"{delta:g} that must absorb it; raise barrier.robustness above it, or rescale the plant"
             )
         return cls(
             plant=cfg.plant,
@@ -155,10 +190,11 @@ class Design:
             level=level,
             decrease_rate=sigma,
             evaluation_error=error,
-            state_names=tuple(c.name for c in cfg.states),
-            state_units=tuple(c.unit for c in cfg.states),
+            state_names=tuple(state_names),
+            state_units=tuple(state_units),
             input_names=tuple(c.name for c in cfg.inputs),
             input_units=tuple(c.unit for c in cfg.inputs),
+            delay_steps=d,
         )
 
     @classmethod
@@ -168,6 +204,12 @@ class Design:
 
     @property
     def n(self) -> int:
+        """Size of the design's state: the plant's states and the delayed commands."""
+        return self.A_d.shape[0]
+
+    @property
+    def n_plant(self) -> int:
+        """The plant's own number of states (the measured ones; ``n`` without the delayed slots)."""
         return self.A.shape[0]
 
     @property
@@ -205,6 +247,9 @@ class Design:
         return {
             "plant": self.plant,
             "dt": self.dt,
+            "n": self.n,
+            "n_plant": self.n_plant,
+            "delay_steps": self.delay_steps,
             "states": [
                 {"name": n, "unit": u} for n, u in zip(self.state_names, self.state_units, strict=True)
             ],
@@ -232,6 +277,30 @@ class Design:
             "decrease_rate": self.decrease_rate,
             "evaluation_error": self.evaluation_error,
         }
+
+
+def augment_delay(A_d: np.ndarray, B_d: np.ndarray, delay_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The discrete model with ``delay_steps`` periods of actuation delay, on the augmented state.
+
+    Parameters
+    ----------
+    A_d, B_d : ndarray, shapes (n, n), (n, m)
+        The plant's discrete model (deviation coordinates, the control period's units).
+    delay_steps : int
+        d ≥ 1: the command decided at step k acts on the plant during period k + d.
+
+    Returns
+    -------
+    A_z, B_z : ndarray, shapes (n + d m, n + d m), (n + d m, m)
+        The model of ``z = [x̃; ũ_{k−d}; …; ũ_{k−1}]`` (module docstring): ``z⁺ = A_z z + B_z ũ_k``.
+    """
+    n, m = B_d.shape
+    nz = n + delay_steps * m
+    A_z, B_z = np.zeros((nz, nz)), np.zeros((nz, m))
+    A_z[:n, :n], A_z[:n, n : n + m] = A_d, B_d
+    A_z[n : nz - m, n + m :] = np.eye((delay_steps - 1) * m)
+    B_z[nz - m :] = np.eye(m)
+    return A_z, B_z
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

@@ -72,6 +72,12 @@ from numba import njit
 __all__ = ["PredictiveFilter", "lqr_rollout", "line_search", "verify", "violation"]
 
 _INF = 1e30  # OSQP's infinity
+# A new plan (the policy's, the line search's, LQR's rollout, the QP's) must verify with this margin
+# (relative to each limit's half-width, and to c for the terminal test), a backup with half of it: the
+# shifted plan's states are those already verified, recomputed from a state the plant's arithmetic
+# rounded differently, so a certificate never flips on rounding (nor does a state land on a limit).
+_STRICT = 2e-9
+_BACKUP = 1e-9
 
 
 # ----------------------------------------------------------------------------------------------
@@ -308,6 +314,15 @@ class PredictiveFilter:
                 f"{np.flatnonzero(bad).tolist()}: lower the tightening or the barrier margin"
             )
         self._half = half
+        # the limits as verified: (state box, level) for new plans and for backups (module constants)
+        self._limits = {
+            strict: (
+                np.where(finite, self.xlo + floor * half, -_INF),
+                np.where(finite, self.xhi - floor * half, _INF),
+                self.c * (1.0 - floor),
+            )
+            for strict, floor in ((True, _STRICT), (False, _BACKUP))
+        }
         self.plan = np.zeros((T, m))
         self.has_plan = False
         self.u = np.zeros(m)
@@ -337,7 +352,8 @@ class PredictiveFilter:
         """Compile (or load) the kernels now, not at the first control step outside S."""
         z = np.zeros(self.n)
         self.lqr_plan(z)
-        line_search(self.A, self.B, self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi,
+        xlo, xhi, c = self._limits[True]
+        line_search(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
                     self._lqr_plan, self._xs_lqr, np.zeros(self.m), self._s)  # fmt: skip
         blend_first(self._lqr_plan, np.zeros(self.m), 0.5, self._cand)
         violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_lqr, self._lqr_plan)
@@ -351,10 +367,14 @@ class PredictiveFilter:
         if self._qp is not None:
             self._qp_setup()
 
-    def verify(self, x0: np.ndarray, plan: np.ndarray, xs: np.ndarray | None = None) -> tuple[bool, float]:
-        """:func:`verify` of ``plan`` from the deviation state ``x0``."""
+    def verify(
+        self, x0: np.ndarray, plan: np.ndarray, xs: np.ndarray | None = None, *, strict: bool = True
+    ) -> tuple[bool, float]:
+        """:func:`verify` of ``plan`` from the deviation state ``x0``, with the margin of a new plan
+        (``strict``) or of a backup (module constants ``_STRICT``, ``_BACKUP``)."""
         xs = self._xs2 if xs is None else xs
-        ok, self._last_margin = verify(self.A, self.B, self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi,
+        xlo, xhi, c = self._limits[strict]
+        ok, self._last_margin = verify(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
                       np.ascontiguousarray(x0, float), np.ascontiguousarray(plan, float), xs)  # fmt: skip
         return ok, self._last_margin
 
@@ -367,7 +387,7 @@ class PredictiveFilter:
         """Make sure a verified backup from ``e`` exists (the backup, else LQR's rollout, else the
         planning QP); on success :attr:`plan`, ``_xs`` hold it and its rollout."""
         if self.has_plan:
-            ok, margin = self.verify(e, self.plan, self._xs)
+            ok, margin = self.verify(e, self.plan, self._xs, strict=False)
             if ok:
                 self._plan_margin = margin
                 return True
@@ -401,7 +421,8 @@ class PredictiveFilter:
             self._xs, self._xs2 = self._xs2, self._xs
             self._plan_margin = margin
             return self._apply(self.PASS)
-        alpha = line_search(self.A, self.B, self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi,
+        xlo, xhi, c = self._limits[True]
+        alpha = line_search(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
                             self.plan, self._xs, du_pi, self._s)  # fmt: skip
         for _ in range(60):
             if alpha <= 0.0:

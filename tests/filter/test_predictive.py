@@ -9,9 +9,8 @@ import yaml
 
 from filter import FilterConfig, Mode, Reason, SafetyFilter
 from filter.predictive import line_search, lqr_rollout, verify, violation
+from tests.conftest import CONFIGS
 
-ROOT = Path(__file__).resolve().parents[2]
-CONFIGS = ROOT / "configs"
 DATA = Path(__file__).resolve().parent / "data"
 
 
@@ -79,9 +78,12 @@ def run_invariance(f: SafetyFilter, starts: int, steps: int, seed: int) -> tuple
             break
         f.reset()
         x = box_sample(f, rng)
-        if not f.filter(x, d.lqr(x)).certified:
+        first = f.filter(x, d.lqr(x))
+        if not first.certified:
             continue
         n_start += 1
+        x = d.step(x, first.command)  # every decision is one control period: the plant moves
+        violations += bool(np.any(x < d.x_min) or np.any(x > d.x_max))
         kind = ("grow", "bang", "random")[s % 3]
         for _ in range(steps):
             dec = f.filter(x, command(f, x, kind, rng))
@@ -107,11 +109,6 @@ def test_invariance_on_the_model(path, barrier, starts):
     assert violations == 0 and lost == 0
 
 
-@pytest.mark.xfail(
-    reason="open: 7 of 20 random plants show state-limit violations or lost certificates (seeds 6, 8-11, 15, 18); "
-    "some also trip the design's new rounding-error check (robustness 1e-6)",
-    strict=False,
-)
 @pytest.mark.parametrize("seed", range(20))
 def test_invariance_on_random_plants(seed):
     f = random_plant(seed)
@@ -163,7 +160,7 @@ def test_every_certified_command_comes_from_a_verified_plan():
 
 def test_recovery_is_never_worse_than_saturated_lqr():
     f = make(CONFIGS / "cartpole_tight.yaml")
-    p, d, rng = f.predictive, f.design, np.random.default_rng(5)
+    p, rng = f.predictive, np.random.default_rng(5)
     recoveries = 0
     for _ in range(60):
         e = rng.uniform(-1, 1, 4) * np.array([1.0, 1.5, 0.2, 2.0]) * 1.2
