@@ -18,6 +18,7 @@ from typing import Any
 
 from .base import LQRPolicy, Policy
 from .checkpoint import load_policy
+from .experts import EXPERTS, make_expert
 from .stress import STRESS_POLICIES
 
 __all__ = ["LEARNED", "POLICY_NAMES", "LQRPolicy", "Policy", "load_policy", "make_policy"]
@@ -39,14 +40,8 @@ def make_policy(name: str, config_path: str | Path, **kw: Any) -> Policy:
     - learned names: ``path=DIR`` loads that checkpoint; otherwise ``artifacts/policies/<plant>-<name>``
       is used and, with ``train_if_missing=True``, trained first with the defaults.
     """
-    if name == "lqr":
-        kw.pop("seed", None)
-        return LQRPolicy(config_path, **kw)
-    if name == "push_expert":
-        from .push_expert import PushExpert
-
-        kw.pop("seed", None)
-        return PushExpert(config_path, **kw)
+    if name in EXPERTS:
+        return make_expert(name, config_path, **kw)
     if name in STRESS_POLICIES:
         return STRESS_POLICIES[name](config_path, **kw)
     if name in LEARNED:

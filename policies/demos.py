@@ -30,6 +30,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .base import Policy
+from .experts import make_expert
 from .plants import PLANTS, Plant
 
 if TYPE_CHECKING:
@@ -106,10 +107,8 @@ def collect_demos(
         return LeRobotDataset(repo_id, root=root)
     if root.exists():
         shutil.rmtree(root)
-    from . import make_policy
-
     plant = PLANTS[spec.sim]
-    expert = make_policy(plant.expert, plant.config)
+    expert = make_expert(plant.expert, plant.config)
     d = expert.design
     own_env = env is None
     env = make_env(spec.sim, **plant.demo_env) if own_env else env
