@@ -30,9 +30,12 @@ def format_design(d: Design) -> str:
     verdict = "stable" if d.spectral_radius < 1 else "UNSTABLE"
     states = ", ".join(f"{n} [{u}]" for n, u in zip(d.state_names, d.state_units, strict=True))
     inputs = ", ".join(f"{n} [{u}]" for n, u in zip(d.input_names, d.input_units, strict=True))
+    sizes = f"{d.n} states"
+    if d.delay_steps:
+        sizes = f"{d.n_plant} plant states (actuation delay {d.delay_steps} steps: {d.n} model states)"
     return "\n".join(
         [
-            f"plant {d.plant}: {d.n} states, {d.m} inputs, dt = {d.dt:.6g} s ({1 / d.dt:.6g} Hz), ZOH",
+            f"plant {d.plant}: {sizes}, {d.m} inputs, dt = {d.dt:.6g} s ({1 / d.dt:.6g} Hz), ZOH",
             f"  states: {states}",
             f"  inputs: {inputs}",
             f"  x* = {np.array2string(d.x_goal, precision=6)}",
@@ -104,16 +107,22 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
 
     p = sub.add_parser(
         "coverage",
-        help="fractions of a state box in S, certified by the predictive filter, and N-step controllable (LP)",
+        help="fractions of a state box in S, certified by the predictive filter, N-step controllable (LP)",
     )
     p.add_argument("config", help="plant configuration (YAML)")
-    p.add_argument("--box", help="half-widths around x*, e.g. 2.4,2,0.8,2 (default: the state limits, ±2 if unbounded)")
+    p.add_argument(
+        "--box", help="half-widths around x*, e.g. 2.4,2,0.8,2 (default: the state limits, ±2 if unbounded)"
+    )
     p.add_argument("--samples", type=int, default=1000, help="uniform samples of the box (default 1000)")
     p.add_argument("--horizon", type=int, help="predictive horizon N (default: the config's, else 25)")
-    p.add_argument("--hold", type=int, help="periods each later planned input is held (default: the config's)")
+    p.add_argument(
+        "--hold", type=int, help="periods each later planned input is held (default: the config's)"
+    )
     p.add_argument("--seed", type=int, default=0, help="sampling seed")
     p.add_argument("--json", action="store_true", help="one JSON object (keys in_S, certified, controllable)")
-    p.add_argument("--plot", metavar="PNG", help="a slice of the three sets (needs matplotlib: the [sim] extra)")
+    p.add_argument(
+        "--plot", metavar="PNG", help="a slice of the three sets (needs matplotlib: the [sim] extra)"
+    )
     p.set_defaults(run=_coverage_main)
     return parser, sub
 

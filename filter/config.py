@@ -46,7 +46,18 @@ class Channel(_Strict):
     unit: str = Field(min_length=1)
 
 
-class CartPoleModel(_Strict):
+class _ModelBlock(_Strict):
+    """What every model kind has besides its matrices: the actuation delay (:mod:`filter.design`)."""
+
+    delay_steps: int = Field(
+        default=0,
+        ge=0,
+        le=50,
+        description="control periods between deciding a command and its acting on the plant (0: none)",
+    )
+
+
+class CartPoleModel(_ModelBlock):
     """Analytic cart-pole about the upright (rigid pole with inertia, force on the cart).
 
     ``D = (M + m)(I + m l²) − (m l)²``; ``A[1,2] = −(m l)² g / D``, ``A[3,2] = (M + m) m g l / D``,
@@ -72,7 +83,7 @@ class CartPoleModel(_Strict):
         return A, B
 
 
-class MatrixModel(_Strict):
+class MatrixModel(_ModelBlock):
     """Explicit continuous-time linearization ``ẋ̃ = A x̃ + B ũ``."""
 
     kind: Literal["matrices"]
@@ -83,7 +94,7 @@ class MatrixModel(_Strict):
         return np.array(self.A, dtype=float), np.array(self.B, dtype=float)
 
 
-class FileModel(_Strict):
+class FileModel(_ModelBlock):
     """A model artifact written by another tool (e.g. ``sim.linearize``): JSON with continuous
     ``A``, ``B`` and optionally ``x_goal``, ``u_goal``. The path is relative to the YAML file."""
 
@@ -283,6 +294,11 @@ class FilterConfig(_Strict):
         except ValueError as e:
             raise ValueError(f"model (discretized at dt = {self.dt:g} s) with Q: {e}") from None
         return self
+
+    @property
+    def delay_steps(self) -> int:
+        """``model.delay_steps``: actuation delay d in control periods (the design augments the model)."""
+        return self.model.delay_steps
 
     # Matrices in the configured units -------------------------------------------------------
     def matrices(self) -> tuple[np.ndarray, np.ndarray]:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import block_diag
 
 from .barrier import Level, admissible_level
 from .config import FilterConfig, load_config
@@ -39,12 +40,12 @@ class Design:
     Units are the config's: states in their channels' units (e.g. m, m/s, rad, rad/s), inputs in
     theirs (N, N·m); ``dt`` in s. Deviation coordinates ``x̃ = x − x*``, ``ũ = u − u*``.
 
-    Attributes
-    ----------
-    n is the size of the design's state: the plant's own ``n_plant`` states, followed (with an
+    ``n`` is the size of the design's state: the plant's own ``n_plant`` states, followed (with an
     actuation delay of ``delay_steps = d`` periods) by the ``d`` commands in flight, oldest first
     (module docstring): ``n = n_plant + d m``. Every array below but ``A`` and ``B`` is on that model.
 
+    Attributes
+    ----------
     A, B : ndarray, shapes (n_plant, n_plant), (n_plant, m)
         The plant's continuous linearization at ``(x*, u*)``.
     A_d, B_d : ndarray, shapes (n, n), (n, m)
@@ -135,9 +136,7 @@ class Design:
         d = cfg.delay_steps
         if d:
             A_d, B_d = augment_delay(A_d, B_d, d)
-            Q = np.block(
-                [[Q, np.zeros((n, d * len(u_goal)))], [np.zeros((d * len(u_goal), n)), np.kron(np.eye(d), R)]]
-            )
+            Q = block_diag(Q, *[R] * d)
             x_goal = np.concatenate([x_goal, np.tile(u_goal, d)])
             x_min, x_max = (
                 np.concatenate([x_min, np.tile(u_min, d)]),

@@ -29,6 +29,12 @@ command or an external reason → the backup plan's next input (mode fallback, t
 verified plan at all → ``recovery``. ``Decision.certified`` says whether the applied command carries a
 verified certificate (the one-step condition inside S, a verified plan outside). The rate limit is
 enforced by the one-step filter only. With N = 0 the filter is the one-step filter, bit for bit.
+
+**Actuation delay** (``model.delay_steps: d > 0``, :mod:`filter.design`). The design's state is
+``z = [x; u_{k−d}; …; u_{k−1}]``: the measured plant state and the d commands in flight, which the
+filter knows because it applied them. It keeps them in a ring (reset to u*), builds z from the
+measured x and the ring for every decision, and pushes the applied command after every decision,
+whatever its mode. Callers pass the plant's own ``n_plant`` states, as without delay.
 """
 
 from __future__ import annotations
@@ -97,7 +103,9 @@ class SafetyFilter:
         self.config = config
         self.design: Design = Design.from_config(config)
         d = self.design
-        self._n, self._m = d.n, d.m
+        self._n, self._m = d.n_plant, d.m
+        self._delayed = np.tile(d.u_goal, d.delay_steps)  # the commands in flight, oldest first
+        self._z = np.empty(d.n)  # the design's state [x; delayed commands] (delay_steps > 0)
         self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma, config.barrier.robustness)
         self._G = self._barrier.G
         self._qp = self._projection(solver_settings or {})
@@ -146,6 +154,7 @@ class SafetyFilter:
         """Forget the episode: hysteresis, previous command, counters."""
         self._memory[:] = 0.0
         self._counts[:] = 0
+        self._delayed[:] = np.tile(self.design.u_goal, self.design.delay_steps)
         if self.predictive is not None:
             self.predictive.reset()
 
@@ -166,6 +175,7 @@ class SafetyFilter:
         x, u_pi = _vector(state, self._n), _vector(command, self._m)
         if x is None or (u_pi is None and self.predictive is None):
             self._undecided(MALFORMED, x, u_pi, None)
+            self._push_applied()
         else:
             self.decide(x, u_pi)
         return self.decision((time.perf_counter_ns() - t0) / 1e3)
@@ -176,6 +186,7 @@ class SafetyFilter:
         x = _vector(state, self._n)
         if x is None:
             self._undecided(MALFORMED, x, None, reason)
+            self._push_applied()
         else:
             self.decide(x, None, reason)
         return self.decision((time.perf_counter_ns() - t0) / 1e3)
@@ -184,9 +195,13 @@ class SafetyFilter:
         """:meth:`filter` (or, with ``reason``, :meth:`fallback`; ``u_pi`` is then ignored) for writable,
         C-contiguous float64 vectors of the right sizes (e.g. decoded from the wire), without building a
         :class:`Decision`: returns :attr:`record`. Other sizes raise ValueError (the kernel does not
-        check bounds)."""
+        check bounds). ``x`` is the plant's state; with an actuation delay the commands in flight are
+        appended here (module docstring)."""
         if x.shape != (self._n,) or (u_pi is not None and u_pi.shape != (self._m,)):
             raise ValueError(f"decide takes vectors of {self._n} states and {self._m} inputs")
+        if self._delayed.size:
+            self._z[: self._n], self._z[self._n :] = x, self._delayed
+            x = self._z
         if reason is not None:
             why = self._decide(x, self._u_goal, reason.code)
         else:
@@ -198,7 +213,15 @@ class SafetyFilter:
         else:
             self._undecided(why, x, u_pi, reason)
             self.certified, self.plan_margin = bool(self.record[R_BARRIER] >= 0.0), _NAN
+        self._push_applied()
         return self.record
+
+    def _push_applied(self) -> None:
+        """Shift the applied command (the record's) into the ring of commands in flight (delay > 0)."""
+        q, m = self._delayed, self._m
+        if q.size:
+            q[:-m] = q[m:]
+            q[-m:] = self.record[RECORD_SIZE : RECORD_SIZE + m]
 
     def decision(self, solve_time_us: float = _NAN) -> Decision:
         """:attr:`record` as a :class:`Decision` (``solve_time_us``: the decision's wall time, µs)."""
