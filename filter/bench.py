@@ -6,6 +6,17 @@ deviation threshold, so that the state rides the barrier and a good share of ste
 The same (state, command) sequence is then replayed through a filter whose QP is set up afresh
 for every decision — the pattern many public filters use — to time identical projections. Latency is
 the whole decision (``Decision.solve_time_us``), split by mode.
+
+**By horizon** (``--horizons 0,10,25,50``): for each predictive horizon N (``barrier.horizon``, with the
+config's ``barrier.hold`` unless ``--hold`` is given) the loop starts episodes from states sampled
+uniformly in the state box (unbounded channels ±2 in their unit, as ``safety-filter coverage``) that a
+reference engine (N = 25) certifies — most of them outside S, where the predictive filter decides — and
+drives them with a biased, disturbed policy: ``u_π = u_lqr + b + δ`` with a per-episode bias ``b`` and
+the outward push ``δ`` above, both within the deviation threshold. Latency is split by mode and by
+where the state is (in S / outside S; ``backup_plan`` and ``recovery`` by reason). The baseline replays
+the first steps with fresh solvers for every decision: a new one-step QP and, for N > 0, the planning
+QP built and set up again (``PredictiveFilter.reset``, the plan carried over), which also times the
+Python construction of its sparse matrices, so it overstates a bare OSQP setup.
 """
 
 from __future__ import annotations
@@ -15,21 +26,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import load_config
-from .decision import Mode
+from .config import FilterConfig, load_config
+from .decision import Decision, Mode, Reason
 from .safety_filter import SafetyFilter
 
-__all__ = ["bench_step"]
+__all__ = ["bench_horizons", "bench_step", "certified_starts", "format_horizons"]
+
+DEFAULT_RANGE = 2.0  # half-width of the start box on channels without state limits (as coverage)
+REFERENCE_HORIZON = 25  # the engine that certifies the starts of every horizon's loop
 
 
 class FreshSetup(SafetyFilter):
-    """The baseline: the same filter, but its QP is set up afresh (a new OSQP solver) for every
-    decision (the benchmark compares the projected ones)."""
+    """The baseline: the same filter, but its QPs are set up afresh (new OSQP solvers) for every
+    decision — the one-step projection and, with a horizon, the planning QP (module docstring)."""
 
-    def _decide(self, x, u_pi, forced):
+    def decide(self, x, u_pi, reason=None):
         self._qp.close()
         self._qp = self._projection({})
-        return super()._decide(x, u_pi, forced)
+        p = self.predictive
+        if p is not None:
+            plan, has_plan = p.plan.copy(), p.has_plan
+            p.reset()  # a new planning QP: built and set up again, no warm start
+            p.plan[:], p.has_plan = plan, has_plan
+        return super().decide(x, u_pi, reason)
 
 
 @dataclass
@@ -68,14 +87,18 @@ def _closed_loop(f: SafetyFilter, steps: int, rng: np.random.Generator) -> _Trac
     return _Trace(states, commands, modes, times, outputs)
 
 
-def _replay(f: SafetyFilter, trace: _Trace) -> tuple[np.ndarray, np.ndarray, list[Mode]]:
+def _replay(
+    f: SafetyFilter, trace: _Trace, episode: int = 2000, label=None
+) -> tuple[np.ndarray, np.ndarray, list]:
+    """The trace's (state, command) pairs through ``f`` (reset every ``episode`` steps): times, commands
+    and the decisions' modes (or ``label(decision)``)."""
     times, outputs, modes = np.empty(len(trace.times)), np.empty_like(trace.outputs), []
     for k, (x, u) in enumerate(zip(trace.states, trace.commands, strict=True)):
-        if k % 2000 == 0:
+        if k % episode == 0:
             f.reset()
         dec = f.filter(x, u)
         times[k], outputs[k] = dec.solve_time_us, dec.command
-        modes.append(dec.mode)
+        modes.append(dec.mode if label is None else label(dec))
     return times, outputs, modes
 
 
@@ -134,5 +157,183 @@ def bench_step(path: str, steps: int = 100_000, seed: int = 0, memory_steps: int
             _closed_loop(f, 10_000, rng)
         lines.append(
             f"  memory: RSS {before:.1f} MiB before, {_rss_mib():.1f} MiB after {memory_steps} more steps"
+        )
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# by horizon (module docstring)
+LABELS = (
+    "pass, in S",
+    "project, in S",
+    "fallback, in S",
+    "pass, outside S",
+    "project, outside S",
+    "backup_plan",
+    "fallback, outside S",
+    "recovery",
+)
+"""The report's modes, in its order: mode and where the state is, or the predictive reason."""
+
+
+def _label(dec: Decision) -> str:
+    if dec.reason in (Reason.BACKUP_PLAN, Reason.RECOVERY):
+        return dec.reason.value
+    return f"{dec.mode.value}, {'in S' if dec.barrier >= 0.0 else 'outside S'}"
+
+
+def _with_horizon(cfg: FilterConfig, horizon: int, hold: int) -> FilterConfig:
+    barrier = cfg.barrier.model_copy(update={"horizon": horizon, "hold": hold})
+    return cfg.model_copy(update={"barrier": barrier})
+
+
+def certified_starts(cfg: FilterConfig, count: int, hold: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` states sampled uniformly in the state box (±``DEFAULT_RANGE`` where unbounded) from
+    which a fresh predictive engine (N = ``REFERENCE_HORIZON``, ``hold``) finds a verified plan."""
+    f = SafetyFilter(_with_horizon(cfg, REFERENCE_HORIZON, hold))
+    d, engine = f.design, f.predictive
+    lo = np.where(np.isfinite(d.x_min), d.x_min, d.x_goal - DEFAULT_RANGE)
+    hi = np.where(np.isfinite(d.x_max), d.x_max, d.x_goal + DEFAULT_RANGE)
+    n = d.n_plant  # the commands in flight (a delayed design) start at u*
+    starts = []
+    for _ in range(1000 * count):
+        x = d.x_goal.copy()
+        x[:n] = rng.uniform(lo[:n], hi[:n])
+        engine.reset()
+        if engine.find_plan(x - d.x_goal, np.zeros(d.m)):
+            starts.append(x[:n])
+            if len(starts) == count:
+                return np.array(starts)
+    raise ValueError(f"{cfg.plant}: fewer than {count} certified states in 1000x as many box samples")
+
+
+def _box_loop(
+    f: SafetyFilter, starts: np.ndarray, episode: int, rng: np.random.Generator
+) -> tuple[_Trace, list[str]]:
+    """The closed loop on ``f``'s model from each start for ``episode`` steps (module docstring)."""
+    d = f.design
+    m = d.m
+    steps = len(starts) * episode
+    L = np.linalg.cholesky(np.linalg.inv(d.P))
+    w_scale = 0.002 * np.sqrt(d.level.c) * np.abs(np.diag(L))
+    W_inv = np.linalg.inv(d.W)
+    threshold = f.config.fallback.threshold
+    states, commands = np.empty((steps, d.n_plant)), np.empty((steps, m))
+    outputs, times, labels = np.empty((steps, m)), np.empty(steps), []
+    for k in range(steps):
+        if k % episode == 0:
+            f.reset()
+            z = d.x_goal.copy()
+            z[: d.n_plant] = starts[k // episode]
+            b = rng.normal(size=m)
+            bias = (0.5 * threshold * rng.uniform()) * b / np.sqrt(float(b @ d.W @ b))
+        grow = d.B_d.T @ d.P @ d.A_d @ (z - d.x_goal)
+        direction = W_inv @ grow
+        push = (0.4 * threshold * rng.uniform()) * direction / (np.sqrt(float(grow @ direction)) or 1.0)
+        u_pi = d.lqr(z) + bias + push
+        x = z[: d.n_plant]
+        dec = f.filter(x, u_pi)
+        states[k], commands[k], outputs[k], times[k] = x, u_pi, dec.command, dec.solve_time_us
+        labels.append(_label(dec))
+        z = d.step(z, dec.command)
+        z[: d.n_plant] += w_scale[: d.n_plant] * rng.normal(size=d.n_plant)
+    return _Trace(states, commands, [], times, outputs), labels
+
+
+def _percentiles(t: np.ndarray) -> tuple[float, float]:
+    return tuple(float(v) for v in np.percentile(t, [50, 99])) if len(t) else (np.nan, np.nan)
+
+
+def bench_horizons(
+    path: str,
+    horizons: tuple[int, ...] = (0, 10, 25, 50),
+    hold: int | None = None,
+    episodes: int = 20,
+    episode: int = 500,
+    baseline_steps: int = 300,
+    seed: int = 0,
+) -> dict:
+    """Latency by mode for each horizon on one config, against fresh solvers per decision.
+
+    Parameters
+    ----------
+    path : str
+        The plant configuration (YAML).
+    horizons : tuple of int
+        The predictive horizons N to measure (0: the one-step filter).
+    hold : int, optional
+        Control periods each later planned input is held (default: the config's ``barrier.hold``).
+    episodes, episode : int
+        Starts (certified box samples, shared by every horizon) and control periods per start.
+    baseline_steps : int
+        Steps replayed with fresh solvers per decision (the first ones of the loop).
+    seed : int
+        Seed of the starts, biases, pushes and disturbances.
+
+    Returns
+    -------
+    dict
+        ``plant``, ``hold``, ``steps`` and ``horizons``: per N a dict with ``span_s`` (the plan's span,
+        s), ``agree`` (fraction of replayed decisions of the same mode) and ``modes``: per label of
+        :data:`LABELS` that occurred, ``steps``, ``p50_us``, ``p99_us``, ``max_us`` of the whole decision
+        and, where the baseline saw it, ``fresh_steps``, ``fresh_p50_us``, ``fresh_p99_us`` and
+        ``ratio_p50`` (fresh over set-up-once).
+    """
+    cfg = load_config(path)
+    hold = cfg.barrier.hold if hold is None else hold
+    starts = certified_starts(cfg, episodes, hold, np.random.default_rng(seed))
+    out: dict = {"plant": cfg.plant, "hold": hold, "steps": episodes * episode, "horizons": {}}
+    for N in horizons:
+        hcfg = _with_horizon(cfg, N, hold)
+        f = SafetyFilter(hcfg)
+        _box_loop(f, starts[:2], 200, np.random.default_rng(seed + 1))  # warm-up (imports, caches)
+        trace, labels = _box_loop(f, starts, episode, np.random.default_rng(seed + 2))
+        k = min(baseline_steps, len(labels))
+        sub = _Trace(trace.states[:k], trace.commands[:k], [], trace.times[:k], trace.outputs[:k])
+        t_fresh, _, l_fresh = _replay(FreshSetup(hcfg), sub, episode, _label)
+        lab, lab_sub = np.array(labels), np.array(labels[:k])
+        modes = {}
+        for name in LABELS:
+            t = trace.times[lab == name]
+            if not len(t):
+                continue
+            p50, p99 = _percentiles(t)
+            row = {"steps": len(t), "p50_us": p50, "p99_us": p99, "max_us": float(t.max())}
+            sel = lab_sub == name
+            if sel.any():
+                f50, f99 = _percentiles(t_fresh[sel])
+                ratio = f50 / float(np.median(sub.times[sel]))
+                row.update(fresh_steps=int(sel.sum()), fresh_p50_us=f50, fresh_p99_us=f99, ratio_p50=ratio)
+            modes[name] = row
+        out["horizons"][N] = {
+            "span_s": (0 if N == 0 else 1 + (N - 1) * hold) * cfg.dt,
+            "agree": float(np.mean([a == b for a, b in zip(lab_sub, l_fresh, strict=True)])),
+            "modes": modes,
+        }
+    return out
+
+
+def format_horizons(r: dict) -> str:
+    """The text report of :func:`bench_horizons`."""
+    lines = [
+        f"{r['plant']}: latency by horizon, hold {r['hold']}, {r['steps']} closed-loop steps per horizon from"
+        " certified box starts (biased, disturbed policy); fresh = new solvers every decision",
+        f"  {'N':>3} {'mode':20s} {'steps':>7} {'p50':>8} {'p99':>8} {'max':>9}"
+        f" | {'fresh':>5} {'p50':>9} {'p99':>9} {'ratio':>7}   [us]",
+    ]
+    for N, h in r["horizons"].items():
+        for name, row in h["modes"].items():
+            line = (
+                f"  {N:>3} {name:20s} {row['steps']:7d} {row['p50_us']:8.1f} {row['p99_us']:8.1f}"
+                f" {row['max_us']:9.1f}"
+            )
+            if "fresh_steps" in row:
+                line += (
+                    f" | {row['fresh_steps']:5d} {row['fresh_p50_us']:9.1f} {row['fresh_p99_us']:9.1f}"
+                    f" {row['ratio_p50']:6.1f}x"
+                )
+            lines.append(line)
+        lines.append(
+            f"  {N:>3} plan span {h['span_s']:.3f} s; fresh baseline: modes agree on {h['agree']:.1%}"
         )
     return "\n".join(lines)

@@ -63,8 +63,24 @@ def _design_main(args: argparse.Namespace) -> int:
 def _bench_step_main(args: argparse.Namespace) -> int:
     from .bench import bench_step
 
+    if args.horizons is None:
+        for path in args.config:
+            print(bench_step(path, steps=args.steps, seed=args.seed, memory_steps=args.memory_steps))
+        return 0
+    from .bench import bench_horizons, format_horizons
+
+    horizons = tuple(int(v) for v in args.horizons.split(","))
     for path in args.config:
-        print(bench_step(path, steps=args.steps, seed=args.seed, memory_steps=args.memory_steps))
+        r = bench_horizons(
+            path,
+            horizons,
+            hold=args.hold,
+            episodes=args.episodes,
+            episode=args.episode_steps,
+            baseline_steps=args.baseline_steps,
+            seed=args.seed,
+        )
+        print(json.dumps(r, indent=2) if args.json else format_horizons(r))
     return 0
 
 
@@ -103,6 +119,22 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
     p.add_argument("--steps", type=int, default=100_000, help="closed-loop steps per config (default 1e5)")
     p.add_argument("--memory-steps", type=int, default=0, help="extra steps for the memory check (e.g. 1e6)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the disturbance sequence")
+    p.add_argument(
+        "--horizons",
+        help="latency by predictive horizon instead, e.g. 0,10,25,50 (box starts, biased policy)",
+    )
+    p.add_argument(
+        "--hold", type=int, help="with --horizons: periods each later input is held (default: config)"
+    )
+    p.add_argument("--episodes", type=int, default=20, help="with --horizons: certified starts (default 20)")
+    p.add_argument("--episode-steps", type=int, default=500, help="with --horizons: steps per start (500)")
+    p.add_argument(
+        "--baseline-steps",
+        type=int,
+        default=300,
+        help="with --horizons: steps replayed with fresh solvers (300)",
+    )
+    p.add_argument("--json", action="store_true", help="with --horizons: one JSON object")
     p.set_defaults(run=_bench_step_main)
 
     p = sub.add_parser(
