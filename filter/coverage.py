@@ -5,12 +5,13 @@ unit) it reports three fractions, on the discrete linear model:
 
 - ``in_S`` — inside the LQR ellipsoid S = {x̃ᵀPx̃ ≤ c} (the one-step filter's certified set);
 - ``certified`` — the predictive engine (:mod:`filter.predictive`) finds a *verified* plan from that
-  state with no prior plan (saturated LQR's rollout, else the planning QP): the states where the
-  filter's first command is certified;
-- ``controllable`` — an independent estimate: an N-step LP (scipy ``linprog``, HiGHS) with the same
-  move blocking finds inputs within the limits that keep every control-period state within the state
-  limits and end in an inner polytope of S (the cube |(Lᵀx̃_T)_i| ≤ √(c/n), P = LLᵀ). It is a lower
-  bound of what a horizon-N plan with this blocking can certify (the terminal set is inside S).
+  state with no prior plan (saturated LQR's rollout, else the planning QP, else the planning LP with
+  its margins): the states where the filter's first command is certified;
+- ``controllable`` — the N-step LP of :mod:`filter.planning` without margins (HiGHS): inputs within
+  the limits that keep every control-period state within the state limits and end in an inner
+  polytope of S (the cube |(Lᵀx̃_T)_i| ≤ √(c/n), P = LLᵀ). It is a lower bound of what a horizon-N
+  plan with this blocking can reach; the independent check of both is a conic solver's
+  (``../shared/tools/predictive_coverage.py``, cvxpy + Clarabel, the terminal set S itself).
 
 The slice plot (``--plot``) shows the three sets on a plane of two channels (θ–θ̇ for the cart-pole,
 the first joint's angle and rate otherwise), the others at x*.
@@ -25,6 +26,7 @@ import numpy as np
 
 from .config import FilterConfig
 from .design import Design
+from .planning import CondensedLP
 from .predictive import PredictiveFilter
 
 __all__ = ["Coverage", "coverage"]
@@ -40,26 +42,7 @@ class Coverage:
         self.horizon, self.hold = horizon, hold
         self.engine = PredictiveFilter(d, horizon, hold, cfg.barrier.tightening)
         e = self.engine
-        n, m, T = d.n, d.m, e.T
-        blocks = np.repeat(np.arange(horizon), [1] + [hold] * (horizon - 1))
-        # condensed fine-grid prediction x_j = Φ_j x̃ + Γ_j v (j = 1 … T)
-        Phi, Gam = np.zeros((T, n, n)), np.zeros((T, n, horizon * m))
-        Ph, Gm = np.eye(n), np.zeros((n, horizon * m))
-        for j in range(T):
-            Gm = e.A @ Gm
-            b = blocks[j]
-            Gm[:, b * m : (b + 1) * m] += e.B
-            Ph = e.A @ Ph
-            Phi[j], Gam[j] = Ph, Gm
-        F = e.finite
-        Lt = np.linalg.cholesky(e.P).T
-        rows = [Gam[:, F, :].reshape(-1, horizon * m), Lt @ Gam[-1]]
-        self._Ax = np.vstack(rows + [-r for r in rows])
-        self._Phi_F, self._Phi_T = Phi[:, F, :].reshape(-1, n), Lt @ Phi[-1]
-        self._xhi = np.tile(e.xhi[F], T)
-        self._xlo = np.tile(e.xlo[F], T)
-        self._r = np.full(n, np.sqrt(e.c / n))
-        self._bounds = list(zip(np.tile(e.ulo, horizon), np.tile(e.uhi, horizon), strict=True))
+        self._lp = CondensedLP(e.A, e.B, e.P, e.c, e.ulo, e.uhi, e.xlo, e.xhi, horizon, hold)
 
     def in_S(self, e: np.ndarray) -> bool:
         return bool(e @ self.design.P @ e <= self.design.level.c)
@@ -69,12 +52,7 @@ class Coverage:
         return self.engine.find_plan(e, np.zeros(self.design.m))
 
     def controllable(self, e: np.ndarray) -> bool:
-        from scipy.optimize import linprog
-
-        pf, pt = self._Phi_F @ e, self._Phi_T @ e
-        b = np.concatenate([self._xhi - pf, self._r - pt, -(self._xlo - pf), self._r + pt])
-        res = linprog(np.zeros(self._Ax.shape[1]), A_ub=self._Ax, b_ub=b, bounds=self._bounds, method="highs")
-        return res.status == 0
+        return self._lp.solve(e, np.zeros(self.design.m)) is not None
 
 
 def _box(d: Design, half: np.ndarray | None) -> np.ndarray:
@@ -176,7 +154,8 @@ def plot_slice(cfg: FilterConfig, path: str, horizon: int, hold: int, box=None, 
 def format_coverage(r: dict) -> str:
     ctrl = "n/a" if r["controllable"] is None else f"{r['controllable']:.1%}"
     return (
-        f"{r['plant']}: {r['samples']} samples of |x - x*| <= {r['box']}, horizon {r['horizon']} hold {r['hold']}"
+        f"{r['plant']}: {r['samples']} samples of |x - x*| <= {r['box']},"
+        f" horizon {r['horizon']} hold {r['hold']}"
         f" (plan spans {r['span_s']:.2f} s)\n"
         f"  in S {r['in_S']:.1%}, certified {r['certified']:.1%}, controllable (LP) {ctrl}\n"
         f"  time: certified {r['seconds']['certified']:.1f} s, LP {r['seconds']['controllable']:.1f} s"

@@ -69,6 +69,8 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 
+from .planning import CondensedLP
+
 __all__ = ["PredictiveFilter", "lqr_rollout", "line_search", "verify", "violation"]
 
 _INF = 1e30  # OSQP's infinity
@@ -344,6 +346,10 @@ class PredictiveFilter:
             adaptive_rho_interval=25, warm_starting=True, check_termination=10,
         )  # fmt: skip
         self._settings.update(settings or {})
+        self._lp = CondensedLP(
+            self.A, self.B, self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, horizon, hold,
+            every_period=False,
+        )  # fmt: skip
         self._qp = None
         self._qp_setup()  # once: fixed sparsity; per step only vectors and the tangent's values change
         self._warm_up()
@@ -398,8 +404,22 @@ class PredictiveFilter:
             self._plan_margin = self._last_margin
             self.has_plan = True
             return True
-        ok = self._plan_qp(e, du_target)
+        ok = self._plan_lp(e, du_target) or self._plan_qp(e, du_target)
         self.has_plan = ok
+        return ok
+
+    def _plan_lp(self, e: np.ndarray, du_target: np.ndarray) -> bool:
+        """The planner of last resort (:mod:`filter.planning`): True iff its plan verifies (then it is
+        :attr:`plan`); otherwise the QP's plan stays for the recovery comparison."""
+        plan = self._lp.solve(e, du_target, tightening=self._qp_tightening, shrink=self._shrink)
+        if plan is None:
+            return False
+        plan = np.clip(plan, self.ulo, self.uhi)
+        ok, margin = self.verify(e, plan, self._xs2)
+        if ok:
+            self.plan[:] = plan
+            self._xs, self._xs2 = self._xs2, self._xs
+            self._plan_margin = margin
         return ok
 
     def step(self, e: np.ndarray, du_pi: np.ndarray | None, target: np.ndarray | None = None) -> int:
