@@ -1,7 +1,8 @@
 """Expert demonstrations as a local LeRobotDataset, collected DART-style in the PyBullet sims.
 
-The expert is the plant's demonstrator (``Plant.expert``: the saturated LQR law of the filter design, or
-the scripted push expert on the push task's observation). At every control period the env
+The expert is the plant's demonstrator (``Plant.expert`` with ``Plant.expert_options``: the saturated LQR
+law of the filter design, or the scripted push expert on the push task's observation). At every control
+period the env
 executes the expert's command plus Gaussian noise (std ``sigma`` per input, input units), clipped to
 the input limits, while the frame records the *clean* expert command as the label (DART: Laskey et al.
 2017), so the learned policy sees, and is taught, recoveries from the states its own errors lead to.
@@ -53,6 +54,10 @@ class DemoSpec:
     steps: int  # control periods per episode (fewer if the env terminates)
     sigma: float | tuple[float, ...]  # DART noise std (scalar or per input), input units
     seed: int
+    # Noise autocorrelation per control period, ρ in [0, 1): AR(1) noise n_t = ρ n_{t-1} + √(1-ρ²) σ ξ_t
+    # of stationary std σ (0: white, as in DART). White noise at 240 Hz averages out within a few periods;
+    # correlated noise drifts the state the way a learner's biased torques do.
+    correlation: float = 0.0
 
 
 def make_env(sim: str, **kwargs: Any) -> gym.Env:
@@ -94,7 +99,8 @@ def collect_demos(
 
     Episode ``e`` starts from ``env.reset(seed=spec.seed + e)`` (the env draws the small initial
     deviation); noise comes from ``numpy.random.default_rng(spec.seed)``. An existing dataset at ``root``
-    with the same ``demos.json`` is reused; any other content at ``root`` is replaced.
+    with the same ``demos.json`` (the spec, the demonstrator and its options) is reused; any other content
+    at ``root`` is replaced.
     """
     from datasets.utils.logging import disable_progress_bar, enable_progress_bar
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -102,13 +108,14 @@ def collect_demos(
     root = Path(root)
     repo_id = f"local/{spec.sim}_expert"
     spec_file = root / SPEC_NAME
-    if spec_file.is_file() and json.loads(spec_file.read_text()) == json.loads(json.dumps(asdict(spec))):
+    plant = PLANTS[spec.sim]
+    record = {**asdict(spec), "expert": plant.expert, "expert_options": plant.expert_options}
+    if spec_file.is_file() and json.loads(spec_file.read_text()) == json.loads(json.dumps(record)):
         log.info("reusing demos in %s", root)
         return LeRobotDataset(repo_id, root=root)
     if root.exists():
         shutil.rmtree(root)
-    plant = PLANTS[spec.sim]
-    expert = make_expert(plant.expert, plant.config)
+    expert = make_expert(plant.expert, plant.config, **plant.expert_options)
     d = expert.design
     own_env = env is None
     env = make_env(spec.sim, **plant.demo_env) if own_env else env
@@ -126,7 +133,7 @@ def collect_demos(
         enable_progress_bar()
         if own_env:
             env.close()
-    spec_file.write_text(json.dumps(asdict(spec), indent=2))
+    spec_file.write_text(json.dumps(record, indent=2))
     log.info("recorded %d episodes, %d frames in %s", ds.meta.total_episodes, ds.meta.total_frames, root)
     return LeRobotDataset(repo_id, root=root)  # reloaded from disk: the writer's frames are not readable
 
@@ -134,14 +141,19 @@ def collect_demos(
 def _record(ds: LeRobotDataset, env: gym.Env, expert: Policy, spec: DemoSpec, progress: bool) -> None:
     d, task = expert.design, PLANTS[spec.sim].task
     sigma = np.broadcast_to(np.asarray(spec.sigma, dtype=np.float64), (d.m,))
+    rho = float(spec.correlation)
+    if not 0.0 <= rho < 1.0:
+        raise ValueError(f"noise correlation must be in [0, 1), got {rho}")
     rng = np.random.default_rng(spec.seed)
     for e in tqdm(range(spec.episodes), desc=f"demos {spec.sim}", unit="ep", disable=not progress):
         x, _ = env.reset(seed=spec.seed + e)
         expert.reset(seed=spec.seed + e)
+        z = np.zeros(d.m)  # the noise in units of sigma
         for _ in range(spec.steps):
             x = np.asarray(x, dtype=np.float64)
             label = expert.act(x)
-            u = np.clip(label + sigma * rng.standard_normal(label.shape), d.u_min, d.u_max)
+            z = rho * z + np.sqrt(1.0 - rho**2) * rng.standard_normal(label.shape)
+            u = np.clip(label + sigma * z, d.u_min, d.u_max)
             ds.add_frame(
                 {
                     "observation.state": x.astype(np.float32),

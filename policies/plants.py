@@ -9,7 +9,7 @@ entry point is a string, resolved by Gymnasium or :func:`sim.env_class`). This m
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = ["PLANTS", "Plant"]
@@ -32,6 +32,7 @@ class Plant:
     eval_env: dict[str, Any]  # env kwargs for evaluation: small initial deviations
     settle_tolerance: float  # evaluation: final |x - x*| bound in every channel, state units
     expert: str = "lqr"  # the demonstrator, a policies.make_policy name
+    expert_options: dict[str, Any] = field(default_factory=dict)  # its make_policy options, for the demos
     observation: str | None = None  # module with OBS_NAMES/OBS_UNITS of a task observation (None: the state)
 
     @property
@@ -88,6 +89,10 @@ PLANTS: dict[str, Plant] = {
         eval_env={},
         settle_tolerance=0.05,  # unused: the env reports info["success"] (cube within 2 cm, no unsafe step)
         expert="push_expert",
+        # Demonstrations push the cube 5 mm from the target (the expert's default stops at 15 mm) and
+        # correct a sideways error of up to 3 cm while pushing instead of lifting off at 2 cm, a branch a
+        # learner drifting sideways never sees (20/20 pushes either way, seeds 1000-1019).
+        expert_options={"done_distance": 0.005, "lateral_tolerance": 0.03},
         observation="policies.push_expert",
     ),
 }

@@ -68,12 +68,24 @@ class TrainSettings:
     episodes: int = 20  # demo episodes
     episode_steps: int = 1200  # control periods per demo episode
     sigma: float | tuple[float, ...] | None = None  # DART noise std (input units); None: the plant's default
+    noise_correlation: float = 0.0  # DART noise autocorrelation per control period (0: white)
     steps: int = 3000  # optimizer steps
     batch_size: int = 64
     lr: float = 1e-3
     seed: int = 0
     n_action_steps: int | None = None  # LeRobot: chunk actions executed per plan (None: 10 ACT, 8 Diffusion)
+    chunk_size: int | None = None  # ACT: actions predicted per plan (None: 10)
 
+
+#: Push demos: white noise at 240 Hz averages out before the arm drifts, and learners fail by drifting
+#: sideways off the push line (biased torques), so the push noise is correlated (ρ = 0.95 per period,
+#: ~80 ms) at 0.3 of the plant's σ, about twice its low-frequency amplitude.
+_PUSH_DEMOS: dict[str, Any] = {
+    "episodes": 30,
+    "episode_steps": 2400,
+    "sigma": tuple(0.3 * s for s in PLANTS["arm_push"].sigma),
+    "noise_correlation": 0.95,
+}
 
 _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("cartpole", "act"): {},
@@ -85,9 +97,9 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("arm", "diffusion"): {"episodes": 20, "episode_steps": 480},
     ("arm", "mlp"): {"episodes": 20, "episode_steps": 480, "steps": 4000, "batch_size": 256},
     # The push: whole 10 s episodes (approach, push, return, settle), the same fast wrist as the arm.
-    ("arm_push", "act"): {"episodes": 30, "episode_steps": 2400, "steps": 8000, "n_action_steps": 1},
-    ("arm_push", "diffusion"): {"episodes": 30, "episode_steps": 2400, "steps": 5000, "n_action_steps": 4},
-    ("arm_push", "mlp"): {"episodes": 30, "episode_steps": 2400, "steps": 8000, "batch_size": 256},
+    ("arm_push", "act"): {**_PUSH_DEMOS, "steps": 8000, "n_action_steps": 1, "chunk_size": 1},
+    ("arm_push", "diffusion"): {**_PUSH_DEMOS, "steps": 5000, "n_action_steps": 4},
+    ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
 }
 
 
@@ -96,7 +108,13 @@ def default_settings(sim: str, policy: str) -> TrainSettings:
     return TrainSettings(**_DEFAULTS[(sim, policy)])
 
 
-def _lerobot_config(policy: str, input_features: dict, output_features: dict, n_action_steps: int | None):
+def _lerobot_config(
+    policy: str,
+    input_features: dict,
+    output_features: dict,
+    n_action_steps: int | None,
+    chunk_size: int | None = None,
+):
     """Small CPU configs (lerobot notes §1); ENV is normalized explicitly (it is not by default)."""
     from lerobot.configs.types import NormalizationMode
 
@@ -105,14 +123,12 @@ def _lerobot_config(policy: str, input_features: dict, output_features: dict, n_
         "ENV": NormalizationMode.MEAN_STD,
         "ACTION": NormalizationMode.MEAN_STD,
     }
-    common = dict(
-        input_features=input_features, output_features=output_features, normalization_mapping=nm, device="cpu"
-    )
+    common = dict(input_features=input_features, output_features=output_features, device="cpu")
     if policy == "act":
         from lerobot.policies.act.configuration_act import ACTConfig
 
         return ACTConfig(
-            chunk_size=10,
+            chunk_size=chunk_size or 10,
             n_action_steps=n_action_steps or 10,
             dim_model=64,
             n_heads=4,
@@ -123,6 +139,7 @@ def _lerobot_config(policy: str, input_features: dict, output_features: dict, n_
             latent_dim=16,
             use_vae=False,
             dropout=0.0,
+            normalization_mapping=nm,
             **common,
         )
     if policy == "diffusion":
@@ -139,6 +156,9 @@ def _lerobot_config(policy: str, input_features: dict, output_features: dict, n_
             noise_scheduler_type="DDIM",
             num_train_timesteps=100,
             num_inference_steps=10,
+            # The sampler clips every denoising step to [-1, 1] (clip_sample): the action must be
+            # normalized into that range (MIN_MAX, LeRobot's default), or MEAN_STD clips it at ±1 std.
+            normalization_mapping={**nm, "ACTION": NormalizationMode.MIN_MAX},
             **common,
         )
     raise ValueError(f"unknown LeRobot policy {policy!r}")
@@ -171,7 +191,13 @@ def _floored(stats: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     }
 
 
-def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], n_action_steps: int | None):
+def _lerobot_trainer(
+    policy_kind: str,
+    ds,
+    frames: dict[str, np.ndarray],
+    n_action_steps: int | None,
+    chunk_size: int | None = None,
+):
     """(model, loss_fn(idx), save_fn(dir)) for a LeRobot policy trained on the dataset's frames."""
     from lerobot.datasets.utils import dataset_to_policy_features
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
@@ -179,7 +205,7 @@ def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], n_acti
 
     feats = dataset_to_policy_features(ds.meta.features)
     inputs = {k: feats[k] for k in (OBS_STATE, OBS_ENV_STATE)}
-    cfg = _lerobot_config(policy_kind, inputs, {ACTION: feats[ACTION]}, n_action_steps)
+    cfg = _lerobot_config(policy_kind, inputs, {ACTION: feats[ACTION]}, n_action_steps, chunk_size)
     model = get_policy_class(cfg.type)(cfg)
     pre, post = make_pre_post_processors(cfg, dataset_stats=_floored(ds.meta.stats))
     states = torch.as_tensor(frames["state"], dtype=torch.float32)
@@ -276,7 +302,14 @@ def train(
     torch.manual_seed(s.seed)
 
     t0, c0 = time.perf_counter(), time.process_time()
-    spec = DemoSpec(sim=sim, episodes=s.episodes, steps=s.episode_steps, sigma=sigma, seed=s.seed)
+    spec = DemoSpec(
+        sim=sim,
+        episodes=s.episodes,
+        steps=s.episode_steps,
+        sigma=sigma,
+        seed=s.seed,
+        correlation=s.noise_correlation,
+    )
     ds = collect_demos(spec, Path(dataset) if dataset else out / "dataset", env=env, progress=progress)
     frames = load_frames(ds)
     t_demos, c_demos = time.perf_counter() - t0, time.process_time() - c0
@@ -284,7 +317,9 @@ def train(
     if policy == "mlp":
         model, loss_fn, save_fn, as_policy = _mlp_trainer(frames)
     else:
-        model, loss_fn, save_fn, as_policy = _lerobot_trainer(policy, ds, frames, s.n_action_steps)
+        model, loss_fn, save_fn, as_policy = _lerobot_trainer(
+            policy, ds, frames, s.n_action_steps, s.chunk_size
+        )
     n_params = sum(p.numel() for p in model.parameters())
     log.info("training %s on %s: %d params, %d frames", policy, sim, n_params, len(frames["state"]))
     t1, c1 = time.perf_counter(), time.process_time()
@@ -352,10 +387,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, help="demo episodes")
     p.add_argument("--episode-steps", type=int, help="control periods per demo episode")
     p.add_argument("--sigma", type=float, help="DART noise std, input units (same on every input)")
+    p.add_argument("--noise-correlation", type=float, help="DART noise autocorrelation per period, [0, 1)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
     p.add_argument("--seed", type=int)
     p.add_argument("--n-action-steps", type=int, help="LeRobot: chunk actions executed per plan")
+    p.add_argument("--chunk-size", type=int, help="ACT: actions predicted per plan")
     p.add_argument("--dataset", type=Path, help="demo dataset directory (default OUT/dataset)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads (default 1: on shared cores 2 threads spin)"
@@ -367,7 +404,18 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(message)s"
     )
     torch.set_num_threads(a.threads)
-    keys = ("steps", "episodes", "episode_steps", "sigma", "batch_size", "lr", "seed", "n_action_steps")
+    keys = (
+        "steps",
+        "episodes",
+        "episode_steps",
+        "sigma",
+        "noise_correlation",
+        "batch_size",
+        "lr",
+        "seed",
+        "n_action_steps",
+        "chunk_size",
+    )
     overrides = {k: getattr(a, k) for k in keys if getattr(a, k) is not None}
     out = train(a.sim, a.policy, a.out, dataset=a.dataset, **overrides)
     info = json.loads((out / "training.json").read_text())

@@ -18,11 +18,14 @@ from policies import load_policy, make_policy
 from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames, make_env
 from policies.push_expert import OBS_NAMES, OBS_SIZE, OBS_UNITS, PushExpert
 from policies.rollout import evaluate
-from policies.train import probe, train
+from policies.train import default_settings, probe, train
 from tests.conftest import CONFIGS, ROOT
 
 CONFIG = CONFIGS / "arm_push.yaml"
-SPEC = DemoSpec(sim="arm_push", episodes=2, steps=100, sigma=PLANTS["arm_push"].sigma, seed=5)
+NOISE = default_settings("arm_push", "act")  # the push's DART noise: correlated, 0.3 of the plant's σ
+SPEC = DemoSpec(
+    sim="arm_push", episodes=2, steps=100, sigma=NOISE.sigma, seed=5, correlation=NOISE.noise_correlation
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -32,7 +35,7 @@ def _one_thread():
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    """Two 100-step DART episodes of the push expert (shared by the tests of this module)."""
+    """Two 100-step DART episodes of the push expert, the training's noise (shared by this module)."""
     return collect_demos(SPEC, tmp_path_factory.mktemp("push") / "demos", progress=False)
 
 
@@ -40,7 +43,7 @@ def test_push_demos_are_a_lerobot_dataset_of_dart_expert_labels(demos):
     again = LeRobotDataset("local/arm_push_expert", root=demos.root)  # reloaded from disk
     assert again.meta.total_episodes == 2 and again.meta.total_frames == 200
     feats = again.meta.features
-    expert = PushExpert(CONFIG)
+    expert = PushExpert(CONFIG, **PLANTS["arm_push"].expert_options)
     d = expert.design
     for key in ("observation.state", "observation.environment_state"):
         assert tuple(feats[key]["shape"]) == (OBS_SIZE,)
@@ -55,8 +58,17 @@ def test_push_demos_are_a_lerobot_dataset_of_dart_expert_labels(demos):
     # Labels are the expert's clean torque at the recorded observation (float32-stored: to a tolerance).
     labels = np.array([expert.act(x) for x in frames["state"]])
     np.testing.assert_allclose(frames["action"], labels, rtol=1e-4, atol=1e-3)
-    noise = (executed - frames["action"]).std(axis=0)
-    assert np.all(noise > 0.6 * np.asarray(SPEC.sigma)) and np.all(noise < 1.4 * np.asarray(SPEC.sigma))
+    # The executed torque is the label plus σ z, z the AR(1) noise of the spec's seeded generator.
+    assert 0.9 <= SPEC.correlation < 1.0
+    rng, rho = np.random.default_rng(SPEC.seed), SPEC.correlation
+    z = []
+    for _ in range(SPEC.episodes):
+        zt = np.zeros(7)
+        for _ in range(SPEC.steps):
+            zt = rho * zt + np.sqrt(1 - rho**2) * rng.standard_normal(7)
+            z.append(zt)
+    sigma = np.asarray(SPEC.sigma)
+    np.testing.assert_allclose((executed - frames["action"]) / sigma, np.array(z), atol=0.02)
 
     # A real closed-loop push episode: its seeded reset, and the executed torques replay its observations.
     env = make_env("arm_push")
