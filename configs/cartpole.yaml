@@ -30,6 +30,8 @@ barrier:
   gamma: 0.05                     # h(x+) >= (1 - gamma) h(x): h may shrink 5 % per step (time constant ~80 ms)
   margin: 0.95                    # fraction of the largest admissible level
   robustness: 0.001               # delta: h(x+) >= (1 - gamma) h(x) + delta c, a band for one-step model error
+  horizon: 25                     # predictive filter (safety-filter coverage): 25 planned inputs ...
+  hold: 10                        # ... each after the first held 10 periods: the plan spans 1.0 s; certifies 53 % of |x| <= 2.4, |xd| <= 2, |th| <= 0.8, |thd| <= 2 (S: 1.7 %)
 fallback:
   threshold: 3.0                  # ||u_pi - u_lqr||_R; with R = 1/(3 N)^2 this is 9 N
   hysteresis: 10                  # steps (about 42 ms)

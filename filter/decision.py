@@ -38,8 +38,8 @@ class Reason(StrEnum):
     HYSTERESIS = "hysteresis"
     STALE_COMMAND = "stale_command"
     POLICY_LOST = "policy_lost"
-    BACKUP_PLAN = "backup_plan"  # predictive: the verified backup plan's next input (no move toward u_π verifies)
-    RECOVERY = "recovery"  # predictive: no verified plan; the least predicted violation (ℓ1 QP or saturated LQR)
+    BACKUP_PLAN = "backup_plan"  # predictive: the verified backup's next input (no move toward u_π verifies)
+    RECOVERY = "recovery"  # predictive: no verified plan; least predicted violation (ℓ1 QP, saturated LQR)
 
     @property
     def code(self) -> int:

@@ -58,7 +58,11 @@ cart-pole box certified; with it 52 %, as a conic solver's estimate of the same 
 **Recovery.** If no plan verifies, the QP's slacks minimize the predicted state-limit violation
 (exact ℓ1 penalty) and steer toward S. Its first input is applied only if its predicted total
 violation (:func:`violation`) is no larger than that of the saturated-LQR rollout; else saturated
-LQR. Once any rollout verifies, it becomes the backup plan.
+LQR. Once any rollout verifies, it becomes the backup plan. Planning from scratch costs milliseconds
+(the LP and the QP), so without a verified plan it is tried again only every ``replan_period`` steps;
+in between, recovery shifts its last plan (and compares it with saturated LQR again) and checks
+whether saturated LQR's rollout verifies (microseconds), so that a state beyond the actuators'
+authority does not cost a solve every period.
 """
 
 from __future__ import annotations
@@ -285,7 +289,8 @@ class PredictiveFilter:
         *,
         qp_tightening: float = 0.01,
         terminal_shrink: float = 0.9,
-        relinearizations: int = 3,
+        relinearizations: int = 2,
+        replan_period: int = 10,
         settings: dict | None = None,
     ):
         if horizon < 1 or hold < 1:
@@ -341,8 +346,13 @@ class PredictiveFilter:
         self._lqr_plan = np.zeros((T, m))
         self._xs_lqr = np.zeros((T + 1, n))
         self._qp_tightening, self._shrink, self._relin = qp_tightening, terminal_shrink, relinearizations
+        # without a verified plan, the LP and the QP are tried again only every replan_period steps (their
+        # cost is milliseconds): in between, recovery shifts its last plan and checks LQR's rollout (µs)
+        self._replan_period, self._wait = replan_period, 0
+        self._recovery_plan: np.ndarray | None = None
+        self._xs_rec = np.zeros((T + 1, n))
         self._settings = dict(
-            eps_abs=1e-3, eps_rel=1e-3, rho=0.1, max_iter=4000, polishing=False, verbose=False,
+            eps_abs=1e-3, eps_rel=1e-3, rho=0.1, max_iter=1000, polishing=False, verbose=False,
             adaptive_rho_interval=25, warm_starting=True, check_termination=10,
         )  # fmt: skip
         self._settings.update(settings or {})
@@ -367,8 +377,10 @@ class PredictiveFilter:
 
     # ------------------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the plan and the QP's warm start."""
+        """Forget the plan, the recovery plan, the re-planning wait and the QP's warm start."""
         self.has_plan = False
+        self._wait = 0
+        self._recovery_plan = None
         self.margin = math.nan
         if self._qp is not None:
             self._qp_setup()
@@ -404,8 +416,13 @@ class PredictiveFilter:
             self._plan_margin = self._last_margin
             self.has_plan = True
             return True
+        if self._wait > 0:
+            self._wait -= 1
+            self._qp_ok = False
+            return False
         ok = self._plan_lp(e, du_target) or self._plan_qp(e, du_target)
         self.has_plan = ok
+        self._wait = 0 if ok else self._replan_period - 1
         return ok
 
     def _plan_lp(self, e: np.ndarray, du_target: np.ndarray) -> bool:
@@ -479,10 +496,17 @@ class PredictiveFilter:
             self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_lqr, self._lqr_plan
         )
         self.u = self._lqr_plan[0].copy()
-        if self._qp_ok:
-            v_qp = violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs, self.plan)
-            if v_qp <= v_lqr:
-                self.u = self.plan[0].copy()
+        if self._qp_ok:  # planned this step: the QP's softened plan is the recovery plan
+            self._recovery_plan = self.plan.copy()
+        if self._recovery_plan is not None:
+            rec = self._recovery_plan
+            self.verify(e, rec, self._xs_rec)  # its rollout from the measured state
+            v_rec = violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_rec, rec)
+            if v_rec <= v_lqr:
+                self.u = rec[0].copy()
+                shift(self.K, self.ulo, self.uhi, rec, self._xs_rec)
+            else:
+                self._recovery_plan = None
         self.has_plan = False
         self.margin = -math.inf
         return self.RECOVERY

@@ -39,6 +39,7 @@ whatever its mode. Callers pass the plant's own ``n_plant`` states, as without d
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -89,8 +90,10 @@ _BAD_STATE, _BAD_COMMAND, _OUTSIDE_SET = (
 _PASS_CODE, _PROJECT_CODE = MODE_CODES[Mode.PASS], MODE_CODES[Mode.PROJECT]
 _OK, _PROJECTED, _DEVIATION, _HYSTERESIS, _BACKUP_PLAN, _RECOVERY = (
     REASON_CODES[r]
-    for r in (Reason.OK, Reason.PROJECTED, Reason.DEVIATION, Reason.HYSTERESIS, Reason.BACKUP_PLAN, Reason.RECOVERY)
-)
+    for r in (
+        Reason.OK, Reason.PROJECTED, Reason.DEVIATION, Reason.HYSTERESIS, Reason.BACKUP_PLAN, Reason.RECOVERY
+    )
+)  # fmt: skip
 _MAX_CONDITION = 1e4  # ADMM stalls on worse-conditioned Hessians (measured on the arm: 5.6e4 → max_iter)
 
 
@@ -208,7 +211,7 @@ class SafetyFilter:
             why = MALFORMED if u_pi is None else self._decide(x, u_pi, -1)
         if why >= 0:  # decided inside S by the kernel: the one-step condition (or LQR there) holds
             self.certified, self.plan_margin = True, _NAN
-        elif self.predictive is not None and np.isfinite(x).all() and self.design.barrier(x) < 0.0:
+        elif self.predictive is not None and self.design.level.c < self._value(x) < math.inf:
             self._predictive(x, u_pi, reason)
         else:
             self._undecided(why, x, u_pi, reason)
@@ -306,8 +309,9 @@ class SafetyFilter:
         h = d.barrier(x)
         raw_next = d.barrier(d.step(x, u_pi)) if valid else _NAN
         correction = float(np.linalg.norm(u - u_pi)) if valid else _NAN
+        iterations = p.qp_iterations if outcome == p.RECOVERY else 0
         record_decision(
-            mem, self._counts, self.record, mode, why, NOT_RUN, p.qp_iterations if outcome == p.RECOVERY else 0,
+            mem, self._counts, self.record, mode, why, NOT_RUN, iterations,
             u, u_lqr, float(h), float(d.barrier(d.step(x, u))), float(raw_next), correction,
         )  # fmt: skip
 
@@ -317,7 +321,7 @@ class SafetyFilter:
         """What the compiled decision leaves here: a malformed input (``why`` = MALFORMED: the state, else
         the command) or a state outside S (OUTSIDE: h and the raw prediction are in the record), where an
         external ``reason`` gets the saturated LQR command too."""
-        if x is None or not np.isfinite(x).all() or not np.isfinite(self._value(x)):
+        if x is None or not np.isfinite(self._value(x)):  # NaN, ±inf, or V(x) overflows
             self._record(_BAD_STATE, self._safe_state_command)
         elif reason is not None:
             self._fallback(x, reason.code)

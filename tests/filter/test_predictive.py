@@ -178,7 +178,11 @@ def test_recovery_is_never_worse_than_saturated_lqr():
 
 
 def test_horizon_zero_is_the_one_step_filter_bit_for_bit():
-    a = make(CONFIGS / "cartpole.yaml")
+    """A config without the predictive keys and one with ``horizon: 0`` decide alike, bit for bit."""
+    raw = yaml.safe_load((CONFIGS / "cartpole.yaml").read_text())
+    for key in ("horizon", "hold"):
+        raw["barrier"].pop(key, None)
+    a = SafetyFilter(FilterConfig.model_validate(raw))
     b = make(CONFIGS / "cartpole.yaml", horizon=0, hold=3)
     assert a.predictive is None and b.predictive is None
     rng = np.random.default_rng(6)

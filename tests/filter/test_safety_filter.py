@@ -273,12 +273,15 @@ def test_bad_state_gives_saturated_equilibrium_input(state):
     np.testing.assert_array_equal(dec.command, f.design.u_goal)
 
 
-def test_outside_set_start_gives_saturated_lqr():
-    f = cartpole_filter()
+def test_outside_set_start_gives_saturated_lqr_in_the_one_step_filter_and_a_plan_in_the_predictive_one():
     x = np.array([0.0, 0.0, 0.4, 0.0])
+    f = cartpole_filter(barrier={"horizon": 0})
     assert f.design.barrier(x) < 0
     dec = f.filter(x, [0.0])
-    assert (dec.mode, dec.reason) == (Mode.FALLBACK, Reason.OUTSIDE_SET)
+    assert (dec.mode, dec.reason) == (Mode.FALLBACK, Reason.OUTSIDE_SET) and not dec.certified
+    shipped = cartpole_filter()  # configs/cartpole.yaml: horizon 25, hold 10
+    dec = shipped.filter(x, shipped.design.lqr(x))
+    assert dec.certified and dec.mode in (Mode.PASS, Mode.PROJECT) and dec.horizon == 25
     assert dec.command[0] == pytest.approx(np.clip(-(f.design.K @ x)[0], -10, 10))
     assert abs(dec.command[0]) <= 10.0
 
