@@ -116,7 +116,7 @@ class SidecarCore:
         self.filter = safety_filter
         self.service = service
         self.keys = Keys(service.robot)
-        self.n, self.m = safety_filter.design.n, safety_filter.design.m
+        self.n, self.m = safety_filter.design.n_plant, safety_filter.design.m
         self._make_filter = make_filter or functools.partial(SafetyFilter, safety_filter.config)
         self._deadline_ns = int(service.deadline * 1e9)
         self._clock = clock
