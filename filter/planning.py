@@ -1,4 +1,4 @@
-"""Plans from scratch as a linear program: the predictive filter's planner of last resort.
+"""Plans from scratch: the predictive filter's planners, a linear program and a quadratic program.
 
 When no verified plan exists (a start outside S, a measured state that invalidated the backup) and
 neither saturated LQR's rollout nor the planning QP (:mod:`filter.predictive`) verifies, a plan is
@@ -24,9 +24,14 @@ only a candidate: the caller verifies it on the control-period grid.
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
-__all__ = ["CondensedLP"]
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["CondensedLP", "PlanningQP"]
+
+_INF = 1e30  # OSQP's infinity
 
 
 class CondensedLP:
@@ -119,3 +124,184 @@ class CondensedLP:
             return None
         v = res.x[: self.N * m].reshape(self.N, m)
         return np.repeat(v, self.blocks, axis=0)
+
+
+class PlanningQP:
+    """The planning / recovery QP of the predictive filter (module docstring of
+    :mod:`filter.predictive`): sparse OSQP over the N free inputs, the block-start states and ℓ1 slacks,
+    set up once; per solve only ``q``, ``l``, ``u`` and the terminal tangent's values change.
+
+    Parameters
+    ----------
+    A, B, P, c, W : the model, the barrier and the input metric (deviation coordinates).
+    ulo, uhi : ndarray, shape (m,)
+        The input box.
+    xlo, xhi, half : ndarray, shape (n,)
+        The (tightened) state box, ``±1e30`` where unbounded, and each channel's half-width.
+    horizon, hold : int
+        Free inputs N and the periods each later one is held.
+    tightening : float
+        Extra margin of the QP's state rows, as a fraction of the half-width (ADMM is accurate to its
+        tolerance only).
+    shrink : float
+        The terminal set's level as a fraction of c.
+    settings : dict
+        OSQP settings.
+    """
+
+    def __init__(self, A, B, P, c, W, ulo, uhi, xlo, xhi, half, horizon: int, hold: int, *,
+                 tightening: float, shrink: float, settings: dict):  # fmt: skip
+        self.A, self.B, self.P, self.c, self.W = A, B, P, c, W
+        self.ulo, self.uhi, self.xlo, self.xhi, self._half = ulo, uhi, xlo, xhi, half
+        self.n, self.m = B.shape
+        self.N, self.hold = horizon, hold
+        self.finite = np.flatnonzero(np.abs(xhi) < 1e29)
+        self._tightening, self._shrink, self._settings = tightening, shrink, settings
+        self.iterations, self.status = 0, "not_run"
+        self.setup()
+
+    def _blocks(self):
+        return [1] + [self.hold] * (self.N - 1)
+
+    def setup(self) -> None:
+        """(Re)build the solver: fixed sparsity; per solve only vectors and the tangent's values change."""
+        import osqp
+
+        n, m, N = self.n, self.m, self.N
+        F = self.finite
+        nf = len(F)
+        nv, nx, ns = N * m, (N + 1) * n, N * nf + 1
+        iv, ix, isg = 0, nv, nv + nx
+        nz = nv + nx + ns
+        self._layout = (iv, ix, isg, nz)
+        rows, cols, vals = [], [], []
+        lo_l, up_l = [], []
+        r = 0
+
+        def add(block, r0, c0):
+            ii, jj = np.nonzero(block)
+            rows.extend((ii + r0).tolist())
+            cols.extend((jj + c0).tolist())
+            vals.extend(block[ii, jj].tolist())
+
+        # x_0 = e
+        add(np.eye(n), r, ix)
+        self._r_x0 = r
+        lo_l += [0.0] * n
+        up_l += [0.0] * n
+        r += n
+        powers = [np.eye(n)]
+        gammas = [np.zeros((n, m))]
+        for _ in range(self.hold):
+            gammas.append(self.A @ gammas[-1] + self.B)
+            powers.append(self.A @ powers[-1])
+        for b, L in enumerate(self._blocks()):
+            add(powers[L], r, ix + b * n)
+            add(gammas[L], r, iv + b * m)
+            add(-np.eye(n), r, ix + (b + 1) * n)
+            lo_l += [0.0] * n
+            up_l += [0.0] * n
+            r += n
+        add(np.eye(nv), r, iv)
+        self._r_u = r
+        lo_l += np.tile(self.ulo, N).tolist()
+        up_l += np.tile(self.uhi, N).tolist()
+        r += nv
+        tight = self._tightening
+        xhi_q = self.xhi - tight * self._half
+        xlo_q = self.xlo + tight * self._half
+        for b, L in enumerate(self._blocks()):
+            for j in range(1, L + 1):
+                Mx = powers[j][F] / self._half[F, None]
+                Mu = gammas[j][F] / self._half[F, None]
+                for sign in (1.0, -1.0):
+                    add(sign * Mx, r, ix + b * n)
+                    add(sign * Mu, r, iv + b * m)
+                    add(-np.eye(nf), r, isg + b * nf)
+                    bound = (xhi_q[F] if sign > 0 else -xlo_q[F]) / self._half[F]
+                    lo_l += [-_INF] * nf
+                    up_l += bound.tolist()
+                    r += nf
+        # an inner polytope of S_{c'}: the cube |(Lᵀx̃)_i| ≤ √(c'/n) in the coordinates where S is a ball
+        Lt = np.linalg.cholesky(self.P).T / math.sqrt(self.c)
+        for sign in (1.0, -1.0):
+            add(sign * Lt, r, ix + N * n)
+            add(-np.ones((n, 1)), r, isg + ns - 1)
+            lo_l += [-_INF] * n
+            up_l += [math.sqrt(self._shrink / n)] * n
+            r += n
+        add(np.eye(ns), r, isg)
+        lo_l += [0.0] * ns
+        up_l += [_INF] * ns
+        r += ns
+        self._r_term = r
+        add(np.ones((1, n)), r, ix + N * n)  # placeholder values: the tangent's row, set per step
+        add(-np.ones((1, 1)), r, isg + ns - 1)
+        lo_l.append(-_INF)
+        up_l.append(self._shrink)
+        r += 1
+        Acon = sp.csc_matrix((vals, (rows, cols)), shape=(r, nz))
+        Acon.sort_indices()
+        term_idx = []
+        for col in range(ix + N * n, ix + (N + 1) * n):
+            seg = slice(Acon.indptr[col], Acon.indptr[col + 1])
+            term_idx.append(Acon.indptr[col] + int(np.flatnonzero(Acon.indices[seg] == self._r_term)[0]))
+        self._term_idx = np.array(term_idx)
+        self._Ax = Acon.data.copy()
+        # cost
+        Pc = sp.lil_matrix((nz, nz))
+        wr, wx = 1e-2, 1e-2
+        Pc[iv : iv + m, iv : iv + m] = self.W
+        for b in range(1, N):
+            Pc[iv + b * m : iv + (b + 1) * m, iv + b * m : iv + (b + 1) * m] = wr * self.W
+        Pn = self.P / self.c
+        for b in range(1, N + 1):
+            Pc[ix + b * n : ix + (b + 1) * n, ix + b * n : ix + (b + 1) * n] = wx * Pn
+        Pc = sp.triu(Pc.tocsc(), format="csc")
+        scale = float(np.sum(np.diag(self.W) * (self.uhi - self.ulo) ** 2))
+        self._rho1 = max(scale, 1e-6)
+        q = np.zeros(nz)
+        q[isg:] = self._rho1
+        self._q = q
+        self._l, self._u = np.array(lo_l), np.array(up_l)
+        self._solver = osqp.OSQP()
+        self._solver.setup(P=Pc, q=q, A=Acon, l=self._l, u=self._u, **self._settings)
+
+    def solve(self, e, target, terminal, verify, relinearizations: int):
+        """Plan from ``e`` toward the first input ``target``: the tangent starts at the radial projection of
+        ``terminal`` (e.g. saturated LQR's predicted terminal state) and moves to each candidate's
+        terminal state while the candidate does not verify. ``verify(plan) -> (ok, terminal state)``.
+        Returns ``(plan, ok)``: the last solved QP's plan on the control-period grid (None if no QP
+        solved) and whether it verified."""
+        import osqp
+
+        iv, ix, isg, nz = self._layout
+        n, m, N = self.n, self.m, self.N
+        self._l[self._r_x0 : self._r_x0 + n] = e
+        self._u[self._r_x0 : self._r_x0 + n] = e
+        q = self._q
+        q[iv : iv + m] = -self.W @ target
+        xT = np.array(terminal, float)
+        self.iterations, plan = 0, None
+        for _ in range(relinearizations):
+            V = float(xT @ self.P @ xT)
+            if not (V > 0.0 and math.isfinite(V)):
+                xT = np.ones(n) * 1e-6
+                V = float(xT @ self.P @ xT)
+            p = xT * math.sqrt(self._shrink * self.c / V)  # on the boundary of S_{c'}
+            g = self.P @ p / self.c  # row: gᵀx ≤ c'/c  ⇔  pᵀPx ≤ pᵀPp
+            self._Ax[self._term_idx] = g
+            self._u[self._r_term] = float(g @ p)
+            self._solver.update(q=q, l=self._l, u=self._u, Ax=self._Ax)
+            res = self._solver.solve(raise_error=False)
+            self.iterations += int(res.info.iter)
+            self.status = str(res.info.status)
+            solved = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+            if res.info.status_val not in solved:
+                break
+            v = np.clip(res.x[iv : iv + N * m].reshape(N, m), self.ulo, self.uhi)
+            plan = np.repeat(v, self._blocks(), axis=0)
+            ok, xT = verify(plan)
+            if ok:
+                return plan, True
+        return plan, False

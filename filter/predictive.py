@@ -70,10 +70,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.sparse as sp
 from numba import njit
 
-from .planning import CondensedLP
+from .planning import CondensedLP, PlanningQP
 
 __all__ = ["PredictiveFilter", "lqr_rollout", "line_search", "verify", "violation"]
 
@@ -360,8 +359,10 @@ class PredictiveFilter:
             self.A, self.B, self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, horizon, hold,
             every_period=False,
         )  # fmt: skip
-        self._qp = None
-        self._qp_setup()  # once: fixed sparsity; per step only vectors and the tangent's values change
+        self._qp = PlanningQP(
+            self.A, self.B, self.P, self.c, self.W, self.ulo, self.uhi, self.xlo, self.xhi, half,
+            horizon, hold, tightening=qp_tightening, shrink=terminal_shrink, settings=self._settings,
+        )  # fmt: skip
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -382,8 +383,7 @@ class PredictiveFilter:
         self._wait = 0
         self._recovery_plan = None
         self.margin = math.nan
-        if self._qp is not None:
-            self._qp_setup()
+        self._qp.setup()
 
     def verify(
         self, x0: np.ndarray, plan: np.ndarray, xs: np.ndarray | None = None, *, strict: bool = True
@@ -511,158 +511,20 @@ class PredictiveFilter:
         self.margin = -math.inf
         return self.RECOVERY
 
-    # the planning / recovery QP -----------------------------------------------------------------
-    def _blocks(self):
-        return [1] + [self.hold] * (self.N - 1)
-
-    def _qp_setup(self) -> None:
-        import osqp
-
-        n, m, N = self.n, self.m, self.N
-        F = self.finite
-        nf = len(F)
-        nv, nx, ns = N * m, (N + 1) * n, N * nf + 1
-        iv, ix, isg = 0, nv, nv + nx
-        nz = nv + nx + ns
-        self._layout = (iv, ix, isg, nz)
-        rows, cols, vals = [], [], []
-        lo_l, up_l = [], []
-        r = 0
-
-        def add(block, r0, c0):
-            ii, jj = np.nonzero(block)
-            rows.extend((ii + r0).tolist())
-            cols.extend((jj + c0).tolist())
-            vals.extend(block[ii, jj].tolist())
-
-        # x_0 = e
-        add(np.eye(n), r, ix)
-        self._r_x0 = r
-        lo_l += [0.0] * n
-        up_l += [0.0] * n
-        r += n
-        powers = [np.eye(n)]
-        gammas = [np.zeros((n, m))]
-        for _ in range(self.hold):
-            gammas.append(self.A @ gammas[-1] + self.B)
-            powers.append(self.A @ powers[-1])
-        for b, L in enumerate(self._blocks()):
-            add(powers[L], r, ix + b * n)
-            add(gammas[L], r, iv + b * m)
-            add(-np.eye(n), r, ix + (b + 1) * n)
-            lo_l += [0.0] * n
-            up_l += [0.0] * n
-            r += n
-        add(np.eye(nv), r, iv)
-        self._r_u = r
-        lo_l += np.tile(self.ulo, N).tolist()
-        up_l += np.tile(self.uhi, N).tolist()
-        r += nv
-        tight = self._qp_tightening
-        xhi_q = self.xhi - tight * self._half
-        xlo_q = self.xlo + tight * self._half
-        for b, L in enumerate(self._blocks()):
-            for j in range(1, L + 1):
-                Mx = powers[j][F] / self._half[F, None]
-                Mu = gammas[j][F] / self._half[F, None]
-                for sign in (1.0, -1.0):
-                    add(sign * Mx, r, ix + b * n)
-                    add(sign * Mu, r, iv + b * m)
-                    add(-np.eye(nf), r, isg + b * nf)
-                    bound = (xhi_q[F] if sign > 0 else -xlo_q[F]) / self._half[F]
-                    lo_l += [-_INF] * nf
-                    up_l += bound.tolist()
-                    r += nf
-        # an inner polytope of S_{c'}: the cube |(Lᵀx̃)_i| ≤ √(c'/n) in the coordinates where S is a ball
-        Lt = np.linalg.cholesky(self.P).T / math.sqrt(self.c)
-        for sign in (1.0, -1.0):
-            add(sign * Lt, r, ix + N * n)
-            add(-np.ones((n, 1)), r, isg + ns - 1)
-            lo_l += [-_INF] * n
-            up_l += [math.sqrt(self._shrink / n)] * n
-            r += n
-        add(np.eye(ns), r, isg)
-        lo_l += [0.0] * ns
-        up_l += [_INF] * ns
-        r += ns
-        self._r_term = r
-        add(np.ones((1, n)), r, ix + N * n)  # placeholder values: the tangent's row, set per step
-        add(-np.ones((1, 1)), r, isg + ns - 1)
-        lo_l.append(-_INF)
-        up_l.append(self._shrink)
-        r += 1
-        Acon = sp.csc_matrix((vals, (rows, cols)), shape=(r, nz))
-        Acon.sort_indices()
-        term_idx = []
-        for col in range(ix + N * n, ix + (N + 1) * n):
-            seg = slice(Acon.indptr[col], Acon.indptr[col + 1])
-            term_idx.append(Acon.indptr[col] + int(np.flatnonzero(Acon.indices[seg] == self._r_term)[0]))
-        self._term_idx = np.array(term_idx)
-        self._Ax = Acon.data.copy()
-        # cost
-        Pc = sp.lil_matrix((nz, nz))
-        wr, wx = 1e-2, 1e-2
-        Pc[iv : iv + m, iv : iv + m] = self.W
-        for b in range(1, N):
-            Pc[iv + b * m : iv + (b + 1) * m, iv + b * m : iv + (b + 1) * m] = wr * self.W
-        Pn = self.P / self.c
-        for b in range(1, N + 1):
-            Pc[ix + b * n : ix + (b + 1) * n, ix + b * n : ix + (b + 1) * n] = wx * Pn
-        Pc = sp.triu(Pc.tocsc(), format="csc")
-        scale = float(np.sum(np.diag(self.W) * (self.uhi - self.ulo) ** 2))
-        self._rho1 = getattr(self, "_rho1_scale", 1.0) * max(scale, 1e-6)
-        q = np.zeros(nz)
-        q[isg:] = self._rho1
-        self._q = q
-        self._l, self._u = np.array(lo_l), np.array(up_l)
-        self._qp = osqp.OSQP()
-        self._qp.setup(P=Pc, q=q, A=Acon, l=self._l, u=self._u, **self._settings)
-        self._Wsym = self.W
-
     def _plan_qp(self, e: np.ndarray, du_target: np.ndarray) -> bool:
-        """Solve the planning QP from ``e`` (relinearizing the terminal tangent), keep a plan; True iff
-        it verifies. ``_qp_ok``: a solved QP's plan is in :attr:`plan` (for recovery)."""
-        import osqp
-
-        iv, ix, isg, nz = self._layout
-        n, m, N = self.n, self.m, self.N
-        self._l[self._r_x0 : self._r_x0 + n] = e
-        self._u[self._r_x0 : self._r_x0 + n] = e
-        q = self._q
-        q[iv : iv + m] = -self.W @ du_target
-        # the tangent at the projection of the saturated-LQR rollout's terminal state
+        """Solve the planning QP from ``e`` (:class:`filter.planning.PlanningQP`), keep its plan; True iff
+        it verifies. ``_qp_ok``: a solved QP's plan (and its rollout) is in :attr:`plan` (for recovery)."""
         lqr_rollout(self.A, self.B, self.K, self.ulo, self.uhi, e, self._lqr_plan, self._xs_lqr)
-        xT = self._xs_lqr[-1].copy()
-        self._qp_ok = False
-        self.qp_iterations = 0
-        ok = False
-        for _ in range(self._relin):
-            V = float(xT @ self.P @ xT)
-            if not (V > 0.0 and math.isfinite(V)):
-                xT = np.ones(n) * 1e-6
-                V = float(xT @ self.P @ xT)
-            p = xT * math.sqrt(self._shrink * self.c / V)  # on the boundary of S_{c'}
-            g = self.P @ p / self.c  # row: gᵀx ≤ c'/c  ⇔  pᵀPx ≤ pᵀPp
-            self._Ax[self._term_idx] = g
-            self._u[self._r_term] = float(g @ p)
-            self._qp.update(q=q, l=self._l, u=self._u, Ax=self._Ax)
-            res = self._qp.solve(raise_error=False)
-            self.qp_iterations += int(res.info.iter)
-            self.qp_status = str(res.info.status)
-            if res.info.status_val not in (
-                osqp.SolverStatus.OSQP_SOLVED,
-                osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-            ):
-                break
-            v = res.x[iv : iv + N * m].reshape(N, m)
-            v = np.clip(v, self.ulo, self.uhi)
-            self.plan[:] = np.repeat(v, self._blocks(), axis=0)
-            self._qp_ok = True
-            ok, _ = self.verify(e, self.plan, self._xs)
+
+        def verified(plan: np.ndarray) -> tuple[bool, np.ndarray]:
+            ok, _ = self.verify(e, plan, self._xs)
+            return ok, self._xs[-1].copy()
+
+        plan, ok = self._qp.solve(e, du_target, self._xs_lqr[-1], verified, self._relin)
+        self.qp_iterations, self.qp_status = self._qp.iterations, self._qp.status
+        self._qp_ok = plan is not None
+        if plan is not None:
+            self.plan[:] = plan
             if ok:
                 self._plan_margin = self._last_margin
-                return True
-            xT = self._xs[-1].copy()
-        if self._qp_ok:  # keep the last QP plan's rollout for the recovery comparison
-            self.verify(e, self.plan, self._xs)
-        return False
+        return ok
