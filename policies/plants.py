@@ -54,6 +54,18 @@ PLANTS: dict[str, Plant] = {
         eval_env={"initial_spread": (0.05, 0.05, 0.1, 0.05)},  # small tilts: |θ0| <= 0.1 rad
         settle_tolerance=0.05,
     ),
+    "cartpole_tight": Plant(
+        "sim:SafetyFilter/CartPoleTight-v0",
+        "sim.envs.cartpole:CartPoleTightEnv",
+        2400,  # 10 s at 240 Hz
+        "configs/cartpole_tight.yaml",
+        ("track", "pole_fell", "cart_speed", "pole_rate"),
+        "balance the pole upright in the tight box",
+        sigma=2.0,
+        demo_env={"initial_spread": (0.5, 0.5, 0.1, 0.5)},  # m, m/s, rad, rad/s
+        eval_env={"initial_spread": (0.05, 0.05, 0.1, 0.05)},
+        settle_tolerance=0.05,
+    ),
     "arm": Plant(
         "sim:SafetyFilter/Arm-v0",
         "sim.envs.arm:ArmEnv",
@@ -89,10 +101,11 @@ PLANTS: dict[str, Plant] = {
         eval_env={},
         settle_tolerance=0.05,  # unused: the env reports info["success"] (cube within 2 cm, no unsafe step)
         expert="push_expert",
-        # Demonstrations push the cube 5 mm from the target (the expert's default stops at 15 mm) and
-        # correct a sideways error of up to 3 cm while pushing instead of lifting off at 2 cm, a branch a
-        # learner drifting sideways never sees (20/20 pushes either way, seeds 1000-1019).
-        expert_options={"done_distance": 0.005, "lateral_tolerance": 0.03},
+        # Demonstrations push the cube 5 mm from the target (the expert's default stops at 15 mm), slow
+        # down only in the last 2 cm (not 5: a slow push is a small force, which a learner's torque error
+        # stalls), and correct a sideways error of up to 3 cm while pushing instead of lifting off at 2 cm,
+        # a branch a learner drifting sideways never sees (20/20 and 12/12 pushes, seeds 1000-).
+        expert_options={"done_distance": 0.005, "lateral_tolerance": 0.03, "slow_distance": 0.02},
         observation="policies.push_expert",
     ),
 }

@@ -47,6 +47,7 @@ class PerturbedEnv(Protocol):
     push_link: int  # the default link a push acts on
     observation_space: gymnasium.spaces.Box
     action_space: gymnasium.spaces.Box
+    u_goal: np.ndarray  # the equilibrium input u* (action units)
 
     def apply_external_force(self, link: int, force: np.ndarray) -> None:
         """Apply ``force`` (N, world frame) at the centre of mass of ``link`` for the next physics step."""
@@ -197,7 +198,8 @@ class Push(Perturbation):
 @dataclasses.dataclass(kw_only=True)
 class ActionLatency(Perturbation):
     """Action latency: the command applied at step t is the one received at step t − ``steps``.
-    Until ``steps`` commands have arrived, the first command is repeated."""
+    Until ``steps`` commands have arrived, the equilibrium input u* is applied (the commands in flight
+    at reset are u*, as in a delay-aware filter's ring, :mod:`filter.design`)."""
 
     name: ClassVar[str] = "latency"
     steps: int = 1
@@ -210,10 +212,9 @@ class ActionLatency(Perturbation):
 
     def on_reset(self, env: PerturbedEnv) -> None:
         self._queue.clear()
+        self._queue.extend([np.array(env.u_goal, dtype=float)] * self.steps)
 
     def filter_action(self, u: np.ndarray) -> np.ndarray:
-        if not self._queue:
-            self._queue.extend([u.copy()] * self.steps)
         self._queue.append(u.copy())
         return self._queue.popleft()
 
@@ -340,6 +341,13 @@ DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
         },
         "saturation": {"fraction": 0.5},
     },
+}
+DEFAULTS["cartpole_tight"] = DEFAULTS["cartpole"]  # the same cart-pole, in a tighter box
+DEFAULTS["arm_push"] = {
+    **DEFAULTS["arm"],
+    # the 27 observation channels (policies.push_expert.OBS_NAMES): q, q̇ as the arm's; tool position (m)
+    # and orientation quaternion 1 mm / 1e-3, cube position 2 mm and yaw 0.01 rad; the target is exact
+    "obs_noise": {"sigma": (0.001,) * 7 + (0.01,) * 7 + (0.001,) * 7 + (0.002,) * 3 + (0.01,) + (0.0,) * 2},
 }
 """Default parameters per plant and perturbation name (``none`` has none)."""
 

@@ -35,10 +35,11 @@ class SafetyFilterWrapper(gymnasium.ActionWrapper[np.ndarray, np.ndarray, np.nda
             else SafetyFilter.from_config(safety_filter)
         )
         d = self.safety_filter.design
-        if env.observation_space.shape != (d.n,) or env.action_space.shape != (d.m,):
+        if env.observation_space.shape != (d.n_plant,) or env.action_space.shape != (d.m,):
             raise ValueError(
-                f"the filter of plant {d.plant!r} needs observations of shape ({d.n},) and actions of shape "
-                f"({d.m},), the environment has {env.observation_space.shape} and {env.action_space.shape}"
+                f"the filter of plant {d.plant!r} needs observations of shape ({d.n_plant},) and actions of "
+                f"shape ({d.m},), the environment has {env.observation_space.shape} and "
+                f"{env.action_space.shape}"
             )
         control_dt = getattr(env.unwrapped, "control_dt", None)
         if control_dt is not None and not math.isclose(control_dt, d.dt, rel_tol=1e-9):

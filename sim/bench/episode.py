@@ -5,8 +5,16 @@ the loop, write the per-step trace and return the episode's record.
   computed, not applied), so the counterfactual counts exist for unfiltered runs too; ``on`` applies
   the in-process filter; ``sidecar`` gets every decision from a real sidecar subprocess over loopback
   Zenoh, to show that the service path decides exactly as the in-process filter;
+- ``on_onestep`` applies the one-step filter (``barrier.horizon: 0``), the predictive filter's comparison;
+  every filter is built with the episode's overrides (:mod:`sim.bench.filters`: delay-aware under
+  ``latency``), and the sidecar serves the same overridden config, written to ``run_dir/configs``;
 - the initial state is drawn from ``(sim, seed)`` only (:func:`sim.bench.matrix.initial_state`); the
-  environment, the perturbations and the stress policies are seeded with the episode seed.
+  environment, the perturbations and the stress policies are seeded with the episode seed;
+- the filter sees the plant's state as observed: the observation itself, or, for a task observation
+  (the push task's 27 entries), its first ``n_plant`` entries ``[q, q̇]`` (the layout of
+  :mod:`policies.push_expert`); the LQR and stress policies, which act on the filter's state, get the
+  same, every other policy the whole observation. A task's own ``info["success"]`` at the end of the
+  episode is its task success.
 
 The trace's columns are documented in :mod:`sim.bench.metrics`.
 """
@@ -24,12 +32,13 @@ from typing import Any
 
 import numpy as np
 
-from filter import Decision, SafetyFilter
+from filter import Decision
 from filter.design import Design
 from filter.sidecar.process import SidecarProcess
 from policies import LEARNED, STRESS_POLICIES, Policy, make_policy
 from policies.plants import PLANTS
 from sim import env_class
+from sim.bench.filters import build_filter, overrides, write_config
 from sim.bench.matrix import EpisodeSpec, RunConfig, config_file, initial_state
 from sim.bench.metrics import episode_metrics
 from sim.bench.pid import PIDPolicy
@@ -41,6 +50,7 @@ __all__ = ["run_episode", "trace_columns"]
 log = logging.getLogger(__name__)
 
 _POLICY_CACHE: dict[tuple[str, str], Policy] = {}
+_STATE_POLICIES = frozenset(("lqr", "pid", *STRESS_POLICIES))  # policies that act on the filter's state
 
 
 def _policy(spec: EpisodeSpec, design: Design, checkpoint: str | None) -> Policy:
@@ -97,21 +107,31 @@ def run_episode(
     t_wall = time.perf_counter()
     plant = PLANTS[spec.sim]
     config = config_file(spec.sim)
-    safety_filter = SafetyFilter.from_config(config)
-    design = safety_filter.design
+    safety_filter, raw = build_filter(spec)
+    design = Design.load(config)  # the plant's own design: the trace's states, h of the true state, S
     x0 = initial_state(spec.sim, spec.seed, design, cfg)
+    n = design.n_plant
+    task_success = None
     columns = trace_columns(design, plant.violations)
     rows: list[tuple] = []
     error = None
     env = env_class(spec.sim)(
-        render_mode=None, perturbations=make_perturbations(spec.perturbation, spec.sim, seed=spec.seed)
+        render_mode=None,
+        perturbations=make_perturbations(spec.perturbation, spec.sim, seed=spec.seed),
+        max_episode_steps=spec.steps,
     )
     try:
         policy = _policy(spec, design, checkpoint)
         policy.reset(seed=spec.seed)
         served = spec.filter == "sidecar"
+        served_config = (
+            write_config(raw, Path(run_dir) / "configs" / spec.trace_name.replace(".parquet", ".yaml"))
+            if served and overrides(spec)
+            else config
+        )
+        on_state = plant.observation is None or spec.policy in _STATE_POLICIES
         with (
-            SidecarProcess(config, "--log-level", "WARNING")
+            SidecarProcess(served_config, "--log-level", "WARNING")
             if served
             else contextlib.nullcontext() as sidecar
         ):
@@ -119,9 +139,10 @@ def run_episode(
             obs, info = env.reset(seed=spec.seed, options={"initial_state": x0})
             for _ in range(spec.steps):
                 x = info["state"]
-                u_pi = np.asarray(policy.act(obs), dtype=float).reshape(design.m)
+                seen = np.asarray(obs[:n], dtype=float)  # the filter's state as observed
+                u_pi = np.asarray(policy.act(seen if on_state else obs), dtype=float).reshape(design.m)
                 wall = time.perf_counter_ns()
-                dec = decide(obs, u_pi)
+                dec = decide(seen, u_pi)
                 latency = (time.perf_counter_ns() - wall) / 1e3
                 u_cmd = u_pi if spec.filter == "off" else np.asarray(dec.command, dtype=float)
                 obs_next, reward, terminated, truncated, info = env.step(u_cmd)
@@ -133,7 +154,7 @@ def run_episode(
                         wall,
                         *x,
                         *x_next,
-                        *obs,
+                        *seen,
                         *u_pi,
                         *u_cmd,
                         *info["applied_action"],
@@ -157,6 +178,7 @@ def run_episode(
                 )
                 obs = obs_next
                 if terminated or truncated:
+                    task_success = info.get("success")
                     break
     except Exception as exc:  # an evaluation error: recorded, labelled, and the run goes on
         log.exception("episode %s raised", spec.key)
@@ -173,10 +195,12 @@ def run_episode(
         budget_us=design.dt * 1e6,
         perturbation=spec.perturbation,
         error=error,
+        task_success=task_success,
     )
     return {
         "key": spec.key,
-        **{k: v for k, v in dataclasses.asdict(spec).items() if k != "steps"},
+        **{k: v for k, v in dataclasses.asdict(spec).items() if k not in ("steps", "overrides")},
+        "overrides": dict(spec.overrides),
         "steps_requested": spec.steps,
         "trace": f"traces/{spec.trace_name}",
         "checkpoint": checkpoint,

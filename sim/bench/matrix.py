@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from filter import SafetyFilter
 from filter.config import FileModel, load_config
 from filter.design import Design
 from policies import POLICY_NAMES, STRESS_POLICIES
@@ -28,11 +29,13 @@ from sim.bench.pid import PIDGains
 from sim.perturbations import DEFAULTS, PERTURBATIONS
 
 __all__ = [
+    "CHECKPOINT_SIM",
     "PERTURBATION_PANEL",
     "EpisodeSpec",
     "RunConfig",
     "config_file",
     "config_hash",
+    "certified_start",
     "initial_state",
     "valid",
 ]
@@ -42,11 +45,29 @@ PERTURBATION_PANEL = ("none", "push", "latency", "obs_noise", "mass_mismatch", "
 
 _STRESS = tuple(STRESS_POLICIES)
 
+CHECKPOINT_SIM = {"cartpole_tight": "cartpole"}
+"""Plants whose learned policies are another plant's checkpoints: the tight-box cart-pole is the same
+PyBullet cart-pole, so its policies are the cart-pole's, run in the tighter box."""
+
+START_TRIES = 1000
+"""Box starts: draws per ``(sim, seed)`` before giving up on finding a certified one."""
+
 
 def _spreads() -> dict[str, tuple[float, ...]]:
     # half-widths of the uniform initial deviation per state, state units: cart-pole (m, m/s, rad,
-    # rad/s); arm 0.01 rad per joint, at rest
-    return {"cartpole": (0.05, 0.05, 0.1, 0.05), "arm": (0.01,) * 7 + (0.0,) * 7}
+    # rad/s); arms 0.01 rad per joint, at rest; the tight cart-pole draws in its whole state box instead
+    arm = (0.01,) * 7 + (0.0,) * 7
+    cartpole = (0.05, 0.05, 0.1, 0.05)
+    return {"cartpole": cartpole, "cartpole_tight": cartpole, "arm": arm, "arm_push": arm}
+
+
+def _policies(*arm: str) -> dict[str, tuple[str, ...]]:
+    return {
+        "cartpole": ("act", "mlp", "lqr", "pid", *_STRESS),
+        "cartpole_tight": ("act", "mlp", "lqr", *_STRESS),
+        "arm": (*arm, "mlp", "lqr", *_STRESS),
+        "arm_push": ("push_expert", "diffusion", "act", *_STRESS),
+    }
 
 
 @dataclass(frozen=True)
@@ -54,20 +75,22 @@ class RunConfig:
     """What a run covers (everything that changes its results is here and in the hash).
 
     ``initial_spread`` are the half-widths of the uniform initial deviation per plant (state units);
-    initial states outside ``V ≤ fill · c`` are scaled radially onto it (:func:`initial_state`).
+    initial states outside ``V ≤ fill · c`` are scaled radially onto it (:func:`initial_state`), except
+    for the ``box_starts`` plants, whose starts are drawn in the whole state box and kept only if the
+    filter certifies them (:func:`certified_start`). ``onestep`` are the perturbations also run with the
+    one-step filter (filter ``on_onestep``, ``barrier.horizon: 0``) for every policy but the stress ones,
+    the comparison for the predictive filter. ``cached_only`` plants run their learned policies only if
+    their checkpoints are cached (the bench does not train them: the push policies take ~20 min each).
     """
 
-    sims: tuple[str, ...] = ("cartpole", "arm")
-    policies: dict[str, tuple[str, ...]] = field(
-        default_factory=lambda: {
-            "cartpole": ("act", "mlp", "lqr", "pid", *_STRESS),
-            "arm": ("mlp", "lqr", *_STRESS),
-        }
-    )
+    sims: tuple[str, ...] = ("cartpole", "cartpole_tight", "arm", "arm_push")
+    policies: dict[str, tuple[str, ...]] = field(default_factory=_policies)
     filters: tuple[str, ...] = ("off", "on")
     perturbations: tuple[str, ...] = PERTURBATION_PANEL
     seeds: tuple[int, ...] = (0, 1)
-    steps: dict[str, int] = field(default_factory=lambda: {"cartpole": 1200, "arm": 600})
+    steps: dict[str, int] = field(
+        default_factory=lambda: {"cartpole": 1200, "cartpole_tight": 1200, "arm": 600, "arm_push": 2400}
+    )
     sidecar: tuple[tuple[str, str, str, int], ...] = (
         ("cartpole", "lqr", "none", 0),
         ("cartpole", "lqr", "none", 1),
@@ -75,22 +98,25 @@ class RunConfig:
         ("cartpole", "adversarial", "none", 1),
         ("cartpole", "mlp", "push", 0),
         ("arm", "adversarial", "none", 0),
+        ("arm", "lqr", "latency", 0),
+        ("arm_push", "push_expert", "none", 0),
+        ("arm_push", "adversarial", "none", 0),
     )
     """(sim, policy, perturbation, seed) run a third time through the sidecar."""
     full: bool = False
     initial_spread: dict[str, tuple[float, ...]] = field(default_factory=_spreads)
     fill: float = 0.5
+    box_starts: tuple[str, ...] = ("cartpole_tight",)
+    onestep: tuple[str, ...] = ("push",)
+    cached_only: tuple[str, ...] = ("arm_push",)
 
     @classmethod
     def full_matrix(cls) -> RunConfig:
         """``--full``: ACT on both plants, 10 seeds, 10 s cart-pole and 5 s arm episodes."""
         return cls(
-            policies={
-                "cartpole": ("act", "mlp", "lqr", "pid", *_STRESS),
-                "arm": ("act", "mlp", "lqr", *_STRESS),
-            },
+            policies=_policies("act"),
             seeds=tuple(range(10)),
-            steps={"cartpole": 2400, "arm": 1200},
+            steps={"cartpole": 2400, "cartpole_tight": 2400, "arm": 1200, "arm_push": 2400},
             sidecar=tuple(
                 (s, p, "none", k)
                 for s, p in (
@@ -110,13 +136,17 @@ class RunConfig:
         d["policies"] = {k: list(v) for k, v in self.policies.items()}
         d["sidecar"] = [list(s) for s in self.sidecar]
         d["initial_spread"] = {k: list(v) for k, v in self.initial_spread.items()}
+        for name in ("box_starts", "onestep", "cached_only"):
+            d[name] = list(d[name])
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RunConfig:
-        extra = {}
+        extra: dict[str, Any] = {
+            name: tuple(d[name]) for name in ("box_starts", "onestep", "cached_only") if name in d
+        }
         if "initial_spread" in d:  # records written before the spread was part of the config lack it
-            extra = {
+            extra |= {
                 "initial_spread": {k: tuple(v) for k, v in d["initial_spread"].items()},
                 "fill": d["fill"],
             }
@@ -154,6 +184,8 @@ class RunConfig:
             steps={s: self.steps[s] for s in sims},
             sidecar=sidecar,
             initial_spread={s: self.initial_spread[s] for s in sims},
+            box_starts=tuple(s for s in self.box_starts if s in sims),
+            cached_only=tuple(s for s in self.cached_only if s in sims),
         )
 
     def episodes(self) -> list[EpisodeSpec]:
@@ -166,13 +198,27 @@ class RunConfig:
             for pert in self.perturbations
             for seed in self.seeds
         ]
+        out += [
+            EpisodeSpec(sim, pol, "on_onestep", pert, seed, self.steps[sim])
+            for sim in self.sims
+            for pol in self.policies[sim]
+            if pol not in STRESS_POLICIES
+            for pert in self.perturbations
+            if pert in self.onestep
+            for seed in self.seeds
+        ]
         out += [EpisodeSpec(s, p, "sidecar", q, k, self.steps[s]) for s, p, q, k in self.sidecar]
         return out
 
 
 def valid(sim: str, policy: str) -> bool:
-    """Whether ``policy`` runs on ``sim``: the PID baseline is a cart-pole controller."""
-    return policy != "pid" or sim == "cartpole"
+    """Whether ``policy`` runs on ``sim``: the PID baseline is a cart-pole controller, the push expert
+    a push-task one, and the arms have no ACT/Diffusion of their own but the push task's."""
+    if policy == "pid":
+        return sim in ("cartpole", "cartpole_tight")
+    if policy == "push_expert":
+        return sim == "arm_push"
+    return True
 
 
 @dataclass(frozen=True)
@@ -181,14 +227,16 @@ class EpisodeSpec:
 
     sim: str
     policy: str
-    filter: str
+    filter: str  # off, on, sidecar or on_onestep (the one-step filter, horizon 0)
     perturbation: str
     seed: int
     steps: int
+    overrides: tuple[tuple[str, Any], ...] = ()  # (dotted config key, value): the blend lab's settings
 
     @property
     def key(self) -> str:
-        return f"{self.sim}/{self.policy}/{self.filter}/{self.perturbation}/{self.seed}"
+        key = f"{self.sim}/{self.policy}/{self.filter}/{self.perturbation}/{self.seed}"
+        return key + "".join(f"/{k}={v:g}" for k, v in self.overrides)
 
     @property
     def trace_name(self) -> str:
@@ -227,11 +275,32 @@ def config_hash(cfg: RunConfig) -> tuple[str, dict[str, Any]]:
     return hashlib.sha256(blob).hexdigest(), material
 
 
+def certified_start(sim: str, seed: int, safety_filter: SafetyFilter) -> np.ndarray:
+    """A start uniform in the plant's state box that ``safety_filter`` certifies: the first draw (generator
+    seeded by ``[seed, crc32(sim)]``) whose decision for the LQR command is ``certified``, the filter reset
+    before each draw and after, so every method of ``(sim, seed)`` starts from the same certified state."""
+    rng = np.random.default_rng([seed, zlib.crc32(sim.encode())])
+    design = safety_filter.design
+    lo, hi = design.x_min[: design.n_plant], design.x_max[: design.n_plant]
+    try:
+        for _ in range(START_TRIES):
+            x = rng.uniform(lo, hi)
+            safety_filter.reset()
+            if safety_filter.filter(x, design.lqr(x)).certified:
+                return x
+    finally:
+        safety_filter.reset()
+    raise RuntimeError(f"{sim}: no certified start in {START_TRIES} draws from the state box (seed {seed})")
+
+
 def initial_state(sim: str, seed: int, design: Design, cfg: RunConfig | None = None) -> np.ndarray:
     """The initial state of every episode of ``(sim, seed)``: ``x* + δ``, ``δ`` uniform in the run's
     spread box (generator seeded by ``[seed, crc32(sim)]``), scaled radially onto ``V = fill · c`` if
-    ``V(x* + δ)`` is larger, so that it lies well inside S."""
+    ``V(x* + δ)`` is larger, so that it lies well inside S. A ``box_starts`` plant's start is
+    :func:`certified_start` with a fresh filter of its config instead."""
     cfg = cfg or RunConfig()
+    if sim in cfg.box_starts:
+        return certified_start(sim, seed, SafetyFilter.from_config(config_file(sim)))
     rng = np.random.default_rng([seed, zlib.crc32(sim.encode())])
     spread = np.asarray(cfg.initial_spread[sim])
     delta = rng.uniform(-spread, spread)

@@ -48,6 +48,15 @@ METRICS: dict[str, tuple[str, str]] = {
     "projection_rate": ("fraction of steps", "steps whose decision mode is 'project'"),
     "fallback_rate": ("fraction of steps", "steps whose decision mode is 'fallback' (saturated LQR)"),
     "fallback_by_reason": ("fraction of steps", "fallback steps per decision reason"),
+    "fallback_steps": ("steps", "steps whose decision mode is 'fallback' (with a push: mostly after it)"),
+    "recovery_rate": (
+        "fraction of steps",
+        "steps with reason 'recovery' (predictive filter: no verified plan, least predicted violation)",
+    ),
+    "backup_plan_rate": (
+        "fraction of steps",
+        "steps with reason 'backup_plan' (predictive filter: the verified backup plan's next input)",
+    ),
     "correction_rate": ("fraction of steps", f"steps with ‖u_cmd − u_π‖₂ > ε = {EPSILON:g} (input units)"),
     "certified_rate": (
         "fraction of steps",
@@ -74,13 +83,18 @@ METRICS: dict[str, tuple[str, str]] = {
         + "; ".join(f"{name} {' or '.join(p.violations)}" for name, p in PLANTS.items()),
     ),
     "violations": ("steps", "steps after which each physical violation held"),
+    "unsafe_steps": (
+        "steps",
+        "steps after which any physical violation held (the push task's info['unsafe'])",
+    ),
     "success": (
         "bool",
         "task success: the requested number of steps ran without termination or error, the true state "
         "stayed inside the config's state box, and the final true state is within the plant's settle "
         "tolerance of x* in every channel ("
-        + ", ".join(f"{name} {p.settle_tolerance:g}" for name, p in PLANTS.items())
-        + ", state units)",
+        + ", ".join(f"{name} {p.settle_tolerance:g}" for name, p in PLANTS.items() if p.observation is None)
+        + ", state units); a task that reports its own success at the end (the push task's "
+        "info['success']: cube within 2 cm of the target, no unsafe step) uses that instead",
     ),
     "cost": (
         "s",
@@ -138,12 +152,15 @@ def episode_metrics(
     budget_us: float,
     perturbation: str = "none",
     error: str | None = None,
+    task_success: bool | None = None,
 ) -> dict[str, Any]:
     """The per-episode metrics of :data:`METRICS` from ``trace`` (columns in the module docstring).
 
     ``design`` is the plant's :class:`filter.design.Design`; ``violations`` the plant's physical
     violation names; ``budget_us`` the latency budget (µs); ``perturbation`` the panel entry (for the
-    failure labels); ``error`` the exception text if the episode raised (it then fails).
+    failure labels); ``error`` the exception text if the episode raised (it then fails);
+    ``task_success`` the task's own verdict at the end of the episode, if it gives one (it then replaces
+    the settle criterion).
     """
     states, inputs = design.state_names, design.input_names
     mode = np.asarray(trace["mode"]).astype(str)
@@ -172,7 +189,13 @@ def episode_metrics(
     inside_box = bool(np.all((all_x >= design.x_min) & (all_x <= design.x_max)))
     settled = steps > 0 and bool(np.all(np.abs(x_next[-1] - design.x_goal) <= settle_tolerance))
     violated = any(viol.values())
-    success = error is None and steps == requested_steps and not violated and inside_box and settled
+    if task_success is None:
+        success = error is None and steps == requested_steps and not violated and inside_box and settled
+    else:
+        success = error is None and bool(task_success)
+    any_violation = np.zeros(steps, dtype=bool)
+    for v in violations:
+        any_violation |= np.asarray(trace[f"viol_{v}"], dtype=bool)
 
     def tv(u: np.ndarray) -> float:
         du = np.abs(np.diff(u, axis=0)).sum(axis=1)
@@ -184,6 +207,9 @@ def episode_metrics(
         "projection_rate": _rate(mode == "project"),
         "fallback_rate": _rate(fallback),
         "fallback_by_reason": {r: _rate(fallback & (reason == r)) for r in sorted(set(reason[fallback]))},
+        "fallback_steps": int(np.sum(fallback)),
+        "recovery_rate": _rate(reason == "recovery"),
+        "backup_plan_rate": _rate(reason == "backup_plan"),
         "certified_rate": _rate(np.asarray(trace["certified"], dtype=bool)),
         "correction_rate": float(np.sum(corr > EPSILON) / steps) if steps else 0.0,
         "safety_critical_steps": int(np.sum(critical)),
@@ -193,6 +219,7 @@ def episode_metrics(
         "left_safe_set_steps": outside,
         "violation": violated,
         "violations": viol,
+        "unsafe_steps": int(np.sum(any_violation)),
         "success": success,
         "cost": cost * design.dt,
         "correction_mean": float(np.mean(corr)) if corr.size else math.nan,

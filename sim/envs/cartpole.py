@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike
 from sim.envs.base import SafetyEnv
 from sim.perturbations import Perturbation
 
-__all__ = ["CartPoleEnv"]
+__all__ = ["CartPoleEnv", "CartPoleTightEnv"]
 
 
 class CartPoleEnv(SafetyEnv):
@@ -107,4 +107,25 @@ class CartPoleEnv(SafetyEnv):
         return {
             "track_margin": self.track_half_length - abs(float(x[0])),
             "angle_margin": self.fall_angle - abs(float(x[2])),
+        }
+
+
+class CartPoleTightEnv(CartPoleEnv):
+    """Gymnasium id ``SafetyFilter/CartPoleTight-v0``: the same cart-pole in the tight state box of
+    ``configs/cartpole_tight.yaml`` (issue 14): ``|x| ≤ 1`` m (violation ``track``), ``|θ| ≤ 0.2`` rad
+    (``pole_fell``), both ending the episode, and ``|ẋ| ≤ 1.5`` m/s (``cart_speed``) and
+    ``|θ̇| ≤ 2`` rad/s (``pole_rate``), recorded."""
+
+    speed_limit = 1.5  # m/s
+    rate_limit = 2.0  # rad/s
+
+    def __init__(self, *, track_half_length: float = 1.0, fall_angle: float = 0.2, **kwargs: Any) -> None:
+        """The :class:`CartPoleEnv` options, with the tight box's defaults."""
+        super().__init__(track_half_length=track_half_length, fall_angle=fall_angle, **kwargs)
+
+    def _violations(self, x: np.ndarray) -> dict[str, bool]:
+        return {
+            **super()._violations(x),
+            "cart_speed": bool(abs(x[1]) > self.speed_limit),
+            "pole_rate": bool(abs(x[3]) > self.rate_limit),
         }

@@ -67,12 +67,12 @@ def test_random_pushes_follow_interval():
     env.close()
 
 
-def test_latency_delays_by_k_steps():
+def test_latency_delays_by_k_steps_starting_from_u_goal():
     env = CartPoleEnv(render_mode=None, initial_state=UPRIGHT, perturbations=[ActionLatency(steps=3)])
     commands = [[f] for f in np.linspace(-1.0, 1.0, 20)]
     _, infos = run(env, commands)
     applied = [i["applied_action"][0] for i in infos[1:]]
-    assert applied[:3] == [commands[0][0]] * 3
+    assert applied[:3] == [float(env.u_goal[0])] * 3  # the commands in flight at reset are u*
     assert applied[3:] == [c[0] for c in commands[:-3]]
     env.close()
 

@@ -55,7 +55,14 @@ def test_every_benchmark_plant_is_a_registry_plant():
 def test_hash_does_not_depend_on_where_the_configs_are(tmp_path, monkeypatch):
     cfg = RunConfig()
     digest, material = config_hash(cfg)
-    assert set(material["files"]) == {"configs/cartpole.yaml", "configs/arm.yaml", "configs/arm_model.json"}
+    assert set(material["files"]) == {
+        "configs/cartpole.yaml",
+        "configs/cartpole_tight.yaml",
+        "configs/arm.yaml",
+        "configs/arm_model.json",
+        "configs/arm_push.yaml",
+        "configs/arm_push_model.json",
+    }
     elsewhere = tmp_path / "installed" / "configs"
     shutil.copytree(CONFIGS, elsewhere)
     monkeypatch.setattr(matrix, "config_file", lambda sim: elsewhere / PLANTS[sim].config.split("/")[-1])

@@ -1,0 +1,90 @@
+"""The filter an episode runs: the plant's config with the episode's overrides applied to the raw YAML
+before :class:`~filter.SafetyFilter` is built.
+
+- a ``latency`` perturbation makes the filter delay-aware: ``model.delay_steps`` = the perturbation's
+  delay (the design augments the model with the commands in flight, :mod:`filter.design`). The design
+  needs ``barrier.robustness < min(γ, σ)``, and the delay shrinks σ (the arm with 2 steps: σ = 3.1e-4);
+  if the design refuses the config's band it is lowered to :data:`DELAY_ROBUSTNESS`;
+- the ``on_onestep`` filter setting is the one-step filter (``barrier.horizon: 0``), the comparison
+  for the predictive filter;
+- an episode's own ``overrides`` (the blend lab's ``fallback.threshold``) last.
+
+For the sidecar path the overridden YAML is written to the run folder (:func:`write_config`) and served.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from filter import SafetyFilter
+from filter.config import FilterConfig
+from sim.bench.matrix import EpisodeSpec, config_file
+from sim.perturbations import DEFAULTS
+
+__all__ = ["DELAY_ROBUSTNESS", "build_filter", "overrides", "raw_config", "write_config"]
+
+log = logging.getLogger(__name__)
+
+DELAY_ROBUSTNESS = 1e-4
+"""``barrier.robustness`` of a delay-aware filter whose config's band the design refuses (40× the
+arm's rounding bound, below its σ = 3.1e-4 with a 2-step delay)."""
+
+
+def overrides(spec: EpisodeSpec) -> dict[str, Any]:
+    """The dotted config keys the episode changes (module docstring), in the order applied."""
+    out: dict[str, Any] = {}
+    if "latency" in spec.perturbation.split("+"):
+        out["model.delay_steps"] = int(DEFAULTS[spec.sim]["latency"]["steps"])
+    if spec.filter == "on_onestep":
+        out["barrier.horizon"] = 0
+    out.update(dict(spec.overrides))
+    return out
+
+
+def raw_config(sim: str, changes: Mapping[str, Any]) -> dict[str, Any]:
+    """The plant's YAML config as a mapping with ``changes`` (dotted keys) applied and a model file's
+    path made absolute, so that the mapping validates (and serves) from anywhere."""
+    path = config_file(sim)
+    raw = yaml.safe_load(path.read_text())
+    if raw["model"].get("kind") == "file":
+        raw["model"]["path"] = str((path.parent / raw["model"]["path"]).resolve())
+    for key, value in changes.items():
+        *parents, leaf = key.split(".")
+        node = raw
+        for name in parents:
+            node = node.setdefault(name, {})
+        node[leaf] = value
+    return raw
+
+
+def _validated(raw: Mapping[str, Any], sim: str) -> FilterConfig:
+    return FilterConfig.model_validate({**copy.deepcopy(dict(raw)), "source": str(config_file(sim))})
+
+
+def build_filter(spec: EpisodeSpec) -> tuple[SafetyFilter, dict[str, Any]]:
+    """The episode's filter and the raw config it was built from (the plant's config unchanged, as a
+    mapping, when the episode overrides nothing)."""
+    changes = overrides(spec)
+    raw = raw_config(spec.sim, changes)
+    try:
+        return SafetyFilter(_validated(raw, spec.sim)), raw
+    except ValueError:
+        if "model.delay_steps" not in changes:
+            raise
+    band = raw.get("barrier", {}).get("robustness", DELAY_ROBUSTNESS)
+    log.info("%s: barrier.robustness %g refused with a delay, using %g", spec.key, band, DELAY_ROBUSTNESS)
+    raw = raw_config(spec.sim, {**changes, "barrier.robustness": min(band, DELAY_ROBUSTNESS)})
+    return SafetyFilter(_validated(raw, spec.sim)), raw
+
+
+def write_config(raw: Mapping[str, Any], path: Path) -> Path:
+    """Write a raw config (from :func:`build_filter`) as YAML to ``path`` (for the sidecar); returns it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(dict(raw), sort_keys=False))
+    return path
