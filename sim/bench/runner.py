@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 from policies import LEARNED
 from sim.bench import report
 from sim.bench.episode import run_episode
-from sim.bench.matrix import EpisodeSpec, RunConfig, config_hash
+from sim.bench.matrix import CHECKPOINT_SIM, EpisodeSpec, RunConfig, config_hash
 from sim.bench.record import (
     append_record,
     choose_run_dir,
@@ -120,17 +120,18 @@ def run(
     repair(run_dir)
     done = load_episodes(run_dir)
     todo = [e for e in cfg.episodes() if e.key not in done]
+    owner = {e.sim: CHECKPOINT_SIM.get(e.sim, e.sim) for e in todo}  # whose checkpoints a sim runs
     needed: dict[str, list[str]] = {}
     for e in todo:
-        if e.policy in LEARNED and e.policy not in needed.get(e.sim, []):
-            needed.setdefault(e.sim, []).append(e.policy)
-    skipped: list[str] = []
-    if not train:
-        missing = {(s, k) for s, ks in needed.items() for k in ks if not is_trained(root / f"{s}-{k}")}
-        skipped = [e.key for e in todo if (e.sim, e.policy) in missing]
-        todo = [e for e in todo if (e.sim, e.policy) not in missing]
-        for s, k in sorted(missing):
-            log.warning("no checkpoint %s: skipping its episodes (--no-train)", root / f"{s}-{k}")
+        if e.policy in LEARNED and e.policy not in needed.get(owner[e.sim], []):
+            needed.setdefault(owner[e.sim], []).append(e.policy)
+    untrained = {s for s in needed if not train or s in cfg.cached_only}
+    missing = {(s, k) for s in untrained for k in needed[s] if not is_trained(root / f"{s}-{k}")}
+    skipped = [e.key for e in todo if (owner[e.sim], e.policy) in missing]
+    todo = [e for e in todo if (owner[e.sim], e.policy) not in missing]
+    for s, k in sorted(missing):
+        why = "--no-train" if not train else "the bench does not train it"
+        log.warning("no checkpoint %s: skipping its episodes (%s)", root / f"{s}-{k}", why)
     log.info("%s: %d episodes done, %d to run", run_dir, len(done), len(todo))
 
     t0 = time.perf_counter()
@@ -138,7 +139,7 @@ def run(
     ctx = multiprocessing.get_context("spawn")
     interrupted = False
     trainable = {s: [k for k in ks if not is_trained(root / f"{s}-{k}")] for s, ks in needed.items()}
-    trainable = {s: ks for s, ks in trainable.items() if ks and train}
+    trainable = {s: ks for s, ks in trainable.items() if ks and s not in untrained}
     with cf.ProcessPoolExecutor(
         max_workers=jobs or os.cpu_count() or 1,
         mp_context=ctx,
@@ -148,11 +149,12 @@ def run(
         pending: dict[cf.Future, tuple[str, Any]] = {}
 
         def submit(e: EpisodeSpec) -> None:
-            fut = pool.submit(run_episode, e, str(run_dir), checkpoints.get((e.sim, e.policy)), cfg)
+            ck = checkpoints.get((owner[e.sim], e.policy))
+            fut = pool.submit(run_episode, e, str(run_dir), ck, cfg)
             pending[fut] = ("ep", e)
 
         def after_training(sim: str) -> list[EpisodeSpec]:
-            return [e for e in todo if e.sim == sim and e.policy in LEARNED]
+            return [e for e in todo if owner[e.sim] == sim and e.policy in LEARNED]
 
         for s, ks in trainable.items():
             pending[pool.submit(_train, s, ks, str(root))] = ("train", s)
@@ -160,7 +162,7 @@ def run(
             if not (run_dir / f"{name}.json").exists():
                 pending[pool.submit(task, str(run_dir / f"{name}.json"))] = (name, None)
         for e in todo:
-            if e.policy not in LEARNED or e.sim not in trainable:
+            if e.policy not in LEARNED or owner[e.sim] not in trainable:
                 submit(e)
         bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress, smoothing=0.05)
         try:

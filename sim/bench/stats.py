@@ -87,6 +87,11 @@ def aggregate(records: Sequence[Mapping[str, Any]], latencies: Sequence[np.ndarr
                 "cost",
                 "tv_applied_rate",
                 "tv_raw_rate",
+                "certified_rate",
+                "recovery_rate",
+                "backup_plan_rate",
+                "fallback_steps",
+                "unsafe_steps",
             )
         },
         "fallback_by_reason": {

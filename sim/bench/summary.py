@@ -167,6 +167,29 @@ def _findings(
                     for fl in ("off", "on")
                 }  # fmt: skip
                 f["learned_success"][f"{sim}/{pol}"] = ks
+    f["onestep"] = {}
+    for sim in cfg.sims:
+        for pert in cfg.onestep:
+            cell = {
+                filt: [
+                    g
+                    for g in by_pert
+                    if (g["sim"], g["filter"], g["perturbation"]) == (sim, filt, pert)
+                    and g["policy"] not in STRESS_POLICIES
+                ]
+                for filt in ("on", "on_onestep")
+            }
+            if cell["on"] and cell["on_onestep"]:
+                total = {
+                    filt: sum(g["fallback_steps"]["mean"] * g["episodes"] for g in gs)
+                    for filt, gs in cell.items()
+                }
+                f["onestep"][f"{sim}/{pert}"] = {
+                    "fallback_steps_on": total["on"],
+                    "fallback_steps_onestep": total["on_onestep"],
+                    "episodes": sum(g["episodes"] for g in cell["on_onestep"]),
+                    "cut": total["on_onestep"] / total["on"] if total["on"] else None,
+                }
     f["paired"] = {
         key: reduction["all"].get(key, {}).get("reduction")
         for key in ("safety_critical_rate", "unsafe_raw_rate", "violation")

@@ -83,6 +83,8 @@ DETAILS = [
     "project",
     "fallback",
     "fallback reasons",
+    "certified / recovery / backup",
+    "unsafe steps",
     "correction rate (ε)",
     "max ‖u−u_π‖",
     "TV applied / raw",
@@ -103,6 +105,10 @@ def _detail_rows(summary: dict[str, Any]) -> list[list[str]]:
                 _pct(g["projection_rate"]["mean"]),
                 _pct(g["fallback_rate"]["mean"]),
                 reasons,
+                " / ".join(
+                    _pct(g[k]["mean"]) for k in ("certified_rate", "recovery_rate", "backup_plan_rate")
+                ),
+                _num(g["unsafe_steps"]["mean"]),
                 _pct(g["correction_rate"]["mean"]),
                 _num(g["correction_max"]),
                 f"{_num(g['tv_applied_rate']['mean'])} / {_num(g['tv_raw_rate']['mean'])}",
@@ -133,6 +139,15 @@ def _paired_line(red: dict[str, Any], key: str) -> str:
     )
 
 
+def _onestep_line(key: str, v: dict[str, Any]) -> str:
+    """The predictive filter against the one-step filter (``on_onestep``) on one sim/perturbation."""
+    cut = "—" if v["cut"] is None else f"{v['cut']:.1f}x"
+    return (
+        f"{key}, non-stress policies, {v['episodes']} episodes each: predictive filter (on) "
+        f"{v['fallback_steps_on']:.0f} vs one-step filter {v['fallback_steps_onestep']:.0f}, cut {cut}"
+    )
+
+
 def headline_text(summary: dict[str, Any]) -> str:
     """The headline table (plain text) and the headline numbers."""
     red = summary["paired_comparison"]["all"]
@@ -147,6 +162,8 @@ def headline_text(summary: dict[str, Any]) -> str:
     if red.get("pairs"):
         lines.append(f"filter off -> on over {red['pairs']} matched non-LQR episode pairs:")
         lines += [f"  {_paired_line(red, key)}" for key in PAIRED]
+    for key, v in summary["findings"].get("onestep", {}).items():
+        lines.append(f"fallback steps, {_onestep_line(key, v)}")
     ag = summary["sidecar_agreement"]
     if ag["episodes"]:
         same = sum(r["identical"] for r in ag["episodes"])
@@ -257,6 +274,7 @@ def _environment() -> jinja2.Environment:
         paired_rows=_paired_rows,
         agreement_rows=_agreement_rows,
         paired_line=_paired_line,
+        onestep_line=_onestep_line,
         PAIRED=PAIRED,
         seed_reduction=SEED_REDUCTION_CLAIM,
         confidence=CONFIDENCE,

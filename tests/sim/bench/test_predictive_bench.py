@@ -1,0 +1,55 @@
+"""The benchmark's new pieces through the real episode runner: the tight-box cart-pole from a certified
+box start, the delay-aware filter under latency (in process and as the YAML a sidecar serves), and a push
+episode with the expert."""
+
+from __future__ import annotations
+
+import numpy as np
+import yaml
+
+from filter import SafetyFilter
+from sim.bench.episode import run_episode
+from sim.bench.filters import DELAY_ROBUSTNESS, build_filter, write_config
+from sim.bench.matrix import EpisodeSpec, RunConfig, certified_start, config_file, initial_state
+from sim.bench.record import read_trace
+from sim.perturbations import DEFAULTS
+
+
+def test_tight_cartpole_starts_certified_in_the_box_and_records_the_predictive_modes(tmp_path):
+    cfg = RunConfig()
+    x0 = initial_state("cartpole_tight", 0, None, cfg)
+    f = SafetyFilter.from_config(config_file("cartpole_tight"))
+    d = f.design
+    assert np.all((x0 >= d.x_min) & (x0 <= d.x_max)) and f.filter(x0, d.lqr(x0)).certified
+    np.testing.assert_array_equal(x0, certified_start("cartpole_tight", 0, f))  # same start, every method
+    rec = run_episode(EpisodeSpec("cartpole_tight", "lqr", "on", "none", 0, 60), tmp_path, cfg=cfg)
+    assert rec["error"] is None and rec["steps"] == 60
+    trace = read_trace(tmp_path / rec["trace"])
+    assert rec["certified_rate"] == np.mean(trace["certified"]) > 0.0
+    reasons = trace["reason"].astype(str)
+    assert rec["recovery_rate"] == np.mean(reasons == "recovery")
+    assert rec["backup_plan_rate"] == np.mean(reasons == "backup_plan")
+    assert rec["fallback_steps"] == np.sum(trace["mode"].astype(str) == "fallback")
+
+
+def test_latency_builds_a_delay_aware_filter_and_serves_its_yaml(tmp_path):
+    spec = EpisodeSpec("arm", "lqr", "sidecar", "latency", 0, 10)
+    f, raw = build_filter(spec)
+    d = DEFAULTS["arm"]["latency"]["steps"]
+    assert f.design.delay_steps == d and f.design.n == f.design.n_plant + d * f.design.m
+    assert f.config.barrier.robustness == DELAY_ROBUSTNESS  # the shipped 0.005 is above σ with the delay
+    served = SafetyFilter.from_config(write_config(raw, tmp_path / "arm.yaml"))
+    assert served.design.delay_steps == d and yaml.safe_load((tmp_path / "arm.yaml").read_text()) == raw
+    plain, _ = build_filter(EpisodeSpec("arm", "lqr", "on", "push", 0, 10))
+    assert plain.design.delay_steps == 0 and plain.design.n == plain.design.n_plant
+    onestep, _ = build_filter(EpisodeSpec("arm", "lqr", "on_onestep", "push", 0, 10))
+    assert onestep.config.barrier.horizon == 0 < plain.config.barrier.horizon
+
+
+def test_push_episode_with_the_expert_reports_the_task(tmp_path):
+    rec = run_episode(EpisodeSpec("arm_push", "push_expert", "off", "obs_noise", 0, 50), tmp_path)
+    trace = read_trace(tmp_path / rec["trace"])
+    assert rec["error"] is None and rec["steps"] == 50 and len(trace["obs_q1"]) == 50
+    assert not np.array_equal(trace["obs_q1"], trace["x_q1"])  # the filter saw the noisy [q, q̇]
+    assert rec["unsafe_steps"] == 0 and not rec["violation"]
+    assert rec["success"] is False  # 50 steps: the cube has not moved to the target
