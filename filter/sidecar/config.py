@@ -130,8 +130,9 @@ class ServiceConfig(BaseModel):
         default="callback", description="poll: busy-polling receive loop (lower latency, burns one core)"
     )
     low_latency: bool = Field(
-        default=False,
-        description="Zenoh's low-latency unicast transport (QoS off); set it alike on every session",
+        default=True,
+        description="Zenoh's low-latency unicast transport (QoS off; no extra CPU: each put is written by "
+        "the calling thread); set it alike on every session",
     )
     lease: float = Field(
         default=1.0, ge=0.1, le=60, description="Zenoh lease: a hung peer is dropped after it, s"

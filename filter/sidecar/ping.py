@@ -194,7 +194,7 @@ def measure(args: argparse.Namespace) -> dict:
         )
         echo_cfg = with_service(cfg, echo_service)
         echo_args = ["--listen", echo_ep, "--receive", receive, "--log-level", "ERROR"]
-        echo_args += ["--low-latency"] if service.low_latency else []
+        echo_args += ["--low-latency" if service.low_latency else "--no-low-latency"]
         echo_proc = spawn("--echo", args.config, *echo_args, module="filter.sidecar.ping")
         targets["echo"] = Target(echo_cfg, echo_ep, args.mode, timeout, busy_poll=args.robot_busy_poll)
         targets["echo"].wait(args.wait)
@@ -263,9 +263,9 @@ def add_ping_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=["request", "relay"], default="request")
     parser.add_argument(
         "--low-latency",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
         default=None,
-        help="Zenoh's low-latency transport, as the sidecar's (service.low_latency)",
+        help="Zenoh's low-latency transport, as the sidecar's (default: service.low_latency, true)",
     )
     parser.add_argument("--rate", type=float, default=1000.0, help="requests per second, Hz (default 1000)")
     parser.add_argument(

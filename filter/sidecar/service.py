@@ -579,9 +579,9 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--receive", choices=["callback", "poll"], help="receive loop (poll: low latency)")
     parser.add_argument(
         "--low-latency",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
         default=None,
-        help="Zenoh's low-latency transport (set it on the clients too: service.low_latency)",
+        help="Zenoh's low-latency transport (default: service.low_latency, true; alike on the clients)",
     )
     parser.add_argument("--deadline", type=float, help="max command age, s")
     parser.add_argument("--log-level", default="INFO", help="Python logging level (default INFO)")

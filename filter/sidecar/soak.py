@@ -43,7 +43,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", choices=["relay", "request"], default="relay")
     parser.add_argument("--receive", choices=["callback", "poll"], default="callback")
     parser.add_argument(
-        "--low-latency", action="store_true", help="Zenoh's low-latency transport, both sides"
+        "--low-latency",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="Zenoh's low-latency transport, both sides (default: on)",
     )
     parser.add_argument(
         "--robot-busy-poll", action="store_true", help="relay: the robot spins on its channel"
@@ -56,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = with_service(cfg, service_config(cfg).model_copy(update={"low_latency": args.low_latency}))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     serve_args = ["--listen", endpoint, "--receive", args.receive, "--log-level", "ERROR"]
-    proc = spawn(args.config, *serve_args, *(["--low-latency"] if args.low_latency else []))
+    proc = spawn(args.config, *serve_args, "--low-latency" if args.low_latency else "--no-low-latency")
     target = None
     try:
         target = Target(cfg, endpoint, args.mode, timeout=0.1, busy_poll=args.robot_busy_poll)

@@ -72,7 +72,7 @@ def test_low_latency_selects_zenohs_lowlatency_transport_without_qos():
     c = loopback_config(["tcp/127.0.0.1:7447"], low_latency=True)
     assert json.loads(c.get_json("transport/unicast/lowlatency")) is True
     assert json.loads(c.get_json("transport/unicast/qos/enabled")) is False
-    assert ServiceConfig(robot="r").low_latency is False
+    assert ServiceConfig(robot="r").low_latency is True  # the default: no extra CPU, a thread hop less
     with pytest.raises(ValidationError, match="low_latency"):
         ServiceConfig(robot="r", low_latency="fast")
 

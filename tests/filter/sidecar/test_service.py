@@ -52,7 +52,9 @@ def raw_request(client, payload: bytes) -> tuple[bool, bytes]:
 @pytest.mark.parametrize(("receive", "low_latency"), [("callback", False), ("poll", False), ("poll", True)])
 def test_remote_decisions_equal_the_in_process_filter(cfg, receive, low_latency):
     # a 1 s deadline: on a loaded machine a request can be older than 20 ms on arrival (then: LQR, stale)
-    served = start("--receive", receive, "--deadline", "1", *(["--low-latency"] if low_latency else []))
+    served = start(
+        "--receive", receive, "--deadline", "1", "--low-latency" if low_latency else "--no-low-latency"
+    )
     service = service_config(cfg).model_copy(update={"low_latency": low_latency})
     try:
         with SafetyFilterClient(with_service(cfg, service), served.endpoint) as client:
