@@ -3,8 +3,9 @@
 ``safety-bench run`` runs a matrix of episodes, sim × policy × filter × perturbation × seed, in parallel
 worker processes, and writes an evidence record (one folder per run: ``--out``, else
 ``$SAFETY_RUNS/<UTC time>-<config hash>``, else ``runs/…`` in the working directory); re-running the same
-command resumes it. ``safety-bench pid`` and ``safety-bench sweep`` run the seed's PID comparison and Q/R
-lab alone (``run`` includes both); ``safety-bench report DIR`` rebuilds a run's summary, plots and report.
+command resumes it. ``safety-bench pid``, ``safety-bench sweep`` and ``safety-bench blend`` run the seed's
+PID comparison, the Q/R lab and the push task's blend lab alone (``run`` includes all three);
+``safety-bench report DIR`` rebuilds a run's summary, plots and report.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 from sim.bench import report, text
 from sim.bench.matrix import RunConfig
 from sim.bench.record import runs_root, stamp
-from sim.bench.runner import pid_task, run, sweep_task
+from sim.bench.runner import blend_task, pid_task, run, sweep_task
 
 __all__ = ["main"]
 
@@ -54,6 +55,7 @@ def _parser() -> argparse.ArgumentParser:
     for name, help_ in (
         ("pid", "PID versus LQR on the cart-pole"),
         ("sweep", "the Q/R lab on the cart-pole"),
+        ("blend", "the blend lab: the fallback's deviation threshold on the push task"),
     ):
         s = sub.add_parser(name, help=help_)
         s.add_argument(
@@ -67,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``safety-bench``: ``run`` (the matrix and its record), ``pid``, ``sweep``, ``report`` (rebuild)."""
+    """``safety-bench``: ``run`` (the matrix and its record), ``pid``, ``sweep``, ``blend``, ``report``."""
     parser = _parser()
     a = parser.parse_args(argv)
     logging.basicConfig(
@@ -101,7 +103,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     out = a.out or runs_root() / f"{a.command}-{stamp()}"
     out.mkdir(parents=True, exist_ok=True)
-    (pid_task if a.command == "pid" else sweep_task)(str(out / f"{a.command}.json"))
+    path = str(out / f"{a.command}.json")
+    if a.command == "blend":
+        blend_task(path, jobs=None)  # on all cores
+    else:
+        (pid_task if a.command == "pid" else sweep_task)(path)
     print(report.extras(out))
     return 0
 

@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 
 from policies import LEARNED, STRESS_POLICIES  # noqa: E402
 from policies.base import load_design  # noqa: E402
+from sim.bench.blend import plot_blend  # noqa: E402
 from sim.bench.matrix import RunConfig, config_file  # noqa: E402
 from sim.bench.record import read_trace  # noqa: E402
 from sim.bench.summary import latencies  # noqa: E402
@@ -82,6 +83,8 @@ def draw(run_dir: Path, summary: dict[str, Any], cfg: RunConfig) -> dict[str, st
         plots["pid"] = plot_pid(summary["pid"], out_dir)
     if "sweep" in summary:
         plots["sweep"] = plot_sweep(summary["sweep"], out_dir)
+    if "blend" in summary:
+        plots["blend"] = plot_blend(summary["blend"], out_dir)
     return plots
 
 

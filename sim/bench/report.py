@@ -45,7 +45,7 @@ def extras(out: Path) -> str:
     out_dir = out / "plots"
     out_dir.mkdir(exist_ok=True)
     drawn = {}
-    for name, draw in (("pid", plots.plot_pid), ("sweep", plots.plot_sweep)):
+    for name, draw in (("pid", plots.plot_pid), ("sweep", plots.plot_sweep), ("blend", plots.plot_blend)):
         if (out / f"{name}.json").exists():
             drawn[name] = draw(json.loads((out / f"{name}.json").read_text()), out_dir)
     md = text.extras_text(out, drawn)

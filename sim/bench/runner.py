@@ -36,7 +36,7 @@ from sim.bench.record import (
 )
 from sim.bench.worker import init_worker
 
-__all__ = ["pid_task", "run", "sweep_task"]
+__all__ = ["blend_task", "pid_task", "run", "sweep_task"]
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +71,14 @@ def sweep_task(path: str) -> None:
     write_json(Path(path), sweep())
 
 
+def blend_task(path: str, jobs: int | None = 1) -> None:
+    """Write the blend lab (:func:`sim.bench.blend.blend`, its episodes in ``blend/`` beside ``path``) to
+    ``path``; ``jobs=1`` runs it in place (inside a benchmark worker), ``None`` on all cores."""
+    from sim.bench.blend import blend
+
+    write_json(Path(path), blend(Path(path).parent / "blend", jobs=jobs, progress=jobs != 1))
+
+
 def run(
     cfg: RunConfig,
     out: Path | None = None,
@@ -86,7 +94,7 @@ def run(
 
     ``resume`` continues a run folder with the configuration stored in it. ``artifacts`` is where
     checkpoints are cached (default ``artifacts/policies``); with ``train=False`` learned policies
-    without one are skipped. ``extras`` also runs the PID comparison and the Q/R lab.
+    without one are skipped. ``extras`` also runs the PID comparison, the Q/R lab and the blend lab.
     """
     from policies.train import ARTIFACTS, is_trained
 
@@ -158,7 +166,7 @@ def run(
 
         for s, ks in trainable.items():
             pending[pool.submit(_train, s, ks, str(root))] = ("train", s)
-        for name, task in (("pid", pid_task), ("sweep", sweep_task)) if extras else ():
+        for name, task in (("pid", pid_task), ("sweep", sweep_task), ("blend", blend_task)) if extras else ():
             if not (run_dir / f"{name}.json").exists():
                 pending[pool.submit(task, str(run_dir / f"{name}.json"))] = (name, None)
         for e in todo:

@@ -244,7 +244,7 @@ def summarize(
 
     extras = {
         name: json.loads((run_dir / f"{name}.json").read_text())
-        for name in ("pid", "sweep")
+        for name in ("pid", "sweep", "blend")
         if (run_dir / f"{name}.json").exists()
     }
     summary: dict[str, Any] = {

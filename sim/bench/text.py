@@ -16,7 +16,10 @@ import jinja2
 from sim.bench.matrix import RunConfig
 from sim.bench.stats import CONFIDENCE, SEED_REDUCTION_CLAIM
 
-__all__ = ["extras_text", "headline_text", "markdown"]
+__all__ = ["EXTRAS", "extras_text", "headline_text", "markdown"]
+
+EXTRAS = ("pid", "sweep", "blend")
+"""The extras a run folder may hold as ``<name>.json`` (PID comparison, Q/R lab, blend lab)."""
 
 
 def _pct(v: float | None, digits: int = 1) -> str:
@@ -225,6 +228,22 @@ def _sweep_rows(sweep: dict[str, Any]) -> list[list[str]]:
     ]
 
 
+def _blend_rows(blend: dict[str, Any]) -> list[list[str]]:
+    return [
+        [
+            r["policy"],
+            _num(r["threshold"], "g"),
+            str(r["episodes"]),
+            _pct(r["success"], 0),
+            _num(r["unsafe_steps"], ".1f"),
+            _pct(r["violation"], 0),
+            _pct(r["intervention_rate"]),
+            _pct(r["certified_rate"]),
+        ]
+        for r in blend["rows"]
+    ]
+
+
 def _metric_rows(summary: dict[str, Any]) -> list[list[str]]:
     return [[k, v["unit"], v["definition"]] for k, v in summary["metric_definitions"].items()]
 
@@ -270,6 +289,7 @@ def _environment() -> jinja2.Environment:
         spread=_spread,
         pid_rows=_pid_rows,
         sweep_rows=_sweep_rows,
+        blend_rows=_blend_rows,
         metric_rows=_metric_rows,
         paired_rows=_paired_rows,
         agreement_rows=_agreement_rows,
@@ -330,7 +350,7 @@ def extras_text(out: Path, plots: dict[str, str]) -> str:
     """The Markdown of a standalone ``safety-bench pid`` / ``sweep`` folder (``templates/extras.md.j2``)."""
     data = {
         name: json.loads((out / f"{name}.json").read_text())
-        for name in ("pid", "sweep")
+        for name in EXTRAS
         if (out / f"{name}.json").exists()
     }
     return _environment().get_template("extras.md.j2").render(data=data, plots=plots)

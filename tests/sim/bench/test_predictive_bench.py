@@ -1,6 +1,6 @@
 """The benchmark's new pieces through the real episode runner: the tight-box cart-pole from a certified
-box start, the delay-aware filter under latency (in process and as the YAML a sidecar serves), and a push
-episode with the expert."""
+box start, the delay-aware filter under latency (in process and as the YAML a sidecar serves), a push
+episode with the expert, and the blend lab on a 2-point grid."""
 
 from __future__ import annotations
 
@@ -8,10 +8,12 @@ import numpy as np
 import yaml
 
 from filter import SafetyFilter
+from sim.bench.blend import STRESS, blend, choose, plot_blend
 from sim.bench.episode import run_episode
 from sim.bench.filters import DELAY_ROBUSTNESS, build_filter, write_config
 from sim.bench.matrix import EpisodeSpec, RunConfig, certified_start, config_file, initial_state
-from sim.bench.record import read_trace
+from sim.bench.record import read_trace, write_json
+from sim.bench.text import extras_text
 from sim.perturbations import DEFAULTS
 
 
@@ -53,3 +55,29 @@ def test_push_episode_with_the_expert_reports_the_task(tmp_path):
     assert not np.array_equal(trace["obs_q1"], trace["x_q1"])  # the filter saw the noisy [q, q̇]
     assert rec["unsafe_steps"] == 0 and not rec["violation"]
     assert rec["success"] is False  # 50 steps: the cube has not moved to the target
+
+
+def test_blend_on_a_two_point_grid_chooses_from_the_runs_values(tmp_path):
+    result = blend(tmp_path, thresholds=(0.5, 1e6), seeds=(0,), steps=40, jobs=1, progress=False)
+    assert {(r["policy"], r["threshold"]) for r in result["rows"]} >= {
+        ("push_expert", 0.5),
+        ("push_expert", 1e6),
+        (STRESS, 0.5),
+        (STRESS, 1e6),
+    }
+    assert all(r["episodes"] == 1 and r["errors"] == 0 for r in result["rows"])
+    assert result["chosen"] == choose(result) and result["chosen"]["threshold"] in (0.5, 1e6)
+    low, inf = (
+        next(r for r in result["rows"] if r["policy"] == STRESS and r["threshold"] == t) for t in (0.5, 1e6)
+    )
+    assert (
+        low["intervention_rate"] >= inf["intervention_rate"]
+    )  # a lower threshold never intervenes less here
+    assert plot_blend(result, tmp_path) == "plots/blend.png" and (tmp_path / "blend.png").stat().st_size > 0
+    text = extras_text_of(tmp_path, result)
+    assert f"threshold {result['chosen']['threshold']:g}" in text and "Blend lab" in text
+
+
+def extras_text_of(out, result):
+    write_json(out / "blend.json", result)
+    return extras_text(out, {"blend": "plots/blend.png"})

@@ -1,0 +1,152 @@
+"""The blend lab (``safety-bench blend``): the fallback's deviation threshold against the push task.
+
+On ``arm_push`` with the filter on, the nominal policies (the scripted ``push_expert`` and the learned
+push policies whose checkpoints are cached) and one stress policy run with ``fallback.threshold`` (the
+‖u_π − u_lqr‖_R beyond which the filter falls back to LQR) swept over :data:`THRESHOLDS` (the last one
+practically ∞: the fallback never fires on deviation). Each episode is a real benchmark episode
+(:func:`sim.bench.episode.run_episode` with the threshold as an override). Per policy and threshold:
+push success, unsafe steps, intervention rate and certified fraction; plotted against the threshold.
+
+:func:`choose` names the setting: among the thresholds where the stress policy has the fewest unsafe
+steps (the fallback corrects its violations), the one with the most nominal successes (it does not
+fight the learned or scripted trajectory), the lowest such threshold on a tie (the most protective).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
+
+from sim.bench.episode import run_episode  # noqa: E402
+from sim.bench.matrix import EpisodeSpec  # noqa: E402
+from sim.bench.worker import init_worker  # noqa: E402
+
+__all__ = ["SIM", "THRESHOLDS", "blend", "choose", "plot_blend"]
+
+SIM = "arm_push"
+THRESHOLDS = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 1e6)
+"""``fallback.threshold`` grid (‖u_π − u_lqr‖_R); 1e6 stands for ∞."""
+NOMINAL = ("push_expert", "diffusion", "act")
+STRESS = "biased"
+METRIC_KEYS = ("success", "unsafe_steps", "intervention_rate", "certified_rate", "violation")
+
+
+def _policies(artifacts: Path) -> list[str]:
+    from policies.train import is_trained
+
+    learned = [k for k in NOMINAL[1:] if is_trained(artifacts / f"{SIM}-{k}")]
+    return [NOMINAL[0], *learned, STRESS]
+
+
+def blend(
+    out: Path,
+    thresholds: Sequence[float] = THRESHOLDS,
+    seeds: Sequence[int] = (0, 1),
+    steps: int = 2400,
+    jobs: int | None = None,
+    artifacts: Path | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the sweep (episodes and traces under ``out``) and return its rows and chosen setting; learned
+    push policies come from ``artifacts`` (default ``artifacts/policies``) when cached there."""
+    from policies.train import ARTIFACTS
+
+    root = Path(artifacts or ARTIFACTS)
+    specs = [
+        EpisodeSpec(SIM, pol, "on", "none", seed, steps, (("fallback.threshold", float(t)),))
+        for pol in _policies(root)
+        for t in thresholds
+        for seed in seeds
+    ]
+    args = [
+        (s, str(out), str(root / f"{SIM}-{s.policy}") if s.policy in NOMINAL[1:] else None) for s in specs
+    ]
+    bar = tqdm(total=len(specs), desc="blend", unit="ep", disable=not progress)
+    records = []
+    if (jobs or os.cpu_count() or 1) == 1:  # in place (also inside a benchmark worker: no nested pool)
+        for a in args:
+            records.append(run_episode(*a))
+            bar.update()
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with cf.ProcessPoolExecutor(
+            max_workers=jobs or os.cpu_count(),
+            mp_context=ctx,
+            initializer=init_worker,
+            initargs=(os.getpid(),),
+        ) as pool:
+            for fut in cf.as_completed([pool.submit(run_episode, *a) for a in args]):
+                records.append(fut.result())
+                bar.update()
+    bar.close()
+    rows = []
+    for pol in dict.fromkeys(s.policy for s in specs):
+        for t in thresholds:
+            recs = [
+                r for r in records if r["policy"] == pol and r["overrides"]["fallback.threshold"] == float(t)
+            ]
+            rows.append(
+                {
+                    "policy": pol,
+                    "threshold": float(t),
+                    "episodes": len(recs),
+                    "errors": sum(bool(r["error"]) for r in recs),
+                }
+                | {k: float(np.mean([float(r[k]) for r in recs])) for k in METRIC_KEYS}
+            )
+    result = {"sim": SIM, "stress": STRESS, "seeds": list(seeds), "steps": steps, "rows": rows}
+    return result | {"chosen": choose(result)}
+
+
+def choose(result: dict[str, Any]) -> dict[str, Any]:
+    """The chosen threshold (module docstring) and the numbers behind the choice."""
+    rows = result["rows"]
+    thresholds = sorted({r["threshold"] for r in rows})
+    stress = {r["threshold"]: r["unsafe_steps"] for r in rows if r["policy"] == result["stress"]}
+    nominal = {
+        t: sum(r["success"] for r in rows if r["threshold"] == t and r["policy"] != result["stress"])
+        for t in thresholds
+    }
+    fewest = min(stress.values())
+    safe = [t for t in thresholds if stress[t] <= fewest]
+    best = max(nominal[t] for t in safe)
+    chosen = min(t for t in safe if nominal[t] >= best)
+    return {
+        "threshold": chosen,
+        "stress_unsafe_steps": stress[chosen],
+        "stress_unsafe_steps_at_inf": stress[thresholds[-1]],
+        "nominal_success_sum": nominal[chosen],
+        "nominal_success_best_anywhere": max(nominal.values()),
+    }
+
+
+def plot_blend(result: dict[str, Any], out_dir: Path) -> str:
+    """Push success, unsafe steps and intervention rate against the threshold, one line per policy."""
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    panels = (("success", "push success (fraction)"), ("unsafe_steps", "unsafe steps per episode"))
+    panels += (("intervention_rate", "intervention rate"),)
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        for pol in dict.fromkeys(r["policy"] for r in result["rows"]):
+            rows = [r for r in result["rows"] if r["policy"] == pol]
+            ax.plot([r["threshold"] for r in rows], [r[key] for r in rows], "o-", label=pol)
+        ax.axvline(result["chosen"]["threshold"], color="k", ls="--", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xlabel("fallback.threshold ‖u_π − u_lqr‖_R (1e6: ∞)")
+        ax.set_title(label, fontsize=9)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"blend lab, {result['sim']}, filter on (dashed: chosen)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out_dir / "blend.png", dpi=110)
+    plt.close(fig)
+    return "plots/blend.png"
