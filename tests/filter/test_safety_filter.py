@@ -189,6 +189,7 @@ def check_projections_are_kkt_points(seed: int, n: int, m: int) -> None:
     f = random_plant(seed, n, m)
     rng = np.random.default_rng(seed)
     d = f.design
+    projected = 0
     for _ in range(20):
         x = start_inside(f, rng, depth=0.98)
         u_pi = d.u_goal + rng.normal(scale=3.0, size=m) * (d.u_max - d.u_min)
@@ -196,6 +197,8 @@ def check_projections_are_kkt_points(seed: int, n: int, m: int) -> None:
         if dec.mode is Mode.PROJECT:
             assert dec.barrier_next >= (1 - f.config.barrier.gamma) * dec.barrier - 1e-9
             assert kkt_residual(f, x, u_pi, dec.command) < 1e-3
+            projected += 1
+    assert projected > 0  # commands three input ranges wide near the boundary of S get projected
 
 
 # Derandomized so that CI is deterministic; the plants random exploration found hard are pinned below.
@@ -347,11 +350,14 @@ def test_robustness_band_holds_on_the_model():
     assert delta > 0
     rng = np.random.default_rng(11)
     x = start_inside(f, rng)
+    checked = 0
     for k in range(1500):
         dec = f.filter(x, adversarial_command(f, x, "grow", k, rng))
         if dec.mode is not Mode.FALLBACK:
             assert dec.barrier_next >= (1 - gamma) * dec.barrier + delta * c - 1e-9
+            checked += 1
         x = f.design.step(x, dec.command)
+    assert checked > 1000
 
 
 def test_shipped_configs_load():
@@ -424,7 +430,7 @@ def test_fallback_respects_the_rate_limit_wherever_the_barrier_allows():
     d, gamma, delta = f.design, f.config.barrier.gamma, f.config.barrier.robustness
     rng = np.random.default_rng(3)
     limited = active = 0
-    for episode in range(20):
+    for _ in range(20):
         f.reset()
         z = rng.normal(size=4)
         x = d.x_goal + z / np.sqrt(z @ d.P @ z) * np.sqrt(d.level.c) * 0.9
