@@ -61,12 +61,17 @@ def _spreads() -> dict[str, tuple[float, ...]]:
     return {"cartpole": cartpole, "cartpole_tight": cartpole, "arm": arm, "arm_push": arm}
 
 
-def _policies(*arm: str) -> dict[str, tuple[str, ...]]:
+_FEW_STRESS = ("noisy", "biased", "adversarial", "nan")
+"""The stress policies of the new plants in the reduced matrix (their episodes cost 2-4× the others': the
+predictive filter plans outside S); ``--full`` runs all of them."""
+
+
+def _policies(*arm: str, stress: tuple[str, ...] = _FEW_STRESS) -> dict[str, tuple[str, ...]]:
     return {
         "cartpole": ("act", "mlp", "lqr", "pid", *_STRESS),
-        "cartpole_tight": ("act", "mlp", "lqr", *_STRESS),
+        "cartpole_tight": ("act", "mlp", "lqr", *stress),
         "arm": (*arm, "mlp", "lqr", *_STRESS),
-        "arm_push": ("push_expert", "diffusion", "act", *_STRESS),
+        "arm_push": ("push_expert", "diffusion", "act", *stress),
     }
 
 
@@ -89,7 +94,7 @@ class RunConfig:
     perturbations: tuple[str, ...] = PERTURBATION_PANEL
     seeds: tuple[int, ...] = (0, 1)
     steps: dict[str, int] = field(
-        default_factory=lambda: {"cartpole": 1200, "cartpole_tight": 1200, "arm": 600, "arm_push": 2400}
+        default_factory=lambda: {"cartpole": 1200, "cartpole_tight": 600, "arm": 600, "arm_push": 2400}
     )
     sidecar: tuple[tuple[str, str, str, int], ...] = (
         ("cartpole", "lqr", "none", 0),
@@ -114,7 +119,7 @@ class RunConfig:
     def full_matrix(cls) -> RunConfig:
         """``--full``: ACT on both plants, 10 seeds, 10 s cart-pole and 5 s arm episodes."""
         return cls(
-            policies=_policies("act"),
+            policies=_policies("act", stress=_STRESS),
             seeds=tuple(range(10)),
             steps={"cartpole": 2400, "cartpole_tight": 2400, "arm": 1200, "arm_push": 2400},
             sidecar=tuple(

@@ -20,6 +20,9 @@ __all__ = ["EXTRAS", "extras_text", "headline_text", "markdown"]
 
 EXTRAS = ("pid", "sweep", "blend")
 """The extras a run folder may hold as ``<name>.json`` (PID comparison, Q/R lab, blend lab)."""
+ONESTEP_TARGET = 5.0
+"""Issue 14's target: the predictive filter cuts the steps spent in fallback after a push ≥ 5× against the
+one-step filter."""
 
 
 def _pct(v: float | None, digits: int = 1) -> str:
@@ -295,6 +298,7 @@ def _environment() -> jinja2.Environment:
         agreement_rows=_agreement_rows,
         paired_line=_paired_line,
         onestep_line=_onestep_line,
+        onestep_target=ONESTEP_TARGET,
         PAIRED=PAIRED,
         seed_reduction=SEED_REDUCTION_CLAIM,
         confidence=CONFIDENCE,

@@ -44,6 +44,11 @@ def _rec(**kw):
         cost=1.0,
         tv_applied_rate=0.0,
         tv_raw_rate=0.0,
+        certified_rate=1.0,
+        recovery_rate=0.0,
+        backup_plan_rate=0.0,
+        fallback_steps=0,
+        unsafe_steps=0,
         fallback_by_reason={},
         safety_critical_steps=0,
         correction_max=0.0,
@@ -77,7 +82,12 @@ def test_aggregate_counts_and_pools():
         _rec(violation=True, success=False, intervention_rate=0.2, failure_labels=["state"]),
         _rec(intervention_rate=0.4, fallback_by_reason={"deviation": 0.1}, min_h=-0.5),
     ]
+    recs[1] |= {"certified_rate": 0.5, "recovery_rate": 0.3, "fallback_steps": 4, "unsafe_steps": 2}
     g = aggregate(recs, [np.array([1.0, 2.0]), np.array([3.0, 4.0, 5.0])])
+    assert g["certified_rate"]["mean"] == pytest.approx(0.75) and g["recovery_rate"]["mean"] == pytest.approx(
+        0.15
+    )
+    assert g["fallback_steps"]["mean"] == 2.0 and g["unsafe_steps"]["mean"] == 1.0
     assert g["episodes"] == 2 and g["steps"] == 20
     assert g["violation"]["k"] == 1 and g["violation"]["rate"] == 0.5 and g["success"]["k"] == 1
     assert g["intervention_rate"]["mean"] == pytest.approx(0.3)
