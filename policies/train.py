@@ -77,15 +77,9 @@ class TrainSettings:
     chunk_size: int | None = None  # ACT: actions predicted per plan (None: 10)
 
 
-#: Push demos: white noise at 240 Hz averages out before the arm drifts, and learners fail by drifting
-#: sideways off the push line (biased torques), so the push noise is correlated (ρ = 0.95 per period,
-#: ~80 ms) at 0.3 of the plant's σ, about twice its low-frequency amplitude.
-_PUSH_DEMOS: dict[str, Any] = {
-    "episodes": 30,
-    "episode_steps": 2400,
-    "sigma": tuple(0.3 * s for s in PLANTS["arm_push"].sigma),
-    "noise_correlation": 0.95,
-}
+#: Push demos: whole episodes, white DART noise at the plant's σ. (Correlated noise, ρ = 0.95 at 0.3 σ,
+#: drifts the arm sideways as a biased learner does, but the MLP trained on it pushed 3/20 against 11/20.)
+_PUSH_DEMOS: dict[str, Any] = {"episodes": 80, "episode_steps": 2400}
 
 _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("cartpole", "act"): {},
@@ -97,8 +91,8 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("arm", "diffusion"): {"episodes": 20, "episode_steps": 480},
     ("arm", "mlp"): {"episodes": 20, "episode_steps": 480, "steps": 4000, "batch_size": 256},
     # The push: whole 10 s episodes (approach, push, return, settle), the same fast wrist as the arm.
-    ("arm_push", "act"): {**_PUSH_DEMOS, "steps": 8000, "n_action_steps": 1, "chunk_size": 1},
-    ("arm_push", "diffusion"): {**_PUSH_DEMOS, "steps": 5000, "n_action_steps": 4},
+    ("arm_push", "act"): {**_PUSH_DEMOS, "steps": 12000, "n_action_steps": 1, "chunk_size": 1},
+    ("arm_push", "diffusion"): {**_PUSH_DEMOS, "steps": 6000, "n_action_steps": 4},
     ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
 }
 
@@ -156,9 +150,11 @@ def _lerobot_config(
             noise_scheduler_type="DDIM",
             num_train_timesteps=100,
             num_inference_steps=10,
-            # The sampler clips every denoising step to [-1, 1] (clip_sample): the action must be
-            # normalized into that range (MIN_MAX, LeRobot's default), or MEAN_STD clips it at ±1 std.
-            normalization_mapping={**nm, "ACTION": NormalizationMode.MIN_MAX},
+            # The sampler clips every denoising step to ±clip_sample_range (default 1: MEAN_STD actions
+            # would be clipped at ±1 std). MIN_MAX fits [-1, 1] but the push's rare transients stretch the
+            # range to ~10 std (joint 1: ±27 N·m, std 2.5 N·m): MEAN_STD, clipped at 5 std, resolves more.
+            normalization_mapping=nm,
+            clip_sample_range=5.0,
             **common,
         )
     raise ValueError(f"unknown LeRobot policy {policy!r}")

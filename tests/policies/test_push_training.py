@@ -18,14 +18,12 @@ from policies import load_policy, make_policy
 from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames, make_env
 from policies.push_expert import OBS_NAMES, OBS_SIZE, OBS_UNITS, PushExpert
 from policies.rollout import evaluate
-from policies.train import default_settings, probe, train
+from policies.train import probe, train
 from tests.conftest import CONFIGS, ROOT
 
 CONFIG = CONFIGS / "arm_push.yaml"
-NOISE = default_settings("arm_push", "act")  # the push's DART noise: correlated, 0.3 of the plant's σ
-SPEC = DemoSpec(
-    sim="arm_push", episodes=2, steps=100, sigma=NOISE.sigma, seed=5, correlation=NOISE.noise_correlation
-)
+# Correlated DART noise (white is ρ = 0, the same generator draws): the AR(1) path is the one checked.
+SPEC = DemoSpec("arm_push", episodes=2, steps=100, sigma=PLANTS["arm_push"].sigma, seed=5, correlation=0.9)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -35,7 +33,7 @@ def _one_thread():
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    """Two 100-step DART episodes of the push expert, the training's noise (shared by this module)."""
+    """Two 100-step DART episodes of the push expert (shared by the tests of this module)."""
     return collect_demos(SPEC, tmp_path_factory.mktemp("push") / "demos", progress=False)
 
 
@@ -59,7 +57,7 @@ def test_push_demos_are_a_lerobot_dataset_of_dart_expert_labels(demos):
     labels = np.array([expert.act(x) for x in frames["state"]])
     np.testing.assert_allclose(frames["action"], labels, rtol=1e-4, atol=1e-3)
     # The executed torque is the label plus σ z, z the AR(1) noise of the spec's seeded generator.
-    assert 0.9 <= SPEC.correlation < 1.0
+    assert SPEC.correlation > 0
     rng, rho = np.random.default_rng(SPEC.seed), SPEC.correlation
     z = []
     for _ in range(SPEC.episodes):
@@ -83,17 +81,21 @@ def test_push_demos_are_a_lerobot_dataset_of_dart_expert_labels(demos):
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["act", "diffusion"])
 def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
+    recorded = (demos.root / "meta" / "info.json").stat().st_mtime_ns
     out = train(
         "arm_push",
         kind,
         tmp_path / kind,
         dataset=demos.root,
         steps=5,
-        episodes=2,
-        episode_steps=100,
-        seed=5,
+        episodes=SPEC.episodes,
+        episode_steps=SPEC.steps,
+        sigma=SPEC.sigma,
+        noise_correlation=SPEC.correlation,
+        seed=SPEC.seed,
         progress=False,
     )
+    assert (demos.root / "meta" / "info.json").stat().st_mtime_ns == recorded  # the same demos: reused
     names = {p.name for p in out.iterdir()}
     assert {
         "config.json",
