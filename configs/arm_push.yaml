@@ -47,8 +47,9 @@ barrier:
   gamma: 0.05                     # h(x+) >= (1 - gamma) h(x): h may shrink 5 % per step (time constant ~80 ms)
   margin: 0.95                    # fraction of the largest admissible level
   robustness: 0.005               # delta: h(x+) >= (1 - gamma) h(x) + delta c, a band for one-step model error
-  horizon: 25                     # predictive filter: 25 planned inputs, each after the first held 4 periods
-  hold: 4                         # (0.40 s); certifies 87.5 % of a box around q* holding the expert's push (S: 0 %)
+  # horizon: 0 (the one-step filter). Measured: 25 inputs × hold 4 certify 87.5 % of a box around q* holding
+  # the expert's unfiltered push (safety-filter coverage, 40 samples; S: 0 %), but along that push the
+  # predictive decisions cost p50 125 ms / p99 231 ms (recovery QP), far beyond the 4.2 ms period.
 fallback:
   threshold: 3.0                  # ||u_pi - u_lqr||_R: e.g. 30 % of one joint's torque limit
   hysteresis: 10                  # steps (about 42 ms)
