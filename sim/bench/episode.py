@@ -124,11 +124,12 @@ def run_episode(
         policy = _policy(spec, design, checkpoint)
         policy.reset(seed=spec.seed)
         served = spec.filter == "sidecar"
-        served_config = (
-            write_config(raw, Path(run_dir) / "configs" / spec.trace_name.replace(".parquet", ".yaml"))
-            if served and overrides(spec)
-            else config
-        )
+        served_config = config
+        if served and (overrides(spec) or "service" not in raw):
+            raw.setdefault("service", {"robot": spec.sim})  # the push task's config has no service block
+            served_config = write_config(
+                raw, Path(run_dir) / "configs" / spec.trace_name.replace(".parquet", ".yaml")
+            )
         on_state = plant.observation is None or spec.policy in _STATE_POLICIES
         with (
             SidecarProcess(served_config, "--log-level", "WARNING")

@@ -55,7 +55,8 @@ def test_tiny_record_has_every_field_and_its_metrics_match_the_traces(tiny_run):
     run_dir, summary, _ = tiny_run
     assert SUMMARY_FIELDS <= summary.keys() and summary["complete"]
     expected = {e.key for e in TINY.episodes()}
-    assert {r["key"] for r in summary["episodes"]} == expected and len(summary["episodes"]) == 25
+    # 24 + 1 sidecar + 3 one-step filter episodes under push (non-stress: cart-pole MLP, LQR; arm LQR)
+    assert {r["key"] for r in summary["episodes"]} == expected and len(summary["episodes"]) == 28
     assert (run_dir / "report.md").read_text().startswith("# Intervention-rate benchmark")
     for name in ("rates_cartpole", "rates_arm", "latency", "trajectory"):
         assert (run_dir / "plots" / f"{name}.png").stat().st_size > 1000
