@@ -147,7 +147,10 @@ def _paired_line(red: dict[str, Any], key: str) -> str:
 
 def _onestep_line(key: str, v: dict[str, Any]) -> str:
     """The predictive filter against the one-step filter (``on_onestep``) on one sim/perturbation."""
-    cut = "—" if v["cut"] is None else f"{v['cut']:.1f}x"
+    if v["cut"] is not None:
+        cut = f"{v['cut']:.1f}x"
+    else:  # no fallback step with the predictive filter
+        cut = "all removed" if v["fallback_steps_onestep"] else "none either way"
     return (
         f"{key}, non-stress policies, {v['episodes']} episodes each: predictive filter (on) "
         f"{v['fallback_steps_on']:.0f} vs one-step filter {v['fallback_steps_onestep']:.0f}, cut {cut}"
