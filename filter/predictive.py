@@ -59,10 +59,11 @@ cart-pole box certified; with it 52 %, as a conic solver's estimate of the same 
 (exact ℓ1 penalty) and steer toward S. Its first input is applied only if its predicted total
 violation (:func:`violation`) is no larger than that of the saturated-LQR rollout; else saturated
 LQR. Once any rollout verifies, it becomes the backup plan. Planning from scratch costs milliseconds
-(the LP and the QP), so without a verified plan it is tried again only every ``replan_period`` steps;
-in between, recovery shifts its last plan (and compares it with saturated LQR again) and checks
-whether saturated LQR's rollout verifies (microseconds), so that a state beyond the actuators'
-authority does not cost a solve every period.
+(the LP and the QP), so it runs at most once every ``replan_period`` steps, whether it succeeded or
+not; in between, a step without a verified backup is a recovery step that shifts its last plan (and
+compares it with saturated LQR again) and checks whether saturated LQR's rollout verifies
+(microseconds), so that neither a state beyond the actuators' authority nor a model whose backups keep
+failing on the plant costs a solve every period.
 """
 
 from __future__ import annotations
@@ -345,8 +346,9 @@ class PredictiveFilter:
         self._lqr_plan = np.zeros((T, m))
         self._xs_lqr = np.zeros((T + 1, n))
         self._qp_tightening, self._shrink, self._relin = qp_tightening, terminal_shrink, relinearizations
-        # without a verified plan, the LP and the QP are tried again only every replan_period steps (their
-        # cost is milliseconds): in between, recovery shifts its last plan and checks LQR's rollout (µs)
+        # planning from scratch (the LP, then the QP: milliseconds) runs at most once every replan_period
+        # steps, so a decision's cost stays bounded on average also where the model's backups keep failing
+        # on the plant: in between, recovery shifts its last plan and checks LQR's rollout (µs)
         self._replan_period, self._wait = replan_period, 0
         self._recovery_plan: np.ndarray | None = None
         self._xs_rec = np.zeros((T + 1, n))
@@ -422,7 +424,7 @@ class PredictiveFilter:
             return False
         ok = self._plan_lp(e, du_target) or self._plan_qp(e, du_target)
         self.has_plan = ok
-        self._wait = 0 if ok else self._replan_period - 1
+        self._wait = self._replan_period - 1  # at most one plan from scratch per replan_period steps
         return ok
 
     def _plan_lp(self, e: np.ndarray, du_target: np.ndarray) -> bool:
