@@ -51,6 +51,7 @@ from .config import ServiceConfig, configure, service_config
 from .keys import Keys
 from .session import loopback_config, open_session, session_config
 from .wire import (
+    FLAG_CERTIFIED,
     FLAG_RESET,
     VERSION,
     ErrorCode,
@@ -353,7 +354,8 @@ class SidecarCore:
         try:
             record = f.decide(msg.state, command, reason)
             status = f.status(int(record[R_CODE]))
-            return encode_record(msg.stamp, record, status, (time.perf_counter_ns() - t0) / 1e3, error)
+            flags = FLAG_CERTIFIED if f.certified else 0
+            return encode_record(msg.stamp, record, status, (time.perf_counter_ns() - t0) / 1e3, error, flags)
         except Exception:  # a bug in the filter must not stop the service; nothing is applied
             log.exception("the filter raised; no command issued")
             self._raise("internal", "the filter raised an exception; see the sidecar log")

@@ -24,8 +24,8 @@ LQR command and ``status_len`` bytes of ASCII solver status.
 - ``seq``, ``t_ns``, ``sender`` echo the request (request/reply) or the state sample (relay), and
   ``digest`` is :func:`digest` of that whole message (the first 8 bytes of BLAKE2b, as a little-endian
   u64): a client applies a reply only if it answers the exact bytes it sent.
-- ``flags``: bit 0 (:data:`FLAG_CERTIFIED`) is reserved for ``Decision.certified`` (sent 0 until the core
-  has it); other bits reserved, 0.
+- ``flags``: bit 0 (:data:`FLAG_CERTIFIED`) is ``Decision.certified`` (the applied command carries a
+  verified certificate on the model); other bits reserved, 0.
 - ``error``: 0, or the :class:`ErrorCode` of a refused input when the reply is the safe fallback for it
   (a non-finite or wrongly sized state: ``u*`` with ``bad_state``; a bad command: LQR with
   ``bad_command``).
@@ -77,7 +77,7 @@ _F64 = np.dtype("<f8")
 _NONE = np.empty(0)
 _U64_MAX = 2**64 - 1
 FLAG_RESET = 1  # request / state flags: episode start, reset the filter memory before deciding
-FLAG_CERTIFIED = 1  # reply flags: reserved for Decision.certified (0 until the core provides it)
+FLAG_CERTIFIED = 1  # reply flags: Decision.certified (the applied command carries a verified certificate)
 
 
 class Kind(IntEnum):
@@ -220,28 +220,30 @@ def encode_reply(stamp: bytes, d: Decision, error: int = 0) -> bytes:
     u, u_lqr = _f64(d.command, "command"), _f64(d.lqr_command, "LQR command")
     head = (MODE_CODES[d.mode], d.reason.code, 0, d.solver_iterations, d.barrier, d.barrier_next)
     record = np.concatenate([head, (d.raw_barrier_next, d.correction), u, u_lqr])
-    return encode_record(stamp, record, d.solver_status, d.solve_time_us, error)
+    flags = FLAG_CERTIFIED if d.certified else 0
+    return encode_record(stamp, record, d.solver_status, d.solve_time_us, error, flags)
 
 
 def encode_record(
-    stamp: bytes, record: np.ndarray, status: str, solve_time_us: float, error: int = 0
+    stamp: bytes, record: np.ndarray, status: str, solve_time_us: float, error: int = 0, flags: int = 0
 ) -> bytes:
     """The reply carrying a decision record (:mod:`filter.decision`, as written by
-    :meth:`filter.safety_filter.SafetyFilter.decide`) and its solver ``status``; ``stamp`` as in
-    :func:`encode_reply`."""
+    :meth:`filter.safety_filter.SafetyFilter.decide`), its solver ``status`` and reply ``flags``
+    (:data:`FLAG_CERTIFIED`); ``stamp`` as in :func:`encode_reply`."""
     m = (record.shape[0] - RECORD_SIZE) // 2
-    return _reply_bytes(stamp, record, m, _ascii(status), float(solve_time_us), error).tobytes()
+    return _reply_bytes(stamp, record, m, _ascii(status), float(solve_time_us), error, flags).tobytes()
 
 
 @njit(cache=True)
-def _reply_bytes(stamp, record, m, status, solve_time_us, error):
+def _reply_bytes(stamp, record, m, status, solve_time_us, error, flags):
     out = np.zeros(REPLY_HEADER_SIZE + 16 * m + len(status), np.uint8)
     out[0], out[1] = VERSION, _KIND_REPLY
     out[2], out[3] = int(record[R_MODE]), int(record[R_REASON])
     _put(out, 4, m, 2)
     _put(out, 6, len(status), 2)
     _put(out, 8, min(int(record[R_ITERS]), 0xFFFFFFFF), 4)
-    _put(out, 14, error, 2)  # flags (bytes 12:14) stay 0: FLAG_CERTIFIED is reserved
+    _put(out, 12, flags, 2)
+    _put(out, 14, error, 2)
     for i in range(32):
         out[16 + i] = stamp[i]
     values = np.empty(5 + 2 * m)
@@ -399,6 +401,7 @@ def _reply_of(fields: tuple, m: int) -> Reply:
         fields[-1].decode("ascii"),
         fields[6],
         fields[_REPLY_VALUES + 4],
+        bool(fields[7] & FLAG_CERTIFIED),
     )
     return Reply(*fields[9:13], fields[7], fields[8], decision)
 

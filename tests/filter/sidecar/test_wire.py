@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from filter import SafetyFilter
 from filter.sidecar.keys import Keys
 from filter.sidecar.wire import (
+    FLAG_CERTIFIED,
     FLAG_RESET,
     HEADER_SIZE,
     MODES,
@@ -74,8 +75,10 @@ def test_request_layout_is_little_endian_and_documented():
 
 def test_a_reply_is_bound_to_the_message_it_answers(safety_filter):
     buf = encode_request(3, 4, [0.0] * 4, [0.0], sender=5)
-    reply = decode_reply(encode_reply(reply_stamp(buf), safety_filter.filter([0.0] * 4, [0.0])), M)
-    assert (reply.seq, reply.t_ns, reply.sender, reply.flags, reply.error) == (3, 4, 5, 0, 0)
+    d = safety_filter.filter([0.0] * 4, [0.0])
+    reply = decode_reply(encode_reply(reply_stamp(buf), d), M)
+    assert (reply.seq, reply.t_ns, reply.sender, reply.flags, reply.error) == (3, 4, 5, FLAG_CERTIFIED, 0)
+    assert d.certified and reply.decision.certified  # a pass at x*: the one-step certificate travels
     assert reply.digest == int.from_bytes(hashlib.blake2b(buf, digest_size=8).digest(), "little")
     other = encode_request(3, 4, [0.0, 0.0, 0.3, 0.0], [0.0], sender=5)  # same seq, another state
     assert reply_stamp(other)[:24] == reply_stamp(buf)[:24] and digest(other) != digest(buf)
