@@ -226,6 +226,12 @@ class SafetyFilter:
             q[:-m] = q[m:]
             q[-m:] = self.record[RECORD_SIZE : RECORD_SIZE + m]
 
+    def barrier(self, state) -> float:
+        """``h`` of the plant ``state`` (its own n states, absolute units) with the commands this filter
+        has applied and that are still in flight (actuation delay; none without it), in units of ``V``."""
+        x = np.asarray(state, dtype=float)
+        return self.design.barrier(np.concatenate([x, self._delayed]) if self._delayed.size else x)
+
     def decision(self, solve_time_us: float = _NAN) -> Decision:
         """:attr:`record` as a :class:`Decision` (``solve_time_us``: the decision's wall time, µs)."""
         r, m = self.record, self._m

@@ -73,7 +73,7 @@ class SafetyFilterWrapper(gymnasium.ActionWrapper[np.ndarray, np.ndarray, np.nda
         return obs, reward, terminated, truncated, info
 
     def _safety_info(self, obs: np.ndarray, info: dict[str, Any]) -> dict[str, Any]:
-        h = self.safety_filter.design.barrier(info.get("state", obs))
+        h = self.safety_filter.barrier(info.get("state", obs))
         info["barrier"] = h
         info["violations"] = {**info.get("violations", {}), "outside_safe_set": bool(h < 0)}
         return info

@@ -174,3 +174,15 @@ def test_design_prints_the_plant_and_the_augmented_size(tmp_path, capsys):
     assert cli_main(["design", str(path)]) == 0
     out = capsys.readouterr().out
     assert "4 plant states" in out and "2 steps" in out and "6 model states" in out, out
+
+
+def test_barrier_of_a_plant_state_counts_the_commands_in_flight():
+    """``SafetyFilter.barrier`` takes the plant's own state and appends the commands still in flight."""
+    raw = yaml.safe_load(CARTPOLE.read_text())
+    raw["model"]["delay_steps"] = 2
+    raw["barrier"]["horizon"] = 0
+    f = SafetyFilter(FilterConfig.model_validate(raw))
+    x = np.array([0.0, 0.0, 0.02, 0.0])
+    assert f.barrier(x) == pytest.approx(f.design.barrier(np.concatenate([x, [0.0, 0.0]])))
+    d = f.filter(x, [2.0])
+    assert f.barrier(x) == pytest.approx(f.design.barrier(np.concatenate([x, [0.0], d.command])))
