@@ -28,6 +28,7 @@ import numpy as np
 
 from .config import FilterConfig, load_config
 from .decision import Decision, Mode, Reason
+from .planning import move_blocks
 from .safety_filter import SafetyFilter
 
 __all__ = ["bench_horizons", "bench_step", "certified_starts", "format_horizons"]
@@ -306,7 +307,7 @@ def bench_horizons(
                 row.update(fresh_steps=int(sel.sum()), fresh_p50_us=f50, fresh_p99_us=f99, ratio_p50=ratio)
             modes[name] = row
         out["horizons"][N] = {
-            "span_s": (0 if N == 0 else 1 + (N - 1) * hold) * cfg.dt,
+            "span_s": (sum(move_blocks(N, hold)) if N else 0) * cfg.dt,
             "agree": float(np.mean([a == b for a, b in zip(lab_sub, l_fresh, strict=True)])),
             "modes": modes,
         }

@@ -29,9 +29,15 @@ import math
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["CondensedLP", "PlanningQP"]
+__all__ = ["CondensedLP", "PlanningQP", "move_blocks"]
 
 _INF = 1e30  # OSQP's infinity
+
+
+def move_blocks(horizon: int, hold: int) -> list[int]:
+    """Control periods of each planned input: the first applied one period, each later one held ``hold``
+    periods (move blocking); the plan spans ``T = sum = 1 + (horizon − 1) hold`` periods."""
+    return [1] + [hold] * (horizon - 1)
 
 
 class CondensedLP:
@@ -58,8 +64,8 @@ class CondensedLP:
     def __init__(self, A, B, P, c, ulo, uhi, xlo, xhi, horizon: int, hold: int, *, every_period: bool = True):
         n, m = B.shape
         self.n, self.m, self.N = n, m, horizon
-        self.T = T = 1 + (horizon - 1) * hold
-        self.blocks = [1] + [hold] * (horizon - 1)
+        self.blocks = move_blocks(horizon, hold)
+        self.T = T = sum(self.blocks)
         block_of = np.repeat(np.arange(horizon), self.blocks)
         Phi, Gam = np.zeros((T, n, n)), np.zeros((T, n, horizon * m))
         Ph, Gm = np.eye(n), np.zeros((n, horizon * m))
@@ -155,13 +161,11 @@ class PlanningQP:
         self.ulo, self.uhi, self.xlo, self.xhi, self._half = ulo, uhi, xlo, xhi, half
         self.n, self.m = B.shape
         self.N, self.hold = horizon, hold
+        self.blocks = move_blocks(horizon, hold)
         self.finite = np.flatnonzero(np.abs(xhi) < 1e29)
         self._tightening, self._shrink, self._settings = tightening, shrink, settings
         self.iterations, self.status = 0, "not_run"
         self.setup()
-
-    def _blocks(self):
-        return [1] + [self.hold] * (self.N - 1)
 
     def setup(self) -> None:
         """(Re)build the solver: fixed sparsity; per solve only vectors and the tangent's values change."""
@@ -195,7 +199,7 @@ class PlanningQP:
         for _ in range(self.hold):
             gammas.append(self.A @ gammas[-1] + self.B)
             powers.append(self.A @ powers[-1])
-        for b, L in enumerate(self._blocks()):
+        for b, L in enumerate(self.blocks):
             add(powers[L], r, ix + b * n)
             add(gammas[L], r, iv + b * m)
             add(-np.eye(n), r, ix + (b + 1) * n)
@@ -210,7 +214,7 @@ class PlanningQP:
         tight = self._tightening
         xhi_q = self.xhi - tight * self._half
         xlo_q = self.xlo + tight * self._half
-        for b, L in enumerate(self._blocks()):
+        for b, L in enumerate(self.blocks):
             for j in range(1, L + 1):
                 Mx = powers[j][F] / self._half[F, None]
                 Mu = gammas[j][F] / self._half[F, None]
@@ -300,7 +304,7 @@ class PlanningQP:
             if res.info.status_val not in solved:
                 break
             v = np.clip(res.x[iv : iv + N * m].reshape(N, m), self.ulo, self.uhi)
-            plan = np.repeat(v, self._blocks(), axis=0)
+            plan = np.repeat(v, self.blocks, axis=0)
             ok, xT = verify(plan)
             if ok:
                 return plan, True

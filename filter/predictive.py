@@ -73,7 +73,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .planning import CondensedLP, PlanningQP
+from .planning import CondensedLP, PlanningQP, move_blocks
 
 __all__ = ["PredictiveFilter", "lqr_rollout", "line_search", "verify", "violation"]
 
@@ -298,7 +298,7 @@ class PredictiveFilter:
         d = design
         self.n, self.m = n, m = d.n, d.m
         self.N, self.hold = horizon, hold
-        self.T = T = 1 + (horizon - 1) * hold
+        self.T = T = sum(move_blocks(horizon, hold))
         self.A, self.B = np.array(d.A_d, float), np.array(d.B_d, float)
         self.K, self.P = np.array(d.K, float), np.array(d.P, float)
         self.c = float(d.level.c)
