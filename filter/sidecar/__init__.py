@@ -4,7 +4,8 @@
 - :mod:`~filter.sidecar.keys`: the key expressions; :mod:`~filter.sidecar.wire`: the binary wire format;
 - :mod:`~filter.sidecar.session`: the loopback-only Zenoh session configuration; :mod:`~filter.sidecar.acl`:
   the secure profile's access control; :mod:`~filter.sidecar.tls`: its certificates;
-- :mod:`~filter.sidecar.service`: the sidecar; :mod:`~filter.sidecar.client`: the policy's client and the
+- :mod:`~filter.sidecar.core`: the sidecar's decisions without a transport; :mod:`~filter.sidecar.service`:
+  the sidecar on Zenoh; :mod:`~filter.sidecar.client`: the policy's client and the
   robot's link; :mod:`~filter.sidecar.process`: a sidecar as a subprocess;
 - :mod:`~filter.sidecar.ping`, :mod:`~filter.sidecar.soak`: latency and endurance measurements;
   :mod:`~filter.sidecar.cli`: the ``safety-filter`` console script.

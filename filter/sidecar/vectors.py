@@ -1,7 +1,7 @@
 """Conformance vectors of the wire format: request/reply pairs (hex) for every case a client meets.
 
 ``python -m filter.sidecar.vectors CONFIG OUT.json`` runs each case through a fresh
-:class:`~filter.sidecar.service.SidecarCore` on a fixed clock (:data:`CLOCK_NS`) and writes, per case, the
+:class:`~filter.sidecar.core.SidecarCore` on a fixed clock (:data:`CLOCK_NS`) and writes, per case, the
 request, whether the reply is a binary reply (``ok``) or a JSON error reply, and the reply. A client in
 another language checks that it encodes the same requests and decodes the same values from the replies
 (floats to a tolerance; ``solve_time_us`` is wall time and differs).
@@ -17,7 +17,7 @@ from pathlib import Path
 from filter import SafetyFilter, load_config
 
 from .config import service_config
-from .service import SidecarCore
+from .core import SidecarCore
 from .wire import FLAG_RESET, Reply, WireError, decode_reply, encode_request
 
 CLOCK_NS = 10**12  # the sidecar's monotonic clock while the vectors are made, ns

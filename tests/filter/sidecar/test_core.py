@@ -11,7 +11,7 @@ import pytest
 
 from filter import Mode, Reason, SafetyFilter, load_config
 from filter.sidecar.config import service_config
-from filter.sidecar.service import SidecarCore
+from filter.sidecar.core import SidecarCore
 from filter.sidecar.wire import (
     FLAG_RESET,
     ErrorCode,
@@ -286,7 +286,7 @@ import sys
 from filter import SafetyFilter, load_config
 from filter.sidecar import wire
 from filter.sidecar.config import service_config
-from filter.sidecar.service import SidecarCore
+from filter.sidecar.core import SidecarCore
 from filter.sidecar.wire import encode_command, encode_request, encode_state
 from time import monotonic_ns as now
 def signatures():
