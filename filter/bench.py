@@ -9,14 +9,15 @@ the whole decision (``Decision.solve_time_us``), split by mode.
 
 **By horizon** (``--horizons 0,10,25,50``): for each predictive horizon N (``barrier.horizon``, with the
 config's ``barrier.hold`` unless ``--hold`` is given) the loop starts episodes from states sampled
-uniformly in the state box (unbounded channels ±2 in their unit, as ``safety-filter coverage``) that a
-reference engine (N = 25) certifies — most of them outside S, where the predictive filter decides — and
-drives them with a biased, disturbed policy: ``u_π = u_lqr + b + δ`` with a per-episode bias ``b`` and
-the outward push ``δ`` above, both within the deviation threshold. Latency is split by mode and by
-where the state is (in S / outside S; ``backup_plan`` and ``recovery`` by reason). The baseline replays
-the first steps with fresh solvers for every decision: a new one-step QP and, for N > 0, the planning
-QP built and set up again (``PredictiveFilter.reset``, the plan carried over), which also times the
-Python construction of its sparse matrices, so it overstates a bare OSQP setup.
+uniformly in the state box (unbounded channels ±2 in their unit, as ``safety-filter coverage``;
+``--box`` gives other half-widths) that a reference engine (N = 25) certifies — most of them outside S,
+where the predictive filter decides — and drives them with a biased, disturbed policy: ``u_π = u_lqr + b
++ δ`` with a per-episode bias ``b`` and the outward push ``δ`` above, both within the deviation
+threshold. Latency is split by mode and by where the state is (in S / outside S; ``backup_plan`` and
+``recovery`` by reason). The baseline replays the first steps with fresh solvers for every decision: a
+new one-step QP and, for N > 0, the planning QP built and set up again (``PredictiveFilter.reset``, the
+plan carried over), which also times the Python construction of its sparse matrices, so it overstates a
+bare OSQP setup.
 """
 
 from __future__ import annotations
@@ -27,13 +28,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import FilterConfig, load_config
+from .coverage import box_half_widths
 from .decision import Decision, Mode, Reason
 from .planning import move_blocks
 from .safety_filter import SafetyFilter
 
 __all__ = ["bench_horizons", "bench_step", "certified_starts", "format_horizons"]
 
-DEFAULT_RANGE = 2.0  # half-width of the start box on channels without state limits (as coverage)
 REFERENCE_HORIZON = 25  # the engine that certifies the starts of every horizon's loop
 
 
@@ -175,6 +176,8 @@ LABELS = (
     "recovery",
 )
 """The report's modes, in its order: mode and where the state is, or the predictive reason."""
+OUTSIDE = "all, outside S"
+"""The report's last row: every decision outside S (the predictive filter's), whatever its mode."""
 
 
 def _label(dec: Decision) -> str:
@@ -188,13 +191,16 @@ def _with_horizon(cfg: FilterConfig, horizon: int, hold: int) -> FilterConfig:
     return cfg.model_copy(update={"barrier": barrier})
 
 
-def certified_starts(cfg: FilterConfig, count: int, hold: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` states sampled uniformly in the state box (±``DEFAULT_RANGE`` where unbounded) from
-    which a fresh predictive engine (N = ``REFERENCE_HORIZON``, ``hold``) finds a verified plan."""
+def certified_starts(
+    cfg: FilterConfig, count: int, hold: int, rng: np.random.Generator, box=None
+) -> np.ndarray:
+    """``count`` states sampled uniformly in a box around x* (half-widths ``box``, state units; default
+    the state limits, as ``safety-filter coverage``) from which a fresh predictive engine
+    (N = ``REFERENCE_HORIZON``, ``hold``) finds a verified plan."""
     f = SafetyFilter(_with_horizon(cfg, REFERENCE_HORIZON, hold))
     d, engine = f.design, f.predictive
-    lo = np.where(np.isfinite(d.x_min), d.x_min, d.x_goal - DEFAULT_RANGE)
-    hi = np.where(np.isfinite(d.x_max), d.x_max, d.x_goal + DEFAULT_RANGE)
+    half = box_half_widths(d, box)
+    lo, hi = np.maximum(d.x_goal - half, d.x_min), np.minimum(d.x_goal + half, d.x_max)
     n = d.n_plant  # the commands in flight (a delayed design) start at u*
     starts = []
     for _ in range(1000 * count):
@@ -205,7 +211,9 @@ def certified_starts(cfg: FilterConfig, count: int, hold: int, rng: np.random.Ge
             starts.append(x[:n])
             if len(starts) == count:
                 return np.array(starts)
-    raise ValueError(f"{cfg.plant}: fewer than {count} certified states in 1000x as many box samples")
+    raise ValueError(
+        f"{cfg.plant}: fewer than {count} certified states in 1000x as many samples of |x - x*| <= {half}"
+    )
 
 
 def _box_loop(
@@ -253,6 +261,7 @@ def bench_horizons(
     episode: int = 500,
     baseline_steps: int = 300,
     seed: int = 0,
+    box=None,
 ) -> dict:
     """Latency by mode for each horizon on one config, against fresh solvers per decision.
 
@@ -270,19 +279,23 @@ def bench_horizons(
         Steps replayed with fresh solvers per decision (the first ones of the loop).
     seed : int
         Seed of the starts, biases, pushes and disturbances.
+    box : sequence of float, optional
+        Half-widths around x* of the box the starts are sampled in, state units (default: the state
+        limits; the arm's joint-limit box is mostly beyond its linear model's reach: use e.g. ±0.3 rad,
+        ±1 rad/s).
 
     Returns
     -------
     dict
         ``plant``, ``hold``, ``steps`` and ``horizons``: per N a dict with ``span_s`` (the plan's span,
         s), ``agree`` (fraction of replayed decisions of the same mode) and ``modes``: per label of
-        :data:`LABELS` that occurred, ``steps``, ``p50_us``, ``p99_us``, ``max_us`` of the whole decision
-        and, where the baseline saw it, ``fresh_steps``, ``fresh_p50_us``, ``fresh_p99_us`` and
-        ``ratio_p50`` (fresh over set-up-once).
+        :data:`LABELS` that occurred and :data:`OUTSIDE` (all decisions outside S), ``steps``,
+        ``p50_us``, ``p99_us``, ``max_us`` of the whole decision and, where the baseline saw it,
+        ``fresh_steps``, ``fresh_p50_us``, ``fresh_p99_us`` and ``ratio_p50`` (fresh over set-up-once).
     """
     cfg = load_config(path)
     hold = cfg.barrier.hold if hold is None else hold
-    starts = certified_starts(cfg, episodes, hold, np.random.default_rng(seed))
+    starts = certified_starts(cfg, episodes, hold, np.random.default_rng(seed), box)
     out: dict = {"plant": cfg.plant, "hold": hold, "steps": episodes * episode, "horizons": {}}
     for N in horizons:
         hcfg = _with_horizon(cfg, N, hold)
@@ -294,13 +307,15 @@ def bench_horizons(
         t_fresh, _, l_fresh = _replay(FreshSetup(hcfg), sub, episode, _label)
         lab, lab_sub = np.array(labels), np.array(labels[:k])
         modes = {}
-        for name in LABELS:
-            t = trace.times[lab == name]
+        outside = np.array([not name.endswith(", in S") for name in labels])
+        for name in (*LABELS, OUTSIDE):
+            sel_all = outside if name == OUTSIDE else lab == name
+            t = trace.times[sel_all]
             if not len(t):
                 continue
             p50, p99 = _percentiles(t)
             row = {"steps": len(t), "p50_us": p50, "p99_us": p99, "max_us": float(t.max())}
-            sel = lab_sub == name
+            sel = outside[:k] if name == OUTSIDE else lab_sub == name
             if sel.any():
                 f50, f99 = _percentiles(t_fresh[sel])
                 ratio = f50 / float(np.median(sub.times[sel]))

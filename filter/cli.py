@@ -68,6 +68,7 @@ def _bench_step_main(args: argparse.Namespace) -> int:
             print(bench_step(path, steps=args.steps, seed=args.seed, memory_steps=args.memory_steps))
         return 0
     from .bench import bench_horizons, format_horizons
+    from .coverage import parse_box
 
     horizons = tuple(int(v) for v in args.horizons.split(","))
     for path in args.config:
@@ -79,6 +80,7 @@ def _bench_step_main(args: argparse.Namespace) -> int:
             episode=args.episode_steps,
             baseline_steps=args.baseline_steps,
             seed=args.seed,
+            box=parse_box(args.box),
         )
         print(json.dumps(r, indent=2) if args.json else format_horizons(r))
     return 0
@@ -86,10 +88,10 @@ def _bench_step_main(args: argparse.Namespace) -> int:
 
 def _coverage_main(args: argparse.Namespace) -> int:
     from .config import load_config
-    from .coverage import coverage, dumps, format_coverage, plot_slice
+    from .coverage import coverage, dumps, format_coverage, parse_box, plot_slice
 
     cfg = load_config(args.config)
-    box = None if args.box is None else [float(v) for v in args.box.strip("[]").split(",")]
+    box = parse_box(args.box)
     r = coverage(cfg, box=box, samples=args.samples, horizon=args.horizon, hold=args.hold, seed=args.seed)
     print(dumps(r) if args.json else format_coverage(r))
     if args.plot:
@@ -133,6 +135,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
         type=int,
         default=300,
         help="with --horizons: steps replayed with fresh solvers (300)",
+    )
+    p.add_argument(
+        "--box",
+        help="with --horizons: half-widths around x* of the start box, e.g. 0.3,...,1 (default: the state"
+        " limits, ±2 if unbounded)",
     )
     p.add_argument("--json", action="store_true", help="with --horizons: one JSON object")
     p.set_defaults(run=_bench_step_main)

@@ -29,7 +29,7 @@ from .design import Design
 from .planning import CondensedLP
 from .predictive import PredictiveFilter
 
-__all__ = ["Coverage", "coverage"]
+__all__ = ["Coverage", "box_half_widths", "coverage", "parse_box"]
 
 DEFAULT_RANGE = 2.0  # half-width for channels without state limits
 
@@ -55,7 +55,14 @@ class Coverage:
         return self._lp.solve(e, np.zeros(self.design.m)) is not None
 
 
-def _box(d: Design, half: np.ndarray | None) -> np.ndarray:
+def parse_box(text: str | None) -> list[float] | None:
+    """The ``--box`` option: comma-separated half-widths (state units), brackets allowed; None stays None."""
+    return None if text is None else [float(v) for v in text.strip("[]").split(",")]
+
+
+def box_half_widths(d: Design, half=None) -> np.ndarray:
+    """The half-widths of the sampled box around x*, state units: ``half`` (one per state) if given,
+    else the state limits' (the nearer side), ``DEFAULT_RANGE`` on channels without limits."""
     if half is not None:
         half = np.asarray(half, float)
         if half.shape != (d.n,):
@@ -81,7 +88,7 @@ def coverage(
         horizon = 25  # the one-step filter certifies S only; measure what N = 25 would add
     cov = Coverage(cfg, horizon, hold)
     d = cov.design
-    half = _box(d, box)
+    half = box_half_widths(d, box)
     lo = np.maximum(-half, d.x_min - d.x_goal)
     hi = np.minimum(half, d.x_max - d.x_goal)
     rng = np.random.default_rng(seed)
@@ -127,7 +134,7 @@ def plot_slice(cfg: FilterConfig, path: str, horizon: int, hold: int, box=None, 
     cov = Coverage(cfg, horizon, hold)
     d = cov.design
     i, j = (2, 3) if d.plant.startswith("cartpole") and d.n == 4 else (0, d.n // 2)
-    half = _box(d, box)
+    half = box_half_widths(d, box)
     a, b = np.linspace(-half[i], half[i], grid), np.linspace(-half[j], half[j], grid)
     sets = np.zeros((3, grid, grid))
     for p, va in enumerate(a):

@@ -26,6 +26,16 @@ inside (V shrinks by 1 − σ, far above rounding). This shifted plan is the *ba
 for the next step that exists whatever the policy does. On the real plant the state differs from
 the prediction, so the backup is re-verified from the measured state at every step.
 
+**Tracking the backup** (the ancillary feedback of tube MPC: Mayne, Seron, Raković, "Robust model
+predictive control of constrained linear systems with bounded disturbances", Automatica 41, 2005).
+Off the predicted state the open-loop backup drifts: on the cart-pole the unstable pole amplifies a
+small error ~150× over a 1 s plan, and the shifted backup failed its terminal test on 35 % of the
+steps outside S of ``bench-step --horizons``. Before planning from scratch the backup is therefore
+tracked from the measured state with the LQR feedback on the deviation from its nominal rollout,
+``ũ_j = clip(plan_j − K (x̃_j − x̂_j))`` (:func:`track`): the error then evolves with ``A − BK``
+(stable) instead of ``A``. The tracked sequence is just another plan, verified exactly as any other.
+Measured (``bench-step`` loop, 10 cart-pole starts × 300 steps): plans from scratch 21 → 2.
+
 **Verify first, then an exact line search.** Each step the candidate is (ũ_π, tail of the backup).
 If it verifies it is applied bit for bit (no QP). Else the first input moves on the segment
 ``ũ_0(α) = b_0 + α (ũ_π − b_0)`` with the tail fixed; every predicted state is affine in α,
@@ -36,7 +46,8 @@ is taken in the cancellation-free form. The feasible α form an interval contain
 backup is verified); the largest one is the exact projection along the segment. The result is
 verified again (rounding at the boundary is handled by backing α off; α = 0 is the backup itself).
 
-**Planning QP** (when no verified plan exists: no backup, or the measured state invalidated it):
+**Planning QP** (when no verified plan exists: no backup, or the measured state invalidated it and
+tracking did not repair it):
 a sparse OSQP problem set up once (fixed sparsity; per step only ``q``, ``l``, ``u`` and the terminal
 row's values change), over the N free inputs, the block-start states and ℓ1 slacks:
 
@@ -75,7 +86,7 @@ from numba import njit
 
 from .planning import CondensedLP, PlanningQP, move_blocks
 
-__all__ = ["PredictiveFilter", "lqr_rollout", "line_search", "verify", "violation"]
+__all__ = ["PredictiveFilter", "lqr_rollout", "line_search", "track", "verify", "violation"]
 
 _INF = 1e30  # OSQP's infinity
 # A new plan (the policy's, the line search's, LQR's rollout, the QP's) must verify with this margin
@@ -208,6 +219,24 @@ def shift(K, ulo, uhi, plan, xs):
         for i in range(n):
             acc -= K[j, i] * xs[T, i]
         plan[T - 1, j] = min(max(acc, ulo[j]), uhi[j])
+
+
+@njit(cache=True)
+def track(A, B, K, ulo, uhi, x0, plan, xs_nom, out, xs):
+    """The backup ``plan`` tracked from ``x0`` by the LQR feedback on the deviation from its nominal
+    rollout ``xs_nom`` (``xs_nom[j + 1]`` the nominal state of ``plan[j]``, as :func:`shift` leaves
+    them): ``ũ_j = clip(plan_j − K (x̃_j − x̂_j))``, written into ``out``, ``xs`` (module docstring)."""
+    T, m = plan.shape
+    n = x0.shape[0]
+    for i in range(n):
+        xs[0, i] = x0[i]
+    for k in range(T):
+        for j in range(m):
+            acc = plan[k, j]
+            for i in range(n):
+                acc -= K[j, i] * (xs[k, i] - xs_nom[k + 1, i])
+            out[k, j] = min(max(acc, ulo[j]), uhi[j])
+        _step(A, B, xs[k], out[k], xs[k + 1])
 
 
 @njit(cache=True)
@@ -377,6 +406,8 @@ class PredictiveFilter:
         blend_first(self._lqr_plan, np.zeros(self.m), 0.5, self._cand)
         violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_lqr, self._lqr_plan)
         shift(self.K, self.ulo, self.uhi, self._cand, self._xs_lqr)
+        track(self.A, self.B, self.K, self.ulo, self.uhi, z, self._lqr_plan, self._xs_lqr,
+              self._cand, self._xs)  # fmt: skip
 
     # ------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -407,8 +438,15 @@ class PredictiveFilter:
         """Make sure a verified backup from ``e`` exists (the backup, else LQR's rollout, else the
         planning QP); on success :attr:`plan`, ``_xs`` hold it and its rollout."""
         if self.has_plan:
-            ok, margin = self.verify(e, self.plan, self._xs, strict=False)
+            ok, margin = self.verify(e, self.plan, self._xs2, strict=False)
+            if not ok:  # the measured state left the backup's tube: track it with the LQR feedback
+                track(self.A, self.B, self.K, self.ulo, self.uhi, e, self.plan, self._xs,
+                      self._cand, self._xs2)  # fmt: skip
+                ok, margin = self.verify(e, self._cand, self._xs2)
+                if ok:
+                    self.plan, self._cand = self._cand, self.plan
             if ok:
+                self._xs, self._xs2 = self._xs2, self._xs
                 self._plan_margin = margin
                 return True
         ok, _ = self.lqr_plan(e)

@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from filter.bench import LABELS, certified_starts
+from filter.bench import LABELS, OUTSIDE, certified_starts
 from filter.cli import main as cli_main
 from filter.config import load_config
 from filter.design import Design
@@ -35,8 +35,10 @@ def test_bench_step_by_horizon_reports_every_mode_it_lists(capsys):
     assert set(r["horizons"]) == {"0", "10"}
     for N, h in r["horizons"].items():
         modes = h["modes"]
-        assert set(modes) <= set(LABELS) and modes, N
-        assert sum(row["steps"] for row in modes.values()) == r["steps"]
+        assert set(modes) <= {*LABELS, OUTSIDE} and modes, N
+        assert sum(row["steps"] for name, row in modes.items() if name != OUTSIDE) == r["steps"]
+        outside_rows = [row["steps"] for name, row in modes.items() if name in LABELS and "in S" not in name]
+        assert modes[OUTSIDE]["steps"] == sum(outside_rows) > 0, N
         for name, row in modes.items():  # every mode listed occurred, and was timed
             assert row["steps"] > 0 and 0 < row["p50_us"] <= row["p99_us"] <= row["max_us"], (N, name)
             if "fresh_steps" in row:
@@ -62,3 +64,12 @@ def test_certified_starts_are_certified_box_samples():
         engine.reset()
         assert engine.find_plan(x - d.x_goal, np.zeros(1))
     assert any(d.barrier(x) < 0 for x in starts)  # the loop does visit states outside S
+
+
+def test_certified_starts_lie_in_the_given_box():
+    cfg = load_config(CONFIGS / "cartpole.yaml")
+    half = np.array([0.5, 0.5, 0.3, 0.5])
+    starts = certified_starts(cfg, 5, 10, np.random.default_rng(0), box=half)
+    assert starts.shape == (5, 4) and np.all(np.abs(starts) <= half)
+    with pytest.raises(ValueError, match="half-widths"):
+        certified_starts(cfg, 1, 10, np.random.default_rng(0), box=[1.0, 2.0])

@@ -228,3 +228,45 @@ def test_deviation_outside_S_applies_the_backup_plan():
     assert dec.reason is Reason.DEVIATION and dec.certified
     dec = f.filter(d.step(x, dec.command), d.lqr(x))
     assert dec.reason is Reason.HYSTERESIS and dec.certified
+
+
+def test_a_disturbed_backup_is_repaired_by_tracking_it_with_the_lqr_feedback():
+    """Off the predicted state the shifted backup fails (the unstable pole amplifies the error over its
+    1 s), but the backup tracked by ũ_j = clip(plan_j − K(x̃_j − x̂_j)) verifies: no plan from scratch."""
+    f = make(CONFIGS / "cartpole.yaml", horizon=25, hold=10)
+    p, rng = f.predictive, np.random.default_rng(5)
+
+    def from_scratch(*_):
+        raise AssertionError("planned from scratch")
+
+    repaired = 0
+    for _ in range(200):
+        p.reset()
+        e = box_sample(f, rng) - f.design.x_goal
+        if not p.find_plan(e, np.zeros(1)):
+            continue
+        p._apply(p.PASS)  # the first input applied, the plan shifted into the backup
+        nominal = p._xs.copy()
+        e1 = nominal[1] + rng.normal(scale=[1e-3, 1e-2, 1e-3, 1e-2])
+        if p.verify(e1, p.plan, strict=False)[0] or p.lqr_plan(e1)[0]:  # tracking needed
+            continue
+        backup = p.plan.copy()
+        p._plan_lp = p._plan_qp = from_scratch
+        try:
+            found = p.find_plan(e1, np.zeros(1))
+        except AssertionError:
+            found = False
+        finally:
+            del p._plan_lp, p._plan_qp
+        if not found:
+            continue
+        x, expected = e1.copy(), np.empty_like(backup)  # the tracking law, independently
+        for j in range(len(backup)):
+            expected[j] = np.clip(backup[j] - p.K @ (x - nominal[j + 1]), p.ulo, p.uhi)
+            x = p.A @ x + p.B @ expected[j]
+        np.testing.assert_allclose(p.plan, expected, rtol=0, atol=1e-9)
+        assert p.verify(e1, p.plan)[0]
+        repaired += 1
+        if repaired == 5:
+            break
+    assert repaired == 5
