@@ -9,8 +9,12 @@ hits both alike; the difference is what the filter (decode, decide, encode) adds
 :func:`sample_inputs` (mostly pass, some projections and fallbacks), the same sequence for both.
 
 - ``--mode request``: ``SafetyFilterClient.filter`` round trips (query ``…/filter``);
-- ``--mode relay``: the policy's command on ``…/cmd/raw`` (untimed), then a state on ``…/state`` and the wait
-  for its ``…/cmd/safe``, timed (the robot's view: state out to safe command in).
+- ``--mode relay``: the policy's command on ``…/cmd/raw`` (untimed), ``--command-lead`` before a state on
+  ``…/state`` and the wait for its ``…/cmd/safe``, timed (the robot's view: state out to safe command in).
+  By default the command leads by half a period, as from a policy running asynchronously with the
+  robot; with ``--command-lead 0`` it goes out back to back with the state and its handling (same
+  Zenoh reader thread) delays the state's: the worst case of a policy that happens to publish just
+  before the robot's state.
 
 A lost reply (none within the timeout) counts as a deadline miss.
 """
@@ -118,6 +122,7 @@ class Target:
         tls=None,
         robot_tls=None,
         busy_poll: bool = False,
+        command_lead: float = 0.0,
     ):
         self.client = SafetyFilterClient(cfg, endpoint, tls=tls, timeout=timeout)
         self.link = None
@@ -127,7 +132,7 @@ class Target:
             except BaseException:
                 self.client.close()  # an open session left behind hangs the interpreter at exit
                 raise
-        self.mode, self.timeout = mode, timeout
+        self.mode, self.timeout, self.command_lead = mode, timeout, command_lead
         self.inputs = sample_inputs(Design.from_config(cfg))
 
     def wait(self, timeout: float) -> None:
@@ -140,8 +145,9 @@ class Target:
 
     def round_trip(self) -> float:
         """One round trip, µs (NaN: no answer): the client's ``filter`` call (request), or from the state
-        put to its safe command (relay: the robot's view; the policy's command is put just before, untimed,
-        as another process would)."""
+        put to its safe command (relay: the robot's view; the policy's command is put ``command_lead``
+        seconds before, untimed, as another process would: 0 puts it back to back with the state, so that
+        its handling delays the state's)."""
         state, command = next(self.inputs)
         try:
             if self.link is None:
@@ -149,6 +155,8 @@ class Target:
                 self.client.filter(state, command)
             else:
                 self.client.send_command(command)
+                if self.command_lead > 0:
+                    time.sleep(self.command_lead)
                 t0 = time.perf_counter_ns()
                 if self.link.recv(self.link.send_state(state), self.timeout) is None:
                     return math.nan
@@ -172,7 +180,10 @@ def measure(args: argparse.Namespace) -> dict:
         cert_dir = args.tls_dir or Path(service.tls.ca).parent
         tls, robot_tls = identity(cert_dir, args.identity), identity(cert_dir, args.robot_identity)
     timeout = max(args.timeout, 2 * args.miss_deadline)
-    targets = {"sidecar": Target(cfg, endpoint, args.mode, timeout, tls, robot_tls, args.robot_busy_poll)}
+    lead = 0.5 / args.rate if args.command_lead is None else args.command_lead
+    targets = {
+        "sidecar": Target(cfg, endpoint, args.mode, timeout, tls, robot_tls, args.robot_busy_poll, lead)
+    }
     echo_proc = None
     try:
         targets["sidecar"].wait(args.wait)
@@ -196,7 +207,9 @@ def measure(args: argparse.Namespace) -> dict:
         echo_args = ["--listen", echo_ep, "--receive", receive, "--log-level", "ERROR"]
         echo_args += ["--low-latency" if service.low_latency else "--no-low-latency"]
         echo_proc = spawn("--echo", args.config, *echo_args, module="filter.sidecar.ping")
-        targets["echo"] = Target(echo_cfg, echo_ep, args.mode, timeout, busy_poll=args.robot_busy_poll)
+        targets["echo"] = Target(
+            echo_cfg, echo_ep, args.mode, timeout, busy_poll=args.robot_busy_poll, command_lead=lead
+        )
         targets["echo"].wait(args.wait)
         for t in targets.values():
             for _ in range(_WARMUP):
@@ -220,6 +233,7 @@ def measure(args: argparse.Namespace) -> dict:
         "receive": receive,
         "low_latency": service.low_latency,
         "robot_busy_poll": args.robot_busy_poll,
+        "command_lead_ms": lead * 1e3 if args.mode == "relay" else None,
         "rate_hz": args.rate,
         "seconds_per_target": args.seconds,
         "deadline_ms": args.miss_deadline * 1e3,
@@ -235,7 +249,8 @@ def format_result(result: dict) -> str:
         f"safety-filter ping: robot {s['robot']}, {s['mode']}, receive={s['receive']}"
         f"{' + robot busy-poll' if s['robot_busy_poll'] else ''}"
         f"{', low-latency transport' if s['low_latency'] else ''}, {s['rate_hz']:g} Hz, "
-        f"{s['seconds_per_target']:g} s per target, deadline {s['deadline_ms']:g} ms",
+        + (f"command lead {s['command_lead_ms']:g} ms, " if s["command_lead_ms"] is not None else "")
+        + f"{s['seconds_per_target']:g} s per target, deadline {s['deadline_ms']:g} ms",
         f"{'target':<8} {'count':>7} {'lost':>5} "
         + " ".join(f"{k:>8}" for k in ("p50", "p90", "p99", "p99.9", "max"))
         + "  misses (µs)",
@@ -290,6 +305,12 @@ def add_ping_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot-identity", default="robot", help="robot certificate name (relay over tls/)")
     parser.add_argument(
         "--robot-busy-poll", action="store_true", help="relay: the robot side spins on its receive channel"
+    )
+    parser.add_argument(
+        "--command-lead",
+        type=float,
+        help="relay: the policy's command goes out this long before the state, s (default: half the"
+        " period, as an asynchronous policy; 0: back to back, its handling then delays the state's)",
     )
     parser.add_argument("--json", type=Path, help="also write the result as JSON here")
 

@@ -215,3 +215,5 @@ def test_ping_measures_the_sidecar_and_the_echo_alike(mode):
     handler = result["sidecar_handler_us"]["filter" if mode == "request" else "relay"]
     assert handler["count"] >= 200 + 200  # the warm-up and the measured round trips were all decided
     assert "overhead of the filter" in format_result(result)
+    # relay: the policy's command leads the state by half a period unless told otherwise
+    assert result["settings"]["command_lead_ms"] == (pytest.approx(1.0) if mode == "relay" else None)
