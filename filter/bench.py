@@ -23,6 +23,7 @@ bare OSQP setup.
 from __future__ import annotations
 
 import resource
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -218,8 +219,9 @@ def certified_starts(
 
 def _box_loop(
     f: SafetyFilter, starts: np.ndarray, episode: int, rng: np.random.Generator
-) -> tuple[_Trace, list[str]]:
-    """The closed loop on ``f``'s model from each start for ``episode`` steps (module docstring)."""
+) -> tuple[_Trace, list[str], np.ndarray]:
+    """The closed loop on ``f``'s model from each start for ``episode`` steps (module docstring): the
+    trace, the labels and each decision's CPU time (this thread's, µs: what preemption does not inflate)."""
     d = f.design
     m = d.m
     steps = len(starts) * episode
@@ -228,7 +230,7 @@ def _box_loop(
     W_inv = np.linalg.inv(d.W)
     threshold = f.config.fallback.threshold
     states, commands = np.empty((steps, d.n_plant)), np.empty((steps, m))
-    outputs, times, labels = np.empty((steps, m)), np.empty(steps), []
+    outputs, times, cpu, labels = np.empty((steps, m)), np.empty(steps), np.empty(steps), []
     for k in range(steps):
         if k % episode == 0:
             f.reset()
@@ -241,12 +243,14 @@ def _box_loop(
         push = (0.4 * threshold * rng.uniform()) * direction / (np.sqrt(float(grow @ direction)) or 1.0)
         u_pi = d.lqr(z) + bias + push
         x = z[: d.n_plant]
+        t0 = time.thread_time_ns()
         dec = f.filter(x, u_pi)
+        cpu[k] = (time.thread_time_ns() - t0) / 1e3
         states[k], commands[k], outputs[k], times[k] = x, u_pi, dec.command, dec.solve_time_us
         labels.append(_label(dec))
         z = d.step(z, dec.command)
         z[: d.n_plant] += w_scale[: d.n_plant] * rng.normal(size=d.n_plant)
-    return _Trace(states, commands, [], times, outputs), labels
+    return _Trace(states, commands, [], times, outputs), labels, cpu
 
 
 def _percentiles(t: np.ndarray) -> tuple[float, float]:
@@ -290,7 +294,8 @@ def bench_horizons(
         ``plant``, ``hold``, ``steps`` and ``horizons``: per N a dict with ``span_s`` (the plan's span,
         s), ``agree`` (fraction of replayed decisions of the same mode) and ``modes``: per label of
         :data:`LABELS` that occurred and :data:`OUTSIDE` (all decisions outside S), ``steps``,
-        ``p50_us``, ``p99_us``, ``max_us`` of the whole decision and, where the baseline saw it,
+        ``p50_us``, ``p99_us``, ``max_us`` of the whole decision (wall time), ``cpu_p99_us`` (its CPU
+        time, which preemption on a loaded machine does not inflate) and, where the baseline saw it,
         ``fresh_steps``, ``fresh_p50_us``, ``fresh_p99_us`` and ``ratio_p50`` (fresh over set-up-once).
     """
     cfg = load_config(path)
@@ -301,7 +306,7 @@ def bench_horizons(
         hcfg = _with_horizon(cfg, N, hold)
         f = SafetyFilter(hcfg)
         _box_loop(f, starts[:2], 200, np.random.default_rng(seed + 1))  # warm-up (imports, caches)
-        trace, labels = _box_loop(f, starts, episode, np.random.default_rng(seed + 2))
+        trace, labels, cpu = _box_loop(f, starts, episode, np.random.default_rng(seed + 2))
         k = min(baseline_steps, len(labels))
         sub = _Trace(trace.states[:k], trace.commands[:k], [], trace.times[:k], trace.outputs[:k])
         t_fresh, _, l_fresh = _replay(FreshSetup(hcfg), sub, episode, _label)
@@ -315,6 +320,7 @@ def bench_horizons(
                 continue
             p50, p99 = _percentiles(t)
             row = {"steps": len(t), "p50_us": p50, "p99_us": p99, "max_us": float(t.max())}
+            row["cpu_p99_us"] = _percentiles(cpu[sel_all])[1]
             sel = outside[:k] if name == OUTSIDE else lab_sub == name
             if sel.any():
                 f50, f99 = _percentiles(t_fresh[sel])
@@ -334,14 +340,14 @@ def format_horizons(r: dict) -> str:
     lines = [
         f"{r['plant']}: latency by horizon, hold {r['hold']}, {r['steps']} closed-loop steps per horizon from"
         " certified box starts (biased, disturbed policy); fresh = new solvers every decision",
-        f"  {'N':>3} {'mode':20s} {'steps':>7} {'p50':>8} {'p99':>8} {'max':>9}"
+        f"  {'N':>3} {'mode':20s} {'steps':>7} {'p50':>8} {'p99':>8} {'max':>9} {'cpu p99':>8}"
         f" | {'fresh':>5} {'p50':>9} {'p99':>9} {'ratio':>7}   [us]",
     ]
     for N, h in r["horizons"].items():
         for name, row in h["modes"].items():
             line = (
                 f"  {N:>3} {name:20s} {row['steps']:7d} {row['p50_us']:8.1f} {row['p99_us']:8.1f}"
-                f" {row['max_us']:9.1f}"
+                f" {row['max_us']:9.1f} {row['cpu_p99_us']:8.1f}"
             )
             if "fresh_steps" in row:
                 line += (

@@ -41,6 +41,7 @@ def test_bench_step_by_horizon_reports_every_mode_it_lists(capsys):
         assert modes[OUTSIDE]["steps"] == sum(outside_rows) > 0, N
         for name, row in modes.items():  # every mode listed occurred, and was timed
             assert row["steps"] > 0 and 0 < row["p50_us"] <= row["p99_us"] <= row["max_us"], (N, name)
+            assert 0 < row["cpu_p99_us"] < 10 * row["max_us"] + 1e3, (N, name)  # CPU time of the call
             if "fresh_steps" in row:
                 assert row["fresh_steps"] > 0 and row["ratio_p50"] > 0
         assert any("fresh_steps" in row for row in modes.values())
