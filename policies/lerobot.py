@@ -38,6 +38,7 @@ from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
 from filter import Decision, SafetyFilter
 
+from . import push_features  # noqa: F401  (registers the push task's processor steps)
 from .base import resolve_config
 
 __all__ = [

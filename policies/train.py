@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import logging
+import math
 import os
 import time
 from collections.abc import Callable
@@ -74,12 +76,22 @@ class TrainSettings:
     lr: float = 1e-3
     seed: int = 0
     n_action_steps: int | None = None  # LeRobot: chunk actions executed per plan (None: 10 ACT, 8 Diffusion)
-    chunk_size: int | None = None  # ACT: actions predicted per plan (None: 10)
+    chunk_size: int | None = (
+        None  # actions predicted per plan: ACT chunk_size (None: 10), Diffusion horizon (16)
+    )
+    lr_schedule: str = "constant"  # "constant", or "cosine": decay to 0 after a linear warm-up (2 % of steps)
+    # Push task (LeRobot policies): observation.environment_state = the task-relative features of
+    # policies.push_features, and the model's action = the torque residual τ − g(q) (N·m), g(q) added back
+    # by the postprocessor at run time.
+    task_features: bool = False
+    gravity_residual: bool = False
 
 
 #: Push demos: whole episodes, white DART noise at the plant's σ. (Correlated noise, ρ = 0.95 at 0.3 σ,
 #: drifts the arm sideways as a biased learner does, but the MLP trained on it pushed 3/20 against 11/20.)
 _PUSH_DEMOS: dict[str, Any] = {"episodes": 80, "episode_steps": 2400}
+
+_PUSH_LEARNING: dict[str, Any] = {**_PUSH_DEMOS, "task_features": True, "gravity_residual": True}
 
 _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("cartpole", "act"): {},
@@ -91,8 +103,8 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("arm", "diffusion"): {"episodes": 20, "episode_steps": 480},
     ("arm", "mlp"): {"episodes": 20, "episode_steps": 480, "steps": 4000, "batch_size": 256},
     # The push: whole 10 s episodes (approach, push, return, settle), the same fast wrist as the arm.
-    ("arm_push", "act"): {**_PUSH_DEMOS, "steps": 12000, "n_action_steps": 1, "chunk_size": 1},
-    ("arm_push", "diffusion"): {**_PUSH_DEMOS, "steps": 6000, "n_action_steps": 4},
+    ("arm_push", "act"): {**_PUSH_LEARNING, "steps": 12000, "n_action_steps": 1, "chunk_size": 1},
+    ("arm_push", "diffusion"): {**_PUSH_LEARNING, "steps": 6000, "n_action_steps": 4},
     ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
 }
 
@@ -102,13 +114,7 @@ def default_settings(sim: str, policy: str) -> TrainSettings:
     return TrainSettings(**_DEFAULTS[(sim, policy)])
 
 
-def _lerobot_config(
-    policy: str,
-    input_features: dict,
-    output_features: dict,
-    n_action_steps: int | None,
-    chunk_size: int | None = None,
-):
+def _lerobot_config(policy: str, input_features: dict, output_features: dict, s: TrainSettings):
     """Small CPU configs (lerobot notes §1); ENV is normalized explicitly (it is not by default)."""
     from lerobot.configs.types import NormalizationMode
 
@@ -122,8 +128,8 @@ def _lerobot_config(
         from lerobot.policies.act.configuration_act import ACTConfig
 
         return ACTConfig(
-            chunk_size=chunk_size or 10,
-            n_action_steps=n_action_steps or 10,
+            chunk_size=s.chunk_size or 10,
+            n_action_steps=s.n_action_steps or 10,
             dim_model=64,
             n_heads=4,
             dim_feedforward=256,
@@ -141,8 +147,8 @@ def _lerobot_config(
 
         return DiffusionConfig(
             n_obs_steps=2,
-            horizon=16,
-            n_action_steps=n_action_steps or 8,
+            horizon=s.chunk_size or 16,
+            n_action_steps=s.n_action_steps or 8,
             down_dims=(64, 128),
             kernel_size=3,
             n_groups=8,
@@ -187,35 +193,62 @@ def _floored(stats: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     }
 
 
-def _lerobot_trainer(
-    policy_kind: str,
-    ds,
-    frames: dict[str, np.ndarray],
-    n_action_steps: int | None,
-    chunk_size: int | None = None,
-):
-    """(model, loss_fn(idx), save_fn(dir)) for a LeRobot policy trained on the dataset's frames."""
+def _stats(values: np.ndarray) -> dict[str, np.ndarray]:
+    """Normalizer statistics (mean, std, min, max per channel) of ``(N, k)`` samples."""
+    return {"mean": values.mean(0), "std": values.std(0), "min": values.min(0), "max": values.max(0)}
+
+
+def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: TrainSettings):
+    """(model, loss_fn(idx), save_fn(dir), as_policy()) for a LeRobot policy trained on the frames.
+
+    With ``s.task_features`` the preprocessor starts with
+    :class:`~policies.push_features.PushTaskFeaturesStep` (``observation.environment_state`` = the task
+    features); with ``s.gravity_residual`` the model learns ``τ − g(q)`` (N·m) and the postprocessor ends
+    with :class:`~policies.push_features.GravityCompensationStep`.
+    """
+    from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.datasets.utils import dataset_to_policy_features
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+    from .lerobot import LeRobotPolicy
+    from .push_expert import ArmModel
+    from .push_features import (
+        TASK_FEATURE_NAMES,
+        GravityCompensationStep,
+        PushTaskFeaturesStep,
+        gravity_torques,
+        task_features,
+    )
+
     feats = dataset_to_policy_features(ds.meta.features)
     inputs = {k: feats[k] for k in (OBS_STATE, OBS_ENV_STATE)}
-    cfg = _lerobot_config(policy_kind, inputs, {ACTION: feats[ACTION]}, n_action_steps, chunk_size)
+    stats = dict(ds.meta.stats)
+    labels = frames["action"]
+    if s.task_features:
+        inputs[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (len(TASK_FEATURE_NAMES),))
+        env = task_features(torch.as_tensor(frames["state"])).numpy()
+        stats[OBS_ENV_STATE] = _stats(env)
+    if s.gravity_residual:
+        arm = ArmModel()
+        labels = labels - gravity_torques(arm, frames["state"])
+        stats[ACTION] = _stats(labels)
+    cfg = _lerobot_config(policy_kind, inputs, {ACTION: feats[ACTION]}, s)
     model = get_policy_class(cfg.type)(cfg)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=_floored(ds.meta.stats))
+    pre, post = make_pre_post_processors(cfg, dataset_stats=_floored(stats))
+    if s.task_features:
+        pre = dataclasses.replace(pre, steps=[PushTaskFeaturesStep(), *pre.steps])
+    if s.gravity_residual:
+        post = dataclasses.replace(post, steps=[*post.steps, GravityCompensationStep(arm)])
     states = torch.as_tensor(frames["state"], dtype=torch.float32)
-    actions = torch.as_tensor(frames["action"], dtype=torch.float32)
+    actions = torch.as_tensor(labels, dtype=torch.float32)
     windows = _Windows(frames["episode"])
     obs_offsets, act_offsets = cfg.observation_delta_indices, cfg.action_delta_indices
 
     def loss_fn(idx: torch.Tensor) -> torch.Tensor:
-        if obs_offsets is None:
-            s = states[idx]
-        else:
-            s = states[windows(idx, obs_offsets)[0]]
+        x = states[idx] if obs_offsets is None else states[windows(idx, obs_offsets)[0]]
         a_idx, a_pad = windows(idx, act_offsets)
-        batch = {OBS_STATE: s, OBS_ENV_STATE: s.clone(), ACTION: actions[a_idx], "action_is_pad": a_pad}
+        batch = {OBS_STATE: x, OBS_ENV_STATE: x, ACTION: actions[a_idx], "action_is_pad": a_pad}
         loss, _ = model.forward(pre(batch))
         return loss
 
@@ -223,8 +256,6 @@ def _lerobot_trainer(
         model.save_pretrained(out)
         pre.save_pretrained(out)
         post.save_pretrained(out)
-
-    from .lerobot import LeRobotPolicy
 
     return model, loss_fn, save_fn, lambda: LeRobotPolicy(model, pre, post)
 
@@ -244,6 +275,16 @@ def _mlp_trainer(frames: dict[str, np.ndarray]):
     )
 
 
+def _lr_factor(schedule: str, steps: int) -> Callable[[int], float]:
+    """The learning-rate factor per optimizer step of ``schedule`` ("constant" or "cosine")."""
+    if schedule == "constant":
+        return lambda step: 1.0
+    if schedule == "cosine":
+        warmup = max(1, steps // 50)
+        return lambda step: min(1.0, (step + 1) / warmup) * 0.5 * (1.0 + math.cos(math.pi * step / steps))
+    raise ValueError(f"unknown lr schedule {schedule!r}; choose 'constant' or 'cosine'")
+
+
 def _optimize(
     model: torch.nn.Module,
     loss_fn: Callable[[torch.Tensor], torch.Tensor],
@@ -255,6 +296,7 @@ def _optimize(
     """AdamW on random mini-batches of frame indices; returns the loss log ``[(step, loss)]``."""
     gen = torch.Generator().manual_seed(s.seed)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=s.lr, fused=True)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_factor(s.lr_schedule, s.steps))
     model.train()
     losses: list[tuple[int, float]] = []
     bar = tqdm(range(1, s.steps + 1), desc=desc, unit="step", disable=not progress)
@@ -264,6 +306,7 @@ def _optimize(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        sched.step()
         value = float(loss.detach())
         losses.append((step, value))
         if step % 50 == 0 or step == s.steps:
@@ -313,9 +356,7 @@ def train(
     if policy == "mlp":
         model, loss_fn, save_fn, as_policy = _mlp_trainer(frames)
     else:
-        model, loss_fn, save_fn, as_policy = _lerobot_trainer(
-            policy, ds, frames, s.n_action_steps, s.chunk_size
-        )
+        model, loss_fn, save_fn, as_policy = _lerobot_trainer(policy, ds, frames, s)
     n_params = sum(p.numel() for p in model.parameters())
     log.info("training %s on %s: %d params, %d frames", policy, sim, n_params, len(frames["state"]))
     t1, c1 = time.perf_counter(), time.process_time()
@@ -388,7 +429,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float)
     p.add_argument("--seed", type=int)
     p.add_argument("--n-action-steps", type=int, help="LeRobot: chunk actions executed per plan")
-    p.add_argument("--chunk-size", type=int, help="ACT: actions predicted per plan")
+    p.add_argument(
+        "--chunk-size", type=int, help="actions predicted per plan (ACT chunk size, Diffusion horizon)"
+    )
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"))
     p.add_argument("--dataset", type=Path, help="demo dataset directory (default OUT/dataset)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads (default 1: on shared cores 2 threads spin)"
@@ -411,6 +455,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed",
         "n_action_steps",
         "chunk_size",
+        "lr_schedule",
     )
     overrides = {k: getattr(a, k) for k in keys if getattr(a, k) is not None}
     out = train(a.sim, a.policy, a.out, dataset=a.dataset, **overrides)

@@ -16,7 +16,8 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from policies import load_policy, make_policy
 from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames, make_env
-from policies.push_expert import OBS_NAMES, OBS_SIZE, OBS_UNITS, PushExpert
+from policies.push_expert import OBS_NAMES, OBS_SIZE, OBS_UNITS, ArmModel, PushExpert
+from policies.push_features import GravityCompensationStep, PushTaskFeaturesStep, task_features
 from policies.rollout import evaluate
 from policies.train import probe, train
 from tests.conftest import CONFIGS, ROOT
@@ -113,6 +114,17 @@ def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
     norm = next(s for s in policy.preprocessor.steps if type(s).__name__ == "NormalizerProcessorStep")
     mean = norm.stats["observation.state"]["mean"]
     np.testing.assert_allclose(np.asarray(mean), demos.meta.stats["observation.state"]["mean"], rtol=1e-5)
+    # The push recipe's steps are restored: task features in (their statistics), τ − g(q) out.
+    assert type(policy.preprocessor.steps[0]) is PushTaskFeaturesStep
+    assert type(policy.postprocessor.steps[-1]) is GravityCompensationStep
+    frames = load_frames(demos)
+    features = task_features(torch.as_tensor(frames["state"])).numpy()
+    env_mean = np.asarray(norm.stats["observation.environment_state"]["mean"])
+    np.testing.assert_allclose(env_mean, features.mean(0), rtol=1e-4, atol=1e-6)
+    arm = ArmModel()
+    residual = frames["action"] - np.array([arm.gravity(x[:7]) for x in frames["state"]])
+    action_mean = np.asarray(norm.stats["action"]["mean"])
+    np.testing.assert_allclose(action_mean, residual.mean(0), rtol=1e-4, atol=1e-4)
 
     env = make_env("arm_push")
     obs, _ = env.reset(seed=0)

@@ -1,0 +1,90 @@
+"""The push task's processor steps: task features (preprocessor) and gravity compensation (postprocessor),
+checked against hand-computed geometry and the arm's Pinocchio model, in real LeRobot pipelines."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from lerobot.processor import PolicyProcessorPipeline
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+
+from policies.lerobot import action_observation_to_transition
+from policies.push_expert import (
+    OBS_CUBE_POSITION,
+    OBS_CUBE_YAW,
+    OBS_Q,
+    OBS_SIZE,
+    OBS_TARGET,
+    OBS_TOOL_POSITION,
+    ArmModel,
+)
+from policies.push_features import (
+    TASK_FEATURE_NAMES,
+    TASK_FEATURE_UNITS,
+    GravityCompensationStep,
+    PushTaskFeaturesStep,
+    task_features,
+)
+
+
+def _observation(tool, cube, yaw, target, q=None) -> np.ndarray:
+    obs = np.zeros(OBS_SIZE)
+    obs[OBS_TOOL_POSITION], obs[OBS_CUBE_POSITION] = tool, cube
+    obs[OBS_CUBE_YAW], obs[OBS_TARGET] = yaw, target
+    if q is not None:
+        obs[OBS_Q] = q
+    return obs
+
+
+def test_task_features_are_the_push_line_geometry():
+    # Cube at (0.5, −0.1), target 0.2 m in +y: d = (0, 1), left n = (−1, 0). Tool 0.1 m behind, 1 cm right.
+    obs = _observation((0.51, -0.2, 0.05), (0.5, -0.1, 0.025), 0.1, (0.5, 0.1))
+    f = dict(zip(TASK_FEATURE_NAMES, task_features(torch.as_tensor(obs)).numpy(), strict=True))
+    assert len(TASK_FEATURE_NAMES) == len(TASK_FEATURE_UNITS)
+    expected = {
+        "tool_minus_cube_x": 0.01,
+        "tool_minus_cube_y": -0.1,
+        "tool_z": 0.05,
+        "target_minus_cube_x": 0.0,
+        "target_minus_cube_y": 0.2,
+        "cube_to_target": 0.2,
+        "push_direction_x": 0.0,
+        "push_direction_y": 1.0,
+        "tool_along_push": -0.1,
+        "tool_left_of_push": -0.01,
+        "cube_face_turn": math.pi / 2 - 0.1 - math.pi / 2,  # heading π/2 minus yaw, wrapped by 90°
+    }
+    for name, value in expected.items():
+        assert f[name] == pytest.approx(value, abs=1e-12), name
+
+
+def test_features_step_fills_the_env_state_for_any_batch_shape():
+    rng = np.random.default_rng(0)
+    obs = torch.as_tensor(rng.uniform(-0.5, 0.5, (4, 2, OBS_SIZE)), dtype=torch.float32)
+    out = PushTaskFeaturesStep().observation({OBS_STATE: obs, OBS_ENV_STATE: obs})
+    assert out[OBS_STATE] is obs  # the raw observation stays
+    assert out[OBS_ENV_STATE].shape == (4, 2, len(TASK_FEATURE_NAMES))
+    torch.testing.assert_close(out[OBS_ENV_STATE][3, 1], task_features(obs[3, 1]))
+
+
+def test_gravity_step_adds_g_of_the_observed_joint_angles():
+    arm = ArmModel()
+    post = PolicyProcessorPipeline(
+        steps=[GravityCompensationStep(arm)],
+        name="policy_postprocessor",
+        to_transition=action_observation_to_transition,
+        to_output=lambda t: t["action"],
+    )
+    q = np.array([0.1, 0.9, -0.2, -1.5, 0.3, 0.6, -0.1])
+    obs = {OBS_STATE: torch.as_tensor(_observation((0.5, 0, 0.1), (0.5, -0.1, 0.025), 0, (0.5, 0.1), q))}
+    residual = torch.tensor([[1.0, -2.0, 0.5, 0.0, 0.1, -0.1, 0.01]])
+    tau = post((residual, obs))
+    assert tau.shape == (1, 7) and tau.dtype == torch.float32
+    g = arm.gravity(q)
+    assert np.abs(g).max() > 10.0  # the arm's gravity load is not negligible
+    np.testing.assert_allclose(tau.double().numpy()[0], residual.double().numpy()[0] + g, atol=1e-4)
+    with pytest.raises(ValueError, match="raw observation"):
+        post(residual)  # the action alone: no joint angles to compensate for
