@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kernels import blend, condition_value
+from .condition import blend, condition_value
 
 __all__ = ["Barrier", "Condition", "Level", "admissible_level"]
 
@@ -104,7 +104,7 @@ class Condition:
 
     def blend(self, inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
         """The point of segment ``[inside, outside]`` furthest from ``inside`` that satisfies q ≤ 0
-        (``inside`` must): :func:`filter.kernels.blend`."""
+        (``inside`` must): :func:`filter.condition.blend`."""
         return blend(
             self.G, self.g, self.offset, np.asarray(inside, dtype=float), np.asarray(outside, dtype=float)
         )

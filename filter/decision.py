@@ -5,7 +5,7 @@ the wire format (:mod:`filter.sidecar.wire`) and the record below use them.
 
 **The record** (float64[``RECORD_SIZE + 2m``]) is what :func:`filter.kernels.decide` writes for each
 decision, at the positions named below, followed by the applied command (m) and the LQR command (m):
-mode and reason codes, the solver's code (0: no QP solved; else that of :func:`filter.kernels.qp_solve`)
+mode and reason codes, the solver's code (0: no QP solved; else that of :func:`filter.projection.qp_solve`)
 and iterations, then h(x), the predicted h(x⁺), the same under the raw command, and the correction.
 """
 
@@ -40,6 +40,7 @@ class Reason(StrEnum):
     POLICY_LOST = "policy_lost"
     BACKUP_PLAN = "backup_plan"  # predictive: the verified backup's next input (no move toward u_π verifies)
     RECOVERY = "recovery"  # predictive: no verified plan; least predicted violation (ℓ1 QP, saturated LQR)
+    TORQUE_LIMIT = "torque_limit"  # rigid-body arm: the decided torque beyond the limits; LQR's, clipped
 
     @property
     def code(self) -> int:

@@ -7,7 +7,7 @@ for the SQP steps of the exact projection: ``W + 2λG`` is the Lagrangian Hessia
 barrier condition (``G = B_dᵀPB_d``), ``aᵀũ ≤ b`` its linearization. Both the upper triangle of the
 Hessian and the constraint matrix ``[I; aᵀ]`` keep one sparsity pattern for the life of the solver:
 they are dense with explicit (placeholder) entries at setup, and only their values change — and
-only when they do: :func:`filter.kernels.qp_solve` updates the matrices (hence OSQP's
+only when they do: :func:`filter.projection.qp_solve` updates the matrices (hence OSQP's
 refactorization) only when λ or the row changed since the last solve, the box only when it was set
 anew, ``q`` and the row's bound every solve.
 
@@ -109,7 +109,7 @@ class Projection:
         self._state[S_BOX_CHANGED] = 1.0
 
     def status(self, code: int) -> str:
-        """The text of a code of :func:`filter.kernels.qp_solve`: OSQP's status of the last solve
+        """The text of a code of :func:`filter.projection.qp_solve`: OSQP's status of the last solve
         (e.g. ``solved inaccurate``, ``maximum iterations reached``) or the failed call's error."""
         if code < 0:
             return f"update rejected: {api.error_message(-code)}"

@@ -171,7 +171,7 @@ def kkt_residual(f: SafetyFilter, x: np.ndarray, u_pi: np.ndarray, u: np.ndarray
     grad_f = d.W @ (du - du_pi)
     cols = []
     scale = max(1.0, abs(cond.offset))
-    active_tol = 1e-5  # the SQP stops at a relative step of 1e-5 (filter.kernels._STEP_TOL)
+    active_tol = 1e-5  # the SQP stops at a relative step of 1e-5 (filter.projection._STEP_TOL)
     if cond.q(du) >= -active_tol * scale:
         cols.append(2 * (cond.G @ du + cond.g))
     for j in range(d.m):
