@@ -2,9 +2,14 @@
 # inertias from the URDF file, fixed base on table/table.urdf) pushes a 5 cm cube to a target, joint torques.
 # State [q1..q7, q1_dot..q7_dot] (joint angles and rates, URDF joint frames); input: absolute joint torques.
 # The goal x* is the posture where the push ends and the expert settles: q* = [0, 0.8398, 0, -1.6353, 0,
-# 0.6665, 0] rad (tool 0.2 m above the table, pointing down), at rest; u* = g(q*) (gravity compensation).
-# The model is the Pinocchio linearization at (q*, 0) written by
-# `python -m sim.envs.arm_push --out configs/arm_push_model.json`; x_goal and u_goal come from that file.
+# 0.6665, 0] rad (tool 0.2 m above the table, pointing down), at rest; u* = g(q*) (gravity compensation,
+# computed from the URDF at load).
+# The model is the arm's rigid-body dynamics (Pinocchio) in acceleration coordinates (filter/dynamics.py):
+# with a = M(q)^-1 (tau - n(q, qdot)) the arm is an exact double integrator anywhere, so LQR, S and the
+# predictive filter are designed on it, and each decision's acceleration is applied as the torque
+# M(q) a + n(q, qdot) at the measured state. kuka_iiwa.urdf is an unmodified copy of pybullet_data's
+# kuka_iiwa/model.urdf (BSD-2-Clause licence of Robert Krug & Todor Stoyanov, AASS, in the file's header),
+# shipped so that the filter needs no pybullet; only its kinematics and inertias are read.
 plant: arm_push
 dt: 0.004166666666666667          # control period, s (240 Hz, one physics step per control step)
 states:
@@ -30,11 +35,19 @@ inputs:
   - {name: tau5, unit: N*m}
   - {name: tau6, unit: N*m}
   - {name: tau7, unit: N*m}
-model: {kind: file, path: arm_push_model.json}
-# Bryson's rule, as configs/arm.yaml: 0.05 rad and 0.5 rad/s acceptable deviation per joint; torque
-# deviation 10 % of the limit.
-Q: {bryson: [0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5]}
-R: {bryson: [32.0, 32.0, 17.6, 17.6, 11.0, 4.0, 4.0]}
+model:
+  kind: rigid_body
+  urdf: kuka_iiwa.urdf
+  samples: 20000                  # states of the box below sampled to size the acceleration box ...
+  box_margin: 0.9                 # ... kept at 90 % of the sampled largest: |a_j| <= 51.2 rad/s^2 (sampled 56.9)
+x_goal: [0.0, 0.8398, 0.0, -1.6353, 0.0, 0.6665, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+# The LQR in acceleration coordinates, Bryson's rule: 1 rad, 1 rad/s and 5 rad/s^2 acceptable deviation per
+# joint (a soft law, ~0.5 s time constant, so that its rollouts from anywhere along the push verify).
+Q: {bryson: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]}
+R: {bryson: [5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0]}
+# The torque commands' metric (N*m)^-2, Bryson's rule with 10 % of each torque limit: the deviation test
+# ||tau_pi - tau_lqr||_W (exact, at the measured state) and, as M(q*)^T W M(q*), the projection's metric.
+weight: {bryson: [32.0, 32.0, 17.6, 17.6, 11.0, 4.0, 4.0]}
 input_limits:                     # iiwa 14 joint torque limits, N*m
   lower: [-320.0, -320.0, -176.0, -176.0, -110.0, -40.0, -40.0]
   upper: [320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0]
@@ -47,9 +60,9 @@ barrier:
   gamma: 0.05                     # h(x+) >= (1 - gamma) h(x): h may shrink 5 % per step (time constant ~80 ms)
   margin: 0.95                    # fraction of the largest admissible level
   robustness: 0.005               # delta: h(x+) >= (1 - gamma) h(x) + delta c, a band for one-step model error
-  # horizon: 0 (the one-step filter). Measured: 25 inputs × hold 4 certify 87.5 % of a box around q* holding
-  # the expert's unfiltered push (safety-filter coverage, 40 samples; S: 0 %), but along that push the
-  # predictive decisions cost p50 125 ms / p99 231 ms (recovery QP), far beyond the 4.2 ms period.
+  horizon: 25                     # predictive filter: 25 planned inputs ...
+  hold: 16                        # ... each after the first held 16 periods: the plan spans 1.6 s
+  predictive_inside: true         # it decides inside S too: the push leaves S (V/c up to ~13) and comes back
 fallback:
-  threshold: 3.0                  # ||u_pi - u_lqr||_R: e.g. 30 % of one joint's torque limit
+  threshold: 3.0                  # ||tau_pi - tau_lqr||_W (weight above): e.g. 30 % of one joint's torque limit
   hysteresis: 10                  # steps (about 42 ms)

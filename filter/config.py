@@ -24,6 +24,7 @@ __all__ = [
     "ConfigError",
     "FallbackConfig",
     "FilterConfig",
+    "RigidBodyModel",
     "load_config",
 ]
 
@@ -106,7 +107,34 @@ class FileModel(_ModelBlock):
         return np.array(self.data["A"], dtype=float), np.array(self.data["B"], dtype=float)
 
 
-Model = Annotated[CartPoleModel | MatrixModel | FileModel, Field(discriminator="kind")]
+class RigidBodyModel(_ModelBlock):
+    """A fixed-base arm's rigid-body model from a URDF (path relative to the YAML file), designed in
+    acceleration coordinates (:mod:`filter.dynamics`): the model is the double integrator
+    ``q̈ = a`` on the states ``[q1 … q_nv, q̇1 … q̇_nv]`` (joint angles, then rates, in the URDF's joint
+    order), whose input is the joint acceleration a (rad/s²). ``R`` weighs that acceleration
+    ((rad/s²)⁻²); ``weight`` (required) is the metric of the torque commands ((N·m)⁻²), and
+    ``input_limits`` are the torque limits (N·m). ``u_goal`` defaults to ``g(q*)``.
+    """
+
+    kind: Literal["rigid_body"]
+    urdf: str = Field(min_length=1)
+    samples: int = Field(
+        default=20000, ge=100, le=1_000_000, description="states sampled to size the acceleration box"
+    )
+    box_margin: float = Field(
+        default=0.9, gt=0, le=1, description="the acceleration box as a fraction of the sampled largest one"
+    )
+    path: str = Field(default="", exclude=True, description="the URDF's resolved path")
+    nv: int = Field(default=0, exclude=True, description="the URDF's number of joints")
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        n = self.nv
+        A = np.zeros((2 * n, 2 * n))
+        A[:n, n:] = np.eye(n)
+        return A, np.vstack([np.zeros((n, n)), np.eye(n)])
+
+
+Model = Annotated[CartPoleModel | MatrixModel | FileModel | RigidBodyModel, Field(discriminator="kind")]
 
 
 class Bryson(_Strict):
@@ -178,6 +206,14 @@ class BarrierConfig(_Strict):
         lt=0.5,
         description="predictive plans keep each state this fraction of its half-range inside its limits",
     )
+    predictive_inside: bool = Field(
+        default=False,
+        description=(
+            "the predictive engine decides inside S too, and a command passes if it verifies followed by the "
+            "backup's tail or by saturated LQR (false: inside S the one-step condition, which keeps V below "
+            "(1 - robustness/gamma) c, decides)"
+        ),
+    )
 
 
 class FallbackConfig(_Strict):
@@ -209,6 +245,32 @@ class FilterConfig(_Strict):
         description="the sidecar's block, validated by filter.sidecar.config (in-process: unused)",
     )
     source: str | None = Field(default=None, exclude=True, description="the file it was loaded from")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _read_urdf(cls, raw: Any) -> Any:
+        """Read a ``model: {kind: rigid_body}`` URDF (path relative to the YAML file, else to the working
+        directory): its joint count, and ``u_goal = g(q*)`` when the YAML leaves it out."""
+        model = raw.get("model") if isinstance(raw, dict) else None
+        is_arm = isinstance(model, dict) and model.get("kind") == "rigid_body"
+        if not (is_arm and isinstance(model.get("urdf"), str)):
+            return raw
+        from .dynamics import load_arm
+
+        base = Path(raw["source"]).parent if raw.get("source") else Path.cwd()
+        path = (base / model["urdf"]).resolve()
+        try:
+            arm = load_arm(str(path))
+        except ValueError as e:
+            raise ValueError(f"model.urdf: {e}") from None
+        raw = {**raw, "model": {**model, "path": str(path), "nv": arm.nv}}
+        goal = raw.get("x_goal")
+        if raw.get("u_goal") is None and isinstance(goal, list) and len(goal) == 2 * arm.nv:
+            try:
+                raw["u_goal"] = arm.gravity(np.array(goal[: arm.nv], dtype=float)).tolist()
+            except (TypeError, ValueError):
+                pass  # a malformed x_goal is reported by its own check
+        return raw
 
     @model_validator(mode="before")
     @classmethod
@@ -244,6 +306,8 @@ class FilterConfig(_Strict):
     @model_validator(mode="after")
     def _consistent(self) -> FilterConfig:
         n, m = len(self.states), len(self.inputs)
+        if isinstance(self.model, RigidBodyModel):
+            self._check_rigid_body(n, m)
         A, B = self.model.matrices()
         if A.shape != (n, n):
             raise ValueError(f"model.A has shape {A.shape} but {n} states are declared")
@@ -295,6 +359,30 @@ class FilterConfig(_Strict):
             raise ValueError(f"model (discretized at dt = {self.dt:g} s) with Q: {e}") from None
         return self
 
+    def _check_rigid_body(self, n: int, m: int) -> None:
+        """What acceleration coordinates need besides the common checks (:class:`RigidBodyModel`)."""
+        nv = self.model.nv
+        if n != 2 * nv or m != nv:
+            raise ValueError(
+                f"model.urdf: the URDF has {nv} joints, so {2 * nv} states (angles, then rates) and {nv} "
+                f"inputs (torques) are expected, but the config declares {n} states and {m} inputs"
+            )
+        if self.weight is None:
+            raise ValueError("weight: a rigid_body model needs the torque metric of the commands, (N·m)^-2")
+        if self.state_limits is None or not all(
+            v is not None for v in (*self.state_limits.lower, *self.state_limits.upper)
+        ):
+            raise ValueError("state_limits: a rigid_body model needs finite limits on every angle and rate")
+        if self.x_goal is not None and any(v != 0.0 for v in self.x_goal[nv:]):
+            raise ValueError(f"x_goal: a rigid_body goal is at rest (rates 0), got {self.x_goal[nv:]}")
+        if self.model.delay_steps:
+            raise ValueError(
+                "model.delay_steps: not supported with a rigid_body model (a torque in flight acts at a "
+                "state not yet known, so its acceleration is not)"
+            )
+        if self.barrier.rate_limit is not None:
+            raise ValueError("barrier.rate_limit: not supported with a rigid_body model")
+
     @property
     def delay_steps(self) -> int:
         """``model.delay_steps``: actuation delay d in control periods (the design augments the model)."""
@@ -315,7 +403,7 @@ def _field_path(loc: tuple) -> str:
     return ".".join(str(p) for p in loc if not (isinstance(p, str) and p in _UNION_TAGS)) or "(file)"
 
 
-_UNION_TAGS = {"cartpole", "matrices", "file", "Bryson", "list[list[float]]", "list[float]"}
+_UNION_TAGS = {"cartpole", "matrices", "file", "rigid_body", "Bryson", "list[list[float]]", "list[float]"}
 
 
 def load_config(path: str | Path) -> FilterConfig:

@@ -16,19 +16,35 @@ for a plant without delay (standard for linear systems with input delay; e.g. Å
 slot, and the in-flight commands are weighted like inputs (``R``) in the LQR cost, which keeps
 ``Q_z`` definite on the slots (a positive LQR decrease rate σ). The stabilizability of ``(A_z, B_z)``
 is that of ``(A_d, B_d)``: the added modes are at 0. With d = 0 nothing is augmented.
+
+**Rigid-body arm** (``model: {kind: rigid_body}``, :mod:`filter.dynamics`). LQR, S and the predictive
+filter are designed on the arm's exact double integrator in acceleration coordinates (its input a in
+rad/s², limited to the sampled acceleration box, weighed by ``R``; the QP metric ``M(q*)ᵀ W M(q*)``, the
+torque metric at the goal): that design is :attr:`Design.acceleration`, and the filter runs on it. The
+:class:`Design` itself faces the plant: torque limits, ``u* = g(q*)``, torque units, and :meth:`Design.lqr`
+and :meth:`Design.step` exact through the rigid-body model (the LQR acceleration as the torque
+``M(q) a + n(q, q̇)``; the torque's acceleration held over the period). Its ``A``, ``B``, ``A_d``, ``B_d`` and
+``K`` are the linearizations at ``(x*, u*)`` of that model and law (``K = M(q*) K_a − [∂g/∂q, 0]``), for
+display and analysis; ``P``, the level, σ and the eigenvalues are the acceleration design's, which are
+those of the whole state space (the state is the same).
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.linalg import block_diag
 
 from .barrier import Level, admissible_level
-from .config import FilterConfig, load_config
+from .config import FilterConfig, RigidBodyModel, load_config
 from .lqr import controllability_rank, discretize, dlqr, spectral_radius
+
+if TYPE_CHECKING:
+    from .dynamics import RigidBodyArm
 
 __all__ = ["Design", "augment_delay"]
 
@@ -64,6 +80,11 @@ class Design:
         Input and state limits (``±inf`` where unbounded; the input box on every delayed slot).
     delay_steps : int
         The actuation delay d, in control periods.
+    acceleration : Design or None
+        A rigid-body arm's design in acceleration coordinates, which the filter runs on (module
+        docstring); None for other models.
+    dynamics : RigidBodyArm or None
+        A rigid-body arm's model (torque ↔ acceleration, :mod:`filter.dynamics`); None for other models.
     level : Level
         The barrier level ``c`` of ``S = {V ≤ c}`` and the limit that binds it.
     decrease_rate : float
@@ -102,6 +123,8 @@ class Design:
     input_names: tuple[str, ...]
     input_units: tuple[str, ...]
     delay_steps: int = 0
+    acceleration: Design | None = None
+    dynamics: RigidBodyArm | None = None
 
     @classmethod
     def from_config(cls, cfg: FilterConfig) -> Design:
@@ -122,6 +145,8 @@ class Design:
             If the design is not sound: an unstabilizable pair, a robustness band δ ≥ min(γ, σ), or a
             condition that cannot be evaluated to the accuracy the band needs.
         """
+        if isinstance(cfg.model, RigidBodyModel):
+            return _rigid_body_design(cfg)
         A, B = cfg.matrices()
         Q, R, W = cfg.weights()
         A_d, B_d = discretize(A, B, cfg.dt)
@@ -220,8 +245,14 @@ class Design:
         return spectral_radius(self.eigenvalues)
 
     def lqr(self, x: np.ndarray) -> np.ndarray:
-        """Saturated LQR command ``clip(u* − K (x − x*), u_min, u_max)`` in input units."""
-        u = self.u_goal - self.K.dot(np.asarray(x, dtype=float) - self.x_goal)
+        """Saturated LQR command ``clip(u* − K (x − x*), u_min, u_max)`` in input units; for a rigid-body
+        arm the acceleration design's command as a torque, ``clip(M(q) a_lqr + n(q, q̇))`` (N·m)."""
+        if self.dynamics is not None:
+            x = np.asarray(x, dtype=float)
+            n = self.m
+            u = self.dynamics.torque(x[:n], x[n:], self.acceleration.lqr(x))
+        else:
+            u = self.u_goal - self.K.dot(np.asarray(x, dtype=float) - self.x_goal)
         return np.minimum(np.maximum(u, self.u_min), self.u_max)
 
     def value(self, x: np.ndarray) -> float:
@@ -234,7 +265,11 @@ class Design:
         return self.level.c - self.value(x)
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One step of the discrete model: ``x*  + A_d x̃ + B_d ũ``."""
+        """One step of the discrete model: ``x*  + A_d x̃ + B_d ũ``; for a rigid-body arm the torque's
+        acceleration ``M(q)⁻¹(u − n(q, q̇))`` held over the period (exact on the model)."""
+        if self.dynamics is not None:
+            x, n = np.asarray(x, dtype=float), self.m
+            return self.acceleration.step(x, self.dynamics.acceleration(x[:n], x[n:], np.asarray(u, float)))
         return (
             self.x_goal
             + self.A_d @ (np.asarray(x, float) - self.x_goal)
@@ -275,7 +310,81 @@ class Design:
             "binding": self.level.binding,
             "decrease_rate": self.decrease_rate,
             "evaluation_error": self.evaluation_error,
+            **({"acceleration": self.acceleration.to_dict()} if self.acceleration is not None else {}),
         }
+
+
+def _rigid_body_design(cfg: FilterConfig) -> Design:
+    """The design of a ``rigid_body`` config (module docstring): the acceleration design, and the
+    plant-facing design around it."""
+    from .dynamics import load_arm
+
+    arm = load_arm(cfg.model.path)
+    nv = arm.nv
+    x_goal = np.array(cfg.x_goal, float)
+    q_goal = x_goal[:nv]
+    tau_lo, tau_hi = cfg.input_limits.arrays()
+    x_lo, x_hi = cfg.state_limits.arrays()
+    a_bar = _acceleration_box(
+        cfg.model.path, tuple(tau_lo), tuple(tau_hi), tuple(x_lo), tuple(x_hi), cfg.model.samples,
+        cfg.model.box_margin,
+    )  # fmt: skip
+    Q, _, W = cfg.weights()
+    M_goal = arm.mass_matrix(q_goal)
+    A_a, B_a = cfg.matrices()
+    inner = FilterConfig.model_validate(
+        {
+            **cfg.model_dump(exclude=_PLANT_FACING),
+            "model": {"kind": "matrices", "A": A_a.tolist(), "B": B_a.tolist()},
+            "inputs": [{"name": f"{c.name}_ddot", "unit": f"{c.unit}/s^2"} for c in cfg.states[:nv]],
+            "u_goal": [0.0] * nv,
+            "input_limits": {"lower": [-a_bar] * nv, "upper": [a_bar] * nv},
+            "weight": (M_goal.T @ W @ M_goal).tolist(),
+        }
+    )
+    acc = Design.from_config(inner)
+    A, B = arm.linearization(q_goal)
+    A_d, B_d = discretize(A, B, cfg.dt)
+    K = M_goal @ acc.K - np.hstack([arm.gravity_stiffness(q_goal), np.zeros((nv, nv))])
+    frozen = {k: _frozen(v) for k, v in dict(A=A, B=B, A_d=A_d, B_d=B_d, Q=Q, R=W, W=W, K=K).items()}
+    return Design(
+        plant=cfg.plant,
+        dt=cfg.dt,
+        **frozen,
+        P=acc.P,
+        eigenvalues=acc.eigenvalues,
+        ctrb_rank=acc.ctrb_rank,
+        x_goal=acc.x_goal,
+        u_goal=_frozen(cfg.u_goal),
+        u_min=_frozen(tau_lo),
+        u_max=_frozen(tau_hi),
+        x_min=acc.x_min,
+        x_max=acc.x_max,
+        level=acc.level,
+        decrease_rate=acc.decrease_rate,
+        evaluation_error=acc.evaluation_error,
+        state_names=acc.state_names,
+        state_units=acc.state_units,
+        input_names=tuple(c.name for c in cfg.inputs),
+        input_units=tuple(c.unit for c in cfg.inputs),
+        acceleration=acc,
+        dynamics=arm,
+    )
+
+
+_PLANT_FACING = {"model", "source", "service", "inputs", "input_limits", "weight", "u_goal"}
+"""The config keys a rigid-body arm's acceleration design replaces (or does not need)."""
+
+
+@functools.cache
+def _acceleration_box(urdf: str, tau_lo, tau_hi, x_lo, x_hi, samples: int, margin: float) -> float:
+    """:func:`filter.dynamics.acceleration_box`, once per process and argument set (it samples for ~1 s)."""
+    from .dynamics import acceleration_box, load_arm
+
+    return acceleration_box(
+        load_arm(urdf), (np.array(tau_lo), np.array(tau_hi)), (np.array(x_lo), np.array(x_hi)),
+        samples=samples, margin=margin,
+    )  # fmt: skip
 
 
 def augment_delay(A_d: np.ndarray, B_d: np.ndarray, delay_steps: int) -> tuple[np.ndarray, np.ndarray]:

@@ -37,10 +37,12 @@ tracked from the measured state with the LQR feedback on the deviation from its 
 Measured (``bench-step`` loop, 10 cart-pole starts × 300 steps): plans from scratch 21 → 2.
 
 **Verify first, then an exact line search.** Each step the candidate is (ũ_π, tail of the backup).
-If it verifies it is applied bit for bit (no QP). Else the first input moves on the segment
-``ũ_0(α) = b_0 + α (ũ_π − b_0)`` with the tail fixed; every predicted state is affine in α,
-``x̃_j(α) = x̃_j^b + α s_j`` with ``s_1 = B d``, ``s_{j+1} = A s_j``, so each linear limit bounds α in
-closed form and the terminal test is the scalar quadratic ``a α² + 2 b α + (V_b − c) ≤ 0``
+If it verifies it is applied bit for bit (no QP). With ``lqr_tail`` a second candidate follows ũ_π by
+saturated LQR from the predicted next state (one more rollout): when the backup's tail, planned from
+an earlier state, no longer fits, a command that LQR can still bring back into S passes too. Else the
+first input moves on the segment ``ũ_0(α) = b_0 + α (ũ_π − b_0)`` with the tail fixed; every predicted
+state is affine in α, ``x̃_j(α) = x̃_j^b + α s_j`` with ``s_1 = B d``, ``s_{j+1} = A s_j``, so each linear
+limit bounds α in closed form and the terminal test is the scalar quadratic ``a α² + 2 b α + (V_b − c) ≤ 0``
 (``a = s_TᵀPs_T``, ``b = s_TᵀP x̃_T^b``) whose larger root ``α = (c − V_b) / (b + √(b² + a (c − V_b)))``
 is taken in the cancellation-free form. The feasible α form an interval containing 0 (the
 backup is verified); the largest one is the exact projection along the segment. The result is
@@ -320,6 +322,7 @@ class PredictiveFilter:
         terminal_shrink: float = 0.9,
         relinearizations: int = 2,
         replan_period: int = 10,
+        lqr_tail: bool = False,
         settings: dict | None = None,
     ):
         if horizon < 1 or hold < 1:
@@ -379,6 +382,7 @@ class PredictiveFilter:
         # steps, so a decision's cost stays bounded on average also where the model's backups keep failing
         # on the plant: in between, recovery shifts its last plan and checks LQR's rollout (µs)
         self._replan_period, self._wait = replan_period, 0
+        self._lqr_tail = lqr_tail
         self._recovery_plan: np.ndarray | None = None
         self._xs_rec = np.zeros((T + 1, n))
         self._settings = dict(
@@ -493,6 +497,10 @@ class PredictiveFilter:
         cand[:] = self.plan
         cand[0] = du_pi
         ok, margin = self.verify(e, cand, self._xs2)
+        if not ok and self._lqr_tail:
+            x1 = self.A @ e + self.B @ du_pi
+            lqr_rollout(self.A, self.B, self.K, self.ulo, self.uhi, x1, cand[1:], self._xs2[1:])
+            ok, margin = self.verify(e, cand, self._xs2)
         if ok:
             self.plan, self._cand = cand, self.plan
             self._xs, self._xs2 = self._xs2, self._xs

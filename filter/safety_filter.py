@@ -30,6 +30,23 @@ verified plan at all → ``recovery``. ``Decision.certified`` says whether the a
 verified certificate (the one-step condition inside S, a verified plan outside). The rate limit is
 enforced by the one-step filter only. With N = 0 the filter is the one-step filter, bit for bit.
 
+**Predictive inside S** (``barrier.predictive_inside: true``). The one-step condition keeps the state
+at ``V ≤ (1 − δ/γ) c``: a policy that must travel beyond S (the arm's push) is projected at every step
+there. With this option the predictive engine decides inside S too: a command passes when it verifies
+followed by the backup's tail or by saturated LQR (a plan back into S within the horizon), and
+everything else is as outside S.
+
+**Rigid-body arm** (``model: {kind: rigid_body}``, :mod:`filter.dynamics`). The commands are torques
+(N·m) and the design is made in acceleration coordinates (:attr:`filter.design.Design.acceleration`).
+Each decision evaluates the arm's dynamics at the measured state: the deviation test is exact in torque,
+``‖τ_π − τ_lqr‖_W > threshold`` with ``τ_lqr = M(q) a_lqr + n(q, q̇)`` (W the config's ``weight``,
+(N·m)⁻²; a deviation is then the decision's external reason); the command's acceleration
+``a_π = M(q)⁻¹(τ_π − n(q, q̇))`` is decided on the double integrator (the projection's metric is the torque
+metric at the goal, ``M(q*)ᵀ W M(q*)``); and the decided acceleration is applied as the torque
+``M(q) a + n(q, q̇)`` — the policy's own torque, bit for bit, on a pass. Every torque is checked against
+the torque limits (the acceleration box is sampled, :mod:`filter.dynamics`): one beyond them is replaced
+by the LQR torque clipped into them, a fallback with reason ``torque_limit`` and no certificate.
+
 **Actuation delay** (``model.delay_steps: d > 0``, :mod:`filter.design`). The design's state is
 ``z = [x; u_{k−d}; …; u_{k−1}]``: the measured plant state and the d commands in flight, which the
 filter knows because it applied them. It keeps them in a ring (reset to u*), builds z from the
@@ -52,7 +69,10 @@ from .decision import (
     MODES,
     NOT_RUN,
     R_BARRIER,
+    R_CORRECTION,
+    R_MODE,
     R_RAW_NEXT,
+    R_REASON,
     REASON_CODES,
     REASONS,
     RECORD_SIZE,
@@ -84,8 +104,8 @@ __all__ = ["SafetyFilter"]
 
 _NAN = float("nan")
 _FALLBACK = MODE_CODES[Mode.FALLBACK]
-_BAD_STATE, _BAD_COMMAND, _OUTSIDE_SET = (
-    REASON_CODES[r] for r in (Reason.BAD_STATE, Reason.BAD_COMMAND, Reason.OUTSIDE_SET)
+_BAD_STATE, _BAD_COMMAND, _OUTSIDE_SET, _TORQUE_LIMIT = (
+    REASON_CODES[r] for r in (Reason.BAD_STATE, Reason.BAD_COMMAND, Reason.OUTSIDE_SET, Reason.TORQUE_LIMIT)
 )
 _PASS_CODE, _PROJECT_CODE = MODE_CODES[Mode.PASS], MODE_CODES[Mode.PROJECT]
 _OK, _PROJECTED, _DEVIATION, _HYSTERESIS, _BACKUP_PLAN, _RECOVERY = (
@@ -105,7 +125,9 @@ class SafetyFilter:
         warm_up()  # compile or load the kernels now, not at the first control step
         self.config = config
         self.design: Design = Design.from_config(config)
-        d = self.design
+        """The plant's design (its inputs are the plant's: torques for a rigid-body arm)."""
+        d = self._design = self.design.acceleration or self.design  # what the kernels and the engine run on
+        self._arm = self.design.dynamics
         self._n, self._m = d.n_plant, d.m
         self._delayed = np.tile(d.u_goal, d.delay_steps)  # the commands in flight, oldest first
         self._z = np.empty(d.n)  # the design's state [x; delayed commands] (delay_steps > 0)
@@ -115,7 +137,8 @@ class SafetyFilter:
         # writable copies of what the kernels take: they are compiled (warm_up) for writable arrays
         self._W, self._u_goal = d.W.copy(), d.u_goal.copy()
         self._limits = np.vstack([d.u_min, d.u_max])
-        self._safe_state_command = np.clip(d.u_goal, d.u_min, d.u_max)
+        self._safe_state_command = np.clip(self.design.u_goal, self.design.u_min, self.design.u_max)
+        self._limits_plant = (self.design.u_min.copy(), self.design.u_max.copy())
         rl = config.barrier.rate_limit
         self._rate = np.zeros(0) if rl is None else np.array(rl, dtype=float)
         # Cap of the multiplier λ in the SQP Hessian W + 2λG, so that cond(H) ≤ _MAX_CONDITION.
@@ -124,7 +147,10 @@ class SafetyFilter:
         lam_cap = float(max(_MAX_CONDITION * w[0] - w[-1], 0.0) / (2.0 * g_max))
         self._params = np.empty(P_SIZE)
         self._params[P_LEVEL] = d.level.c
-        self._params[P_THRESHOLD2] = config.fallback.threshold**2
+        # a rigid-body arm's deviation is tested in torque before the decision (module docstring)
+        self._params[P_THRESHOLD2] = math.inf if self._arm is not None else config.fallback.threshold**2
+        self._threshold2 = config.fallback.threshold**2
+        self._W_plant = self.design.W.copy()
         self._params[P_DECAY] = 1.0 - config.barrier.gamma  # h(x⁺) ≥ (1 − γ) h(x) + band
         self._params[P_BAND] = self._barrier.band
         self._params[P_LAMBDA_CAP] = lam_cap
@@ -134,7 +160,7 @@ class SafetyFilter:
         self._M = _stacked_forms(d)
         self._z_goal = np.concatenate([d.x_goal, d.u_goal])
         self._y = np.empty(self._M.shape[0])  # step buffers: M z, and the projection's (below)
-        self._work = np.zeros((W_ROWS, d.m + 1))  # filter.kernels.project
+        self._work = np.zeros((W_ROWS, d.m + 1))  # filter.projection.project
         self._work[W_ROW] = 1.0  # the QP's placeholder row
         self._memory = np.zeros(M_PREVIOUS + d.m)  # filter.kernels.decide: hysteresis, previous command
         self._counts = np.zeros(len(MODES) + len(REASONS), dtype=np.int64)
@@ -142,8 +168,13 @@ class SafetyFilter:
         """The last decision (:mod:`filter.decision`); overwritten by the next one."""
         b = config.barrier
         self.horizon = b.horizon
-        self.predictive = PredictiveFilter(d, b.horizon, b.hold, b.tightening) if b.horizon > 0 else None
+        self.predictive = (
+            PredictiveFilter(d, b.horizon, b.hold, b.tightening, lqr_tail=b.predictive_inside)
+            if b.horizon > 0
+            else None
+        )
         """The predictive engine outside S (:mod:`filter.predictive`), or None (``horizon: 0``)."""
+        self._inside = self.predictive is not None and b.predictive_inside
         self.certified = False
         """Whether the last decision's command carries a verified certificate."""
         self.plan_margin = _NAN
@@ -157,7 +188,7 @@ class SafetyFilter:
         """Forget the episode: hysteresis, previous command, counters."""
         self._memory[:] = 0.0
         self._counts[:] = 0
-        self._delayed[:] = np.tile(self.design.u_goal, self.design.delay_steps)
+        self._delayed[:] = np.tile(self._design.u_goal, self._design.delay_steps)
         if self.predictive is not None:
             self.predictive.reset()
 
@@ -176,7 +207,7 @@ class SafetyFilter:
         """Decide the command to apply at ``state`` for the policy's ``command`` (absolute units)."""
         t0 = time.perf_counter_ns()
         x, u_pi = _vector(state, self._n), _vector(command, self._m)
-        if x is None or (u_pi is None and self.predictive is None):
+        if x is None or (u_pi is None and self.predictive is None and self._arm is None):
             self._undecided(MALFORMED, x, u_pi, None)
             self._push_applied()
         else:
@@ -202,22 +233,65 @@ class SafetyFilter:
         appended here (module docstring)."""
         if x.shape != (self._n,) or (u_pi is not None and u_pi.shape != (self._m,)):
             raise ValueError(f"decide takes vectors of {self._n} states and {self._m} inputs")
+        if self._arm is not None:
+            self._decide_arm(x, u_pi, reason)
+        else:
+            self._decide_design(x, u_pi, reason)
+        self._push_applied()
+        return self.record
+
+    def _decide_design(self, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None) -> None:
+        """:meth:`decide` on the design's own inputs (module docstring), into :attr:`record`."""
         if self._delayed.size:
             self._z[: self._n], self._z[self._n :] = x, self._delayed
             x = self._z
+        if self._inside and math.isfinite(self._value(x)):
+            self._predictive(x, u_pi, reason)
+            return
         if reason is not None:
             why = self._decide(x, self._u_goal, reason.code)
         else:
             why = MALFORMED if u_pi is None else self._decide(x, u_pi, -1)
         if why >= 0:  # decided inside S by the kernel: the one-step condition (or LQR there) holds
             self.certified, self.plan_margin = True, _NAN
-        elif self.predictive is not None and self.design.level.c < self._value(x) < math.inf:
+        elif self.predictive is not None and self._design.level.c < self._value(x) < math.inf:
             self._predictive(x, u_pi, reason)
         else:
             self._undecided(why, x, u_pi, reason)
             self.certified, self.plan_margin = bool(self.record[R_BARRIER] >= 0.0), _NAN
-        self._push_applied()
-        return self.record
+
+    def _decide_arm(self, x: np.ndarray, tau_pi: np.ndarray | None, reason: Reason | None) -> None:
+        """:meth:`decide` for a rigid-body arm (module docstring): the torque deviation test, the decision
+        on the command's acceleration, and its torque, checked against the torque limits."""
+        arm, d, m, r = self._arm, self._design, self._m, self.record
+        q, v = x[:m], x[m:]
+        a_pi = tau_pi
+        finite = bool(np.isfinite(x).all())
+        if finite and reason is None and tau_pi is not None and np.isfinite(tau_pi).all():
+            dev = tau_pi - arm.torque(q, v, d.lqr(x))
+            if float(dev @ self._W_plant @ dev) > self._threshold2:
+                reason, a_pi = Reason.DEVIATION, None
+            else:
+                a_pi = arm.acceleration(q, v, tau_pi)
+        self._decide_design(x, a_pi, reason)
+        if not finite or r[R_REASON] == _BAD_STATE:
+            return  # the bad-state command is already the plant's (u* clipped)
+        command, lqr = r[RECORD_SIZE : RECORD_SIZE + m], r[RECORD_SIZE + m : RECORD_SIZE + 2 * m]
+        tau_lqr = arm.torque(q, v, lqr)
+        tau = tau_pi.copy() if r[R_MODE] == _PASS_CODE else arm.torque(q, v, command)
+        lo, hi = self._limits_plant
+        if not bool(np.all((tau >= lo) & (tau <= hi))):
+            counts = self._counts
+            counts[int(r[R_MODE])] -= 1
+            counts[len(MODES) + int(r[R_REASON])] -= 1
+            tau_lqr = np.minimum(np.maximum(tau_lqr, lo), hi)
+            self._record(_TORQUE_LIMIT, tau_lqr, r[R_BARRIER], _NAN, r[R_RAW_NEXT])
+            self.certified, self.plan_margin = False, _NAN
+            tau = tau_lqr
+        command[:], lqr[:] = tau, tau_lqr
+        r[R_CORRECTION] = (
+            float(np.linalg.norm(tau - tau_pi)) if tau_pi is not None and np.isfinite(tau_pi).all() else _NAN
+        )
 
     def _push_applied(self) -> None:
         """Shift the applied command (the record's) into the ring of commands in flight (delay > 0)."""
@@ -230,7 +304,7 @@ class SafetyFilter:
         """``h`` of the plant ``state`` (its own n states, absolute units) with the commands this filter
         has applied and that are still in flight (actuation delay; none without it), in units of ``V``."""
         x = np.asarray(state, dtype=float)
-        return self.design.barrier(np.concatenate([x, self._delayed]) if self._delayed.size else x)
+        return self._design.barrier(np.concatenate([x, self._delayed]) if self._delayed.size else x)
 
     def decision(self, solve_time_us: float = _NAN) -> Decision:
         """:attr:`record` as a :class:`Decision` (``solve_time_us``: the decision's wall time, µs)."""
@@ -262,7 +336,7 @@ class SafetyFilter:
     # ------------------------------------------------------------------------------------------
     def _projection(self, settings: dict) -> Projection:
         """A new solver of the projection's QP (its box: the input limits, in deviation coordinates)."""
-        d = self.design
+        d = self._design
         qp = Projection(d.W, self._G, **settings)
         qp.box(d.u_min - d.u_goal, d.u_max - d.u_goal)
         return qp
@@ -283,7 +357,7 @@ class SafetyFilter:
 
     def _predictive(self, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None) -> None:
         """A decision outside S by the predictive engine (module docstring)."""
-        d, p, mem = self.design, self.predictive, self._memory
+        d, p, mem = self._design, self.predictive, self._memory
         e = x - d.x_goal
         u_lqr = d.lqr(x)
         valid = u_pi is not None and bool(np.isfinite(u_pi).all())
@@ -340,12 +414,12 @@ class SafetyFilter:
     def _value(self, x: np.ndarray) -> float:
         """``V(x)``, inf where it overflows (a finite state too far out to regulate is a bad state)."""
         with np.errstate(over="ignore", invalid="ignore"):
-            return self.design.value(x)
+            return self._design.value(x)
 
     def _fallback(self, x, reason: int, u_pi=None, raw_next=_NAN, h=None) -> None:
         """The saturated LQR command at the (finite) state ``x``, whose barrier value ``h`` may be known
         (inside S the compiled decision has the unsaturated one at hand and does not come here)."""
-        d = self.design
+        d = self._design
         u_lqr = d.lqr(x)
         h = d.barrier(x) if h is None else h
         nxt = d.barrier(d.step(x, u_lqr))
@@ -362,7 +436,7 @@ class SafetyFilter:
 
 def _diagonalization(W: np.ndarray, G: np.ndarray) -> np.ndarray:
     """``T``, ``T⁻¹`` and ``σ`` stacked ((2m + 1) × m), with ``TᵀWT = I`` and ``TᵀGT = diag(σ)``:
-    ``W = LLᵀ``, ``L⁻¹GL⁻ᵀ = VΣVᵀ``, ``T = L⁻ᵀV`` (:func:`filter.kernels.ellipsoid_projection`)."""
+    ``W = LLᵀ``, ``L⁻¹GL⁻ᵀ = VΣVᵀ``, ``T = L⁻ᵀV`` (:func:`filter.projection.ellipsoid_projection`)."""
     L = np.linalg.cholesky(W)
     L_inv = np.linalg.inv(L)
     sigma, V = np.linalg.eigh(L_inv @ G @ L_inv.T)

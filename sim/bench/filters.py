@@ -5,6 +5,8 @@ before :class:`~filter.SafetyFilter` is built.
   delay (the design augments the model with the commands in flight, :mod:`filter.design`). The design
   needs ``barrier.robustness < min(γ, σ)``, and the delay shrinks σ (the arm with 2 steps: σ = 3.1e-4);
   if the design refuses the config's band it is lowered to :data:`DELAY_ROBUSTNESS`;
+  a rigid-body arm's filter (``model: {kind: rigid_body}``) cannot be delay-aware (a torque in flight
+  acts at a state not yet known) and runs unchanged under latency;
 - the ``on_onestep`` filter setting is the one-step filter (``barrier.horizon: 0``), the comparison
   for the predictive filter;
 - an episode's own ``overrides`` (the blend lab's ``fallback.threshold``) last.
@@ -39,7 +41,7 @@ arm's rounding bound, below its σ = 3.1e-4 with a 2-step delay)."""
 def overrides(spec: EpisodeSpec) -> dict[str, Any]:
     """The dotted config keys the episode changes (module docstring), in the order applied."""
     out: dict[str, Any] = {}
-    if "latency" in spec.perturbation.split("+"):
+    if "latency" in spec.perturbation.split("+") and _delay_aware(spec.sim):
         out["model.delay_steps"] = int(DEFAULTS[spec.sim]["latency"]["steps"])
     if spec.filter == "on_onestep":
         out["barrier.horizon"] = 0
@@ -47,13 +49,19 @@ def overrides(spec: EpisodeSpec) -> dict[str, Any]:
     return out
 
 
+def _delay_aware(sim: str) -> bool:
+    """Whether the plant's filter can be made delay-aware (not a ``rigid_body`` model)."""
+    return yaml.safe_load(config_file(sim).read_text())["model"].get("kind") != "rigid_body"
+
+
 def raw_config(sim: str, changes: Mapping[str, Any]) -> dict[str, Any]:
     """The plant's YAML config as a mapping with ``changes`` (dotted keys) applied and a model file's
-    path made absolute, so that the mapping validates (and serves) from anywhere."""
+    (or URDF's) path made absolute, so that the mapping validates (and serves) from anywhere."""
     path = config_file(sim)
     raw = yaml.safe_load(path.read_text())
-    if raw["model"].get("kind") == "file":
-        raw["model"]["path"] = str((path.parent / raw["model"]["path"]).resolve())
+    named = {"file": "path", "rigid_body": "urdf"}.get(raw["model"].get("kind"))
+    if named is not None:
+        raw["model"][named] = str((path.parent / raw["model"][named]).resolve())
     for key, value in changes.items():
         *parents, leaf = key.split(".")
         node = raw

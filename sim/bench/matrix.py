@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from filter import SafetyFilter
-from filter.config import FileModel, load_config
+from filter.config import FileModel, RigidBodyModel, load_config
 from filter.design import Design
 from policies import POLICY_NAMES, STRESS_POLICIES
 from policies.base import resolve_config
@@ -254,15 +254,17 @@ def config_file(sim: str) -> Path:
 
 
 def _hashed_files(sim: str) -> dict[str, str]:
-    """SHA-256 of the plant's config file and the model file it names, keyed by the registry's name of
-    the config (and that name's folder for the model file): the same wherever the files are installed."""
+    """SHA-256 of the plant's config file and the model file (or URDF) it names, keyed by the registry's name
+    of the config (and that name's folder for the model file): the same wherever the files are installed."""
     path = config_file(sim)
     name = Path(PLANTS[sim].config)
     out = {str(name): hashlib.sha256(path.read_bytes()).hexdigest()}
     model = load_config(path).model
-    if isinstance(model, FileModel):
-        file = (path.parent / model.path).resolve()
-        out[str(name.parent / model.path)] = hashlib.sha256(file.read_bytes()).hexdigest()
+    field = {FileModel: "path", RigidBodyModel: "urdf"}.get(type(model))
+    if field is not None:
+        named = getattr(model, field)
+        file = (path.parent / named).resolve()
+        out[str(name.parent / named)] = hashlib.sha256(file.read_bytes()).hexdigest()
     return out
 
 

@@ -9,7 +9,7 @@ from tests.conftest import ROOT
 _MODULES = """
 import json, sys
 import {module}
-heavy = ("zenoh", "cryptography", "torch", "pybullet", "lerobot", "gymnasium", "matplotlib")
+heavy = ("zenoh", "cryptography", "torch", "pybullet", "lerobot", "gymnasium", "matplotlib", "pinocchio")
 print(json.dumps(sorted({{m.split(".")[0] for m in sys.modules}} & set(heavy))))
 """
 
@@ -22,6 +22,13 @@ def _imported(module: str) -> list[str]:
 
 def test_import_filter_pulls_in_no_transport_and_no_simulator():
     assert _imported("filter") == []
+
+
+def test_the_rigid_body_model_loads_pinocchio_only_when_an_arm_is_built():
+    assert _imported("filter.dynamics") == []
+    assert _imported("filter.design") == []
+    built = "filter.dynamics; filter.dynamics.RigidBodyArm('configs/kuka_iiwa.urdf')"
+    assert _imported(built) == ["pinocchio"]
 
 
 def test_the_console_script_and_the_plain_sidecar_need_no_cryptography():

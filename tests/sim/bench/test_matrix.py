@@ -61,7 +61,7 @@ def test_hash_does_not_depend_on_where_the_configs_are(tmp_path, monkeypatch):
         "configs/arm.yaml",
         "configs/arm_model.json",
         "configs/arm_push.yaml",
-        "configs/arm_push_model.json",
+        "configs/kuka_iiwa.urdf",
     }
     elsewhere = tmp_path / "installed" / "configs"
     shutil.copytree(CONFIGS, elsewhere)

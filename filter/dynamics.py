@@ -1,0 +1,187 @@
+"""The rigid-body arm in acceleration coordinates (``model: {kind: rigid_body}``).
+
+The joint-space dynamics of a fixed-base arm read ``τ = M(q) q̈ + n(q, q̇)`` with the mass matrix M
+(kg·m², symmetric positive definite) and the bias ``n = C(q, q̇) q̇ + g(q)`` (N·m). With the joint
+acceleration ``a = M(q)⁻¹ (τ − n(q, q̇))`` as the input, the arm *is* the double integrator
+``q̈ = a`` everywhere, exactly: its zero-order-hold discretization at the control period,
+``x⁺ = A_d x + B_d a`` on ``x = [q − q*; q̇]`` with ``A_d = [[I, Δt I], [0, I]]``,
+``B_d = [[Δt²/2 I], [Δt I]]``, is the exact plant for an acceleration held over the period. The filter
+is designed on it (:mod:`filter.design`), and a chosen acceleration becomes the torque
+``τ = M(q) a + n(q, q̇)`` at the measured state: Pinocchio's articulated-body algorithm (ABA) gives
+``a`` from ``τ``, recursive Newton–Euler (RNEA) ``τ`` from ``a``, each a few µs.
+
+**The acceleration box.** The design needs input limits on ``a``; the plant's are on ``τ``. The box
+``|a_j| ≤ ā`` (one ā for every joint) is admissible at a state when ``M(q) a + n(q, q̇)`` stays within the
+torque limits for every ``a`` in it, i.e. when ``Σ_j |M_ij(q)| ā + n_i(q, q̇)`` and
+``−Σ_j |M_ij(q)| ā + n_i(q, q̇)`` lie within ``[τ_min,i, τ_max,i]`` for every joint i. The largest such ā
+over the filter's state box is a minimum over a 2·nv-dimensional box that has no closed form:
+:func:`acceleration_box` *samples* it (uniform states, half of them with the rates at the box's
+vertices, where the Coriolis terms, quadratic in q̇, are largest) and keeps a margin below the
+sampled minimum. A sample is not a proof, so the filter checks the torque of every command it applies
+against the torque limits (:class:`filter.safety_filter.SafetyFilter`): a violation is a fallback
+with reason ``torque_limit``, never an unchecked command.
+
+Pinocchio (the ``pin`` wheel) is imported only when an arm is built: ``import filter`` does not load it.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["RigidBodyArm", "acceleration_box", "load_arm"]
+
+log = logging.getLogger(__name__)
+
+
+class RigidBodyArm:
+    """A fixed-base arm's rigid-body model from its URDF (Pinocchio), joint order as in the file.
+
+    Parameters
+    ----------
+    urdf : str or Path
+        The URDF file: kinematics and inertias are read; meshes are not needed.
+
+    Raises
+    ------
+    ValueError
+        If the file cannot be read as a URDF, or its joints are not all one-degree-of-freedom
+        (``nq ≠ nv``: a floating base, a spherical or planar joint).
+    """
+
+    def __init__(self, urdf: str | Path) -> None:
+        import pinocchio as pin
+
+        self.urdf = Path(urdf)
+        if not self.urdf.is_file():
+            raise ValueError(f"cannot read URDF {self.urdf}: no such file")
+        try:
+            self.model = pin.buildModelFromUrdf(str(self.urdf))
+        except (ValueError, RuntimeError) as e:
+            raise ValueError(f"cannot read URDF {self.urdf}: {str(e).splitlines()[0]}") from None
+        if self.model.nq != self.model.nv or self.model.nv == 0:
+            raise ValueError(
+                f"URDF {self.urdf}: {self.model.nq} configuration and {self.model.nv} velocity coordinates; "
+                "only arms of one-degree-of-freedom joints are supported"
+            )
+        self.data = self.model.createData()
+        self._aba, self._rnea, self._crba = pin.aba, pin.rnea, pin.crba
+        self._nle, self._gravity = pin.nonLinearEffects, pin.computeGeneralizedGravity
+        self._gravity_derivatives = pin.computeGeneralizedGravityDerivatives
+
+    @property
+    def nv(self) -> int:
+        """Number of joints (degrees of freedom)."""
+        return int(self.model.nv)
+
+    def acceleration(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """``a = M(q)⁻¹ (τ − n(q, q̇))`` (rad/s²) for joint angles ``q`` (rad), rates ``v`` (rad/s) and
+        torques ``tau`` (N·m) (ABA; a new array)."""
+        return self._aba(self.model, self.data, q, v, tau)
+
+    def torque(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """``τ = M(q) a + n(q, q̇)`` (N·m) for accelerations ``a`` (rad/s²) (RNEA; a new array)."""
+        return self._rnea(self.model, self.data, q, v, a)
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """``M(q)``, kg·m² (symmetric, nv × nv)."""
+        upper = self._crba(self.model, self.data, np.asarray(q, float))
+        return np.triu(upper) + np.triu(upper, 1).T
+
+    def bias(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``n(q, q̇) = C(q, q̇) q̇ + g(q)``, N·m."""
+        return self._nle(self.model, self.data, np.asarray(q, float), np.asarray(v, float)).copy()
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """``g(q)``, N·m: the torque that holds the arm at rest at ``q``."""
+        return self._gravity(self.model, self.data, np.asarray(q, float)).copy()
+
+    def linearization(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The continuous linear model in *torque* at rest at ``q``: state ``[q − q*, q̇]`` (rad, rad/s),
+        input ``τ − g(q*)`` (N·m): ``A = [[0, I], [−M⁻¹ ∂g/∂q, 0]]``, ``B = [[0], [M⁻¹]]`` (the Coriolis
+        terms are quadratic in q̇ and vanish at rest)."""
+        q = np.asarray(q, float)
+        n = self.nv
+        dg = self._gravity_derivatives(self.model, self.data, q)
+        M_inv = np.linalg.inv(self.mass_matrix(q))
+        A = np.block([[np.zeros((n, n)), np.eye(n)], [-M_inv @ dg, np.zeros((n, n))]])
+        return A, np.vstack([np.zeros((n, n)), M_inv])
+
+    def gravity_stiffness(self, q: np.ndarray) -> np.ndarray:
+        """``∂g/∂q`` at ``q``, N·m/rad (nv × nv)."""
+        return np.array(self._gravity_derivatives(self.model, self.data, np.asarray(q, float)))
+
+
+@functools.cache
+def load_arm(urdf: str) -> RigidBodyArm:
+    """The arm of the URDF at the resolved path ``urdf``, built once per process (raises as
+    :class:`RigidBodyArm`)."""
+    return RigidBodyArm(urdf)
+
+
+def acceleration_box(
+    arm: RigidBodyArm,
+    tau_limits: tuple[np.ndarray, np.ndarray],
+    x_limits: tuple[np.ndarray, np.ndarray],
+    *,
+    samples: int,
+    margin: float,
+    seed: int = 0,
+) -> float:
+    """The half-width ā (rad/s², the same for every joint) of an acceleration box whose torques
+    ``M(q) a + n(q, q̇)`` stay within ``tau_limits`` over ``x_limits``, *sampled* (module docstring).
+
+    Parameters
+    ----------
+    arm : RigidBodyArm
+        The model.
+    tau_limits : (ndarray, ndarray), shapes (nv,), (nv,)
+        Lower and upper torque limits, N·m (finite, lower < 0 < upper is not required).
+    x_limits : (ndarray, ndarray), shapes (2 nv,), (2 nv,)
+        The state box ``[q; q̇]`` (rad, rad/s), finite.
+    samples : int
+        Number of sampled states (half of them with the rates at the box's vertices).
+    margin : float
+        The returned ā is ``margin`` times the sampled largest one (0 < margin ≤ 1).
+    seed : int
+        Seed of the sample (the box is reproducible).
+
+    Returns
+    -------
+    float
+        ā > 0, rad/s².
+
+    Raises
+    ------
+    ValueError
+        If some sampled state needs more than the torque limits just to hold its bias ``n(q, q̇)``
+        (no acceleration box is admissible there), or the limits are not finite.
+    """
+    tau_lo, tau_hi = (np.asarray(v, float) for v in tau_limits)
+    x_lo, x_hi = (np.asarray(v, float) for v in x_limits)
+    nv = arm.nv
+    if not (np.all(np.isfinite(x_lo)) and np.all(np.isfinite(x_hi))):
+        raise ValueError("the acceleration box needs finite state limits on every joint angle and rate")
+    rng = np.random.default_rng(seed)
+    states = rng.uniform(x_lo, x_hi, size=(samples, 2 * nv))
+    vertices = rng.random((samples, nv)) < 0.5
+    odd = np.arange(samples) % 2 == 1
+    states[odd, nv:] = np.where(vertices[odd], x_lo[nv:], x_hi[nv:])
+    best = np.inf
+    for x in states:
+        q, v = x[:nv], x[nv:]
+        spread = np.abs(arm.mass_matrix(q)).sum(axis=1)  # Σ_j |M_ij| per unit ā
+        n = arm.bias(q, v)
+        room = np.minimum(tau_hi - n, n - tau_lo)
+        if np.any(room <= 0.0):
+            raise ValueError(
+                f"at the state {np.round(x, 4).tolist()} the bias torque {np.round(n, 3).tolist()} N·m "
+                "already reaches the torque limits: no acceleration box is admissible on this state box"
+            )
+        best = min(best, float(np.min(room / spread)))
+    a_bar = margin * best
+    log.debug("acceleration box: ā = %.4g rad/s² (sampled %.4g over %d states)", a_bar, best, samples)
+    return a_bar

@@ -1,0 +1,159 @@
+"""The rigid-body arm in acceleration coordinates (filter.dynamics) and the filter built on it, with the real
+Pinocchio model of configs/kuka_iiwa.urdf and the real OSQP/HiGHS planners."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from filter import ConfigError, Design, Reason, SafetyFilter, load_config
+from filter.dynamics import RigidBodyArm, acceleration_box
+from tests.conftest import CONFIGS
+
+CONFIG = CONFIGS / "arm_push.yaml"
+URDF = CONFIGS / "kuka_iiwa.urdf"
+
+
+@pytest.fixture(scope="module")
+def arm() -> RigidBodyArm:
+    return RigidBodyArm(URDF)
+
+
+@pytest.fixture(scope="module")
+def design() -> Design:
+    return Design.load(CONFIG)
+
+
+@pytest.fixture
+def safety_filter() -> SafetyFilter:
+    return SafetyFilter.from_config(CONFIG)
+
+
+def _states(design: Design, count: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.uniform(design.x_min, design.x_max, size=(count, design.n))
+
+
+def test_torque_to_acceleration_and_back_round_trips(arm, design):
+    rng = np.random.default_rng(1)
+    for x in _states(design, 50, seed=2):
+        q, v = x[:7], x[7:]
+        tau = rng.uniform(design.u_min, design.u_max)
+        a = arm.acceleration(q, v, tau)
+        np.testing.assert_allclose(arm.torque(q, v, a), tau, rtol=0, atol=1e-9)
+        # and the acceleration is M⁻¹(τ − n), the definition
+        np.testing.assert_allclose(arm.mass_matrix(q) @ a + arm.bias(q, v), tau, rtol=0, atol=1e-9)
+
+
+def test_the_design_is_the_exact_double_integrator(design):
+    acc, dt, eye = design.acceleration, design.dt, np.eye(7)
+    A_d = np.block([[eye, dt * eye], [np.zeros((7, 7)), eye]])
+    B_d = np.vstack([dt**2 / 2 * eye, dt * eye])
+    np.testing.assert_allclose(acc.A_d, A_d, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(acc.B_d, B_d, rtol=0, atol=1e-14)
+    assert acc.input_units == ("rad/s^2",) * 7 and design.input_units == ("N*m",) * 7
+    np.testing.assert_allclose(acc.u_goal, 0.0)
+    assert acc.spectral_radius < 1.0
+
+
+def test_the_plant_facing_design_is_exact_through_the_model(arm, design):
+    np.testing.assert_allclose(design.u_goal, arm.gravity(design.x_goal[:7]), atol=1e-12)
+    np.testing.assert_allclose(design.u_max, [320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0])
+    x = design.x_goal + np.r_[np.full(7, 0.2), np.full(7, 0.3)]
+    tau = design.u_goal + 5.0
+    a = arm.acceleration(x[:7], x[7:], tau)
+    np.testing.assert_allclose(design.step(x, tau), design.acceleration.step(x, a), atol=1e-13)
+    a_lqr = design.acceleration.lqr(x)
+    np.testing.assert_allclose(design.lqr(x), arm.torque(x[:7], x[7:], a_lqr), atol=1e-12)
+    np.testing.assert_allclose(design.P, design.acceleration.P)
+    assert design.level == design.acceleration.level
+
+
+def test_the_acceleration_box_maps_into_the_torque_limits_on_the_state_box(arm, design):
+    a_bar = float(design.acceleration.u_max[0])
+    np.testing.assert_allclose(design.acceleration.u_max, a_bar)
+    np.testing.assert_allclose(design.acceleration.u_min, -a_bar)
+    assert 20.0 < a_bar < 60.0  # sampled 56.9 rad/s² × margin 0.9; far fewer would starve the push
+    for x in _states(design, 2000, seed=7):  # a sample independent of the design's
+        q, v = x[:7], x[7:]
+        n = arm.bias(q, v)
+        worst = np.abs(arm.mass_matrix(q)).sum(axis=1) * a_bar  # max over the box of |(M a)_i|
+        assert np.all(n + worst <= design.u_max) and np.all(n - worst >= design.u_min)
+
+
+def test_the_acceleration_box_is_the_sampled_bound_times_the_margin(arm):
+    lo, hi = np.full(7, -100.0), np.full(7, 100.0)
+    x_lo = np.r_[np.full(7, -1.0), np.full(7, -1.0)]
+    box = (lo, hi), (x_lo, -x_lo)
+    full = acceleration_box(arm, *box, samples=300, margin=1.0)
+    assert acceleration_box(arm, *box, samples=300, margin=0.5) == pytest.approx(0.5 * full, rel=1e-12)
+    with pytest.raises(ValueError, match="no acceleration box"):
+        acceleration_box(arm, (np.full(7, -1.0), np.full(7, 1.0)), box[1], samples=100, margin=1.0)
+
+
+def test_a_pass_returns_the_policys_torque_bit_for_bit(safety_filter, design, arm):
+    x = design.x_goal + np.r_[np.full(7, 0.02), np.zeros(7)]
+    tau = design.lqr(x) + arm.mass_matrix(x[:7]) @ np.full(7, 2.0)  # 2 rad/s² more on every joint
+    dec = safety_filter.filter(x, tau)
+    assert dec.mode == "pass" and dec.certified
+    assert np.array_equal(dec.command, tau)
+    assert dec.correction == 0.0
+
+
+def test_the_deviation_is_measured_in_torque(safety_filter, design):
+    x = design.x_goal + np.r_[np.full(7, 0.05), np.zeros(7)]
+    tau_lqr = design.lqr(x)
+    W, threshold = design.W, safety_filter.config.fallback.threshold
+    step = np.zeros(7)
+    step[5] = 1.0 / np.sqrt(W[5, 5])  # one unit of ‖·‖_W on joint 6
+    below = safety_filter.filter(x, tau_lqr + 0.9 * threshold * step)
+    assert below.reason != Reason.DEVIATION
+    safety_filter.reset()
+    above = safety_filter.filter(x, tau_lqr + 1.1 * threshold * step)
+    assert above.mode == "fallback" and above.reason == Reason.DEVIATION and above.certified
+    np.testing.assert_allclose(above.lqr_command, tau_lqr, atol=1e-9)  # the LQR command, as a torque
+
+
+def test_every_applied_torque_is_within_the_limits_even_outside_the_box(safety_filter, design):
+    """Beyond the state box the acceleration box is not admissible: a fast spin of joint 1 needs more than
+    the torque limits on joint 2; the filter then falls back to the LQR torque, clipped."""
+    x = design.x_goal + np.r_[np.zeros(7), 25.0, np.zeros(6)]
+    dec = safety_filter.filter(x, design.u_goal)
+    assert np.all(dec.command >= design.u_min) and np.all(dec.command <= design.u_max)
+    assert dec.mode == "fallback" and dec.reason == Reason.TORQUE_LIMIT and not dec.certified
+    assert safety_filter.counters["reason"].get("torque_limit") == 1
+
+
+def test_a_malformed_state_gets_gravity_compensation_at_the_goal(safety_filter, design):
+    x = design.x_goal.copy()
+    x[3] = np.nan
+    dec = safety_filter.filter(x, design.u_goal)
+    assert dec.reason == Reason.BAD_STATE
+    np.testing.assert_array_equal(dec.command, design.u_goal)
+
+
+def _raw() -> dict:
+    raw = yaml.safe_load(CONFIG.read_text())
+    raw["model"]["urdf"] = str(URDF)
+    return raw
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda r: r["model"].update(urdf="no_such_arm.urdf"), "model.urdf: cannot read URDF"),
+        (lambda r: r["model"].update(urdf=str(CONFIG)), "model.urdf: cannot read URDF"),
+        (lambda r: r.update(states=r["states"][:6] + r["states"][7:13]), "the URDF has 7 joints"),
+        (lambda r: r.pop("weight"), "weight: a rigid_body model needs the torque metric"),
+        (lambda r: r["model"].update(delay_steps=1), "model.delay_steps: not supported"),
+        (lambda r: r.update(x_goal=r["x_goal"][:7] + [0.1] * 7), "x_goal: a rigid_body goal is at rest"),
+    ],
+)
+def test_a_bad_rigid_body_config_is_refused_naming_the_field(tmp_path, change, message):
+    raw = _raw()
+    change(raw)
+    path = tmp_path / "arm.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match=message):
+        load_config(path)
