@@ -380,8 +380,10 @@ class PredictiveFilter:
         self._qp_tightening, self._shrink, self._relin = qp_tightening, terminal_shrink, relinearizations
         # planning from scratch (the LP, then the QP: milliseconds) runs at most once every replan_period
         # steps, so a decision's cost stays bounded on average also where the model's backups keep failing
-        # on the plant: in between, recovery shifts its last plan and checks LQR's rollout (µs)
-        self._replan_period, self._wait = replan_period, 0
+        # on the plant: in between, recovery shifts its last plan and checks LQR's rollout (µs). _since
+        # counts the steps since the last one (not the failed steps: a plan from scratch at an episode's
+        # start must not delay the next one, after a push hundreds of steps later)
+        self._replan_period = self._since = replan_period
         self._lqr_tail = lqr_tail
         self._recovery_plan: np.ndarray | None = None
         self._xs_rec = np.zeros((T + 1, n))
@@ -417,7 +419,7 @@ class PredictiveFilter:
     def reset(self) -> None:
         """Forget the plan, the recovery plan, the re-planning wait and the QP's warm start."""
         self.has_plan = False
-        self._wait = 0
+        self._since = self._replan_period
         self._recovery_plan = None
         self.margin = math.nan
         self._qp.setup()
@@ -441,6 +443,7 @@ class PredictiveFilter:
     def find_plan(self, e: np.ndarray, du_target: np.ndarray) -> bool:
         """Make sure a verified backup from ``e`` exists (the backup, else LQR's rollout, else the
         planning QP); on success :attr:`plan`, ``_xs`` hold it and its rollout."""
+        self._since += 1
         if self.has_plan:
             ok, margin = self.verify(e, self.plan, self._xs2, strict=False)
             if not ok:  # the measured state left the backup's tube: track it with the LQR feedback
@@ -460,13 +463,12 @@ class PredictiveFilter:
             self._plan_margin = self._last_margin
             self.has_plan = True
             return True
-        if self._wait > 0:
-            self._wait -= 1
+        if self._since < self._replan_period:
             self._qp_ok = False
             return False
         ok = self._plan_lp(e, du_target) or self._plan_qp(e, du_target)
         self.has_plan = ok
-        self._wait = self._replan_period - 1  # at most one plan from scratch per replan_period steps
+        self._since = 0  # at most one plan from scratch per replan_period steps
         return ok
 
     def _plan_lp(self, e: np.ndarray, du_target: np.ndarray) -> bool:
