@@ -93,7 +93,11 @@ def _features(sim: str, design) -> dict[str, dict]:
 
 
 def collect_demos(
-    spec: DemoSpec, root: str | Path, env: gym.Env | None = None, progress: bool = True
+    spec: DemoSpec,
+    root: str | Path,
+    env: gym.Env | None = None,
+    progress: bool = True,
+    actor: Policy | None = None,
 ) -> LeRobotDataset:
     """Record ``spec.episodes`` DART expert episodes into a LeRobotDataset at ``root``.
 
@@ -101,6 +105,10 @@ def collect_demos(
     deviation); noise comes from ``numpy.random.default_rng(spec.seed)``. An existing dataset at ``root``
     with the same ``demos.json`` (the spec, the demonstrator and its options) is reused; any other content
     at ``root`` is replaced.
+
+    With an ``actor`` (DAgger, ``TrainSettings.dagger_rounds`` in :mod:`policies.train`) the env executes the actor's command plus the
+    same DART noise, and the frames still record the expert's command at each visited observation as
+    the label; such a dataset is always recorded afresh (the actor's weights are not in the spec).
     """
     from datasets.utils.logging import disable_progress_bar, enable_progress_bar
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -110,7 +118,9 @@ def collect_demos(
     spec_file = root / SPEC_NAME
     plant = PLANTS[spec.sim]
     record = {**asdict(spec), "expert": plant.expert, "expert_options": plant.expert_options}
-    if spec_file.is_file() and json.loads(spec_file.read_text()) == json.loads(json.dumps(record)):
+    if actor is not None:
+        record["actor"] = actor.name
+    elif spec_file.is_file() and json.loads(spec_file.read_text()) == json.loads(json.dumps(record)):
         log.info("reusing demos in %s", root)
         return LeRobotDataset(repo_id, root=root)
     if root.exists():
@@ -127,7 +137,7 @@ def collect_demos(
         with warnings.catch_warnings():
             # datasets stores a (1,)-shaped feature as a scalar through float(array): deprecated in numpy
             warnings.filterwarnings("ignore", "Conversion of an array with ndim > 0", DeprecationWarning)
-            _record(ds, env, expert, spec, progress)
+            _record(ds, env, expert, spec, progress, actor)
             ds.finalize()
     finally:
         enable_progress_bar()
@@ -138,22 +148,28 @@ def collect_demos(
     return LeRobotDataset(repo_id, root=root)  # reloaded from disk: the writer's frames are not readable
 
 
-def _record(ds: LeRobotDataset, env: gym.Env, expert: Policy, spec: DemoSpec, progress: bool) -> None:
+def _record(
+    ds: LeRobotDataset, env: gym.Env, expert: Policy, spec: DemoSpec, progress: bool, actor: Policy | None
+) -> None:
     d, task = expert.design, PLANTS[spec.sim].task
     sigma = np.broadcast_to(np.asarray(spec.sigma, dtype=np.float64), (d.m,))
     rho = float(spec.correlation)
     if not 0.0 <= rho < 1.0:
         raise ValueError(f"noise correlation must be in [0, 1), got {rho}")
     rng = np.random.default_rng(spec.seed)
-    for e in tqdm(range(spec.episodes), desc=f"demos {spec.sim}", unit="ep", disable=not progress):
+    desc = f"demos {spec.sim}" if actor is None else f"rollouts {spec.sim} {actor.name}"
+    for e in tqdm(range(spec.episodes), desc=desc, unit="ep", disable=not progress):
         x, _ = env.reset(seed=spec.seed + e)
         expert.reset(seed=spec.seed + e)
+        if actor is not None:
+            actor.reset(seed=spec.seed + e)
         z = np.zeros(d.m)  # the noise in units of sigma
         for _ in range(spec.steps):
             x = np.asarray(x, dtype=np.float64)
             label = expert.act(x)
             z = rho * z + np.sqrt(1.0 - rho**2) * rng.standard_normal(label.shape)
-            u = np.clip(label + sigma * z, d.u_min, d.u_max)
+            command = label if actor is None else np.asarray(actor.act(x), dtype=np.float64)
+            u = np.clip(command + sigma * z, d.u_min, d.u_max)
             ds.add_frame(
                 {
                     "observation.state": x.astype(np.float32),

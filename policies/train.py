@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -42,6 +42,8 @@ __all__ = [
     "ARTIFACTS",
     "POLICY_KINDS",
     "TrainSettings",
+    "aggregate",
+    "dagger_spec",
     "default_settings",
     "ensure_trained",
     "is_trained",
@@ -54,6 +56,7 @@ log = logging.getLogger(__name__)
 
 POLICY_KINDS = ("act", "diffusion", "mlp")
 PROBES = 8  # probe states stored in training.json
+DAGGER_SEED = 100_000  # first reset seed of DAgger's rollouts (demos start at 0, evaluations at 1000)
 #: Smallest observation std the LeRobot normalizers divide by, observation units (1 cm, 0.01 rad, …):
 #: channels that barely vary in the demos (the push task's cube height, the tool's tilt: std ~1e-4)
 #: would otherwise turn sub-millimetre deviations at run time into tens of standard deviations.
@@ -79,6 +82,13 @@ class TrainSettings:
     chunk_size: int | None = (
         None  # actions predicted per plan: ACT chunk_size (None: 10), Diffusion horizon (16)
     )
+    prediction_type: str = "epsilon"  # Diffusion: what the denoiser predicts, "epsilon" (noise) or "sample"
+    inference_steps: int = 10  # Diffusion: DDIM denoising steps per plan
+    # DAgger: rounds of rollouts of the learned policy (with the DART noise), relabelled by the expert,
+    # aggregated, then dagger_steps more optimizer steps on everything.
+    dagger_rounds: int = 0
+    dagger_episodes: int = 10
+    dagger_steps: int = 2000
     lr_schedule: str = "constant"  # "constant", or "cosine": decay to 0 after a linear warm-up (2 % of steps)
     # Push task (LeRobot policies): observation.environment_state = the task-relative features of
     # policies.push_features, and the model's action = the torque residual τ − g(q) (N·m), g(q) added back
@@ -155,7 +165,8 @@ def _lerobot_config(policy: str, input_features: dict, output_features: dict, s:
             diffusion_step_embed_dim=32,
             noise_scheduler_type="DDIM",
             num_train_timesteps=100,
-            num_inference_steps=10,
+            num_inference_steps=s.inference_steps,
+            prediction_type=s.prediction_type,
             # The sampler clips every denoising step to ±clip_sample_range (default 1: MEAN_STD actions
             # would be clipped at ±1 std). MIN_MAX fits [-1, 1] but the push's rare transients stretch the
             # range to ~10 std (joint 1: ±27 N·m, std 2.5 N·m): MEAN_STD, clipped at 5 std, resolves more.
@@ -198,8 +209,19 @@ def _stats(values: np.ndarray) -> dict[str, np.ndarray]:
     return {"mean": values.mean(0), "std": values.std(0), "min": values.min(0), "max": values.max(0)}
 
 
-def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: TrainSettings):
-    """(model, loss_fn(idx), save_fn(dir), as_policy()) for a LeRobot policy trained on the frames.
+class _Trainer(NamedTuple):
+    """A model with its loss on a mini-batch of frame indices, its saver, the model behind the policy
+    protocol, and ``set_frames`` to train on new frames (DAgger's aggregate) with the same statistics."""
+
+    model: torch.nn.Module
+    loss: Callable[[torch.Tensor], torch.Tensor]
+    save: Callable[[Path], None]
+    policy: Callable[[], Policy]
+    set_frames: Callable[[dict[str, np.ndarray]], None]
+
+
+def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: TrainSettings) -> _Trainer:
+    """A LeRobot policy trained on the frames; normalizer statistics from the first frames.
 
     With ``s.task_features`` the preprocessor starts with
     :class:`~policies.push_features.PushTaskFeaturesStep` (``observation.environment_state`` = the task
@@ -224,15 +246,19 @@ def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Tra
     feats = dataset_to_policy_features(ds.meta.features)
     inputs = {k: feats[k] for k in (OBS_STATE, OBS_ENV_STATE)}
     stats = dict(ds.meta.stats)
-    labels = frames["action"]
+    arm = ArmModel() if s.gravity_residual else None
+
+    def targets(frames: dict[str, np.ndarray]) -> np.ndarray:
+        if arm is None:
+            return frames["action"]
+        return frames["action"] - gravity_torques(arm, frames["state"])
+
     if s.task_features:
         inputs[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (len(TASK_FEATURE_NAMES),))
         env = task_features(torch.as_tensor(frames["state"])).numpy()
         stats[OBS_ENV_STATE] = _stats(env)
     if s.gravity_residual:
-        arm = ArmModel()
-        labels = labels - gravity_torques(arm, frames["state"])
-        stats[ACTION] = _stats(labels)
+        stats[ACTION] = _stats(targets(frames))
     cfg = _lerobot_config(policy_kind, inputs, {ACTION: feats[ACTION]}, s)
     model = get_policy_class(cfg.type)(cfg)
     pre, post = make_pre_post_processors(cfg, dataset_stats=_floored(stats))
@@ -240,15 +266,19 @@ def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Tra
         pre = dataclasses.replace(pre, steps=[PushTaskFeaturesStep(), *pre.steps])
     if s.gravity_residual:
         post = dataclasses.replace(post, steps=[*post.steps, GravityCompensationStep(arm)])
-    states = torch.as_tensor(frames["state"], dtype=torch.float32)
-    actions = torch.as_tensor(labels, dtype=torch.float32)
-    windows = _Windows(frames["episode"])
     obs_offsets, act_offsets = cfg.observation_delta_indices, cfg.action_delta_indices
+    data: dict[str, Any] = {}
+
+    def set_frames(frames: dict[str, np.ndarray]) -> None:
+        data["states"] = torch.as_tensor(frames["state"], dtype=torch.float32)
+        data["actions"] = torch.as_tensor(targets(frames), dtype=torch.float32)
+        data["windows"] = _Windows(frames["episode"])
 
     def loss_fn(idx: torch.Tensor) -> torch.Tensor:
+        states, windows = data["states"], data["windows"]
         x = states[idx] if obs_offsets is None else states[windows(idx, obs_offsets)[0]]
         a_idx, a_pad = windows(idx, act_offsets)
-        batch = {OBS_STATE: x, OBS_ENV_STATE: x, ACTION: actions[a_idx], "action_is_pad": a_pad}
+        batch = {OBS_STATE: x, OBS_ENV_STATE: x, ACTION: data["actions"][a_idx], "action_is_pad": a_pad}
         loss, _ = model.forward(pre(batch))
         return loss
 
@@ -257,21 +287,28 @@ def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Tra
         pre.save_pretrained(out)
         post.save_pretrained(out)
 
-    return model, loss_fn, save_fn, lambda: LeRobotPolicy(model, pre, post)
+    set_frames(frames)
+    return _Trainer(model, loss_fn, save_fn, lambda: LeRobotPolicy(model, pre, post), set_frames)
 
 
-def _mlp_trainer(frames: dict[str, np.ndarray]):
+def _mlp_trainer(frames: dict[str, np.ndarray]) -> _Trainer:
     from .mlp import MLP, MLPConfig, MLPPolicy
 
-    states = torch.as_tensor(frames["state"], dtype=torch.float32)
-    actions = torch.as_tensor(frames["action"], dtype=torch.float32)
-    model = MLP(MLPConfig(state_dim=states.shape[1], action_dim=actions.shape[1]))
+    model = MLP(MLPConfig(state_dim=frames["state"].shape[1], action_dim=frames["action"].shape[1]))
     model.set_stats(frames["state"], frames["action"])
-    return (
+    data: dict[str, torch.Tensor] = {}
+
+    def set_frames(frames: dict[str, np.ndarray]) -> None:
+        data["states"] = torch.as_tensor(frames["state"], dtype=torch.float32)
+        data["actions"] = torch.as_tensor(frames["action"], dtype=torch.float32)
+
+    set_frames(frames)
+    return _Trainer(
         model,
-        lambda idx: model.loss(states[idx], actions[idx]),
+        lambda idx: model.loss(data["states"][idx], data["actions"][idx]),
         model.save_pretrained,
         lambda: MLPPolicy(model),
+        set_frames,
     )
 
 
@@ -290,16 +327,19 @@ def _optimize(
     loss_fn: Callable[[torch.Tensor], torch.Tensor],
     n_frames: int,
     s: TrainSettings,
+    steps: int,
     desc: str,
     progress: bool,
+    first: int = 1,
 ) -> list[tuple[int, float]]:
-    """AdamW on random mini-batches of frame indices; returns the loss log ``[(step, loss)]``."""
-    gen = torch.Generator().manual_seed(s.seed)
+    """``steps`` AdamW steps on random mini-batches of frame indices (a fresh optimizer and learning-rate
+    schedule); returns the loss log ``[(step, loss)]`` numbered from ``first``."""
+    gen = torch.Generator().manual_seed(s.seed + first - 1)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=s.lr, fused=True)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_factor(s.lr_schedule, s.steps))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_factor(s.lr_schedule, steps))
     model.train()
     losses: list[tuple[int, float]] = []
-    bar = tqdm(range(1, s.steps + 1), desc=desc, unit="step", disable=not progress)
+    bar = tqdm(range(first, first + steps), desc=desc, unit="step", disable=not progress)
     for step in bar:
         idx = torch.randint(0, n_frames, (s.batch_size,), generator=gen)
         loss = loss_fn(idx)
@@ -309,10 +349,27 @@ def _optimize(
         sched.step()
         value = float(loss.detach())
         losses.append((step, value))
-        if step % 50 == 0 or step == s.steps:
+        if step % 50 == 0 or step == first + steps - 1:
             bar.set_postfix(loss=f"{value:.4f}")
     model.eval()
     return losses
+
+
+def aggregate(frames: dict[str, np.ndarray], new: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """DAgger's aggregate: ``frames`` then ``new`` (:func:`~policies.demos.load_frames` arrays), the new
+    episodes renumbered after the last one of ``frames``."""
+    episode = new["episode"] - new["episode"].min() + frames["episode"].max() + 1
+    return {
+        "state": np.concatenate([frames["state"], new["state"]]),
+        "action": np.concatenate([frames["action"], new["action"]]),
+        "episode": np.concatenate([frames["episode"], episode]),
+    }
+
+
+def dagger_spec(spec: DemoSpec, round_: int, episodes: int) -> DemoSpec:
+    """The rollouts of DAgger round ``round_`` (1, 2, …): ``episodes`` episodes from seeds
+    ``DAGGER_SEED + 1000 round_ + e`` (apart from the demos' and the evaluation's), the demos' noise."""
+    return replace(spec, episodes=episodes, seed=DAGGER_SEED + 1000 * round_)
 
 
 def train(
@@ -353,17 +410,34 @@ def train(
     frames = load_frames(ds)
     t_demos, c_demos = time.perf_counter() - t0, time.process_time() - c0
 
-    if policy == "mlp":
-        model, loss_fn, save_fn, as_policy = _mlp_trainer(frames)
-    else:
-        model, loss_fn, save_fn, as_policy = _lerobot_trainer(policy, ds, frames, s)
+    trainer = _mlp_trainer(frames) if policy == "mlp" else _lerobot_trainer(policy, ds, frames, s)
+    model = trainer.model
     n_params = sum(p.numel() for p in model.parameters())
     log.info("training %s on %s: %d params, %d frames", policy, sim, n_params, len(frames["state"]))
+    desc = f"train {sim}-{policy}"
     t1, c1 = time.perf_counter(), time.process_time()
-    losses = _optimize(model, loss_fn, len(frames["state"]), s, f"train {sim}-{policy}", progress)
+    losses = _optimize(model, trainer.loss, len(frames["state"]), s, s.steps, desc, progress)
+    rollout_seconds = 0.0
+    for r in range(1, s.dagger_rounds + 1):
+        t2 = time.perf_counter()
+        rollouts = collect_demos(
+            dagger_spec(spec, r, s.dagger_episodes),
+            out / f"dagger-{r}",
+            env=env,
+            progress=progress,
+            actor=trainer.policy(),
+        )
+        rollout_seconds += time.perf_counter() - t2
+        frames = aggregate(frames, load_frames(rollouts))
+        trainer.set_frames(frames)
+        log.info("DAgger round %d: %d frames", r, len(frames["state"]))
+        n = len(frames["state"])
+        losses += _optimize(
+            model, trainer.loss, n, s, s.dagger_steps, f"{desc} dagger {r}", progress, len(losses) + 1
+        )
     t_train, c_train = time.perf_counter() - t1, time.process_time() - c1
 
-    save_fn(out)
+    trainer.save(out)
     probe_states = frames["state"][np.linspace(0, len(frames["state"]) - 1, PROBES).astype(int)]
     with (out / "loss.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
@@ -380,10 +454,11 @@ def train(
         "torch_threads": torch.get_num_threads(),
         "demo_seconds": round(t_demos, 2),  # wall clock (0 when a matching dataset was reused)
         "demo_cpu_seconds": round(c_demos, 2),
-        "train_seconds": round(t_train, 2),  # wall clock
+        "train_seconds": round(t_train, 2),  # wall clock, DAgger rounds included
+        "dagger_rollout_seconds": round(rollout_seconds, 2),  # wall clock, part of train_seconds
         "train_cpu_seconds": round(c_train, 2),  # process CPU time (wall time on shared cores varies)
         "final_loss": float(np.mean([v for _, v in losses[-50:]])),
-        "probe": {"states": probe_states.tolist(), "actions": probe(as_policy(), probe_states).tolist()},
+        "probe": {"states": probe_states.tolist(), "actions": probe(trainer.policy(), probe_states).tolist()},
     }
     (out / "training.json").write_text(json.dumps(info, indent=2))
     log.info("saved %s (train %.1f s, final loss %.4g)", out, t_train, info["final_loss"])
@@ -398,6 +473,27 @@ def probe(policy: Policy, states: np.ndarray) -> np.ndarray:
         policy.reset(seed=0)
         out.append(policy.act(x))
     return np.array(out)
+
+
+class _Timed:
+    """A policy whose ``act`` calls are timed (wall clock, per call)."""
+
+    def __init__(self, policy: Policy) -> None:
+        self.policy, self.name, self.seconds = policy, policy.name, []
+
+    def reset(self, seed: int | None = None) -> None:
+        self.policy.reset(seed=seed)
+
+    def act(self, state: np.ndarray) -> np.ndarray:
+        t = time.perf_counter()
+        u = self.policy.act(state)
+        self.seconds.append(time.perf_counter() - t)
+        return u
+
+    def summary(self) -> dict[str, float]:
+        """Milliseconds per ``act``: mean, median, p99."""
+        ms = 1e3 * np.asarray(self.seconds)
+        return {"mean": float(ms.mean()), "median": float(np.median(ms)), "p99": float(np.quantile(ms, 0.99))}
 
 
 def is_trained(directory: str | Path) -> bool:
@@ -433,6 +529,11 @@ def main(argv: list[str] | None = None) -> int:
         "--chunk-size", type=int, help="actions predicted per plan (ACT chunk size, Diffusion horizon)"
     )
     p.add_argument("--lr-schedule", choices=("constant", "cosine"))
+    p.add_argument("--prediction-type", choices=("epsilon", "sample"), help="Diffusion: denoiser target")
+    p.add_argument("--inference-steps", type=int, help="Diffusion: DDIM denoising steps per plan")
+    p.add_argument("--dagger-rounds", type=int, help="DAgger rounds after behaviour cloning (default 0)")
+    p.add_argument("--dagger-episodes", type=int, help="learner rollouts per DAgger round")
+    p.add_argument("--dagger-steps", type=int, help="optimizer steps after each DAgger round")
     p.add_argument("--dataset", type=Path, help="demo dataset directory (default OUT/dataset)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads (default 1: on shared cores 2 threads spin)"
@@ -456,6 +557,11 @@ def main(argv: list[str] | None = None) -> int:
         "n_action_steps",
         "chunk_size",
         "lr_schedule",
+        "dagger_rounds",
+        "dagger_episodes",
+        "dagger_steps",
+        "prediction_type",
+        "inference_steps",
     )
     overrides = {k: getattr(a, k) for k in keys if getattr(a, k) is not None}
     out = train(a.sim, a.policy, a.out, dataset=a.dataset, **overrides)
@@ -469,8 +575,13 @@ def main(argv: list[str] | None = None) -> int:
         from .checkpoint import load_policy
         from .rollout import evaluate
 
-        summary = evaluate(a.sim, load_policy(out), episodes=a.eval)
+        timed = _Timed(load_policy(out))
+        summary = evaluate(a.sim, timed, episodes=a.eval)
+        summary["act_ms"] = timed.summary()
         info["evaluation"] = summary
         (out / "training.json").write_text(json.dumps(info, indent=2))
-        print(f"unfiltered: {summary['successes']}/{summary['episodes']} episodes {summary['criterion']}")
+        print(
+            f"unfiltered: {summary['successes']}/{summary['episodes']} episodes {summary['criterion']}; "
+            f"act() mean {summary['act_ms']['mean']:.2f} ms, p99 {summary['act_ms']['p99']:.2f} ms per step"
+        )
     return 0

@@ -1,5 +1,6 @@
 """The push task's processor steps: task features (preprocessor) and gravity compensation (postprocessor),
-checked against hand-computed geometry and the arm's Pinocchio model, in real LeRobot pipelines."""
+checked against hand-computed geometry and the arm's Pinocchio model, in real LeRobot pipelines; DAgger's
+rollouts (the learner drives, the expert labels) and aggregation."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import torch
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
+from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames
 from policies.lerobot import action_observation_to_transition
 from policies.push_expert import (
     OBS_CUBE_POSITION,
@@ -20,6 +22,7 @@ from policies.push_expert import (
     OBS_TARGET,
     OBS_TOOL_POSITION,
     ArmModel,
+    PushExpert,
 )
 from policies.push_features import (
     TASK_FEATURE_NAMES,
@@ -28,6 +31,10 @@ from policies.push_features import (
     PushTaskFeaturesStep,
     task_features,
 )
+from policies.train import DAGGER_SEED, aggregate, dagger_spec
+from tests.conftest import CONFIGS
+
+CONFIG = CONFIGS / "arm_push.yaml"
 
 
 def _observation(tool, cube, yaw, target, q=None) -> np.ndarray:
@@ -88,3 +95,45 @@ def test_gravity_step_adds_g_of_the_observed_joint_angles():
     np.testing.assert_allclose(tau.double().numpy()[0], residual.double().numpy()[0] + g, atol=1e-4)
     with pytest.raises(ValueError, match="raw observation"):
         post(residual)  # the action alone: no joint angles to compensate for
+
+
+class _GravityHold:
+    """A deterministic learner stand-in that only holds the arm against gravity (not the expert)."""
+
+    name = "gravity_hold"
+
+    def __init__(self) -> None:
+        self.arm = ArmModel()
+
+    def reset(self, seed=None):
+        pass
+
+    def act(self, observation):
+        return self.arm.gravity(np.asarray(observation)[OBS_Q])
+
+
+def test_dagger_rollouts_execute_the_learner_and_are_labelled_by_the_expert(tmp_path):
+    spec = dagger_spec(DemoSpec("arm_push", 1, 60, PLANTS["arm_push"].sigma, seed=3), 2, episodes=2)
+    assert spec.seed == DAGGER_SEED + 2000 and spec.episodes == 2 and spec.steps == 60
+    learner = _GravityHold()
+    ds = collect_demos(spec, tmp_path / "dagger", progress=False, actor=learner)
+    frames = load_frames(ds)
+    executed = np.stack(ds.hf_dataset.with_format("numpy")[:]["executed_action"]).reshape(-1, 7)
+    expert = PushExpert(CONFIG, **PLANTS["arm_push"].expert_options)
+    labels = np.array([expert.act(x) for x in frames["state"]])
+    np.testing.assert_allclose(frames["action"], labels, rtol=1e-4, atol=1e-3)  # the expert's torques
+    # The env executed the learner's torque plus the spec's DART noise, not the expert's.
+    rng, sigma = np.random.default_rng(spec.seed), np.asarray(spec.sigma)
+    noise = sigma * rng.standard_normal((len(executed), 7))
+    commanded = np.array([learner.act(x) for x in frames["state"]])
+    design = expert.design
+    np.testing.assert_allclose(
+        executed, np.clip(commanded + noise, design.u_min, design.u_max), rtol=1e-4, atol=1e-3
+    )
+    assert np.abs(labels - commanded).max() > 1.0
+
+    demos = {"state": np.zeros((3, OBS_SIZE)), "action": np.ones((3, 7)), "episode": np.array([0, 0, 1])}
+    both = aggregate(demos, frames)
+    assert len(both["state"]) == 3 + len(frames["state"])
+    assert sorted(set(both["episode"].tolist())) == [0, 1, 2, 3]
+    np.testing.assert_array_equal(both["action"][3:], frames["action"])

@@ -137,6 +137,37 @@ def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
 
 
 @pytest.mark.slow
+def test_dagger_round_aggregates_relabelled_rollouts_and_reloads(demos, tmp_path):
+    out = train(
+        "arm_push",
+        "act",
+        tmp_path / "dagger",
+        dataset=demos.root,
+        steps=5,
+        episodes=SPEC.episodes,
+        episode_steps=SPEC.steps,
+        sigma=SPEC.sigma,
+        noise_correlation=SPEC.correlation,
+        seed=SPEC.seed,
+        dagger_rounds=1,
+        dagger_episodes=1,
+        dagger_steps=3,
+        progress=False,
+    )
+    info = json.loads((out / "training.json").read_text())
+    rollouts = LeRobotDataset("local/arm_push_expert", root=out / "dagger-1")
+    assert (
+        rollouts.meta.total_episodes == 1
+        and json.loads((out / "dagger-1" / "demos.json").read_text())["actor"] == "act"
+    )
+    assert info["frames"] == 200 + rollouts.meta.total_frames
+    with (out / "loss.csv").open() as fh:
+        assert [int(row.split(",")[0]) for row in fh.readlines()[1:]] == list(range(1, 9))
+    states = np.array(info["probe"]["states"])
+    np.testing.assert_array_equal(probe(load_policy(out), states), np.array(info["probe"]["actions"]))
+
+
+@pytest.mark.slow
 def test_cli_trains_offline_with_an_empty_hub_cache(tmp_path):
     """``safety-train`` with no network: HF_HUB_OFFLINE=1 and an empty HF_HOME, so any download fails."""
     out = tmp_path / "act"
