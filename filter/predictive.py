@@ -68,15 +68,18 @@ the new terminal state and the QP re-solved (a few times at most). Measured: wit
 tangent alone let the terminal state slide far along the plane (V/c up to 10⁴), 35 % of the
 cart-pole box certified; with it 52 %, as a conic solver's estimate of the same problem.
 
-**Recovery.** If no plan verifies, the QP's slacks minimize the predicted state-limit violation
-(exact ℓ1 penalty) and steer toward S. Its first input is applied only if its predicted total
-violation (:func:`violation`) is no larger than that of the saturated-LQR rollout; else saturated
-LQR. Once any rollout verifies, it becomes the backup plan. Planning from scratch costs milliseconds
-(the LP and the QP), so it runs at most once every ``replan_period`` steps, whether it succeeded or
-not; in between, a step without a verified backup is a recovery step that shifts its last plan (and
-compares it with saturated LQR again) and checks whether saturated LQR's rollout verifies
-(microseconds), so that neither a state beyond the actuators' authority nor a model whose backups keep
-failing on the plant costs a solve every period.
+**Recovery.** If no plan verifies, the recovery plan steers back: the planning QP's plan when it ran
+this step (its slacks minimize the predicted state-limit violation, an exact ℓ1 penalty, and steer
+toward S), else the last plan — the backup that failed (a push drove the plant off it) or the last
+recovery plan — tracked from the measured state (:func:`track`). Its first input is applied only if
+its predicted total violation (:func:`violation`) is no larger than that of the saturated-LQR
+rollout; else saturated LQR. Once any rollout verifies — LQR's, the tracked recovery plan's, a new
+plan's — it becomes the backup plan. Planning from scratch costs milliseconds (the LP and the QP), so
+it runs at most once every ``replan_period`` steps, whether it succeeded or not; in between, a step
+without a verified backup is a recovery step (microseconds), so that neither a state beyond the
+actuators' authority nor a model whose backups keep failing on the plant costs a solve every period.
+Measured on the tight cart-pole pushed during a plan (the push lasts 24 periods): saturated LQR as the
+recovery drove the cart to its speed limit; the tracked plan keeps to the plan.
 """
 
 from __future__ import annotations
@@ -385,7 +388,10 @@ class PredictiveFilter:
         # start must not delay the next one, after a push hundreds of steps later)
         self._replan_period = self._since = replan_period
         self._lqr_tail = lqr_tail
+        # recovery's plan and its nominal rollout (as after a shift: plan[k]'s nominal state is [k + 1])
         self._recovery_plan: np.ndarray | None = None
+        self._rec_nominal = np.zeros((T + 1, n))
+        self._rec = np.zeros((T, m))
         self._xs_rec = np.zeros((T + 1, n))
         self._settings = dict(
             eps_abs=1e-3, eps_rel=1e-3, rho=0.1, max_iter=1000, polishing=False, verbose=False,
@@ -452,6 +458,9 @@ class PredictiveFilter:
                 ok, margin = self.verify(e, self._cand, self._xs2)
                 if ok:
                     self.plan, self._cand = self._cand, self.plan
+                else:  # nor tracked: recovery follows it while it does no worse than saturated LQR
+                    self._recovery_plan = self.plan.copy()
+                    self._rec_nominal[:] = self._xs
             if ok:
                 self._xs, self._xs2 = self._xs2, self._xs
                 self._plan_margin = margin
@@ -539,26 +548,38 @@ class PredictiveFilter:
         return outcome
 
     def _recover(self, e: np.ndarray) -> int:
-        """No verified plan: the QP's (softened) plan if its predicted violation is no worse than
-        saturated LQR's, else saturated LQR (module docstring)."""
+        """No verified plan: the recovery plan — the QP's softened plan if one was solved this step,
+        else the last plan (the failed backup, or the last recovery plan) tracked from ``e`` with the
+        LQR feedback (:func:`track`) — if its predicted violation is no worse than saturated LQR's,
+        else saturated LQR (module docstring). A recovery plan that verifies is a backup again."""
         lqr_rollout(self.A, self.B, self.K, self.ulo, self.uhi, e, self._lqr_plan, self._xs_lqr)
         v_lqr = violation(
             self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_lqr, self._lqr_plan
         )
         self.u = self._lqr_plan[0].copy()
-        if self._qp_ok:  # planned this step: the QP's softened plan is the recovery plan
-            self._recovery_plan = self.plan.copy()
-        if self._recovery_plan is not None:
-            rec = self._recovery_plan
-            self.verify(e, rec, self._xs_rec)  # its rollout from the measured state
-            v_rec = violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_rec, rec)
-            if v_rec <= v_lqr:
-                self.u = rec[0].copy()
-                shift(self.K, self.ulo, self.uhi, rec, self._xs_rec)
-            else:
-                self._recovery_plan = None
         self.has_plan = False
         self.margin = -math.inf
+        rec = self._rec
+        if self._qp_ok:  # planned this step: the QP's softened plan, from e
+            rec[:] = self.plan
+        elif self._recovery_plan is not None:
+            track(self.A, self.B, self.K, self.ulo, self.uhi, e, self._recovery_plan, self._rec_nominal,
+                  rec, self._xs_rec)  # fmt: skip
+        else:
+            return self.RECOVERY
+        self._qp_ok = False
+        ok, margin = self.verify(e, rec, self._xs_rec)  # and its rollout from the measured state
+        if ok:
+            self.plan[:], self._xs[:] = rec, self._xs_rec
+            self._plan_margin, self.has_plan, self._recovery_plan = margin, True, None
+            return self._apply(self.BACKUP)
+        v_rec = violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_rec, rec)
+        if v_rec <= v_lqr:
+            self.u = rec[0].copy()
+            self._recovery_plan, self._rec_nominal[:] = rec.copy(), self._xs_rec
+            shift(self.K, self.ulo, self.uhi, self._recovery_plan, self._rec_nominal)
+        else:
+            self._recovery_plan = None
         return self.RECOVERY
 
     def _plan_qp(self, e: np.ndarray, du_target: np.ndarray) -> bool:
