@@ -38,8 +38,11 @@ inputs:
 model:
   kind: rigid_body
   urdf: kuka_iiwa.urdf
-  samples: 20000                  # states of the box below sampled to size the acceleration box ...
-  box_margin: 0.9                 # ... kept at 90 % of the sampled largest: |a_j| <= 51.2 rad/s^2 (sampled 56.9)
+  # the acceleration box gives every joint the same share of its authority at q* (torque limit / M_jj(q*)),
+  # sized on states of the box below: sampled, 20.2 %; kept: 90 % of that, i.e. 18.2 %, |a| <= [33.7, 28.3,
+  # 57.9, 59.5, 1662, 831, 7284] rad/s^2 (the wrist's inertia is ~1e-3 of the shoulder's)
+  samples: 20000
+  box_margin: 0.9
 x_goal: [0.0, 0.8398, 0.0, -1.6353, 0.0, 0.6665, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
 # The LQR in acceleration coordinates, Bryson's rule: 1 rad, 1 rad/s and 5 rad/s^2 acceptable deviation per
 # joint (a soft law, ~0.5 s time constant, so that its rollouts from anywhere along the push verify).

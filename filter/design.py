@@ -325,10 +325,10 @@ def _rigid_body_design(cfg: FilterConfig) -> Design:
     q_goal = x_goal[:nv]
     tau_lo, tau_hi = cfg.input_limits.arrays()
     x_lo, x_hi = cfg.state_limits.arrays()
-    a_bar = _acceleration_box(
-        cfg.model.path, tuple(tau_lo), tuple(tau_hi), tuple(x_lo), tuple(x_hi), cfg.model.samples,
-        cfg.model.box_margin,
-    )  # fmt: skip
+    a_bar = np.array(_acceleration_box(
+        cfg.model.path, tuple(tau_lo), tuple(tau_hi), tuple(x_lo), tuple(x_hi), tuple(q_goal),
+        cfg.model.samples, cfg.model.box_margin,
+    ))  # fmt: skip
     Q, _, W = cfg.weights()
     M_goal = arm.mass_matrix(q_goal)
     A_a, B_a = cfg.matrices()
@@ -338,7 +338,7 @@ def _rigid_body_design(cfg: FilterConfig) -> Design:
             "model": {"kind": "matrices", "A": A_a.tolist(), "B": B_a.tolist()},
             "inputs": [{"name": f"{c.name}_ddot", "unit": f"{c.unit}/s^2"} for c in cfg.states[:nv]],
             "u_goal": [0.0] * nv,
-            "input_limits": {"lower": [-a_bar] * nv, "upper": [a_bar] * nv},
+            "input_limits": {"lower": (-a_bar).tolist(), "upper": a_bar.tolist()},
             "weight": (M_goal.T @ W @ M_goal).tolist(),
         }
     )
@@ -377,14 +377,17 @@ _PLANT_FACING = {"model", "source", "service", "inputs", "input_limits", "weight
 
 
 @functools.cache
-def _acceleration_box(urdf: str, tau_lo, tau_hi, x_lo, x_hi, samples: int, margin: float) -> float:
-    """:func:`filter.dynamics.acceleration_box`, once per process and argument set (it samples for ~1 s)."""
-    from .dynamics import acceleration_box, load_arm
+def _acceleration_box(urdf: str, tau_lo, tau_hi, x_lo, x_hi, q_goal, samples: int, margin: float) -> tuple:
+    """:func:`filter.dynamics.acceleration_box` of the shape :func:`filter.dynamics.authority` at q*, once
+    per process and argument set (it samples for ~1 s)."""
+    from .dynamics import acceleration_box, authority, load_arm
 
-    return acceleration_box(
-        load_arm(urdf), (np.array(tau_lo), np.array(tau_hi)), (np.array(x_lo), np.array(x_hi)),
-        samples=samples, margin=margin,
+    arm, tau = load_arm(urdf), (np.array(tau_lo), np.array(tau_hi))
+    box = acceleration_box(
+        arm, tau, (np.array(x_lo), np.array(x_hi)), samples=samples, margin=margin,
+        shape=authority(arm, np.array(q_goal), tau),
     )  # fmt: skip
+    return tuple(box.tolist())
 
 
 def augment_delay(A_d: np.ndarray, B_d: np.ndarray, delay_steps: int) -> tuple[np.ndarray, np.ndarray]:

@@ -11,9 +11,12 @@ is designed on it (:mod:`filter.design`), and a chosen acceleration becomes the 
 ``a`` from ``τ``, recursive Newton–Euler (RNEA) ``τ`` from ``a``, each a few µs.
 
 **The acceleration box.** The design needs input limits on ``a``; the plant's are on ``τ``. The box
-``|a_j| ≤ ā`` (one ā for every joint) is admissible at a state when ``M(q) a + n(q, q̇)`` stays within the
-torque limits for every ``a`` in it, i.e. when ``Σ_j |M_ij(q)| ā + n_i(q, q̇)`` and
-``−Σ_j |M_ij(q)| ā + n_i(q, q̇)`` lie within ``[τ_min,i, τ_max,i]`` for every joint i. The largest such ā
+``|a_j| ≤ ā_j = t w_j`` has a fixed shape ``w`` — each joint's own authority at the goal,
+``w_j = min(τ_max,j, −τ_min,j) / M_jj(q*)`` (rad/s² per unit t), so that every joint keeps the same fraction
+t of it: a uniform box would leave the wrist (M_77 ≈ 0.001 kg·m² on the iiwa) a thousandth of its
+authority against a push. The box is admissible at a state when ``M(q) a + n(q, q̇)`` stays within the
+torque limits for every ``a`` in it, i.e. when ``Σ_j |M_ij(q)| ā_j + n_i(q, q̇)`` and
+``−Σ_j |M_ij(q)| ā_j + n_i(q, q̇)`` lie within ``[τ_min,i, τ_max,i]`` for every joint i. The largest such t
 over the filter's state box is a minimum over a 2·nv-dimensional box that has no closed form:
 :func:`acceleration_box` *samples* it (uniform states, half of them with the rates at the box's
 vertices, where the Coriolis terms, quadratic in q̇, are largest) and keeps a margin below the
@@ -32,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RigidBodyArm", "acceleration_box", "load_arm"]
+__all__ = ["RigidBodyArm", "acceleration_box", "authority", "load_arm"]
 
 log = logging.getLogger(__name__)
 
@@ -129,9 +132,10 @@ def acceleration_box(
     *,
     samples: int,
     margin: float,
+    shape: np.ndarray,
     seed: int = 0,
-) -> float:
-    """The half-width ā (rad/s², the same for every joint) of an acceleration box whose torques
+) -> np.ndarray:
+    """The half-widths ``ā = t w`` (rad/s² per joint) of an acceleration box of shape ``w`` whose torques
     ``M(q) a + n(q, q̇)`` stay within ``tau_limits`` over ``x_limits``, *sampled* (module docstring).
 
     Parameters
@@ -145,13 +149,15 @@ def acceleration_box(
     samples : int
         Number of sampled states (half of them with the rates at the box's vertices).
     margin : float
-        The returned ā is ``margin`` times the sampled largest one (0 < margin ≤ 1).
+        The returned box is ``margin`` times the sampled largest one (0 < margin ≤ 1).
+    shape : ndarray, shape (nv,)
+        ``w`` > 0, rad/s² per unit t (e.g. :func:`authority`).
     seed : int
         Seed of the sample (the box is reproducible).
 
     Returns
     -------
-    float
+    ndarray, shape (nv,)
         ā > 0, rad/s².
 
     Raises
@@ -170,10 +176,11 @@ def acceleration_box(
     vertices = rng.random((samples, nv)) < 0.5
     odd = np.arange(samples) % 2 == 1
     states[odd, nv:] = np.where(vertices[odd], x_lo[nv:], x_hi[nv:])
+    w = np.asarray(shape, float)
     best = np.inf
     for x in states:
         q, v = x[:nv], x[nv:]
-        spread = np.abs(arm.mass_matrix(q)).sum(axis=1)  # Σ_j |M_ij| per unit ā
+        spread = np.abs(arm.mass_matrix(q)) @ w  # Σ_j |M_ij| w_j per unit t
         n = arm.bias(q, v)
         room = np.minimum(tau_hi - n, n - tau_lo)
         if np.any(room <= 0.0):
@@ -182,6 +189,12 @@ def acceleration_box(
                 "already reaches the torque limits: no acceleration box is admissible on this state box"
             )
         best = min(best, float(np.min(room / spread)))
-    a_bar = margin * best
-    log.debug("acceleration box: ā = %.4g rad/s² (sampled %.4g over %d states)", a_bar, best, samples)
-    return a_bar
+    log.debug("acceleration box: t = %.4g (sampled over %d states), margin %g", best, samples, margin)
+    return margin * best * w
+
+
+def authority(arm: RigidBodyArm, q: np.ndarray, tau_limits: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Each joint's own acceleration authority at ``q``, ``min(τ_max,j, −τ_min,j) / M_jj(q)`` (rad/s²): the
+    shape of the acceleration box (module docstring)."""
+    tau_lo, tau_hi = (np.asarray(v, float) for v in tau_limits)
+    return np.minimum(tau_hi, -tau_lo) / np.diag(arm.mass_matrix(q))

@@ -12,8 +12,10 @@ at ``q*`` (the goal posture, tool 0.2 m above the table) plus ±``initial_spread
 
 Observation: :data:`policies.push_expert.OBS_NAMES` (27 entries, the layout is defined there), in the
 robot base frame, whose origin is on the table top. ``info["state"]`` is the filter's 14-state
-``[q, q̇]``. The model the filter uses, ``configs/arm_push_model.json``, is written by
-``python -m sim.envs.arm_push --out configs/arm_push_model.json`` (:func:`model_artifact`).
+``[q, q̇]``. The filter (``configs/arm_push.yaml``) uses the rigid-body model of the same URDF in
+acceleration coordinates (:mod:`filter.dynamics`, ``configs/kuka_iiwa.urdf`` is a copy of this file);
+the one-point linearization at q*, ``configs/arm_push_model.json``, is written by
+``python -m sim.envs.arm_push --out configs/arm_push_model.json`` (:func:`model_artifact`) for analysis.
 """
 
 from __future__ import annotations

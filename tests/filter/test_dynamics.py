@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from filter import ConfigError, Design, Reason, SafetyFilter, load_config
-from filter.dynamics import RigidBodyArm, acceleration_box
+from filter.dynamics import RigidBodyArm, acceleration_box, authority
 from tests.conftest import CONFIGS
 
 CONFIG = CONFIGS / "arm_push.yaml"
@@ -71,14 +71,15 @@ def test_the_plant_facing_design_is_exact_through_the_model(arm, design):
 
 
 def test_the_acceleration_box_maps_into_the_torque_limits_on_the_state_box(arm, design):
-    a_bar = float(design.acceleration.u_max[0])
-    np.testing.assert_allclose(design.acceleration.u_max, a_bar)
-    np.testing.assert_allclose(design.acceleration.u_min, -a_bar)
-    assert 20.0 < a_bar < 60.0  # sampled 56.9 rad/s² × margin 0.9; far fewer would starve the push
+    a_bar = design.acceleration.u_max
+    np.testing.assert_array_equal(design.acceleration.u_min, -a_bar)
+    share = a_bar / authority(arm, design.x_goal[:7], (design.u_min, design.u_max))
+    np.testing.assert_allclose(share, share[0], rtol=1e-12)  # every joint the same share of its authority
+    assert 0.1 < share[0] < 0.3  # sampled 0.20 × margin 0.9; far less would starve the push
     for x in _states(design, 2000, seed=7):  # a sample independent of the design's
         q, v = x[:7], x[7:]
         n = arm.bias(q, v)
-        worst = np.abs(arm.mass_matrix(q)).sum(axis=1) * a_bar  # max over the box of |(M a)_i|
+        worst = np.abs(arm.mass_matrix(q)) @ a_bar  # max over the box of |(M a)_i|
         assert np.all(n + worst <= design.u_max) and np.all(n - worst >= design.u_min)
 
 
@@ -86,10 +87,14 @@ def test_the_acceleration_box_is_the_sampled_bound_times_the_margin(arm):
     lo, hi = np.full(7, -100.0), np.full(7, 100.0)
     x_lo = np.r_[np.full(7, -1.0), np.full(7, -1.0)]
     box = (lo, hi), (x_lo, -x_lo)
-    full = acceleration_box(arm, *box, samples=300, margin=1.0)
-    assert acceleration_box(arm, *box, samples=300, margin=0.5) == pytest.approx(0.5 * full, rel=1e-12)
+    shape = np.arange(1.0, 8.0)
+    full = acceleration_box(arm, *box, samples=300, margin=1.0, shape=shape)
+    np.testing.assert_allclose(full / shape, full[0], rtol=1e-12)  # the shape is kept
+    half = acceleration_box(arm, *box, samples=300, margin=0.5, shape=shape)
+    np.testing.assert_allclose(half, 0.5 * full, rtol=1e-12)
     with pytest.raises(ValueError, match="no acceleration box"):
-        acceleration_box(arm, (np.full(7, -1.0), np.full(7, 1.0)), box[1], samples=100, margin=1.0)
+        weak = (np.full(7, -1.0), np.full(7, 1.0))  # 1 N·m cannot hold the arm against gravity
+        acceleration_box(arm, weak, box[1], samples=100, margin=1.0, shape=shape)
 
 
 def test_a_pass_returns_the_policys_torque_bit_for_bit(safety_filter, design, arm):
