@@ -99,6 +99,49 @@ def _coverage_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _invariance_main(args: argparse.Namespace) -> int:
+    from contextlib import nullcontext
+
+    from .coverage import box_half_widths, parse_box
+    from .invariance import campaign, format_invariance, random_plants
+    from .safety_filter import SafetyFilter
+
+    if not args.config and args.random_plants < 1:
+        raise ValueError("invariance: give a CONFIG or --random-plants N (N >= 1)")
+    box = parse_box(args.box)
+    filters = [SafetyFilter.from_config(path) for path in args.config]  # every config refused up front
+    for path, f in zip(args.config, filters, strict=True):
+        try:
+            box_half_widths(f.design, box)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
+    try:
+        from tqdm import tqdm  # the [sim] extra; without it, no progress bar
+    except ImportError:
+        tqdm = None
+
+    def bar(desc: str, total: int):
+        return nullcontext() if tqdm is None else tqdm(total=total, desc=desc, mininterval=5.0)
+
+    results = []
+    for path, f in zip(args.config, filters, strict=True):
+        with bar(path, args.starts) as b:
+            progress = None if b is None else b.update
+            results.append(campaign(f, args.starts, args.steps, args.seed, box, time_limit=args.time_limit,
+                                    progress=progress))  # fmt: skip
+    if args.random_plants:
+        with bar("random plants", args.random_plants) as b:
+            progress = None if b is None else b.update
+            total, _ = random_plants(args.random_plants, args.plant_starts, args.steps, args.seed,
+                                     time_limit=args.time_limit, progress=progress)  # fmt: skip
+        results.append(total)
+    if args.json:
+        print(json.dumps([r.to_dict() for r in results], indent=2))
+    else:
+        print("\n".join(format_invariance(r) for r in results))
+    return 0 if all(r.passed for r in results) else 1
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     """The ``safety-filter`` parser with the core's commands, and its sub-parsers (for more commands)."""
     parser = argparse.ArgumentParser(
@@ -163,6 +206,50 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
         "--plot", metavar="PNG", help="a slice of the three sets (needs matplotlib: the [sim] extra)"
     )
     p.set_defaults(run=_coverage_main)
+
+    p = sub.add_parser(
+        "invariance",
+        help="invariance campaign on the model: certified random starts x adversarial commands",
+        description="From random box states whose first decision is certified, drive the filter's own"
+        " discrete model with adversarial (grow V), bang-bang and beyond-the-limits random commands and"
+        " count state-limit violations, lost certificates and non-finite commands. Exit 0 if there are"
+        " none, 1 if any, 2 on a bad config or option.",
+    )
+    p.add_argument("config", nargs="*", help="plant configuration(s) (YAML)")
+    p.add_argument(
+        "--starts", type=int, default=10_000, metavar="N", help="certified starts per config (default 1e4)"
+    )
+    p.add_argument(
+        "--steps", type=int, default=200, metavar="N", help="periods per start after its first (default 200)"
+    )
+    p.add_argument(
+        "--random-plants",
+        type=int,
+        default=50,
+        metavar="N",
+        help="random stabilizable plants too (default 50; 0: none)",
+    )
+    p.add_argument(
+        "--plant-starts", type=int, default=200, metavar="N", help="certified starts per random plant (200)"
+    )
+    p.add_argument(
+        "--box",
+        metavar="H,...",
+        help="half-widths around x* of the configs' start box, e.g. 0.3,...,1 (default: the state limits,"
+        " ±2 if unbounded; random plants always use their limits)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, metavar="S", help="seed of the starts and commands (and first plant)"
+    )
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        metavar="SECONDS",
+        help="per config (and per random plant): no new start after this wall time (the report says how"
+        " many ran)",
+    )
+    p.add_argument("--json", action="store_true", help="a JSON list, one object per config (and plants)")
+    p.set_defaults(run=_invariance_main)
     return parser, sub
 
 

@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from filter import FilterConfig, Mode, Reason, SafetyFilter
+from filter.invariance import box_sample, campaign, command, random_plant
 from filter.predictive import line_search, lqr_rollout, verify, violation
 from tests.conftest import CONFIGS
 
@@ -21,79 +22,6 @@ def make(path: Path, **barrier) -> SafetyFilter:
     return SafetyFilter(FilterConfig.model_validate(raw))
 
 
-def random_plant(seed: int, horizon: int = 15, hold: int = 2) -> SafetyFilter:
-    """A random stabilizable plant with random state and input boxes."""
-    rng = np.random.default_rng(seed)
-    n, m = int(rng.integers(2, 5)), int(rng.integers(1, 3))
-    while True:
-        A = rng.normal(scale=1.0, size=(n, n))
-        B = rng.normal(size=(n, m))
-        if np.linalg.matrix_rank(np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])) == n:
-            break
-    raw = {
-        "plant": f"random{seed}",
-        "dt": float(rng.choice([0.01, 0.05])),
-        "states": [{"name": f"x{i}", "unit": "1"} for i in range(n)],
-        "inputs": [{"name": f"u{j}", "unit": "1"} for j in range(m)],
-        "model": {"kind": "matrices", "A": A.tolist(), "B": B.tolist()},
-        "x_goal": [0.0] * n,
-        "u_goal": [0.0] * m,
-        "Q": {"bryson": rng.uniform(0.2, 2.0, n).tolist()},
-        "R": {"bryson": rng.uniform(0.5, 3.0, m).tolist()},
-        "input_limits": {"lower": (-rng.uniform(1, 5, m)).tolist(), "upper": rng.uniform(1, 5, m).tolist()},
-        "state_limits": {
-            "lower": (-rng.uniform(0.5, 2, n)).tolist(),
-            "upper": rng.uniform(0.5, 2, n).tolist(),
-        },
-        "barrier": {"gamma": 0.2, "margin": 0.9, "horizon": horizon, "hold": hold},
-        "fallback": {"threshold": 1e9, "hysteresis": 3},
-    }
-    return SafetyFilter(FilterConfig.model_validate(raw))
-
-
-def box_sample(f: SafetyFilter, rng) -> np.ndarray:
-    d = f.design
-    lo = np.where(np.isfinite(d.x_min), d.x_min, d.x_goal - 2.0)
-    hi = np.where(np.isfinite(d.x_max), d.x_max, d.x_goal + 2.0)
-    return rng.uniform(lo, hi)
-
-
-def command(f: SafetyFilter, x, kind: str, rng) -> np.ndarray:
-    d = f.design
-    if kind == "grow":
-        g = d.B_d.T @ d.P @ d.A_d @ (x - d.x_goal)
-        return np.where(g >= 0, d.u_max, d.u_min)
-    if kind == "bang":
-        return np.where(rng.uniform(size=d.m) < 0.5, d.u_min, d.u_max)
-    span = d.u_max - d.u_min
-    return d.u_min - 0.25 * span + 1.5 * span * rng.uniform(size=d.m)
-
-
-def run_invariance(f: SafetyFilter, starts: int, steps: int, seed: int) -> tuple[int, int, int]:
-    """(certified starts, state-limit violations, steps where `certified` was lost)."""
-    d, rng = f.design, np.random.default_rng(seed)
-    n_start = violations = lost = 0
-    for s in range(starts * 20):
-        if n_start == starts:
-            break
-        f.reset()
-        x = box_sample(f, rng)
-        first = f.filter(x, d.lqr(x))
-        if not first.certified:
-            continue
-        n_start += 1
-        x = d.step(x, first.command)  # every decision is one control period: the plant moves
-        violations += bool(np.any(x < d.x_min) or np.any(x > d.x_max))
-        kind = ("grow", "bang", "random")[s % 3]
-        for _ in range(steps):
-            dec = f.filter(x, command(f, x, kind, rng))
-            lost += not dec.certified
-            assert np.all(np.isfinite(dec.command))
-            x = d.step(x, dec.command)
-            violations += bool(np.any(x < d.x_min) or np.any(x > d.x_max))
-    return n_start, violations, lost
-
-
 @pytest.mark.parametrize(
     "path, barrier, starts",
     [
@@ -103,17 +31,15 @@ def run_invariance(f: SafetyFilter, starts: int, steps: int, seed: int) -> tuple
     ],
 )
 def test_invariance_on_the_model(path, barrier, starts):
-    f = make(path, **barrier)
-    n, violations, lost = run_invariance(f, starts, 200, seed=1)
-    assert n == starts
-    assert violations == 0 and lost == 0
+    r = campaign(make(path, **barrier), starts, 200, seed=1)
+    assert r.starts == starts
+    assert r.violations == 0 and r.lost == 0 and r.non_finite == 0
 
 
 @pytest.mark.parametrize("seed", range(20))
 def test_invariance_on_random_plants(seed):
-    f = random_plant(seed)
-    n, violations, lost = run_invariance(f, 2, 100, seed)
-    assert violations == 0 and lost == 0
+    r = campaign(SafetyFilter(random_plant(seed)), 2, 100, seed)
+    assert r.violations == 0 and r.lost == 0 and r.non_finite == 0
 
 
 def test_line_search_is_exact_against_a_grid():
@@ -121,7 +47,7 @@ def test_line_search_is_exact_against_a_grid():
     p, rng = f.predictive, np.random.default_rng(3)
     checked = 0
     for _ in range(200):
-        e = box_sample(f, rng) - f.design.x_goal
+        e = box_sample(f.design, rng) - f.design.x_goal
         p.reset()
         if not p.find_plan(e, np.zeros(1)):
             continue
@@ -149,8 +75,8 @@ def test_every_certified_command_comes_from_a_verified_plan():
     p, d, rng = f.predictive, f.design, np.random.default_rng(4)
     for _ in range(40):
         f.reset()
-        x = box_sample(f, rng)
-        dec = f.filter(x, command(f, x, "random", rng))
+        x = box_sample(f.design, rng)
+        dec = f.filter(x, command(f.design, x, "random", rng))
         if dec.certified and d.barrier(x) < 0:
             # the applied input followed by the (shifted) backup's inputs verifies from x
             plan = np.vstack([dec.command - d.u_goal, p.plan[:-1]])
@@ -187,8 +113,8 @@ def test_horizon_zero_is_the_one_step_filter_bit_for_bit():
     assert a.predictive is None and b.predictive is None
     rng = np.random.default_rng(6)
     for _ in range(300):
-        x = box_sample(a, rng) * rng.choice([0.02, 0.1, 1.0])
-        u = command(a, x, "random", rng)
+        x = box_sample(a.design, rng) * rng.choice([0.02, 0.1, 1.0])
+        u = command(a.design, x, "random", rng)
         da, db = a.filter(x, u), b.filter(x, u)
         assert np.array_equal(da.command, db.command) and da.reason is db.reason
         assert da.certified == (da.barrier >= 0)
@@ -242,7 +168,7 @@ def test_a_disturbed_backup_is_repaired_by_tracking_it_with_the_lqr_feedback():
     repaired = 0
     for _ in range(200):
         p.reset()
-        e = box_sample(f, rng) - f.design.x_goal
+        e = box_sample(f.design, rng) - f.design.x_goal
         if not p.find_plan(e, np.zeros(1)):
             continue
         p._apply(p.PASS)  # the first input applied, the plan shifted into the backup
@@ -270,3 +196,67 @@ def test_a_disturbed_backup_is_repaired_by_tracking_it_with_the_lqr_feedback():
         if repaired == 5:
             break
     assert repaired == 5
+
+
+def test_planning_from_scratch_waits_for_steps_not_for_failures():
+    """The re-planning limit counts steps since the last plan from scratch: one at an episode's start does
+    not keep the engine from planning after a push hundreds of steps later (it did: the wait counted only
+    failed steps, and the tight cart-pole sat in recovery from a certifiable state)."""
+    f = make(CONFIGS / "cartpole_tight.yaml")
+    p, rng = f.predictive, np.random.default_rng(6)
+    calls = []
+    plan_lp = p._plan_lp
+    p._plan_lp = lambda e, u: calls.append(1) or plan_lp(e, u)
+
+    def needs_planning() -> np.ndarray:
+        while True:  # certified, but neither S nor saturated LQR's rollout: the LP plans
+            e = box_sample(f.design, rng) - f.design.x_goal
+            p.reset()
+            calls.clear()
+            if not p.lqr_plan(e)[0] and p.find_plan(e, np.zeros(1)) and calls:
+                return e
+
+    e = needs_planning()
+    for _ in range(50):  # the plan holds: no planning
+        assert p.find_plan(e, np.zeros(1))
+    assert len(calls) == 1
+    p.has_plan = False  # the backup is gone (a push): the engine plans at once
+    assert p.find_plan(e, np.zeros(1)) and len(calls) == 2
+    p.has_plan = False  # and again right after: now it waits
+    assert not p.find_plan(e, np.zeros(1)) and len(calls) == 2
+
+
+def test_recovery_follows_the_failed_backup_tracked_while_it_does_no_worse_than_lqr():
+    """Off a backup that neither verifies nor can be tracked into a verified plan (a push), with no plan
+    from scratch allowed yet, recovery applies the backup tracked by the LQR feedback when its predicted
+    violation is no larger than saturated LQR's (before, it dropped the backup and applied LQR)."""
+    f = make(CONFIGS / "cartpole_tight.yaml")
+    p, rng = f.predictive, np.random.default_rng(7)
+    used = 0
+    for _ in range(400):
+        p.reset()
+        e = box_sample(f.design, rng) - f.design.x_goal
+        if not p.find_plan(e, np.zeros(1)):
+            continue
+        p._apply(p.PASS)
+        backup, nominal = p.plan.copy(), p._xs.copy()
+        e1 = nominal[1] + rng.normal(scale=[0.02, 0.2, 0.02, 0.3])
+        p._since = 0  # a plan from scratch ran just now: this step may not plan
+        if p.step(e1, np.zeros(1)) != p.RECOVERY:
+            continue
+        x, tracked = e1.copy(), np.empty_like(backup)  # the tracking law, independently
+        xs = np.empty((len(backup) + 1, 4))
+        xs[0] = x
+        for j in range(len(backup)):
+            tracked[j] = np.clip(backup[j] - p.K @ (x - nominal[j + 1]), p.ulo, p.uhi)
+            x = xs[j + 1] = p.A @ x + p.B @ tracked[j]
+        plan_l, xs_l = np.zeros((p.T, 1)), np.zeros((p.T + 1, 4))
+        lqr_rollout(p.A, p.B, p.K, p.ulo, p.uhi, e1, plan_l, xs_l)
+        v_lqr = violation(p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, xs_l, plan_l)
+        v_tracked = violation(p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, xs, tracked)
+        expected = tracked[0] if v_tracked <= v_lqr else plan_l[0]
+        np.testing.assert_allclose(p.u, expected, rtol=0, atol=1e-9)
+        used += v_tracked <= v_lqr
+        if used == 5:
+            break
+    assert used == 5
