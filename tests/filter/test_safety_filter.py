@@ -24,35 +24,49 @@ def cartpole_filter(**overrides) -> SafetyFilter:
 
 
 def random_plant(seed: int, n: int, m: int, threshold: float = 1e9) -> SafetyFilter:
-    """A random stabilizable plant with random limits, as a matrix-model config."""
+    """A random stabilizable plant with random limits, as a matrix-model config, and a robustness band
+    drawn between the design's rounding bound and min(σ, γ) (plants where that window is empty, which
+    the design refuses, are drawn again)."""
     rng = np.random.default_rng(seed)
     while True:
-        A = rng.normal(scale=1.0, size=(n, n))
-        B = rng.normal(size=(n, m))
-        if np.linalg.matrix_rank(np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])) == n:
-            break
-    u_goal = rng.uniform(-0.5, 0.5, m)
-    raw = {
-        "plant": f"random{seed}",
-        "dt": float(rng.choice([0.002, 0.01, 0.05])),
-        "states": [{"name": f"x{i}", "unit": "1"} for i in range(n)],
-        "inputs": [{"name": f"u{j}", "unit": "1"} for j in range(m)],
-        "model": {"kind": "matrices", "A": A.tolist(), "B": B.tolist()},
-        "x_goal": rng.normal(size=n).tolist(),
-        "u_goal": u_goal.tolist(),
-        "Q": {"bryson": rng.uniform(0.2, 2.0, n).tolist()},
-        "R": {"bryson": rng.uniform(0.5, 3.0, m).tolist()},
-        "input_limits": {
-            "lower": (u_goal - rng.uniform(1, 5, m)).tolist(),
-            "upper": (u_goal + rng.uniform(1, 5, m)).tolist(),
-        },
-        "barrier": {"gamma": float(rng.uniform(0.05, 1.0)), "margin": float(rng.uniform(0.5, 1.0))},
-        "fallback": {"threshold": threshold, "hysteresis": 3},
-        "service": {"robot": "random"},
-    }
-    sigma = SafetyFilter(FilterConfig.model_validate(raw)).design.decrease_rate
-    raw["barrier"]["robustness"] = float(rng.uniform(0, 0.9) * min(sigma, raw["barrier"]["gamma"]))
-    return SafetyFilter(FilterConfig.model_validate(raw))
+        while True:
+            A = rng.normal(scale=1.0, size=(n, n))
+            B = rng.normal(size=(n, m))
+            if np.linalg.matrix_rank(np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])) == n:
+                break
+        u_goal = rng.uniform(-0.5, 0.5, m)
+        raw = {
+            "plant": f"random{seed}",
+            "dt": float(rng.choice([0.002, 0.01, 0.05])),
+            "states": [{"name": f"x{i}", "unit": "1"} for i in range(n)],
+            "inputs": [{"name": f"u{j}", "unit": "1"} for j in range(m)],
+            "model": {"kind": "matrices", "A": A.tolist(), "B": B.tolist()},
+            "x_goal": rng.normal(size=n).tolist(),
+            "u_goal": u_goal.tolist(),
+            "Q": {"bryson": rng.uniform(0.2, 2.0, n).tolist()},
+            "R": {"bryson": rng.uniform(0.5, 3.0, m).tolist()},
+            "input_limits": {
+                "lower": (u_goal - rng.uniform(1, 5, m)).tolist(),
+                "upper": (u_goal + rng.uniform(1, 5, m)).tolist(),
+            },
+            "barrier": {"gamma": float(rng.uniform(0.05, 1.0)), "margin": float(rng.uniform(0.5, 1.0))},
+            "fallback": {"threshold": threshold, "hysteresis": 3},
+            "service": {"robot": "random"},
+        }
+        design = None
+        for delta in (1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4):  # a band it accepts, to read σ and the bound
+            raw["barrier"]["robustness"] = delta
+            try:
+                design = SafetyFilter(FilterConfig.model_validate(raw)).design
+                break
+            except ValueError:
+                continue
+        if design is None:
+            continue
+        lo, hi = design.evaluation_error, 0.9 * min(design.decrease_rate, raw["barrier"]["gamma"])
+        if lo < hi:
+            raw["barrier"]["robustness"] = float(rng.uniform(lo, hi))
+            return SafetyFilter(FilterConfig.model_validate(raw))
 
 
 def start_inside(f: SafetyFilter, rng: np.random.Generator, depth: float = 1.0) -> np.ndarray:
