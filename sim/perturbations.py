@@ -55,6 +55,8 @@ class PerturbedEnv(Protocol):
     def set_mass_scale(self, scale: float) -> None:
         """Scale every robot link's mass and inertia by ``scale`` (relative to the URDF's)."""
 
+    # and, in an environment with a manipulated object (the push task's cube), set_payload_mass_scale(scale)
+
     def set_joint_friction(self, coulomb: float | Sequence[float]) -> None:
         """Coulomb friction per movable joint (N or N·m)."""
 
@@ -248,24 +250,35 @@ class ObservationNoise(Perturbation):
 @dataclasses.dataclass(kw_only=True)
 class MassMismatch(Perturbation):
     """Model mismatch: every robot link's mass and inertia times ``scale`` (a float, or ``(lo, hi)``
-    for a uniform draw per episode). Recorded: ``drawn_scale``."""
+    for a uniform draw per episode) and, with ``payload``, the manipulated object's (the push task's
+    cube) times ``payload`` (drawn alike, independently). Recorded: ``drawn_scale``, ``drawn_payload``."""
 
     name: ClassVar[str] = "mass_mismatch"
     scale: float | Sequence[float] = 1.2
+    payload: float | Sequence[float] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if np.any(np.asarray(self.scale, float) <= 0):
-            raise ValueError(f"mass scale must be > 0, got {self.scale}")
-        self._drawn = float("nan")
+        for name, value in (("scale", self.scale), ("payload", self.payload)):
+            if value is not None and np.any(np.asarray(value, float) <= 0):
+                raise ValueError(f"mass {name} must be > 0, got {value}")
+        self._drawn = self._drawn_payload = float("nan")
+
+    def _draw(self, s: float | Sequence[float]) -> float:
+        return float(s) if np.isscalar(s) else float(self.rng.uniform(*s))
 
     def on_reset(self, env: PerturbedEnv) -> None:
-        s = self.scale
-        self._drawn = float(s) if np.isscalar(s) else float(self.rng.uniform(*s))
+        self._drawn = self._draw(self.scale)
         env.set_mass_scale(self._drawn)
+        if self.payload is not None:
+            scale_payload = getattr(env, "set_payload_mass_scale", None)
+            if scale_payload is None:
+                raise ValueError(f"mass_mismatch payload: {type(env).__name__} manipulates no object")
+            self._drawn_payload = self._draw(self.payload)
+            scale_payload(self._drawn_payload)
 
     def _state(self) -> dict[str, Any]:
-        return {"drawn_scale": self._drawn}
+        return {"drawn_scale": self._drawn, "drawn_payload": self._drawn_payload}
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -345,6 +358,8 @@ DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
 DEFAULTS["cartpole_tight"] = DEFAULTS["cartpole"]  # the same cart-pole, in a tighter box
 DEFAULTS["arm_push"] = {
     **DEFAULTS["arm"],
+    # the arm's links as the arm's, and the cube (0.1 kg) from half to twice its mass
+    "mass_mismatch": {"scale": (0.8, 1.2), "payload": (0.5, 2.0)},
     # the 27 observation channels (policies.push_expert.OBS_NAMES): q, q̇ as the arm's; tool position (m)
     # and orientation quaternion 1 mm / 1e-3, cube position 2 mm and yaw 0.01 rad; the target is exact
     "obs_noise": {"sigma": (0.001,) * 7 + (0.01,) * 7 + (0.001,) * 7 + (0.002,) * 3 + (0.01,) + (0.0,) * 2},

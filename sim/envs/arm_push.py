@@ -173,6 +173,7 @@ class ArmPushEnv(ArmEnv):
         start = np.r_[self.start_region.mean(axis=1), CUBE_HALF_SIZE] + BASE_POSITION
         self.cube = p.loadURDF("cube_small.urdf", start.tolist(), physicsClientId=self._cid)
         p.changeDynamics(self.cube, -1, lateralFriction=0.3, physicsClientId=self._cid)
+        self._cube_nominal = p.getDynamicsInfo(self.cube, -1, physicsClientId=self._cid)[:3:2]
         marker = p.createVisualShape(
             p.GEOM_CYLINDER,
             radius=SUCCESS_DISTANCE,
@@ -192,6 +193,7 @@ class ArmPushEnv(ArmEnv):
         ``options["cube"]`` (x, y, yaw in m, m, rad) and ``options["target"]`` (x, y, m), base frame,
         override the draws."""
         self._command = np.full(7, np.nan)
+        self.set_payload_mass_scale(1.0)  # before the perturbations draw theirs (in the base reset)
         super().reset(seed=seed, options=options)
         options = options or {}
         rng = self.np_random
@@ -291,6 +293,17 @@ class ArmPushEnv(ArmEnv):
         position, orientation = state[4], state[5]
         axis = np.array(p.getMatrixFromQuaternion(orientation)).reshape(3, 3)[:, 2]
         return np.array(position) + TOOL_OFFSET * axis, orientation
+
+    def set_payload_mass_scale(self, scale: float) -> None:
+        """Set the cube's mass and inertia to ``scale`` times the URDF's (0.1 kg nominal)."""
+        mass, inertia = self._cube_nominal
+        p.changeDynamics(
+            self.cube,
+            -1,
+            mass=mass * scale,
+            localInertiaDiagonal=[i * scale for i in inertia],
+            physicsClientId=self._cid,
+        )
 
     def _forget_cube_contacts(self) -> None:
         """Drop the cube's cached contacts (with their warm-start impulses), which ``restoreState`` keeps:

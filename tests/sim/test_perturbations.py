@@ -105,6 +105,35 @@ def test_mass_mismatch_scales_dynamics_and_is_restored():
     nominal.close()
 
 
+def test_mass_mismatch_scales_the_push_task_cube_and_restores_it():
+    """The push task's mismatch also draws the cube's mass (0.1 kg nominal), independently of the arm's;
+    the next episode draws again, an env without the perturbation keeps the URDF's mass, and a payload on
+    a plant that manipulates nothing is refused."""
+    from sim.envs.arm_push import ArmPushEnv
+
+    def cube_mass(env) -> float:
+        return p.getDynamicsInfo(env.cube, -1, physicsClientId=env.client_id)[0]
+
+    mismatch = make_perturbation("mass_mismatch", "arm_push")  # drawn from the episode seed
+    env = ArmPushEnv(render_mode=None, perturbations=[mismatch])
+    env.reset(seed=0)
+    drawn = mismatch.record()["drawn_payload"]
+    assert 0.5 <= drawn <= 2.0 and cube_mass(env) == pytest.approx(0.1 * drawn, rel=1e-12)
+    assert 0.8 <= mismatch.record()["drawn_scale"] <= 1.2
+    env.reset(seed=1)
+    assert mismatch.record()["drawn_payload"] != drawn
+    assert cube_mass(env) == pytest.approx(0.1 * mismatch.record()["drawn_payload"], rel=1e-12)
+    env.close()
+    nominal = ArmPushEnv(render_mode=None)
+    nominal.reset(seed=0)
+    assert cube_mass(nominal) == pytest.approx(0.1, rel=1e-12)
+    nominal.close()
+    cartpole = CartPoleEnv(render_mode=None, initial_state=UPRIGHT, perturbations=[MassMismatch(payload=2.0)])
+    with pytest.raises(ValueError, match="manipulates no object"):
+        cartpole.reset(seed=0)
+    cartpole.close()
+
+
 def test_coulomb_friction_holds_below_breakaway():
     """0.5 N Coulomb friction on the cart: a 0.3 N force does not move it, 1 N does."""
     friction = JointFriction(coulomb=(0.5, 0.0))
