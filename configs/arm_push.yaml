@@ -63,8 +63,11 @@ barrier:
   gamma: 0.05                     # h(x+) >= (1 - gamma) h(x): h may shrink 5 % per step (time constant ~80 ms)
   margin: 0.95                    # fraction of the largest admissible level
   robustness: 0.005               # delta: h(x+) >= (1 - gamma) h(x) + delta c, a band for one-step model error
-  horizon: 25                     # predictive filter: 25 planned inputs ...
-  hold: 16                        # ... each after the first held 16 periods: the plan spans 1.6 s
+  # predictive filter: 25 planned inputs, each after the first held 16 periods (the plan spans 1.6 s). Chosen
+  # from measurement: along 4 unfiltered expert pushes (480 states, 40 % in S, V/c up to 13.5) saturated
+  # LQR's rollout verifies from 50 % / 70 % / 100 % of the states with hold 4 / 8 / 16.
+  horizon: 25
+  hold: 16
   predictive_inside: true         # it decides inside S too: the push leaves S (V/c up to ~13) and comes back
 fallback:
   threshold: 3.0                  # ||tau_pi - tau_lqr||_W (weight above): e.g. 30 % of one joint's torque limit

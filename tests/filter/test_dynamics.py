@@ -162,3 +162,23 @@ def test_a_bad_rigid_body_config_is_refused_naming_the_field(tmp_path, change, m
     path.write_text(yaml.safe_dump(raw))
     with pytest.raises(ConfigError, match=message):
         load_config(path)
+
+
+def test_inside_s_a_command_that_leaves_s_passes_when_a_verified_plan_brings_it_back(tmp_path, arm):
+    """The push must leave S: the one-step condition (h(x⁺) ≥ (1 − γ)h(x) + δc) projects a command that takes
+    V beyond 0.9c; with ``predictive_inside`` it passes, certified by its plan back into S."""
+    raw = _raw()
+    raw["barrier"]["predictive_inside"] = False
+    path = tmp_path / "one_step_inside.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    one_step, predictive = SafetyFilter.from_config(path), SafetyFilter.from_config(CONFIG)
+    d = predictive.design
+    x = d.x_goal.copy()
+    x[0] += np.sqrt(0.92 * d.level.c / d.P[0, 0])  # q1 only: V = 0.92 c
+    a = d.acceleration.lqr(x)
+    a[0] = 5.0  # rad/s², away from q1* (the LQR pulls back)
+    tau = arm.torque(x[:7], x[7:], a)
+    blocked, passed = one_step.filter(x, tau), predictive.filter(x, tau)
+    assert blocked.mode == "project" and blocked.barrier > 0.0
+    assert passed.mode == "pass" and passed.certified and np.array_equal(passed.command, tau)
+    assert d.value(d.step(x, tau)) > 0.92 * d.level.c  # it does move V outward
