@@ -265,9 +265,9 @@ class SafetyFilter:
         on the command's acceleration, and its torque, checked against the torque limits."""
         arm, d, m, r = self._arm, self._design, self._m, self.record
         q, v = x[:m], x[m:]
-        a_pi = tau_pi
         finite = bool(np.isfinite(x).all())
-        if finite and reason is None and tau_pi is not None and np.isfinite(tau_pi).all():
+        a_pi = None if reason is not None else tau_pi  # a non-finite one is reported as it is
+        if finite and a_pi is not None and np.isfinite(tau_pi).all():
             dev = tau_pi - arm.torque(q, v, d.lqr(x))
             if float(dev @ self._W_plant @ dev) > self._threshold2:
                 reason, a_pi = Reason.DEVIATION, None

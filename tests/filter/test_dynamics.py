@@ -182,3 +182,14 @@ def test_inside_s_a_command_that_leaves_s_passes_when_a_verified_plan_brings_it_
     assert blocked.mode == "project" and blocked.barrier > 0.0
     assert passed.mode == "pass" and passed.certified and np.array_equal(passed.command, tau)
     assert d.value(d.step(x, tau)) > 0.92 * d.level.c  # it does move V outward
+
+
+def test_external_reasons_and_malformed_commands_get_the_lqr_torque(safety_filter, design):
+    x = design.x_goal + np.r_[np.full(7, 0.05), np.full(7, 0.1)]
+    stale = safety_filter.fallback(x, Reason.STALE_COMMAND)
+    assert stale.mode == "fallback" and stale.reason == Reason.STALE_COMMAND and stale.certified
+    np.testing.assert_allclose(stale.command, design.lqr(x), atol=1e-9)  # in N·m, at the measured state
+    safety_filter.reset()
+    broken = safety_filter.filter(x, np.full(7, np.nan))
+    assert broken.reason == Reason.BAD_COMMAND and np.all(np.isfinite(broken.command))
+    np.testing.assert_allclose(broken.command, design.lqr(x), atol=1e-9)
