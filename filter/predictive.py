@@ -196,18 +196,10 @@ def violation(P, c, ulo, uhi, xlo, xhi, xs, plan):
 
 @njit(cache=True)
 def lqr_rollout(A, B, K, ulo, uhi, x0, plan, xs):
-    """The saturated-LQR plan from ``x0``: ``ũ_j = clip(−K x̃_j)``, written into ``plan``, ``xs``."""
+    """The saturated-LQR plan from ``x0``: ``ũ_j = clip(−K x̃_j)``, written into ``plan``, ``xs`` (the
+    zero plan about the goal, :func:`track`ed)."""
     T, m = plan.shape
-    n = x0.shape[0]
-    for i in range(n):
-        xs[0, i] = x0[i]
-    for k in range(T):
-        for j in range(m):
-            acc = 0.0
-            for i in range(n):
-                acc -= K[j, i] * xs[k, i]
-            plan[k, j] = min(max(acc, ulo[j]), uhi[j])
-        _step(A, B, xs[k], plan[k], xs[k + 1])
+    track(A, B, K, ulo, uhi, x0, np.zeros((T, m)), np.zeros((T + 1, x0.shape[0])), plan, xs)
 
 
 @njit(cache=True)
