@@ -106,9 +106,10 @@ def collect_demos(
     with the same ``demos.json`` (the spec, the demonstrator and its options) is reused; any other content
     at ``root`` is replaced.
 
-    With an ``actor`` (DAgger, ``TrainSettings.dagger_rounds`` in :mod:`policies.train`) the env executes the actor's command plus the
-    same DART noise, and the frames still record the expert's command at each visited observation as
-    the label; such a dataset is always recorded afresh (the actor's weights are not in the spec).
+    With an ``actor`` (DAgger: ``TrainSettings.dagger_rounds`` in :mod:`policies.train`) the env executes
+    the actor's command plus the same DART noise, and the frames still record the expert's command at
+    each visited observation as the label; such a dataset is always recorded afresh (the actor's
+    weights are not in the spec).
     """
     from datasets.utils.logging import disable_progress_bar, enable_progress_bar
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

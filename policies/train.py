@@ -14,6 +14,13 @@ progress bar, and writes to ``DIR``:
 Training samples pre-stacked tensors (windows from ``cfg.observation_delta_indices`` /
 ``cfg.action_delta_indices``, clamped at episode edges with ``*_is_pad`` masks), which is ~3x faster
 than the LeRobot DataLoader for these tiny models.
+
+The push task's LeRobot policies see the task-relative features of :mod:`policies.push_features` as
+``observation.environment_state`` and learn the torque residual ``τ − g(q)`` (N·m); their processors
+compute both, so the saved pipeline still maps the raw 27-entry observation to absolute joint torques
+(N·m). ``--dagger-rounds R`` adds DAgger (Ross et al. 2011) after behaviour cloning: each round rolls the
+learned policy out with the demos' DART noise, labels every visited observation with the expert's
+torque, aggregates, and trains on.
 """
 
 from __future__ import annotations
@@ -101,6 +108,8 @@ class TrainSettings:
 #: drifts the arm sideways as a biased learner does, but the MLP trained on it pushed 3/20 against 11/20.)
 _PUSH_DEMOS: dict[str, Any] = {"episodes": 80, "episode_steps": 2400}
 
+#: Push learning (LeRobot): the raw observation alone (tool, cube and target in the base frame) left ACT
+#: at 5/20 and Diffusion at 0/20; the push-line features and the τ − g(q) residual bring ACT to 20/20.
 _PUSH_LEARNING: dict[str, Any] = {**_PUSH_DEMOS, "task_features": True, "gravity_residual": True}
 
 _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
@@ -114,7 +123,17 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("arm", "mlp"): {"episodes": 20, "episode_steps": 480, "steps": 4000, "batch_size": 256},
     # The push: whole 10 s episodes (approach, push, return, settle), the same fast wrist as the arm.
     ("arm_push", "act"): {**_PUSH_LEARNING, "steps": 12000, "n_action_steps": 1, "chunk_size": 1},
-    ("arm_push", "diffusion"): {**_PUSH_LEARNING, "steps": 6000, "n_action_steps": 4},
+    # Diffusion: each label past the current one depends on DART noise not yet drawn, so a long horizon
+    # is mostly irreducible loss (horizon 8, n_action_steps 4: 0/20, loss ~0.3 with either target);
+    # horizon 4 (t−1 … t+2), re-planned every 2 periods, the denoiser predicting the clean sample.
+    ("arm_push", "diffusion"): {
+        **_PUSH_LEARNING,
+        "steps": 6000,
+        "chunk_size": 4,
+        "n_action_steps": 2,
+        "prediction_type": "sample",
+        "lr_schedule": "cosine",
+    },
     ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
 }
 
