@@ -25,8 +25,8 @@ torque metric at the goal): that design is :attr:`Design.acceleration`, and the 
 and :meth:`Design.step` exact through the rigid-body model (the LQR acceleration as the torque
 ``M(q) a + n(q, q̇)``; the torque's acceleration held over the period). Its ``A``, ``B``, ``A_d``, ``B_d`` and
 ``K`` are the linearizations at ``(x*, u*)`` of that model and law (``K = M(q*) K_a − [∂g/∂q, 0]``), for
-display and analysis; ``P``, the level, σ and the eigenvalues are the acceleration design's, which are
-those of the whole state space (the state is the same).
+display and analysis; its ``R`` and ``W`` are the torque metric ``weight``; ``P``, the level, σ and the
+eigenvalues are the acceleration design's, which are those of the whole state space (the state is the same).
 """
 
 from __future__ import annotations
