@@ -12,7 +12,6 @@ import zenoh
 from filter import Mode, Reason, SafetyFilter, load_config
 from filter.sidecar import process
 from filter.sidecar.client import RobotLink, SafetyFilterClient, SidecarUnavailable
-from filter.sidecar.config import service_config
 from filter.sidecar.process import stop_process
 from filter.sidecar.session import loopback_config, open_session
 from filter.sidecar.wire import encode_state
@@ -53,10 +52,13 @@ def until(robot, predicate, policy=None, seconds=15.0):
         time.sleep(0.01)
 
 
+RELAY_DEADLINE = 0.25  # s: the module's sidecar; 20 ms let a loaded machine turn fresh commands stale
+
+
 @pytest.fixture(scope="module")
 def relay():
     endpoint = f"tcp/127.0.0.1:{process.free_port()}"
-    proc = start(endpoint)
+    proc = start(endpoint, "--deadline", str(RELAY_DEADLINE))
     try:
         with (
             SafetyFilterClient(CONFIG, endpoint, timeout=5.0) as policy,
@@ -97,9 +99,8 @@ def test_busy_polling_robot_link_gets_the_same_answers(spawn, free_port):
 
 def test_stale_command_is_replaced_by_lqr(relay):
     policy, robot = relay
-    deadline = service_config(load_config(CONFIG)).deadline
     until(robot, lambda d: d.mode is Mode.PASS, policy)
-    time.sleep(max(10 * deadline, 0.5))  # no command since (with room for a late delivery on a busy machine)
+    time.sleep(4 * RELAY_DEADLINE)  # no command since (with room for a late delivery on a busy machine)
     d = step(robot)
     assert (d.mode, d.reason) == (Mode.FALLBACK, Reason.STALE_COMMAND)
     np.testing.assert_array_equal(d.command, SafetyFilter(load_config(CONFIG)).design.lqr(np.array(X)))

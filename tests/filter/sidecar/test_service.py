@@ -57,7 +57,7 @@ def test_remote_decisions_equal_the_in_process_filter(cfg, receive, low_latency)
     )
     service = service_config(cfg).model_copy(update={"low_latency": low_latency})
     try:
-        with SafetyFilterClient(with_service(cfg, service), served.endpoint) as client:
+        with SafetyFilterClient(with_service(cfg, service), served.endpoint, timeout=5.0) as client:
             assert client.status()["low_latency"] is low_latency
             references = {client: SafetyFilter(cfg), served.client: SafetyFilter(cfg)}  # one memory each
             modes = set()
