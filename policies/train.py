@@ -125,14 +125,20 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("arm_push", "act"): {**_PUSH_LEARNING, "steps": 12000, "n_action_steps": 1, "chunk_size": 1},
     # Diffusion: each label past the current one depends on DART noise not yet drawn, so a long horizon
     # is mostly irreducible loss (horizon 8, n_action_steps 4: 0/20, loss ~0.3 with either target);
-    # horizon 4 (t−1 … t+2), re-planned every 2 periods, the denoiser predicting the clean sample.
+    # horizon 4 (t−1 … t+2), re-planned every 2 periods, the denoiser predicting the clean sample: 5/20
+    # (10000 steps: 1/20). It drifts into states the expert's demos rarely visit (low and misaligned, to
+    # be lifted out of): one DAgger round of 8 rollouts, 5 DDIM steps: 7/20.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
         "chunk_size": 4,
         "n_action_steps": 2,
         "prediction_type": "sample",
+        "inference_steps": 5,
         "lr_schedule": "cosine",
+        "dagger_rounds": 1,
+        "dagger_episodes": 8,
+        "dagger_steps": 3000,
     },
     ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
 }

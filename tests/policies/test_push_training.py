@@ -19,7 +19,7 @@ from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames, make_en
 from policies.push_expert import OBS_NAMES, OBS_SIZE, OBS_UNITS, ArmModel, PushExpert
 from policies.push_features import GravityCompensationStep, PushTaskFeaturesStep, task_features
 from policies.rollout import evaluate
-from policies.train import probe, train
+from policies.train import default_settings, probe, train
 from tests.conftest import CONFIGS, ROOT
 
 CONFIG = CONFIGS / "arm_push.yaml"
@@ -94,9 +94,13 @@ def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
         sigma=SPEC.sigma,
         noise_correlation=SPEC.correlation,
         seed=SPEC.seed,
+        dagger_episodes=1,  # Diffusion's default DAgger round, shrunk (ACT has none)
+        dagger_steps=3,
         progress=False,
     )
     assert (demos.root / "meta" / "info.json").stat().st_mtime_ns == recorded  # the same demos: reused
+    rounds = default_settings("arm_push", kind).dagger_rounds
+    assert (out / "dagger-1").is_dir() == (rounds > 0)
     names = {p.name for p in out.iterdir()}
     assert {
         "config.json",
@@ -105,7 +109,8 @@ def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
         "policy_postprocessor.json",
     } <= names
     info = json.loads((out / "training.json").read_text())
-    assert info["frames"] == 200 and len(info["probe"]["states"][0]) == OBS_SIZE
+    rollout_frames = LeRobotDataset("x", root=out / "dagger-1").meta.total_frames if rounds else 0
+    assert info["frames"] == 200 + rollout_frames and len(info["probe"]["states"][0]) == OBS_SIZE
 
     policy = load_policy(out)
     states = np.array(info["probe"]["states"])
