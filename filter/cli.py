@@ -1,4 +1,5 @@
-"""The core's commands of ``safety-filter``: ``design``, ``coverage`` and ``bench-step`` (no Zenoh needed).
+"""The core's commands of ``safety-filter``: ``design``, ``coverage``, ``bench-step`` and ``invariance`` (no
+Zenoh needed).
 
 The console script is :func:`filter.sidecar.cli.main`, which adds the sidecar's ``serve`` and ``ping`` to
 the parser built here.
