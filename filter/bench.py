@@ -31,6 +31,7 @@ import numpy as np
 from .config import FilterConfig, load_config
 from .coverage import box_half_widths
 from .decision import Decision, Mode, Reason
+from .invariance import box_sample
 from .planning import move_blocks
 from .safety_filter import SafetyFilter
 
@@ -200,20 +201,17 @@ def certified_starts(
     (N = ``REFERENCE_HORIZON``, ``hold``) finds a verified plan."""
     f = SafetyFilter(_with_horizon(cfg, REFERENCE_HORIZON, hold))
     d, engine = f.design, f.predictive
-    half = box_half_widths(d, box)
-    lo, hi = np.maximum(d.x_goal - half, d.x_min), np.minimum(d.x_goal + half, d.x_max)
-    n = d.n_plant  # the commands in flight (a delayed design) start at u*
     starts = []
     for _ in range(1000 * count):
-        x = d.x_goal.copy()
-        x[:n] = rng.uniform(lo[:n], hi[:n])
+        x = box_sample(d, rng, box)  # the commands in flight (a delayed design) at u*
         engine.reset()
         if engine.find_plan(x - d.x_goal, np.zeros(d.m)):
-            starts.append(x[:n])
+            starts.append(x[: d.n_plant])
             if len(starts) == count:
                 return np.array(starts)
     raise ValueError(
-        f"{cfg.plant}: fewer than {count} certified states in 1000x as many samples of |x - x*| <= {half}"
+        f"{cfg.plant}: fewer than {count} certified states in 1000x as many samples of"
+        f" |x - x*| <= {box_half_widths(d, box)}"
     )
 
 

@@ -156,6 +156,17 @@ def test_deviation_outside_S_applies_the_backup_plan():
     assert dec.reason is Reason.HYSTERESIS and dec.certified
 
 
+def tracking_law(p, e, backup, nominal):
+    """The backup tracked from ``e``, computed independently of :func:`filter.predictive.track`:
+    ``ũ_j = clip(plan_j − K(x̃_j − x̂_{j+1}))`` (the shifted plan's nominal), and its rollout."""
+    plan, xs = np.empty_like(backup), np.empty((len(backup) + 1, len(e)))
+    xs[0] = e
+    for j in range(len(backup)):
+        plan[j] = np.clip(backup[j] - p.K @ (xs[j] - nominal[j + 1]), p.ulo, p.uhi)
+        xs[j + 1] = p.A @ xs[j] + p.B @ plan[j]
+    return plan, xs
+
+
 def test_a_disturbed_backup_is_repaired_by_tracking_it_with_the_lqr_feedback():
     """Off the predicted state the shifted backup fails (the unstable pole amplifies the error over its
     1 s), but the backup tracked by ũ_j = clip(plan_j − K(x̃_j − x̂_j)) verifies: no plan from scratch."""
@@ -186,10 +197,7 @@ def test_a_disturbed_backup_is_repaired_by_tracking_it_with_the_lqr_feedback():
             del p._plan_lp, p._plan_qp
         if not found:
             continue
-        x, expected = e1.copy(), np.empty_like(backup)  # the tracking law, independently
-        for j in range(len(backup)):
-            expected[j] = np.clip(backup[j] - p.K @ (x - nominal[j + 1]), p.ulo, p.uhi)
-            x = p.A @ x + p.B @ expected[j]
+        expected, _ = tracking_law(p, e1, backup, nominal)
         np.testing.assert_allclose(p.plan, expected, rtol=0, atol=1e-9)
         assert p.verify(e1, p.plan)[0]
         repaired += 1
@@ -244,12 +252,7 @@ def test_recovery_follows_the_failed_backup_tracked_while_it_does_no_worse_than_
         p._since = 0  # a plan from scratch ran just now: this step may not plan
         if p.step(e1, np.zeros(1)) != p.RECOVERY:
             continue
-        x, tracked = e1.copy(), np.empty_like(backup)  # the tracking law, independently
-        xs = np.empty((len(backup) + 1, 4))
-        xs[0] = x
-        for j in range(len(backup)):
-            tracked[j] = np.clip(backup[j] - p.K @ (x - nominal[j + 1]), p.ulo, p.uhi)
-            x = xs[j + 1] = p.A @ x + p.B @ tracked[j]
+        tracked, xs = tracking_law(p, e1, backup, nominal)
         plan_l, xs_l = np.zeros((p.T, 1)), np.zeros((p.T + 1, 4))
         lqr_rollout(p.A, p.B, p.K, p.ulo, p.uhi, e1, plan_l, xs_l)
         v_lqr = violation(p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, xs_l, plan_l)
