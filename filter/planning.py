@@ -262,14 +262,36 @@ class PlanningQP:
         for b in range(1, N + 1):
             Pc[ix + b * n : ix + (b + 1) * n, ix + b * n : ix + (b + 1) * n] = wx * Pn
         Pc = sp.triu(Pc.tocsc(), format="csc")
+        Pc.sort_indices()
         scale = float(np.sum(np.diag(self.W) * (self.uhi - self.ulo) ** 2))
         self._rho1 = max(scale, 1e-6)
         q = np.zeros(nz)
         q[isg:] = self._rho1
         self._q = q
         self._l, self._u = np.array(lo_l), np.array(up_l)
+        # what reset() restores: the matrices' values as set up (every solve sets q, l, u and the tangent)
+        self._Px0, self._Ax0 = Pc.data.copy(), self._Ax.copy()
         self._solver = osqp.OSQP()
-        self._solver.setup(P=Pc, q=q, A=Acon, l=self._l, u=self._u, **self._settings)
+        # q = 0 here and in reset(): OSQP's scaling depends on q, and a matrix update rescales from the
+        # unscaled q (rounded); only q = 0 comes back bit for bit, so that reset() reproduces this scaling
+        self._solver.setup(P=Pc, q=np.zeros(nz), A=Acon, l=self._l, u=self._u, **self._settings)
+        self._solved = False  # since setup or reset
+
+    def reset(self) -> None:
+        """Back to the solver state :meth:`setup` left, bit for bit, without rebuilding the problem or
+        ordering the KKT matrix again: rho at its setup value (adaptive rho changes it), the matrices'
+        values as set up — each update of A rescales P and A from their rounded unscaled values — and
+        with them OSQP's scaling and a numeric refactorization, the warm start at zero. Nothing to do if
+        no QP was solved since (the usual episode: its plans came from LQR or the LP)."""
+        self.iterations, self.status = 0, "not_run"
+        if not self._solved:
+            return
+        s, zeros = self._solver, np.zeros(len(self._q))
+        s.update_settings(rho=s.settings.rho)
+        s.update(q=zeros)
+        s.update(Px=self._Px0, Ax=self._Ax0)
+        s.warm_start(x=zeros, y=np.zeros(len(self._l)))
+        self._solved = False
 
     def solve(self, e, target, terminal, verify, relinearizations: int):
         """Plan from ``e`` toward the first input ``target``: the tangent starts at the radial projection of
@@ -287,6 +309,7 @@ class PlanningQP:
         q[iv : iv + m] = -self.W @ target
         xT = np.array(terminal, float)
         self.iterations, plan = 0, None
+        self._solved = True
         for _ in range(relinearizations):
             V = float(xT @ self.P @ xT)
             if not (V > 0.0 and math.isfinite(V)):

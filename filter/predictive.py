@@ -415,12 +415,16 @@ class PredictiveFilter:
 
     # ------------------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the plan, the recovery plan, the re-planning wait and the QP's warm start."""
-        self.has_plan = False
+        """Forget the episode: the plan, the recovery plan, the re-planning wait, the last QP's report and
+        the QP solver's state (:meth:`filter.planning.PlanningQP.reset`: its setup state, bit for bit,
+        without rebuilding it), so that the engine decides exactly as a new one. What else an episode
+        leaves (the plan buffers' contents) is overwritten before it is read."""
+        self.has_plan = self._qp_ok = False
         self._since = self._replan_period
         self._recovery_plan = None
-        self.margin = math.nan
-        self._qp.setup()
+        self.margin = self.alpha = math.nan
+        self.qp_iterations, self.qp_status = 0, "not_run"
+        self._qp.reset()
 
     def verify(
         self, x0: np.ndarray, plan: np.ndarray, xs: np.ndarray | None = None, *, strict: bool = True
