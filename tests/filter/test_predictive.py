@@ -263,3 +263,55 @@ def test_recovery_follows_the_failed_backup_tracked_while_it_does_no_worse_than_
         if used == 5:
             break
     assert used == 5
+
+
+def disturbed_episode(f: SafetyFilter, seed: int, steps: int = 120) -> list[tuple[np.ndarray, np.ndarray]]:
+    """From a certified box start outside S, ``steps`` decisions of ``f`` in closed loop on its model,
+    mostly the edge command (which outside S the engine passes or projects), every 7th a random one
+    (beyond the threshold: the backup), and a push every 25 steps (backups fail: tracking, recovery, the
+    planning QP). Returns the (state, command) pairs decided."""
+    d, rng = f.design, np.random.default_rng(seed)
+    while True:
+        f.reset()
+        x = box_sample(d, rng)
+        if d.barrier(x) < 0 and f.filter(x, d.lqr(x)).certified:
+            break
+    f.reset()
+    pairs = []
+    for k in range(steps):
+        u = command(d, x, "random" if k % 7 == 6 else "edge", rng, f.config.fallback.threshold)
+        pairs.append((x, u))
+        x = d.step(x, f.filter(x, u).command)
+        if k % 25 == 10:
+            x = x + rng.normal(scale=[0.05, 0.4, 0.04, 0.5])
+    return pairs
+
+
+def test_a_reset_filter_decides_as_a_new_one_bit_for_bit(monkeypatch):
+    """After an episode with plans, backups, recovery and planning QPs whose adaptive rho moved (OSQP's
+    scaling and factorization follow each solve), ``reset`` (no rebuild) leaves a filter that decides
+    exactly as a new one: commands bit for bit, modes, reasons, certificates, margins, QP iterations.
+    Without the QP solver's reset the same decisions differ: the comparison sees the solver's state."""
+    used, stale = make(CONFIGS / "cartpole_tight.yaml"), make(CONFIGS / "cartpole_tight.yaml")
+    for f in (used, stale):
+        disturbed_episode(f, seed=34)
+    modes, reasons = used.counters["mode"], used.counters["reason"]
+    assert modes.get("pass", 0) + modes.get("project", 0) > 0
+    assert reasons.get("deviation", 0) > 0 and reasons.get("recovery", 0) > 0  # the backup, recovery
+    qp = used.predictive._qp
+    assert qp._solver._solver.get_settings().rho != qp._solver.settings.rho  # adaptive rho moved
+    monkeypatch.setattr(stale.predictive._qp, "reset", lambda: None)
+    used.reset()
+    stale.reset()
+    pairs = disturbed_episode(make(CONFIGS / "cartpole_tight.yaml"), seed=37)  # a closed loop's pairs
+    fresh = make(CONFIGS / "cartpole_tight.yaml")
+    qps = differ = 0
+    for x, u in pairs:
+        a, b, c = fresh.filter(x, u), used.filter(x, u), stale.filter(x, u)
+        assert a.command.tobytes() == b.command.tobytes()
+        assert (a.mode, a.reason, a.certified) == (b.mode, b.reason, b.certified)
+        assert np.array_equal(a.plan_margin, b.plan_margin, equal_nan=True)
+        assert (a.solver_status, a.solver_iterations) == (b.solver_status, b.solver_iterations)
+        qps += a.reason is Reason.RECOVERY and a.solver_iterations > 0
+        differ += a.command.tobytes() != c.command.tobytes()
+    assert qps > 0 and differ > 0  # the planning QP ran; its stale state changed commands
