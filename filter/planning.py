@@ -290,7 +290,8 @@ class PlanningQP:
         s.update_settings(rho=s.settings.rho)
         s.update(q=zeros)
         s.update(Px=self._Px0, Ax=self._Ax0)
-        s.warm_start(x=zeros, y=np.zeros(len(self._l)))
+        if s.settings.warm_starting:  # (warm_start() would turn it on)
+            s.warm_start(x=zeros, y=np.zeros(len(self._l)))
         self._solved = False
 
     def solve(self, e, target, terminal, verify, relinearizations: int):
