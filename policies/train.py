@@ -11,9 +11,9 @@ progress bar, and writes to ``DIR``:
   trained model's actions at 8 demo states that a reloaded checkpoint must reproduce exactly, and with
   ``--eval N`` the unfiltered evaluation).
 
-Training samples pre-stacked tensors (windows from ``cfg.observation_delta_indices`` /
-``cfg.action_delta_indices``, clamped at episode edges with ``*_is_pad`` masks), which is ~3x faster
-than the LeRobot DataLoader for these tiny models.
+The recipe (demo, model and optimisation settings per sim and policy) is :mod:`policies.recipes`, the
+models and their optimizer loop :mod:`policies.trainers`, DAgger's rollouts and aggregate
+:mod:`policies.dagger`; this module runs them and caches the checkpoints.
 
 The push task's LeRobot policies see the task-relative features of :mod:`policies.push_features` as
 ``observation.environment_state`` and learn the torque residual ``τ − g(q)`` (N·m); their processors
@@ -30,23 +30,24 @@ import csv
 import dataclasses
 import json
 import logging
-import math
 import os
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from .base import Policy
+from .dagger import DAGGER_SEED, aggregate, dagger, dagger_spec
 from .demos import PLANTS, DemoSpec, collect_demos, load_frames
+from .recipes import POLICY_KINDS, TrainSettings, default_settings
+from .trainers import lerobot_trainer, mlp_trainer, optimize
 
 __all__ = [
     "ARTIFACTS",
+    "DAGGER_SEED",
     "POLICY_KINDS",
     "TrainSettings",
     "aggregate",
@@ -56,345 +57,16 @@ __all__ = [
     "is_trained",
     "main",
     "probe",
+    "settings_record",
     "train",
 ]
 
 log = logging.getLogger(__name__)
 
-POLICY_KINDS = ("act", "diffusion", "mlp")
 PROBES = 8  # probe states stored in training.json
-DAGGER_SEED = 100_000  # first reset seed of DAgger's rollouts (demos start at 0, evaluations at 1000)
-#: Smallest observation std the LeRobot normalizers divide by, observation units (1 cm, 0.01 rad, …):
-#: channels that barely vary in the demos (the push task's cube height, the tool's tilt: std ~1e-4)
-#: would otherwise turn sub-millimetre deviations at run time into tens of standard deviations.
-STD_FLOOR = 1e-2
 #: Where ``ensure_trained`` caches checkpoints: ``artifacts/policies/<sim>-<policy>/``.
 ARTIFACTS = Path(os.environ.get("SAFETY_ARTIFACTS", "artifacts")) / "policies"
 """Trained checkpoints: ``$SAFETY_ARTIFACTS/policies`` (default ``artifacts/`` in the working directory)."""
-
-
-@dataclass(frozen=True)
-class TrainSettings:
-    """Demo and optimisation settings (defaults per sim/policy in :func:`default_settings`)."""
-
-    episodes: int = 20  # demo episodes
-    episode_steps: int = 1200  # control periods per demo episode
-    sigma: float | tuple[float, ...] | None = None  # DART noise std (input units); None: the plant's default
-    noise_correlation: float = 0.0  # DART noise autocorrelation per control period (0: white)
-    steps: int = 3000  # optimizer steps
-    batch_size: int = 64
-    lr: float = 1e-3
-    seed: int = 0
-    n_action_steps: int | None = None  # LeRobot: chunk actions executed per plan (None: 10 ACT, 8 Diffusion)
-    chunk_size: int | None = (
-        None  # actions predicted per plan: ACT chunk_size (None: 10), Diffusion horizon (16)
-    )
-    prediction_type: str = "epsilon"  # Diffusion: what the denoiser predicts, "epsilon" (noise) or "sample"
-    inference_steps: int = 10  # Diffusion: DDIM denoising steps per plan
-    # DAgger: rounds of rollouts of the learned policy (with the DART noise), relabelled by the expert,
-    # aggregated, then dagger_steps more optimizer steps on everything.
-    dagger_rounds: int = 0
-    dagger_episodes: int = 10
-    dagger_steps: int = 2000
-    lr_schedule: str = "constant"  # "constant", or "cosine": decay to 0 after a linear warm-up (2 % of steps)
-    # Push task (LeRobot policies): observation.environment_state = the task-relative features of
-    # policies.push_features, and the model's action = the torque residual τ − g(q) (N·m), g(q) added back
-    # by the postprocessor at run time.
-    task_features: bool = False
-    gravity_residual: bool = False
-
-
-#: Push demos: whole episodes, white DART noise at the plant's σ. (Correlated noise, ρ = 0.95 at 0.3 σ,
-#: drifts the arm sideways as a biased learner does, but the MLP trained on it pushed 3/20 against 11/20.)
-_PUSH_DEMOS: dict[str, Any] = {"episodes": 80, "episode_steps": 2400}
-
-#: Push learning (LeRobot): the raw observation alone (tool, cube and target in the base frame) left ACT
-#: at 5/20 and Diffusion at 0/20; the push-line features and the τ − g(q) residual bring ACT to 20/20.
-_PUSH_LEARNING: dict[str, Any] = {**_PUSH_DEMOS, "task_features": True, "gravity_residual": True}
-
-_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
-    ("cartpole", "act"): {},
-    ("cartpole", "diffusion"): {"steps": 3000},
-    ("cartpole", "mlp"): {"steps": 4000, "batch_size": 256},
-    # The wrist joints are fast (closed-loop ω ≈ 50 rad/s on joint 7): an open-loop 10-step (42 ms)
-    # chunk destabilizes them, so the arm's ACT re-plans every period and executes the first action.
-    ("arm", "act"): {"episodes": 20, "episode_steps": 480, "n_action_steps": 1},
-    ("arm", "diffusion"): {"episodes": 20, "episode_steps": 480},
-    ("arm", "mlp"): {"episodes": 20, "episode_steps": 480, "steps": 4000, "batch_size": 256},
-    # The push: whole 10 s episodes (approach, push, return, settle), the same fast wrist as the arm.
-    ("arm_push", "act"): {**_PUSH_LEARNING, "steps": 12000, "n_action_steps": 1, "chunk_size": 1},
-    # Diffusion: each label past the current one depends on DART noise not yet drawn, so a long horizon
-    # is mostly irreducible loss (horizon 8, n_action_steps 4: 0/20, loss ~0.3 with either target);
-    # horizon 4 (t−1 … t+2), re-planned every 2 periods, the denoiser predicting the clean sample: 5/20
-    # (10000 steps: 1/20). It drifts into states the expert's demos rarely visit (low and misaligned, to
-    # be lifted out of): one DAgger round of 8 rollouts, 5 DDIM steps: 7/20.
-    ("arm_push", "diffusion"): {
-        **_PUSH_LEARNING,
-        "steps": 6000,
-        "chunk_size": 4,
-        "n_action_steps": 2,
-        "prediction_type": "sample",
-        "inference_steps": 5,
-        "lr_schedule": "cosine",
-        "dagger_rounds": 1,
-        "dagger_episodes": 8,
-        "dagger_steps": 3000,
-    },
-    ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
-}
-
-
-def default_settings(sim: str, policy: str) -> TrainSettings:
-    """The defaults used by ``safety-train`` and the benchmark for ``sim`` and ``policy``."""
-    return TrainSettings(**_DEFAULTS[(sim, policy)])
-
-
-def _lerobot_config(policy: str, input_features: dict, output_features: dict, s: TrainSettings):
-    """Small CPU configs (lerobot notes §1); ENV is normalized explicitly (it is not by default)."""
-    from lerobot.configs.types import NormalizationMode
-
-    nm = {
-        "STATE": NormalizationMode.MEAN_STD,
-        "ENV": NormalizationMode.MEAN_STD,
-        "ACTION": NormalizationMode.MEAN_STD,
-    }
-    common = dict(input_features=input_features, output_features=output_features, device="cpu")
-    if policy == "act":
-        from lerobot.policies.act.configuration_act import ACTConfig
-
-        return ACTConfig(
-            chunk_size=s.chunk_size or 10,
-            n_action_steps=s.n_action_steps or 10,
-            dim_model=64,
-            n_heads=4,
-            dim_feedforward=256,
-            n_encoder_layers=2,
-            n_decoder_layers=1,
-            n_vae_encoder_layers=1,
-            latent_dim=16,
-            use_vae=False,
-            dropout=0.0,
-            normalization_mapping=nm,
-            **common,
-        )
-    if policy == "diffusion":
-        from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
-
-        return DiffusionConfig(
-            n_obs_steps=2,
-            horizon=s.chunk_size or 16,
-            n_action_steps=s.n_action_steps or 8,
-            down_dims=(64, 128),
-            kernel_size=3,
-            n_groups=8,
-            diffusion_step_embed_dim=32,
-            noise_scheduler_type="DDIM",
-            num_train_timesteps=100,
-            num_inference_steps=s.inference_steps,
-            prediction_type=s.prediction_type,
-            # The sampler clips every denoising step to ±clip_sample_range (default 1: MEAN_STD actions
-            # would be clipped at ±1 std). MIN_MAX fits [-1, 1] but the push's rare transients stretch the
-            # range to ~10 std (joint 1: ±27 N·m, std 2.5 N·m): MEAN_STD, clipped at 5 std, resolves more.
-            normalization_mapping=nm,
-            clip_sample_range=5.0,
-            **common,
-        )
-    raise ValueError(f"unknown LeRobot policy {policy!r}")
-
-
-class _Windows:
-    """Frame windows ``i + offsets`` clamped to frame i's episode, with a padding mask."""
-
-    def __init__(self, episode: np.ndarray) -> None:
-        n = len(episode)
-        change = np.flatnonzero(np.diff(episode)) + 1
-        starts, ends = np.r_[0, change], np.r_[change, n]
-        lengths = ends - starts
-        self.start = torch.as_tensor(np.repeat(starts, lengths))
-        self.end = torch.as_tensor(np.repeat(ends, lengths))
-
-    def __call__(self, idx: torch.Tensor, offsets: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
-        raw = idx[:, None] + torch.as_tensor(offsets)[None, :]
-        lo, hi = self.start[idx][:, None], self.end[idx][:, None] - 1
-        return torch.minimum(torch.maximum(raw, lo), hi), (raw < lo) | (raw > hi)
-
-
-def _floored(stats: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Dataset statistics with every observation std raised to at least :data:`STD_FLOOR`."""
-    return {
-        key: {**value, "std": np.maximum(np.asarray(value["std"]), STD_FLOOR)}
-        if key.startswith("observation.")
-        else value
-        for key, value in stats.items()
-    }
-
-
-def _stats(values: np.ndarray) -> dict[str, np.ndarray]:
-    """Normalizer statistics (mean, std, min, max per channel) of ``(N, k)`` samples."""
-    return {"mean": values.mean(0), "std": values.std(0), "min": values.min(0), "max": values.max(0)}
-
-
-class _Trainer(NamedTuple):
-    """A model with its loss on a mini-batch of frame indices, its saver, the model behind the policy
-    protocol, and ``set_frames`` to train on new frames (DAgger's aggregate) with the same statistics."""
-
-    model: torch.nn.Module
-    loss: Callable[[torch.Tensor], torch.Tensor]
-    save: Callable[[Path], None]
-    policy: Callable[[], Policy]
-    set_frames: Callable[[dict[str, np.ndarray]], None]
-
-
-def _lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: TrainSettings) -> _Trainer:
-    """A LeRobot policy trained on the frames; normalizer statistics from the first frames.
-
-    With ``s.task_features`` the preprocessor starts with
-    :class:`~policies.push_features.PushTaskFeaturesStep` (``observation.environment_state`` = the task
-    features); with ``s.gravity_residual`` the model learns ``τ − g(q)`` (N·m) and the postprocessor ends
-    with :class:`~policies.push_features.GravityCompensationStep`.
-    """
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.datasets.utils import dataset_to_policy_features
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-    from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
-
-    from .lerobot import LeRobotPolicy
-    from .push_expert import ArmModel
-    from .push_features import (
-        TASK_FEATURE_NAMES,
-        GravityCompensationStep,
-        PushTaskFeaturesStep,
-        gravity_torques,
-        task_features,
-    )
-
-    feats = dataset_to_policy_features(ds.meta.features)
-    inputs = {k: feats[k] for k in (OBS_STATE, OBS_ENV_STATE)}
-    stats = dict(ds.meta.stats)
-    arm = ArmModel() if s.gravity_residual else None
-
-    def targets(frames: dict[str, np.ndarray]) -> np.ndarray:
-        if arm is None:
-            return frames["action"]
-        return frames["action"] - gravity_torques(arm, frames["state"])
-
-    if s.task_features:
-        inputs[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (len(TASK_FEATURE_NAMES),))
-        env = task_features(torch.as_tensor(frames["state"])).numpy()
-        stats[OBS_ENV_STATE] = _stats(env)
-    if s.gravity_residual:
-        stats[ACTION] = _stats(targets(frames))
-    cfg = _lerobot_config(policy_kind, inputs, {ACTION: feats[ACTION]}, s)
-    model = get_policy_class(cfg.type)(cfg)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=_floored(stats))
-    if s.task_features:
-        pre = dataclasses.replace(pre, steps=[PushTaskFeaturesStep(), *pre.steps])
-    if s.gravity_residual:
-        post = dataclasses.replace(post, steps=[*post.steps, GravityCompensationStep(arm)])
-    obs_offsets, act_offsets = cfg.observation_delta_indices, cfg.action_delta_indices
-    data: dict[str, Any] = {}
-
-    def set_frames(frames: dict[str, np.ndarray]) -> None:
-        data["states"] = torch.as_tensor(frames["state"], dtype=torch.float32)
-        data["actions"] = torch.as_tensor(targets(frames), dtype=torch.float32)
-        data["windows"] = _Windows(frames["episode"])
-
-    def loss_fn(idx: torch.Tensor) -> torch.Tensor:
-        states, windows = data["states"], data["windows"]
-        x = states[idx] if obs_offsets is None else states[windows(idx, obs_offsets)[0]]
-        a_idx, a_pad = windows(idx, act_offsets)
-        batch = {OBS_STATE: x, OBS_ENV_STATE: x, ACTION: data["actions"][a_idx], "action_is_pad": a_pad}
-        loss, _ = model.forward(pre(batch))
-        return loss
-
-    def save_fn(out: Path) -> None:
-        model.save_pretrained(out)
-        pre.save_pretrained(out)
-        post.save_pretrained(out)
-
-    set_frames(frames)
-    return _Trainer(model, loss_fn, save_fn, lambda: LeRobotPolicy(model, pre, post), set_frames)
-
-
-def _mlp_trainer(frames: dict[str, np.ndarray]) -> _Trainer:
-    from .mlp import MLP, MLPConfig, MLPPolicy
-
-    model = MLP(MLPConfig(state_dim=frames["state"].shape[1], action_dim=frames["action"].shape[1]))
-    model.set_stats(frames["state"], frames["action"])
-    data: dict[str, torch.Tensor] = {}
-
-    def set_frames(frames: dict[str, np.ndarray]) -> None:
-        data["states"] = torch.as_tensor(frames["state"], dtype=torch.float32)
-        data["actions"] = torch.as_tensor(frames["action"], dtype=torch.float32)
-
-    set_frames(frames)
-    return _Trainer(
-        model,
-        lambda idx: model.loss(data["states"][idx], data["actions"][idx]),
-        model.save_pretrained,
-        lambda: MLPPolicy(model),
-        set_frames,
-    )
-
-
-def _lr_factor(schedule: str, steps: int) -> Callable[[int], float]:
-    """The learning-rate factor per optimizer step of ``schedule`` ("constant" or "cosine")."""
-    if schedule == "constant":
-        return lambda step: 1.0
-    if schedule == "cosine":
-        warmup = max(1, steps // 50)
-        return lambda step: min(1.0, (step + 1) / warmup) * 0.5 * (1.0 + math.cos(math.pi * step / steps))
-    raise ValueError(f"unknown lr schedule {schedule!r}; choose 'constant' or 'cosine'")
-
-
-def _optimize(
-    model: torch.nn.Module,
-    loss_fn: Callable[[torch.Tensor], torch.Tensor],
-    n_frames: int,
-    s: TrainSettings,
-    steps: int,
-    desc: str,
-    progress: bool,
-    first: int = 1,
-) -> list[tuple[int, float]]:
-    """``steps`` AdamW steps on random mini-batches of frame indices (a fresh optimizer and learning-rate
-    schedule); returns the loss log ``[(step, loss)]`` numbered from ``first``."""
-    gen = torch.Generator().manual_seed(s.seed + first - 1)
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=s.lr, fused=True)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_factor(s.lr_schedule, steps))
-    model.train()
-    losses: list[tuple[int, float]] = []
-    bar = tqdm(range(first, first + steps), desc=desc, unit="step", disable=not progress)
-    for step in bar:
-        idx = torch.randint(0, n_frames, (s.batch_size,), generator=gen)
-        loss = loss_fn(idx)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        value = float(loss.detach())
-        losses.append((step, value))
-        if step % 50 == 0 or step == first + steps - 1:
-            bar.set_postfix(loss=f"{value:.4f}")
-    model.eval()
-    return losses
-
-
-def aggregate(frames: dict[str, np.ndarray], new: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """DAgger's aggregate: ``frames`` then ``new`` (:func:`~policies.demos.load_frames` arrays), the new
-    episodes renumbered after the last one of ``frames``."""
-    episode = new["episode"] - new["episode"].min() + frames["episode"].max() + 1
-    return {
-        "state": np.concatenate([frames["state"], new["state"]]),
-        "action": np.concatenate([frames["action"], new["action"]]),
-        "episode": np.concatenate([frames["episode"], episode]),
-    }
-
-
-def dagger_spec(spec: DemoSpec, round_: int, episodes: int) -> DemoSpec:
-    """The rollouts of DAgger round ``round_`` (1, 2, …): ``episodes`` episodes from seeds
-    ``DAGGER_SEED + 1000 round_ + e`` (apart from the demos' and the evaluation's), the demos' noise."""
-    return replace(spec, episodes=episodes, seed=DAGGER_SEED + 1000 * round_)
 
 
 def train(
@@ -420,6 +92,7 @@ def train(
     sigma = PLANTS[sim].sigma if s.sigma is None else s.sigma
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "training.json").unlink(missing_ok=True)  # written last: a checkpoint is finished only then
     torch.manual_seed(s.seed)
 
     t0, c0 = time.perf_counter(), time.process_time()
@@ -435,31 +108,17 @@ def train(
     frames = load_frames(ds)
     t_demos, c_demos = time.perf_counter() - t0, time.process_time() - c0
 
-    trainer = _mlp_trainer(frames) if policy == "mlp" else _lerobot_trainer(policy, ds, frames, s)
+    trainer = mlp_trainer(frames) if policy == "mlp" else lerobot_trainer(policy, ds, frames, s)
     model = trainer.model
     n_params = sum(p.numel() for p in model.parameters())
     log.info("training %s on %s: %d params, %d frames", policy, sim, n_params, len(frames["state"]))
     desc = f"train {sim}-{policy}"
     t1, c1 = time.perf_counter(), time.process_time()
-    losses = _optimize(model, trainer.loss, len(frames["state"]), s, s.steps, desc, progress)
-    rollout_seconds = 0.0
-    for r in range(1, s.dagger_rounds + 1):
-        t2 = time.perf_counter()
-        rollouts = collect_demos(
-            dagger_spec(spec, r, s.dagger_episodes),
-            out / f"dagger-{r}",
-            env=env,
-            progress=progress,
-            actor=trainer.policy(),
-        )
-        rollout_seconds += time.perf_counter() - t2
-        frames = aggregate(frames, load_frames(rollouts))
-        trainer.set_frames(frames)
-        log.info("DAgger round %d: %d frames", r, len(frames["state"]))
-        n = len(frames["state"])
-        losses += _optimize(
-            model, trainer.loss, n, s, s.dagger_steps, f"{desc} dagger {r}", progress, len(losses) + 1
-        )
+    losses = optimize(model, trainer.loss, len(frames["state"]), s, s.steps, desc, progress)
+    frames, dagger_losses, rollout_seconds = dagger(
+        trainer, frames, spec, s, out, env, progress, desc, len(losses) + 1
+    )
+    losses += dagger_losses
     t_train, c_train = time.perf_counter() - t1, time.process_time() - c1
 
     trainer.save(out)
@@ -472,7 +131,8 @@ def train(
         "sim": sim,
         "policy": policy,
         "config": PLANTS[sim].config,
-        "settings": {**asdict(s), "sigma": sigma},
+        "settings": settings_record(sim, s),
+        "defaults": settings_record(sim, s) == settings_record(sim, default_settings(sim, policy)),
         "dataset": str(ds.root),
         "frames": len(frames["state"]),
         "parameters": n_params,
@@ -521,17 +181,55 @@ class _Timed:
         return {"mean": float(ms.mean()), "median": float(np.median(ms)), "p99": float(np.quantile(ms, 0.99))}
 
 
+def settings_record(sim: str, settings: TrainSettings) -> dict[str, Any]:
+    """The settings as ``training.json`` stores them (JSON values, ``sigma`` resolved to the plant's
+    default when ``None``): the cache key of a checkpoint."""
+    sigma = PLANTS[sim].sigma if settings.sigma is None else settings.sigma
+    return json.loads(json.dumps({**asdict(settings), "sigma": sigma}))
+
+
+def _recorded_settings(info: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's stored settings, fields added to :class:`TrainSettings` since it was trained filled
+    with their defaults (a new field's default keeps the behaviour from before it existed)."""
+    return {**json.loads(json.dumps(asdict(TrainSettings()))), **info["settings"]}
+
+
 def is_trained(directory: str | Path) -> bool:
-    """Whether ``directory`` holds a finished checkpoint (``training.json`` is written last)."""
-    return (Path(directory) / "training.json").is_file()
+    """Whether ``directory`` holds a finished, current checkpoint.
+
+    Finished: ``training.json`` is written last. Current: a checkpoint trained with the defaults of its
+    sim and policy (``training.json``'s ``defaults``; checkpoints from before that record count as
+    defaults) must still match today's :func:`default_settings`, so a changed recipe retrains the cached
+    checkpoints instead of reusing them. A checkpoint trained with other settings is current as it is.
+    """
+    path = Path(directory) / "training.json"
+    if not path.is_file():
+        return False
+    info = json.loads(path.read_text())
+    if not info.get("defaults", True):
+        return True
+    return _recorded_settings(info) == settings_record(
+        info["sim"], default_settings(info["sim"], info["policy"])
+    )
 
 
 def ensure_trained(sim: str, policy: str, root: str | Path = ARTIFACTS, **overrides: Any) -> Path:
-    """The cached checkpoint ``root/<sim>-<policy>``, trained with the defaults if missing."""
+    """The cached checkpoint ``root/<sim>-<policy>``, (re)trained unless it is finished and was trained
+    with the requested settings (the defaults, with the ``overrides`` that are :class:`TrainSettings`
+    fields; the others go to :func:`train`)."""
     out = Path(root) / f"{sim}-{policy}"
-    if not is_trained(out):
+    fields = {f.name for f in dataclasses.fields(TrainSettings)}
+    wanted = replace(default_settings(sim, policy), **{k: v for k, v in overrides.items() if k in fields})
+    path = out / "training.json"
+    if path.is_file():
+        if _recorded_settings(json.loads(path.read_text())) == settings_record(sim, wanted):
+            return out
+        log.warning(
+            "the checkpoint in %s was trained with other settings: retraining %s for %s", out, policy, sim
+        )
+    else:
         log.info("no checkpoint in %s: training %s for %s", out, policy, sim)
-        train(sim, policy, out, **overrides)
+    train(sim, policy, out, **overrides)
     return out
 
 
@@ -556,9 +254,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr-schedule", choices=("constant", "cosine"))
     p.add_argument("--prediction-type", choices=("epsilon", "sample"), help="Diffusion: denoiser target")
     p.add_argument("--inference-steps", type=int, help="Diffusion: DDIM denoising steps per plan")
+    p.add_argument("--obs-steps", type=int, help="Diffusion: observations per plan (n_obs_steps)")
+    p.add_argument("--unet-dims", type=int, nargs="+", help="Diffusion: U-Net channels per level (down_dims)")
     p.add_argument("--dagger-rounds", type=int, help="DAgger rounds after behaviour cloning (default 0)")
     p.add_argument("--dagger-episodes", type=int, help="learner rollouts per DAgger round")
     p.add_argument("--dagger-steps", type=int, help="optimizer steps after each DAgger round")
+    p.add_argument("--rollout-weight", type=float, help="DAgger: draws of a rollout frame per demo frame's")
     p.add_argument("--dataset", type=Path, help="demo dataset directory (default OUT/dataset)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads (default 1: on shared cores 2 threads spin)"
@@ -587,8 +288,13 @@ def main(argv: list[str] | None = None) -> int:
         "dagger_steps",
         "prediction_type",
         "inference_steps",
+        "obs_steps",
+        "unet_dims",
+        "rollout_weight",
     )
     overrides = {k: getattr(a, k) for k in keys if getattr(a, k) is not None}
+    if "unet_dims" in overrides:
+        overrides["unet_dims"] = tuple(overrides["unet_dims"])
     out = train(a.sim, a.policy, a.out, dataset=a.dataset, **overrides)
     info = json.loads((out / "training.json").read_text())
     print(

@@ -94,13 +94,13 @@ def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
         sigma=SPEC.sigma,
         noise_correlation=SPEC.correlation,
         seed=SPEC.seed,
-        dagger_episodes=1,  # Diffusion's default DAgger round, shrunk (ACT has none)
+        dagger_episodes=1,  # Diffusion's default DAgger rounds, shrunk (ACT has none)
         dagger_steps=3,
         progress=False,
     )
     assert (demos.root / "meta" / "info.json").stat().st_mtime_ns == recorded  # the same demos: reused
     rounds = default_settings("arm_push", kind).dagger_rounds
-    assert (out / "dagger-1").is_dir() == (rounds > 0)
+    assert sorted(p.name for p in out.glob("dagger-*")) == [f"dagger-{r}" for r in range(1, rounds + 1)]
     names = {p.name for p in out.iterdir()}
     assert {
         "config.json",
@@ -109,7 +109,9 @@ def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
         "policy_postprocessor.json",
     } <= names
     info = json.loads((out / "training.json").read_text())
-    rollout_frames = LeRobotDataset("x", root=out / "dagger-1").meta.total_frames if rounds else 0
+    rollout_frames = sum(
+        LeRobotDataset("x", root=out / f"dagger-{r}").meta.total_frames for r in range(1, rounds + 1)
+    )
     assert info["frames"] == 200 + rollout_frames and len(info["probe"]["states"][0]) == OBS_SIZE
 
     policy = load_policy(out)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,7 +15,16 @@ from policies import load_policy, make_policy
 from policies.base import LQRPolicy
 from policies.demos import PLANTS, load_frames
 from policies.mlp import MLP, MLPPolicy
-from policies.train import default_settings, ensure_trained, main, probe, train
+from policies.train import (
+    default_settings,
+    ensure_trained,
+    is_trained,
+    main,
+    probe,
+    settings_record,
+    train,
+)
+from policies.trainers import optimize
 
 TINY = {"episodes": 2, "episode_steps": 150}
 
@@ -89,6 +99,29 @@ def test_ensure_trained_caches_and_make_policy_loads(tmp_path):
         make_policy("mlp", "configs/cartpole.yaml", path=tmp_path / "nothing")
 
 
+def test_a_changed_recipe_retrains_the_cached_checkpoint(tmp_path, caplog):
+    root, small = tmp_path / "artifacts", {"steps": 10, "episodes": 1, "episode_steps": 50}
+    out = ensure_trained("cartpole", "mlp", root=root, **small)
+    assert json.loads((out / "training.json").read_text())["defaults"] is False and is_trained(out)
+    with caplog.at_level("WARNING", logger="policies.train"):
+        ensure_trained("cartpole", "mlp", root=root, **{**small, "steps": 12})
+    assert "trained with other settings" in caplog.text
+    with (out / "loss.csv").open() as fh:
+        assert len(fh.readlines()) == 1 + 12  # retrained with the new settings
+
+    # A checkpoint of the defaults from before training.json recorded "defaults" (and before a field
+    # existed): current while its settings are today's defaults, stale once the recipe changes.
+    info = json.loads((out / "training.json").read_text())
+    del info["defaults"]
+    info["settings"] = settings_record("cartpole", default_settings("cartpole", "mlp"))
+    del info["settings"]["dagger_rounds"]
+    (out / "training.json").write_text(json.dumps(info))
+    assert is_trained(out)
+    info["settings"]["steps"] += 1
+    (out / "training.json").write_text(json.dumps(info))
+    assert not is_trained(out)
+
+
 def test_defaults_and_validation():
     s = default_settings("cartpole", "act")
     assert s.episodes * s.episode_steps >= 10_000 and s.steps >= 1000
@@ -118,3 +151,25 @@ def test_arm_act_trains_and_acts(tmp_path):
     p = load_policy(out)
     u = p.act(np.concatenate([np.array([0.0, 0.6, 0.0, -1.2, 0.0, 0.8, 0.0]), np.zeros(7)]))
     assert u.shape == (7,) and u.dtype == np.float64 and np.all(np.isfinite(u))
+
+
+def test_optimize_draws_frames_in_proportion_to_their_weights():
+    model = torch.nn.Linear(1, 1)
+    drawn: list[torch.Tensor] = []
+
+    def loss_fn(idx: torch.Tensor) -> torch.Tensor:
+        drawn.append(idx)
+        return model(idx[:, None].float()).pow(2).mean()
+
+    s = replace(default_settings("cartpole", "mlp"), batch_size=500)
+    weights = np.r_[
+        np.zeros(10), np.ones(10), 3 * np.ones(10)
+    ]  # frames 0-9 never, 20-29 3x as often as 10-19
+    losses = optimize(model, loss_fn, 30, s, steps=4, desc="weighted", progress=False, weights=weights)
+    assert [step for step, _ in losses] == [1, 2, 3, 4]
+    idx = torch.cat(drawn).numpy()
+    assert idx.min() >= 10 and idx.max() <= 29
+    assert np.mean(idx >= 20) == pytest.approx(0.75, abs=0.03)  # 2000 draws: 3 sigma ~ 0.03
+    drawn.clear()
+    optimize(model, loss_fn, 30, s, steps=2, desc="uniform", progress=False)
+    assert np.mean(torch.cat(drawn).numpy() < 10) == pytest.approx(1 / 3, abs=0.04)

@@ -1,0 +1,224 @@
+"""Training recipes: :class:`TrainSettings` and the defaults per sim and policy kind.
+
+:func:`default_settings` is what ``safety-train`` and the benchmark's cached checkpoints
+(:func:`policies.train.ensure_trained`) train with; :func:`lerobot_config` turns settings into the small
+CPU LeRobot ACT / Diffusion configs. The comments on the defaults record what each choice was measured
+against (unfiltered successes over the seeded nominal evaluation episodes 1000-1019 unless stated).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from lerobot.configs.policies import PreTrainedConfig
+
+__all__ = ["POLICY_KINDS", "TrainSettings", "default_settings", "lerobot_config"]
+
+POLICY_KINDS = ("act", "diffusion", "mlp")
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Demo, model and optimisation settings (defaults per sim and policy in :func:`default_settings`).
+
+    A field added later defaults to the behaviour from before it existed: checkpoints store their settings
+    (:func:`policies.train.settings_record`), and a stored record without the field reads as that default.
+
+    Attributes
+    ----------
+    episodes
+        Demo episodes.
+    episode_steps
+        Control periods per demo episode (fewer if the env terminates).
+    sigma
+        DART noise std per input (scalar or one per input), input units (N, N·m); ``None``: the plant's.
+    noise_correlation
+        DART noise autocorrelation per control period, in [0, 1) (0: white).
+    steps
+        Optimizer steps of behaviour cloning.
+    batch_size
+        Frames per mini-batch.
+    lr
+        AdamW learning rate (peak, with the cosine schedule).
+    seed
+        Demo seeds start here; also seeds torch (weight init) and the mini-batch draws.
+    n_action_steps
+        LeRobot: actions executed per plan (``None``: 10 ACT, 8 Diffusion).
+    chunk_size
+        Actions predicted per plan: ACT ``chunk_size`` (``None``: 10), Diffusion ``horizon`` (16).
+    prediction_type
+        Diffusion: what the denoiser predicts, ``"epsilon"`` (the noise) or ``"sample"`` (the actions).
+    inference_steps
+        Diffusion: DDIM denoising steps per plan.
+    obs_steps
+        Diffusion: observations per plan (``n_obs_steps``: the current one and those before it).
+    unet_dims
+        Diffusion: U-Net channels per level (``down_dims``; the horizon must be a multiple of
+        ``2 ** len(unet_dims)``).
+    dagger_rounds, dagger_episodes, dagger_steps
+        DAgger: rounds of ``dagger_episodes`` rollouts of the learned policy (with the DART noise),
+        relabelled by the expert and aggregated, each followed by ``dagger_steps`` optimizer steps on the
+        aggregate.
+    rollout_weight
+        DAgger: how often a rollout frame is drawn relative to a demo frame (1: uniform).
+    lr_schedule
+        ``"constant"``, or ``"cosine"``: decay to 0 after a linear warm-up (2 % of the steps).
+    task_features
+        Push task (LeRobot): ``observation.environment_state`` is the task-relative features of
+        :mod:`policies.push_features`.
+    gravity_residual
+        Push task (LeRobot): the model's action is the torque residual τ − g(q), N·m (g(q) added back by
+        the postprocessor at run time).
+    """
+
+    episodes: int = 20
+    episode_steps: int = 1200
+    sigma: float | tuple[float, ...] | None = None
+    noise_correlation: float = 0.0
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 1e-3
+    seed: int = 0
+    n_action_steps: int | None = None
+    chunk_size: int | None = None
+    prediction_type: str = "epsilon"
+    inference_steps: int = 10
+    obs_steps: int = 2
+    unet_dims: tuple[int, ...] = (64, 128)
+    dagger_rounds: int = 0
+    dagger_episodes: int = 10
+    dagger_steps: int = 2000
+    rollout_weight: float = 1.0
+    lr_schedule: str = "constant"
+    task_features: bool = False
+    gravity_residual: bool = False
+
+
+#: Push demos: whole episodes, white DART noise at the plant's σ. (Correlated noise, ρ = 0.95 at 0.3 σ,
+#: drifts the arm sideways as a biased learner does, but the MLP trained on it pushed 3/20 against 11/20.)
+_PUSH_DEMOS: dict[str, Any] = {"episodes": 80, "episode_steps": 2400}
+
+#: Push learning (LeRobot): the raw observation alone (tool, cube and target in the base frame) left ACT
+#: at 5/20 and Diffusion at 0/20; the push-line features and the τ − g(q) residual bring ACT to 20/20.
+_PUSH_LEARNING: dict[str, Any] = {**_PUSH_DEMOS, "task_features": True, "gravity_residual": True}
+
+_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
+    ("cartpole", "act"): {},
+    ("cartpole", "diffusion"): {"steps": 3000},
+    ("cartpole", "mlp"): {"steps": 4000, "batch_size": 256},
+    # The wrist joints are fast (closed-loop ω ≈ 50 rad/s on joint 7): an open-loop 10-step (42 ms)
+    # chunk destabilizes them, so the arm's ACT re-plans every period and executes the first action.
+    ("arm", "act"): {"episodes": 20, "episode_steps": 480, "n_action_steps": 1},
+    ("arm", "diffusion"): {"episodes": 20, "episode_steps": 480},
+    ("arm", "mlp"): {"episodes": 20, "episode_steps": 480, "steps": 4000, "batch_size": 256},
+    # The push: whole 10 s episodes (approach, push, return, settle), the same fast wrist as the arm.
+    ("arm_push", "act"): {**_PUSH_LEARNING, "steps": 12000, "n_action_steps": 1, "chunk_size": 1},
+    # Diffusion: each label past the current one depends on DART noise not yet drawn, so a long horizon
+    # is mostly irreducible loss (horizon 8, n_action_steps 4: 0/20, loss ~0.3 with either target);
+    # horizon 4 (t−1 … t+2), re-planned every 2 periods, the denoiser predicting the clean sample: 5/20
+    # (10000 steps: 1/20). It drifts into states the expert's demos rarely visit (low and misaligned, to
+    # be lifted out of): one DAgger round of 8 rollouts, 5 DDIM steps: 7/20.
+    ("arm_push", "diffusion"): {
+        **_PUSH_LEARNING,
+        "steps": 6000,
+        "chunk_size": 4,
+        "n_action_steps": 2,
+        "prediction_type": "sample",
+        "inference_steps": 5,
+        "lr_schedule": "cosine",
+        "dagger_rounds": 1,
+        "dagger_episodes": 8,
+        "dagger_steps": 3000,
+    },
+    ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
+}
+
+
+def default_settings(sim: str, policy: str) -> TrainSettings:
+    """The defaults used by ``safety-train`` and the benchmark.
+
+    Parameters
+    ----------
+    sim
+        A plant of :data:`policies.plants.PLANTS` (``"cartpole"``, ``"arm"``, ``"arm_push"``).
+    policy
+        One of :data:`POLICY_KINDS`.
+
+    Returns
+    -------
+    TrainSettings
+        The recipe of ``sim`` and ``policy``.
+    """
+    return TrainSettings(**_DEFAULTS[(sim, policy)])
+
+
+def lerobot_config(
+    policy: str, input_features: dict, output_features: dict, s: TrainSettings
+) -> PreTrainedConfig:
+    """A small CPU LeRobot config (lerobot notes §1); ENV is normalized explicitly (it is not by default).
+
+    Parameters
+    ----------
+    policy
+        ``"act"`` or ``"diffusion"``.
+    input_features, output_features
+        LeRobot ``PolicyFeature`` dicts (observation keys; ``action``).
+    s
+        The settings (chunk, horizon, Diffusion's model and sampler fields).
+
+    Returns
+    -------
+    PreTrainedConfig
+        An ``ACTConfig`` or a ``DiffusionConfig`` on the CPU.
+    """
+    from lerobot.configs.types import NormalizationMode
+
+    nm = {
+        "STATE": NormalizationMode.MEAN_STD,
+        "ENV": NormalizationMode.MEAN_STD,
+        "ACTION": NormalizationMode.MEAN_STD,
+    }
+    common = dict(input_features=input_features, output_features=output_features, device="cpu")
+    if policy == "act":
+        from lerobot.policies.act.configuration_act import ACTConfig
+
+        return ACTConfig(
+            chunk_size=s.chunk_size or 10,
+            n_action_steps=s.n_action_steps or 10,
+            dim_model=64,
+            n_heads=4,
+            dim_feedforward=256,
+            n_encoder_layers=2,
+            n_decoder_layers=1,
+            n_vae_encoder_layers=1,
+            latent_dim=16,
+            use_vae=False,
+            dropout=0.0,
+            normalization_mapping=nm,
+            **common,
+        )
+    if policy == "diffusion":
+        from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+        return DiffusionConfig(
+            n_obs_steps=s.obs_steps,
+            horizon=s.chunk_size or 16,
+            n_action_steps=s.n_action_steps or 8,
+            down_dims=tuple(s.unet_dims),
+            kernel_size=3,
+            n_groups=8,
+            diffusion_step_embed_dim=32,
+            noise_scheduler_type="DDIM",
+            num_train_timesteps=100,
+            num_inference_steps=s.inference_steps,
+            prediction_type=s.prediction_type,
+            # The sampler clips every denoising step to ±clip_sample_range (default 1: MEAN_STD actions
+            # would be clipped at ±1 std). MIN_MAX fits [-1, 1] but the push's rare transients stretch the
+            # range to ~10 std (joint 1: ±27 N·m, std 2.5 N·m): MEAN_STD, clipped at 5 std, resolves more.
+            normalization_mapping=nm,
+            clip_sample_range=5.0,
+            **common,
+        )
+    raise ValueError(f"unknown LeRobot policy {policy!r}")
