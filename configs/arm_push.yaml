@@ -43,6 +43,13 @@ model:
   # 57.9, 59.5, 1662, 831, 7284] rad/s^2 (the wrist's inertia is ~1e-3 of the shoulder's)
   samples: 20000
   box_margin: 0.9
+  # No table block (model.table, filter/dynamics.py): the push is infeasible under one. Measured on 20 unfiltered
+  # expert pushes (48 000 states): the tool point's height linearized at q* is up to 2.4 cm above the true
+  # height (Pinocchio) and up to 4.7 cm below it at the push (tool 1.6 cm above the table, linearized -2.4 cm);
+  # link 7's flange reaches 0.8 cm below the tool point (PyBullet AABB). The sound row, table: {height: 0.0,
+  # margin: 0.024, points: [{name: tool, frame: lbr_iiwa_link_7, offset: [0, 0, 0.045], clearance: 0.008}]},
+  # cuts 28 % of those states (even margin 0 cuts 2 %, in 12 of 20 pushes): filtered expert success 10/10 -> 0/10,
+  # changed 0.0 % -> 80 % (python -m sim.pushbench, 10 episodes). A row re-linearized along the push is needed.
 x_goal: [0.0, 0.8398, 0.0, -1.6353, 0.0, 0.6665, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
 # The LQR in acceleration coordinates, Bryson's rule: 1 rad, 1 rad/s and 5 rad/s^2 acceptable deviation per
 # joint (a soft law, ~0.5 s time constant, so that its rollouts from anywhere along the push verify).

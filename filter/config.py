@@ -3,6 +3,13 @@
 A bad file is refused with :class:`ConfigError`, whose message names the field, the value and
 the reason. Units: ``dt`` in seconds; every state and input channel declares its own unit, and
 limits, goals and weights are in those units.
+
+**State constraints.** Besides the box ``state_limits``, ``state_rows`` are general linear rows
+``row · x ≤ upper`` on the plant state in absolute units (``row`` one coefficient per state, ``upper``
+in the row's own unit); a rigid-body arm's ``model.table`` generates one row per listed point at load
+(:func:`filter.dynamics.table_rows`: its linearized height above the surface). The goal must satisfy
+every row strictly. :meth:`FilterConfig.state_constraints` lists them all; the filter honours them
+wherever it honours the box (:mod:`filter.design`, :mod:`filter.predictive`).
 """
 
 from __future__ import annotations
@@ -25,6 +32,8 @@ __all__ = [
     "FallbackConfig",
     "FilterConfig",
     "RigidBodyModel",
+    "StateRow",
+    "TableBlock",
     "load_config",
 ]
 
@@ -107,6 +116,29 @@ class FileModel(_ModelBlock):
         return np.array(self.data["A"], dtype=float), np.array(self.data["B"], dtype=float)
 
 
+class TablePoint(_Strict):
+    """A point on the arm whose height the table row keeps above the surface: a URDF frame and an offset."""
+
+    name: str = Field(min_length=1)
+    frame: str = Field(min_length=1, description="a frame (link or joint) of the URDF")
+    offset: list[float] = Field(
+        default=[0.0, 0.0, 0.0], min_length=3, max_length=3, description="the point in the frame's axes, m"
+    )
+    clearance: float = Field(
+        default=0.0, ge=0, description="how far the arm's surface reaches below the point, m (geometry)"
+    )
+
+
+class TableBlock(_Strict):
+    """A table under a rigid-body arm: the plane ``z = height`` of the URDF's base frame, and the points
+    kept ``margin`` plus their own ``clearance`` above it by their height linearized at q* (one state row
+    each, :func:`filter.dynamics.table_rows`; the margin absorbs the linearization's error)."""
+
+    height: float = Field(default=0.0, description="the surface's z in the URDF's base frame, m")
+    margin: float = Field(ge=0, description="the linearization's error allowed for, m")
+    points: list[TablePoint] = Field(min_length=1)
+
+
 class RigidBodyModel(_ModelBlock):
     """A fixed-base arm's rigid-body model from a URDF (path relative to the YAML file), designed in
     acceleration coordinates (:mod:`filter.dynamics`): the model is the double integrator
@@ -124,6 +156,7 @@ class RigidBodyModel(_ModelBlock):
     box_margin: float = Field(
         default=0.9, gt=0, le=1, description="the acceleration box as a fraction of the sampled largest one"
     )
+    table: TableBlock | None = Field(default=None, description="a table under the arm: generated state rows")
     path: str = Field(default="", exclude=True, description="the URDF's resolved path")
     nv: int = Field(default=0, exclude=True, description="the URDF's number of joints")
 
@@ -175,6 +208,24 @@ class Limits(_Strict):
         lo = np.array([-np.inf if v is None else v for v in self.lower], dtype=float)
         hi = np.array([np.inf if v is None else v for v in self.upper], dtype=float)
         return lo, hi
+
+
+class StateRow(_Strict):
+    """One linear state constraint ``row · x ≤ upper`` on the plant state, absolute units."""
+
+    name: str = Field(min_length=1)
+    row: list[float] = Field(
+        min_length=1, description="one coefficient per state, upper's unit per state unit"
+    )
+    upper: float
+
+    @model_validator(mode="after")
+    def _finite(self) -> StateRow:
+        if not (np.all(np.isfinite(self.row)) and math.isfinite(self.upper)):
+            raise ValueError(f"row {self.row} and upper {self.upper} must be finite")
+        if not np.any(np.array(self.row) != 0.0):
+            raise ValueError("row has no non-zero coefficient")
+        return self
 
 
 class BarrierConfig(_Strict):
@@ -238,6 +289,9 @@ class FilterConfig(_Strict):
     weight: Weight | None = Field(default=None, description="QP metric W; defaults to R")
     input_limits: Limits
     state_limits: Limits | None = None
+    state_rows: list[StateRow] = Field(
+        default_factory=list, description="linear state constraints row · x <= upper (module docstring)"
+    )
     barrier: BarrierConfig = BarrierConfig()
     fallback: FallbackConfig
     service: dict[str, Any] | None = Field(
@@ -342,6 +396,7 @@ class FilterConfig(_Strict):
                 raise ValueError(f"state_limits must have {n} entries per side, got {len(slo)}")
             if not np.all((slo < self.x_goal) & (np.array(self.x_goal) < shi)):
                 raise ValueError(f"x_goal {self.x_goal} must lie strictly inside state_limits")
+        self._check_rows(n)
         rl = self.barrier.rate_limit
         if rl is not None and len(rl) != m:
             raise ValueError(f"barrier.rate_limit must have {m} entries, got {len(rl)}")
@@ -358,6 +413,43 @@ class FilterConfig(_Strict):
         except ValueError as e:
             raise ValueError(f"model (discretized at dt = {self.dt:g} s) with Q: {e}") from None
         return self
+
+    def _check_rows(self, n: int) -> None:
+        """Every state row has one coefficient per state and holds strictly at the goal."""
+        for i, r in enumerate(self.state_rows):
+            if len(r.row) != n:
+                raise ValueError(
+                    f"state_rows.{i} ({r.name}): row has {len(r.row)} entries but {n} states are declared"
+                )
+        try:
+            rows = self.state_constraints()
+        except ValueError as e:
+            raise ValueError(f"model.table: {e}") from None
+        for i, (name, row, upper) in enumerate(rows):
+            where = f"state_rows.{i}" if i < len(self.state_rows) else "model.table"
+            at_goal = float(row @ np.array(self.x_goal, float))
+            if not at_goal < upper:
+                raise ValueError(
+                    f"{where} ({name}): at x_goal the row gives {at_goal:.6g}, not below its upper bound "
+                    f"{upper:.6g}: the goal must satisfy every state row strictly"
+                )
+
+    def state_constraints(self) -> list[tuple[str, np.ndarray, float]]:
+        """Every linear state row ``row · x ≤ upper`` on the plant state (absolute units), as ``(name,
+        row, upper)``: ``state_rows``, then those ``model.table`` generates at x*
+        (:func:`filter.dynamics.table_rows`, named ``table <point>``). Raises ValueError for a table
+        point whose frame the URDF lacks."""
+        rows = [(r.name, np.array(r.row, float), float(r.upper)) for r in self.state_rows]
+        table = getattr(self.model, "table", None)
+        if table is None:
+            return rows
+        from .dynamics import load_arm, table_rows
+
+        points = [
+            (f"table {p.name}", p.frame, tuple(p.offset), table.margin + p.clearance) for p in table.points
+        ]
+        q_goal = np.array(self.x_goal[: self.model.nv], float)
+        return rows + table_rows(load_arm(self.model.path), q_goal, table.height, points)
 
     def _check_rigid_body(self, n: int, m: int) -> None:
         """What acceleration coordinates need besides the common checks (:class:`RigidBodyModel`)."""

@@ -8,13 +8,16 @@ unit) it reports three fractions, on the discrete linear model:
   state with no prior plan (saturated LQR's rollout, else the planning QP, else the planning LP with
   its margins): the states where the filter's first command is certified;
 - ``controllable`` — the N-step LP of :mod:`filter.planning` without margins (HiGHS): inputs within
-  the limits that keep every control-period state within the state limits and end in an inner
-  polytope of S (the cube |(Lᵀx̃_T)_i| ≤ √(c/n), P = LLᵀ). It is a lower bound of what a horizon-N
+  the limits that keep every control-period state within the state limits and the linear state rows
+  (``state_rows``, a table's: :mod:`filter.config`) and end in an inner polytope of S (the cube
+  |(Lᵀx̃_T)_i| ≤ √(c/n), P = LLᵀ). It is a lower bound of what a horizon-N
   plan with this blocking can reach; the independent check of both is a conic solver's
   (``../shared/tools/predictive_coverage.py``, cvxpy + Clarabel, the terminal set S itself).
 
 The slice plot (``--plot``) shows the three sets on a plane of two channels (θ–θ̇ for the cart-pole,
-the first joint's angle and rate otherwise), the others at x*.
+the first joint's angle and rate otherwise), the others at x*. The box is sampled whole, also where a
+state row cuts it: a sample beyond a row is outside S, and certified or controllable only if its first
+predicted state already satisfies the row.
 """
 
 from __future__ import annotations
@@ -42,7 +45,9 @@ class Coverage:
         self.horizon, self.hold = horizon, hold
         self.engine = PredictiveFilter(d, horizon, hold, cfg.barrier.tightening)
         e = self.engine
-        self._lp = CondensedLP(e.A, e.B, e.P, e.c, e.ulo, e.uhi, e.xlo, e.xhi, horizon, hold)
+        self._lp = CondensedLP(
+            e.A, e.B, e.P, e.c, e.ulo, e.uhi, e.xlo, e.xhi, horizon, hold, rows=(e.H, e.h)
+        )  # fmt: skip
 
     def in_S(self, e: np.ndarray) -> bool:
         return bool(e @ self.design.P @ e <= self.design.level.c)

@@ -27,6 +27,14 @@ and :meth:`Design.step` exact through the rigid-body model (the LQR acceleration
 ``K`` are the linearizations at ``(x*, u*)`` of that model and law (``K = M(q*) K_a − [∂g/∂q, 0]``), for
 display and analysis; its ``R`` and ``W`` are the torque metric ``weight``; ``P``, the level, σ and the
 eigenvalues are the acceleration design's, which are those of the whole state space (the state is the same).
+
+**State rows** (``state_rows``, ``model.table``: :meth:`filter.config.FilterConfig.state_constraints`). The
+linear rows ``H x ≤ h`` on the plant state (zeros on a delayed design's slots) bound the level like the
+box does: ``max_{x̃ᵀPx̃ ≤ c} H_i x̃ = √(c H_i P⁻¹ H_iᵀ)``, so S respects row i iff
+``c ≤ (h_i − H_i x*)² / (H_i P⁻¹ H_iᵀ)``; the level is ``barrier.margin`` times the smallest of these and
+the box's and inputs' bounds (:func:`filter.barrier.admissible_level`), and ``Level.binding`` names a
+binding row ``state row <name>``. This is exact for the rows as written; a table row is itself a
+linearization (:mod:`filter.dynamics`).
 """
 
 from __future__ import annotations
@@ -78,6 +86,10 @@ class Design:
         The goal configuration x* (then u* in every delayed slot) and its equilibrium input u*.
     u_min, u_max, x_min, x_max : ndarray
         Input and state limits (``±inf`` where unbounded; the input box on every delayed slot).
+    state_rows, state_upper : ndarray, shapes (r, n), (r,)
+        The linear state rows ``H x ≤ h`` in absolute units (module docstring), zero on delayed slots.
+    state_row_names : tuple of str
+        Their names (``table <point>`` for a table's).
     delay_steps : int
         The actuation delay d, in control periods.
     acceleration : Design or None
@@ -114,6 +126,9 @@ class Design:
     u_max: np.ndarray
     x_min: np.ndarray
     x_max: np.ndarray
+    state_rows: np.ndarray
+    state_upper: np.ndarray
+    state_row_names: tuple[str, ...]
     level: Level
     decrease_rate: float
     evaluation_error: float
@@ -158,6 +173,9 @@ class Design:
         )
         state_names = [c.name for c in cfg.states]
         state_units = [c.unit for c in cfg.states]
+        rows = cfg.state_constraints()
+        H = np.array([r for _, r, _ in rows], float).reshape(len(rows), n)
+        h = np.array([u for _, _, u in rows], float)
         d = cfg.delay_steps
         if d:
             A_d, B_d = augment_delay(A_d, B_d, d)
@@ -167,6 +185,7 @@ class Design:
                 np.concatenate([x_min, np.tile(u_min, d)]),
                 np.concatenate([x_max, np.tile(u_max, d)]),
             )
+            H = np.hstack([H, np.zeros((len(rows), d * len(u_goal)))])
             state_names += [f"{c.name}[k-{d - i}]" for i in range(d) for c in cfg.inputs]
             state_units += [c.unit for _ in range(d) for c in cfg.inputs]
         K, P, eig = dlqr(A_d, B_d, Q, R)
@@ -191,6 +210,7 @@ class Design:
             state_names=state_names,
             input_names=[c.name for c in cfg.inputs],
         )
+        level = _row_level(level, P, H, h - H @ x_goal, [name for name, _, _ in rows])
         error = evaluation_error(A_d, B_d, P, level.c, u_min - u_goal, u_max - u_goal)
         if error > delta:
             raise ValueError(
@@ -211,13 +231,15 @@ class Design:
             u_max=_frozen(u_max),
             x_min=_frozen(x_min),
             x_max=_frozen(x_max),
+            state_rows=_frozen(H),
+            state_upper=_frozen(h),
+            state_row_names=tuple(name for name, _, _ in rows),
             level=level,
             decrease_rate=sigma,
             evaluation_error=error,
             state_names=tuple(state_names),
             state_units=tuple(state_units),
-            input_names=tuple(c.name for c in cfg.inputs),
-            input_units=tuple(c.unit for c in cfg.inputs),
+            **_input_channels(cfg),
             delay_steps=d,
         )
 
@@ -291,6 +313,12 @@ class Design:
                 {"name": n, "unit": u} for n, u in zip(self.input_names, self.input_units, strict=True)
             ],
             "x_goal": self.x_goal.tolist(),
+            "state_rows": [
+                {"name": name, "row": row.tolist(), "upper": float(upper)}
+                for name, row, upper in zip(
+                    self.state_row_names, self.state_rows, self.state_upper, strict=True
+                )
+            ],
             "u_goal": self.u_goal.tolist(),
             "u_min": self.u_min.tolist(),
             "u_max": self.u_max.tolist(),
@@ -340,40 +368,76 @@ def _rigid_body_design(cfg: FilterConfig) -> Design:
             "u_goal": [0.0] * nv,
             "input_limits": {"lower": (-a_bar).tolist(), "upper": a_bar.tolist()},
             "weight": (M_goal.T @ W @ M_goal).tolist(),
+            "state_rows": [
+                {"name": name, "row": row.tolist(), "upper": upper}
+                for name, row, upper in cfg.state_constraints()
+            ],
         }
     )
     acc = Design.from_config(inner)
     A, B = arm.linearization(q_goal)
     A_d, B_d = discretize(A, B, cfg.dt)
     K = M_goal @ acc.K - np.hstack([arm.gravity_stiffness(q_goal), np.zeros((nv, nv))])
-    frozen = {k: _frozen(v) for k, v in dict(A=A, B=B, A_d=A_d, B_d=B_d, Q=Q, R=W, W=W, K=K).items()}
+    plant_facing = dict(
+        A=A, B=B, A_d=A_d, B_d=B_d, Q=Q, R=W, W=W, K=K, u_goal=cfg.u_goal, u_min=tau_lo, u_max=tau_hi
+    )
     return Design(
         plant=cfg.plant,
         dt=cfg.dt,
-        **frozen,
-        P=acc.P,
-        eigenvalues=acc.eigenvalues,
-        ctrb_rank=acc.ctrb_rank,
-        x_goal=acc.x_goal,
-        u_goal=_frozen(cfg.u_goal),
-        u_min=_frozen(tau_lo),
-        u_max=_frozen(tau_hi),
-        x_min=acc.x_min,
-        x_max=acc.x_max,
-        level=acc.level,
-        decrease_rate=acc.decrease_rate,
-        evaluation_error=acc.evaluation_error,
-        state_names=acc.state_names,
-        state_units=acc.state_units,
-        input_names=tuple(c.name for c in cfg.inputs),
-        input_units=tuple(c.unit for c in cfg.inputs),
+        **{k: _frozen(v) for k, v in plant_facing.items()},
+        **{k: getattr(acc, k) for k in _STATE_SIDE},
+        **_input_channels(cfg),
         acceleration=acc,
         dynamics=arm,
     )
 
 
-_PLANT_FACING = {"model", "source", "service", "inputs", "input_limits", "weight", "u_goal"}
+_PLANT_FACING = {"model", "source", "service", "inputs", "input_limits", "weight", "u_goal", "state_rows"}
 """The config keys a rigid-body arm's acceleration design replaces (or does not need)."""
+_STATE_SIDE = (
+    "P", "eigenvalues", "ctrb_rank", "x_goal", "x_min", "x_max", "state_rows", "state_upper",
+    "state_row_names", "level", "decrease_rate", "evaluation_error", "state_names", "state_units",
+)  # fmt: skip
+"""The fields a rigid-body arm's design takes from its acceleration design: those of the state, which is
+the same in both (module docstring)."""
+
+
+def _input_channels(cfg: FilterConfig) -> dict[str, tuple[str, ...]]:
+    """``input_names`` and ``input_units`` of ``cfg``'s inputs (the plant's: torques for an arm)."""
+    return {
+        "input_names": tuple(c.name for c in cfg.inputs),
+        "input_units": tuple(c.unit for c in cfg.inputs),
+    }
+
+
+def _row_level(level: Level, P: np.ndarray, H: np.ndarray, room: np.ndarray, names: list[str]) -> Level:
+    """``level`` lowered where a state row binds (module docstring).
+
+    Parameters
+    ----------
+    level : Level
+        The level the box and the inputs admit (:func:`filter.barrier.admissible_level`).
+    P : ndarray, shape (n, n)
+        The barrier's quadratic form.
+    H : ndarray, shape (r, n)
+        The state rows, absolute units (``H x ≤ h``).
+    room : ndarray, shape (r,)
+        ``h − H x*`` (> 0: the goal satisfies each row strictly), in each row's unit.
+    names : list of str
+        The rows' names, for ``Level.binding``.
+
+    Returns
+    -------
+    Level
+        ``c_max = min(level.c_max, minᵢ roomᵢ² / (Hᵢ P⁻¹ Hᵢᵀ))``, ``c = level.margin · c_max``.
+    """
+    P_inv = np.linalg.inv(P)
+    bounds = [
+        (b**2 / float(row @ P_inv @ row), f"state row {name}")
+        for row, b, name in zip(H, room, names, strict=True)
+    ]
+    c_max, binding = min([(level.c_max, level.binding), *bounds])
+    return Level(c=float(level.margin * c_max), c_max=float(c_max), margin=level.margin, binding=binding)
 
 
 @functools.cache

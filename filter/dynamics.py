@@ -24,6 +24,16 @@ sampled minimum. A sample is not a proof, so the filter checks the torque of eve
 against the torque limits (:class:`filter.safety_filter.SafetyFilter`): a violation is a fallback
 with reason ``torque_limit``, never an unchecked command.
 
+**The table rows** (``model.table``, :func:`table_rows`). The filter's state constraints are linear rows
+``H x ≤ h`` on ``x = [q; q̇]`` (:mod:`filter.config`); a table is a plane ``z = surface`` in the URDF's base
+frame, and the height of a point on the arm, ``z_p(q)`` (forward kinematics), is not linear in q. Each
+point's row is the first-order model at the goal, ``z_p(q*) + J_z(q*)(q − q*) ≥ surface + margin`` with
+``J_z = ∂z_p/∂q`` (the z row of the point's Jacobian, base-frame axes): *exact on the model* are
+``z_p(q*)`` and ``J_z(q*)`` (Pinocchio's kinematics of the URDF, to rounding); *a linearization* is the
+row itself, whose error ``z_lin(q) − z_p(q)`` grows with ``|q − q*|`` (quadratically near q*). The row
+keeps the real point above the surface only where that error is below ``margin``: the margin is sized
+from the error measured over the task's workspace (``configs/arm_push.yaml`` says how), not proved.
+
 Pinocchio (the ``pin`` wheel) is imported only when an arm is built: ``import filter`` does not load it.
 """
 
@@ -35,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RigidBodyArm", "acceleration_box", "authority", "load_arm"]
+__all__ = ["RigidBodyArm", "acceleration_box", "authority", "load_arm", "table_rows"]
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +84,7 @@ class RigidBodyArm:
         self._aba, self._rnea, self._crba = pin.aba, pin.rnea, pin.crba
         self._nle, self._gravity = pin.nonLinearEffects, pin.computeGeneralizedGravity
         self._gravity_derivatives = pin.computeGeneralizedGravityDerivatives
+        self._pin = pin
 
     @property
     def nv(self) -> int:
@@ -117,12 +128,83 @@ class RigidBodyArm:
         """``∂g/∂q`` at ``q``, N·m/rad (nv × nv)."""
         return np.array(self._gravity_derivatives(self.model, self.data, np.asarray(q, float)))
 
+    def point_height(self, q: np.ndarray, frame: str, offset: np.ndarray) -> tuple[float, np.ndarray]:
+        """The height of a point fixed on the arm and its gradient at ``q`` (rad).
+
+        Parameters
+        ----------
+        q : ndarray, shape (nv,)
+            Joint angles, rad.
+        frame : str
+            A frame of the URDF (a link, a joint), e.g. ``lbr_iiwa_link_7``.
+        offset : ndarray, shape (3,)
+            The point in that frame's axes, from its origin, m.
+
+        Returns
+        -------
+        z : float
+            The point's z in the URDF's base frame, m.
+        dz_dq : ndarray, shape (nv,)
+            ``∂z/∂q``, m/rad: the z row of the point's linear Jacobian in base-frame axes,
+            ``J_v,z + (ω × R r)_z``: ``J_v``, ``ω`` the frame origin's, ``R r`` the offset in base axes.
+
+        Raises
+        ------
+        ValueError
+            If the URDF has no frame of that name.
+        """
+        pin, model, data = self._pin, self.model, self.data
+        if not model.existFrame(frame):
+            names = sorted({f.name for f in model.frames} - {"universe"})
+            raise ValueError(f"no frame {frame!r} in {self.urdf.name} (frames: {', '.join(names)})")
+        fid = model.getFrameId(frame)
+        q = np.asarray(q, float)
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        placement = data.oMf[fid]
+        r = placement.rotation @ np.asarray(offset, float)
+        J = pin.getFrameJacobian(model, data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        dz = J[2] + J[3] * r[1] - J[4] * r[0]
+        return float(placement.translation[2] + r[2]), np.array(dz)
+
 
 @functools.cache
 def load_arm(urdf: str) -> RigidBodyArm:
     """The arm of the URDF at the resolved path ``urdf``, built once per process (raises as
     :class:`RigidBodyArm`)."""
     return RigidBodyArm(urdf)
+
+
+def table_rows(
+    arm: RigidBodyArm, q_goal: np.ndarray, surface: float, points: list[tuple[str, str, tuple, float]]
+) -> list[tuple[str, np.ndarray, float]]:
+    """The table's linear state rows (module docstring): per point, ``H x ≤ h`` on ``x = [q; q̇]`` meaning
+    ``z_p(q*) + J_z(q*)(q − q*) ≥ surface + margin``.
+
+    Parameters
+    ----------
+    arm : RigidBodyArm
+        The model.
+    q_goal : ndarray, shape (nv,)
+        The linearization point q* (the goal posture), rad.
+    surface : float
+        The table surface's z in the URDF's base frame, m.
+    points : list of (name, frame, offset, margin)
+        The points: a name for messages, a frame of the URDF, the offset in it (m) and the clearance
+        the point's linearized height keeps above the surface (m).
+
+    Returns
+    -------
+    list of (name, row, upper)
+        ``row`` (2 nv,) = ``[−J_z(q*), 0]`` (m/rad on q, 0 on q̇) and ``upper`` (m)
+        ``= z_p(q*) − J_z(q*) q* − surface − margin``, so that ``row · x ≤ upper``.
+    """
+    q_goal = np.asarray(q_goal, float)
+    rows = []
+    for name, frame, offset, margin in points:
+        z, dz = arm.point_height(q_goal, frame, np.asarray(offset, float))
+        rows.append((name, np.r_[-dz, np.zeros(arm.nv)], float(z - dz @ q_goal - surface - margin)))
+    return rows
 
 
 def acceleration_box(

@@ -13,13 +13,16 @@ affine in the free inputs, ``x̃_j = Φ_j x̃_0 + Γ_j v`` (``j = 1 … T``), wi
 ``Γ_{j+1} = A Γ_j + B E_{b(j)}`` (``E_b`` selects block ``b``). The LP is
 
     min ‖v_0 − ũ_target‖₁   s.t.  v_b ∈ U,  x̃_j ∈ X ⊖ τ (every j, finite channels),
+                                 H x̃_j ≤ h − τ (every j, the state rows),
                                  |(Lᵀ x̃_T)_i| ≤ √(s c / n)   (P = LLᵀ),
 
 the last an inner polytope of S (a cube in the coordinates where S is a ball of radius √c, inside
-``S_{s c}``). With ``every_period=False`` the state rows are kept only at the ends of the blocks (a
-quarter of the rows with hold 4: measured on the arm, 25 × 4 blocks, 0.10 s per LP instead of 0.55 s,
-and 20 of 20 plans from the ±0.3 rad / ±1 rad/s box still verified on the whole grid). A solution is
-only a candidate: the caller verifies it on the control-period grid.
+``S_{s c}``). The state rows ``H x̃ ≤ h`` (:mod:`filter.config`) arrive *normalized*: each divided by its
+room at the goal, so that ``h`` is 1 minus the engine's tightening and a row's tightening, like a box
+channel's, is a fraction of that room. With ``every_period=False`` the state constraints are kept only at
+the ends of the blocks (a quarter of the rows with hold 4: measured on the arm, 25 × 4 blocks, 0.10 s
+per LP instead of 0.55 s, and 20 of 20 plans from the ±0.3 rad / ±1 rad/s box still verified on the
+whole grid). A solution is only a candidate: the caller verifies it on the control-period grid.
 """
 
 from __future__ import annotations
@@ -58,10 +61,14 @@ class CondensedLP:
     horizon, hold : int
         Free inputs N and the periods each later one is held.
     every_period : bool
-        State rows at every control period (True) or only at the ends of the blocks.
+        State constraints at every control period (True) or only at the ends of the blocks.
+    rows : (ndarray, ndarray), shapes (r, n), (r,), optional
+        The normalized state rows ``H x̃ ≤ h`` (module docstring); None: none.
     """
 
-    def __init__(self, A, B, P, c, ulo, uhi, xlo, xhi, horizon: int, hold: int, *, every_period: bool = True):
+    def __init__(
+        self, A, B, P, c, ulo, uhi, xlo, xhi, horizon: int, hold: int, *, every_period: bool = True, rows=None
+    ):
         n, m = B.shape
         self.n, self.m, self.N = n, m, horizon
         self.blocks = move_blocks(horizon, hold)
@@ -82,14 +89,19 @@ class CondensedLP:
         self.c = float(c)
         self._Phi_F = Phi[:, F, :].reshape(-1, n)
         self._Phi_T = self._Lt @ Phi[-1]
-        rows = np.vstack([Gam[:, F, :].reshape(-1, horizon * m), self._Lt @ Gam[-1]])
-        # [box and cube rows, upper then lower] over v, then the |v_0 − target| ≤ t rows over (v, t)
+        H, h = (np.zeros((0, n)), np.zeros(0)) if rows is None else rows
+        self._Phi_H = (H @ Phi).reshape(-1, n)
+        self._h = np.tile(h, len(steps))
+        two_sided = np.vstack([Gam[:, F, :].reshape(-1, horizon * m), self._Lt @ Gam[-1]])
+        one_sided = (H @ Gam).reshape(-1, horizon * m)
+        # [box and cube rows, upper then lower; state rows] over v, then |v_0 − target| ≤ t over (v, t)
         first = np.zeros((m, horizon * m))
         first[:, :m] = np.eye(m)
         self._A_ub = np.block(
             [
-                [rows, np.zeros((rows.shape[0], m))],
-                [-rows, np.zeros((rows.shape[0], m))],
+                [two_sided, np.zeros((two_sided.shape[0], m))],
+                [-two_sided, np.zeros((two_sided.shape[0], m))],
+                [one_sided, np.zeros((one_sided.shape[0], m))],
                 [first, -np.eye(m)],
                 [-first, -np.eye(m)],
             ]
@@ -111,8 +123,8 @@ class CondensedLP:
         target : ndarray, shape (m,)
             The deviation input the first one should approach (the policy's, or zeros).
         tightening : float
-            Fraction of each finite state limit's half-width kept free (a margin for the exact
-            verification that follows).
+            Fraction of each finite state limit's half-width, and of each state row's room at the goal,
+            kept free (a margin for the exact verification that follows).
         shrink : float
             The cube's level as a fraction of c (≤ 1).
         """
@@ -123,7 +135,8 @@ class CondensedLP:
         hi = self._xhi - tightening * self._half - pf
         lo = self._xlo + tightening * self._half - pf
         r = np.full(self.n, np.sqrt(shrink * self.c / self.n))
-        b = np.concatenate([hi, r - pt, -lo, r + pt, target, -target])
+        rows = self._h - tightening - self._Phi_H @ x0
+        b = np.concatenate([hi, r - pt, -lo, r + pt, rows, target, -target])
         cost = np.concatenate([np.zeros(self.N * m), np.ones(m)])
         res = linprog(cost, A_ub=self._A_ub, b_ub=b, bounds=self._bounds, method="highs")
         if res.status != 0:
@@ -144,21 +157,24 @@ class PlanningQP:
         The input box.
     xlo, xhi, half : ndarray, shape (n,)
         The (tightened) state box, ``±1e30`` where unbounded, and each channel's half-width.
+    rows : (ndarray, ndarray), shapes (r, n), (r,)
+        The normalized (tightened) state rows ``H x̃ ≤ h`` (module docstring of :class:`CondensedLP`).
     horizon, hold : int
         Free inputs N and the periods each later one is held.
     tightening : float
-        Extra margin of the QP's state rows, as a fraction of the half-width (ADMM is accurate to its
-        tolerance only).
+        Extra margin of the QP's state constraints, as a fraction of the half-width (of a state row's room
+        at the goal; ADMM is accurate to its tolerance only).
     shrink : float
         The terminal set's level as a fraction of c.
     settings : dict
         OSQP settings.
     """
 
-    def __init__(self, A, B, P, c, W, ulo, uhi, xlo, xhi, half, horizon: int, hold: int, *,
+    def __init__(self, A, B, P, c, W, ulo, uhi, xlo, xhi, half, rows, horizon: int, hold: int, *,
                  tightening: float, shrink: float, settings: dict):  # fmt: skip
         self.A, self.B, self.P, self.c, self.W = A, B, P, c, W
         self.ulo, self.uhi, self.xlo, self.xhi, self._half = ulo, uhi, xlo, xhi, half
+        self._H, self._h = rows
         self.n, self.m = B.shape
         self.N, self.hold = horizon, hold
         self.blocks = move_blocks(horizon, hold)
@@ -173,8 +189,8 @@ class PlanningQP:
 
         n, m, N = self.n, self.m, self.N
         F = self.finite
-        nf = len(F)
-        nv, nx, ns = N * m, (N + 1) * n, N * nf + 1
+        nf, nr = len(F), len(self._h)
+        nv, nx, ns = N * m, (N + 1) * n, N * (nf + nr) + 1
         iv, ix, isg = 0, nv, nv + nx
         nz = nv + nx + ns
         self._layout = (iv, ix, isg, nz)
@@ -226,6 +242,13 @@ class PlanningQP:
                     lo_l += [-_INF] * nf
                     up_l += bound.tolist()
                     r += nf
+                # the state rows, one-sided, their slacks after the box's
+                add(self._H @ powers[j], r, ix + b * n)
+                add(self._H @ gammas[j], r, iv + b * m)
+                add(-np.eye(nr), r, isg + N * nf + b * nr)
+                lo_l += [-_INF] * nr
+                up_l += (self._h - tight).tolist()
+                r += nr
         # an inner polytope of S_{c'}: the cube |(Lᵀx̃)_i| ≤ √(c'/n) in the coordinates where S is a ball
         Lt = np.linalg.cholesky(self.P).T / math.sqrt(self.c)
         for sign in (1.0, -1.0):

@@ -15,7 +15,18 @@ its forward rollout on the model satisfies, exactly in IEEE arithmetic:
 
 - every input within the input box, ``ũ_min ≤ ũ_j ≤ ũ_max`` (j = 0 … T − 1);
 - every state within the state limits tightened by the band, ``x̃_j ∈ X ⊖ τ`` (j = 1 … T);
+- every state within the linear state rows tightened by the band (j = 1 … T, below);
 - the terminal state in S by the exact quadratic test ``x̃_Tᵀ P x̃_T ≤ c`` (x̃_T formed first).
+
+**State rows** (``H x ≤ h`` on the plant state, absolute units: ``state_rows`` and a table's, see
+:mod:`filter.config`). In deviation coordinates each row is divided by its room at the goal,
+``H_i x̃ / (h_i − H_i x*) ≤ 1``, so that its tightening, like a box channel's by its half-width, is a fraction
+of that room: the engine's rows are ``H̄ x̃ ≤ 1 − τ``, and every test, margin and violation below treats a
+row as a one-sided box channel in those units (the QP with its own slack per block and row, tightened by
+``τ_qp`` more). S lies inside the tightened rows (checked at construction; the level already respects the
+rows, :mod:`filter.design`), so recursive feasibility holds for the rows as for the box. The verification
+is exact for the rows as written; what they stand for — e.g. a link above a table — may be a
+linearization (:mod:`filter.dynamics`).
 
 **Recursive feasibility.** S = {x̃ᵀPx̃ ≤ c} lies inside the tightened state box (checked at
 construction) and inside S the unsaturated LQR law is admissible and decreases V by the factor
@@ -49,7 +60,7 @@ backup is verified); the largest one is the exact projection along the segment. 
 verified again (rounding at the boundary is handled by backing α off; α = 0 is the backup itself).
 
 **Planning QP** (when no verified plan exists: no backup, or the measured state invalidated it and
-tracking did not repair it):
+tracking did not repair it; the state rows enter as the box's channels, one-sided):
 a sparse OSQP problem set up once (fixed sparsity; per step only ``q``, ``l``, ``u`` and the terminal
 row's values change), over the N free inputs, the block-start states and ℓ1 slacks:
 
@@ -130,13 +141,22 @@ def _quad(P, e):
 
 
 @njit(cache=True)
-def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs):
+def _dot(a, x):
+    acc = 0.0
+    for i in range(x.shape[0]):
+        acc += a[i] * x[i]
+    return acc
+
+
+@njit(cache=True)
+def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None):
     """Roll ``plan`` (T × m) forward from ``x0`` on the model and check it (module docstring).
 
-    ``xs`` ((T + 1) × n) receives the predicted states. Returns ``(ok, margin)``: ``margin`` is the
-    worst normalized slack — inputs relative to their half-range, states to their tightened
-    half-width (unbounded channels skipped), the terminal test as ``(c − V) / c`` — and ``ok`` is
-    True iff every test holds (then ``margin ≥ 0``). Non-finite data never verify."""
+    ``xs`` ((T + 1) × n) receives the predicted states; ``H``, ``h`` ((r, n), (r,)) are the normalized
+    state rows ``H x̃ ≤ h`` (None: none). Returns ``(ok, margin)``: ``margin`` is the worst normalized
+    slack — inputs relative to their half-range, states to their tightened half-width (unbounded
+    channels skipped), rows in their normalized units, the terminal test as ``(c − V) / c`` — and
+    ``ok`` is True iff every test holds (then ``margin ≥ 0``). Non-finite data never verify."""
     T, m = plan.shape
     n = x0.shape[0]
     margin = math.inf
@@ -165,6 +185,12 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs):
                 if s < 0.0:
                     ok = False
                 margin = min(margin, s / half)
+        if H is not None:
+            for r in range(H.shape[0]):
+                s = h[r] - _dot(H[r], xs[k + 1])
+                if not (s >= 0.0):
+                    ok = False
+                margin = min(margin, s)
     V = _quad(P, xs[T])
     s = (c - V) / c
     if not (s >= 0.0):
@@ -176,10 +202,11 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs):
 
 
 @njit(cache=True)
-def violation(P, c, ulo, uhi, xlo, xhi, xs, plan):
+def violation(P, c, ulo, uhi, xlo, xhi, xs, plan, H=None, h=None):
     """Total predicted violation of a rollout ``xs`` of ``plan``: Σ over states j ≥ 1 and finite
-    channels of the excess beyond the (tightened) limits relative to the half-width, plus the
-    terminal excess ``max(0, V − c) / c`` (inputs are clipped by construction)."""
+    channels of the excess beyond the (tightened) limits relative to the half-width, and of the excess
+    beyond the normalized state rows ``H x̃ ≤ h`` (None: none), plus the terminal excess
+    ``max(0, V − c) / c`` (inputs are clipped by construction)."""
     T = plan.shape[0]
     n = xs.shape[1]
     total = 0.0
@@ -189,6 +216,9 @@ def violation(P, c, ulo, uhi, xlo, xhi, xs, plan):
                 half = 0.5 * (xhi[i] - xlo[i])
                 v = xs[k, i]
                 total += (max(v - xhi[i], 0.0) + max(xlo[i] - v, 0.0)) / half
+        if H is not None:
+            for r in range(H.shape[0]):
+                total += max(_dot(H[r], xs[k]) - h[r], 0.0)
     V = _quad(P, xs[T])
     total += max(V - c, 0.0) / c
     return total
@@ -237,9 +267,10 @@ def track(A, B, K, ulo, uhi, x0, plan, xs_nom, out, xs):
 
 
 @njit(cache=True)
-def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf):
+def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=None, h=None):
     """The largest α ∈ [0, 1] for which ``(b_0 + α(ũ_π − b_0), backup tail)`` passes every test of
-    :func:`verify`, in closed form (module docstring). ``xs_b``: the verified rollout of ``backup``."""
+    :func:`verify` (with the normalized state rows ``H``, ``h``; None: none), in closed form (module
+    docstring). ``xs_b``: the verified rollout of ``backup``."""
     T, m = backup.shape
     n = xs_b.shape[1]
     alpha = 1.0
@@ -270,6 +301,11 @@ def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf):
                     alpha = min(alpha, (xhi[i] - xs_b[k, i]) / s)
                 elif s < 0.0:
                     alpha = min(alpha, (xlo[i] - xs_b[k, i]) / s)
+        if H is not None:
+            for r in range(H.shape[0]):
+                s = _dot(H[r], s_buf[k])
+                if s > 0.0:
+                    alpha = min(alpha, (h[r] - _dot(H[r], xs_b[k])) / s)
     sT = s_buf[T]
     a = _quad(P, sT)
     b = 0.0
@@ -302,7 +338,8 @@ class PredictiveFilter:
     """The predictive engine of one design (deviation coordinates throughout; not thread-safe).
 
     ``step`` outcomes (:attr:`PASS` …): the applied deviation input is in :attr:`u`, the plan that
-    certifies it (if any) in :attr:`plan`, its worst predicted margin in :attr:`margin`."""
+    certifies it (if any) in :attr:`plan`, its worst predicted margin in :attr:`margin`. The design's state
+    rows are :attr:`H`, :attr:`h` here, normalized and tightened (module docstring)."""
 
     PASS, PROJECT, BACKUP, RECOVERY = range(4)
 
@@ -347,12 +384,24 @@ class PredictiveFilter:
                 f"barrier.tightening = {tightening} leaves S outside the tightened state box on channel(s) "
                 f"{np.flatnonzero(bad).tolist()}: lower the tightening or the barrier margin"
             )
+        room = d.state_upper - d.state_rows @ d.x_goal  # > 0 (filter.config)
+        self.H = np.ascontiguousarray(d.state_rows / room[:, None])
+        self.h = np.full(len(room), 1.0 - tightening)
+        reach = np.sqrt(self.c * np.einsum("ri,ij,rj->r", self.H, np.linalg.inv(self.P), self.H))
+        if np.any(reach > self.h):
+            names = [name for name, out in zip(d.state_row_names, reach > self.h, strict=True) if out]
+            raise ValueError(
+                f"barrier.tightening = {tightening} leaves S outside the tightened state row(s) {names}: "
+                "lower the tightening or the barrier margin"
+            )
         self._half = half
-        # the limits as verified: (state box, level) for new plans and for backups (module constants)
+        # the limits as verified: (state box, state rows, level) for new plans and for backups (module
+        # constants)
         self._limits = {
             strict: (
                 np.where(finite, self.xlo + floor * half, -_INF),
                 np.where(finite, self.xhi - floor * half, _INF),
+                self.h - floor,
                 self.c * (1.0 - floor),
             )
             for strict, floor in ((True, _STRICT), (False, _BACKUP))
@@ -392,11 +441,12 @@ class PredictiveFilter:
         self._settings.update(settings or {})
         self._lp = CondensedLP(
             self.A, self.B, self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, horizon, hold,
-            every_period=False,
+            every_period=False, rows=(self.H, self.h),
         )  # fmt: skip
         self._qp = PlanningQP(
             self.A, self.B, self.P, self.c, self.W, self.ulo, self.uhi, self.xlo, self.xhi, half,
-            horizon, hold, tightening=qp_tightening, shrink=terminal_shrink, settings=self._settings,
+            (self.H, self.h), horizon, hold, tightening=qp_tightening, shrink=terminal_shrink,
+            settings=self._settings,
         )  # fmt: skip
         self._warm_up()
 
@@ -404,11 +454,11 @@ class PredictiveFilter:
         """Compile (or load) the kernels now, not at the first control step outside S."""
         z = np.zeros(self.n)
         self.lqr_plan(z)
-        xlo, xhi, c = self._limits[True]
+        xlo, xhi, h, c = self._limits[True]
         line_search(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
-                    self._lqr_plan, self._xs_lqr, np.zeros(self.m), self._s)  # fmt: skip
+                    self._lqr_plan, self._xs_lqr, np.zeros(self.m), self._s, self.H, h)  # fmt: skip
         blend_first(self._lqr_plan, np.zeros(self.m), 0.5, self._cand)
-        violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_lqr, self._lqr_plan)
+        self._violation(self._xs_lqr, self._lqr_plan)
         shift(self.K, self.ulo, self.uhi, self._cand, self._xs_lqr)
         track(self.A, self.B, self.K, self.ulo, self.uhi, z, self._lqr_plan, self._xs_lqr,
               self._cand, self._xs)  # fmt: skip
@@ -432,10 +482,15 @@ class PredictiveFilter:
         """:func:`verify` of ``plan`` from the deviation state ``x0``, with the margin of a new plan
         (``strict``) or of a backup (module constants ``_STRICT``, ``_BACKUP``)."""
         xs = self._xs2 if xs is None else xs
-        xlo, xhi, c = self._limits[strict]
+        xlo, xhi, h, c = self._limits[strict]
         ok, self._last_margin = verify(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
-                      np.ascontiguousarray(x0, float), np.ascontiguousarray(plan, float), xs)  # fmt: skip
+                      np.ascontiguousarray(x0, float), np.ascontiguousarray(plan, float), xs,
+                      self.H, h)  # fmt: skip
         return ok, self._last_margin
+
+    def _violation(self, xs: np.ndarray, plan: np.ndarray) -> float:
+        """:func:`violation` of the rollout ``xs`` of ``plan`` beyond the tightened box and rows and S."""
+        return violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, xs, plan, self.H, self.h)
 
     def lqr_plan(self, e: np.ndarray) -> tuple[bool, float]:
         """The saturated-LQR rollout from ``e`` into the engine's buffers; verified?"""
@@ -513,9 +568,9 @@ class PredictiveFilter:
             self._xs, self._xs2 = self._xs2, self._xs
             self._plan_margin = margin
             return self._apply(self.PASS)
-        xlo, xhi, c = self._limits[True]
+        xlo, xhi, h, c = self._limits[True]
         alpha = line_search(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
-                            self.plan, self._xs, du_pi, self._s)  # fmt: skip
+                            self.plan, self._xs, du_pi, self._s, self.H, h)  # fmt: skip
         for _ in range(60):
             if alpha <= 0.0:
                 break
@@ -549,9 +604,7 @@ class PredictiveFilter:
         LQR feedback (:func:`track`) — if its predicted violation is no worse than saturated LQR's,
         else saturated LQR (module docstring). A recovery plan that verifies is a backup again."""
         lqr_rollout(self.A, self.B, self.K, self.ulo, self.uhi, e, self._lqr_plan, self._xs_lqr)
-        v_lqr = violation(
-            self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_lqr, self._lqr_plan
-        )
+        v_lqr = self._violation(self._xs_lqr, self._lqr_plan)
         self.u = self._lqr_plan[0].copy()
         self.has_plan = False
         self.margin = -math.inf
@@ -569,7 +622,7 @@ class PredictiveFilter:
             self.plan[:], self._xs[:] = rec, self._xs_rec
             self._plan_margin, self.has_plan, self._recovery_plan = margin, True, None
             return self._apply(self.BACKUP)
-        v_rec = violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, self._xs_rec, rec)
+        v_rec = self._violation(self._xs_rec, rec)
         if v_rec <= v_lqr:
             self.u = rec[0].copy()
             self._recovery_plan, self._rec_nominal[:] = rec.copy(), self._xs_rec
