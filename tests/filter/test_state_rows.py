@@ -195,44 +195,56 @@ def test_the_planners_plans_keep_the_rows(tmp_path):
     assert planned >= 5
 
 
+def _dive(d: Design, x: np.ndarray, threshold: float) -> np.ndarray:
+    """The table-seeking command: the LQR torque plus 0.99 τ along the W⁻¹-steepest descent of the tool's
+    height (within the deviation threshold τ, so the filter weighs it), N·m."""
+    _, dz = d.dynamics.point_height(x[:7], TOOL["frame"], np.array(TOOL["offset"]))
+    W_inv = np.linalg.inv(d.W)
+    return d.lqr(x) - 0.99 * threshold * (W_inv @ dz) / np.sqrt(dz @ W_inv @ dz)
+
+
 @pytest.mark.parametrize("config", ["point", "arm_push"])
 def test_no_adversarial_command_makes_the_model_cross_a_row(tmp_path, config):
-    """The invariance campaign's adversaries (grow, bang, random, edge) from certified starts, on the filter's
-    own model: every state keeps every row exactly and every decision stays certified; the same commands
-    applied raw cross a row (the rows bind)."""
+    """The invariance campaign's adversaries (grow, bang, random, edge; on the arm also :func:`_dive`) from
+    certified starts, on the filter's own model: every state keeps every row exactly and every decision stays
+    certified; the same commands applied raw cross a row (the rows bind)."""
     path = _point(tmp_path) if config == "point" else _arm_push(tmp_path)
     f = SafetyFilter(load_config(path))
     d, k, tau = f.design, f.design.n_plant, f.config.fallback.threshold
     box = [0.2, 0.2, 0.2, 0.5, 0.5, 0.5] if config == "point" else [0.3] * 7 + [0.5] * 7
-    steps = 150 if config == "point" else 100
+    kinds = COMMANDS if config == "point" else (*COMMANDS, "dive")
     rng = np.random.default_rng(1)
-    starts = raw_crossed = 0
-    for _ in range(60):
-        if starts == 8:
+
+    def adversary(x: np.ndarray, kind: str) -> np.ndarray:
+        return _dive(d, x, tau) if kind == "dive" else command(d, x, kind, rng, tau)
+
+    starts, crossed = 0, dict.fromkeys(kinds, 0)
+    for _ in range(100):
+        if starts == 2 * len(kinds):
             break
         f.reset()
         x0 = box_sample(d, rng, box)
         first = f.filter(x0, d.lqr(x0))
         if not (_rows_hold(d, x0) and first.certified):
             continue
-        kind = COMMANDS[starts % len(COMMANDS)]
+        kind = kinds[starts % len(kinds)]
         starts += 1
         x, raw = d.step(x0, first.command), x0.copy()
-        for _ in range(steps):
-            dec = f.filter(x[:k], command(d, x, kind, rng, tau))
+        for _ in range(150):
+            dec = f.filter(x[:k], adversary(x, kind))
             assert dec.certified and np.all(np.isfinite(dec.command))
             x = d.step(x, dec.command)
             assert _rows_hold(d, x), (kind, x)
-            raw = d.step(raw, np.clip(command(d, raw, kind, rng, tau), d.u_min, d.u_max))
-            raw_crossed += not _rows_hold(d, raw)
-    assert starts == 8 and raw_crossed > 0
+            raw = d.step(raw, np.clip(adversary(raw, kind), d.u_min, d.u_max))
+            crossed[kind] += not _rows_hold(d, raw)
+    assert starts == 2 * len(kinds) and sum(crossed.values()) > 0
+    assert config == "point" or crossed["dive"] > 0
 
 
 # ------------------------------------------------------------------------------------------------
 def test_the_table_row_keeps_the_simulated_arm_above_the_table(tmp_path):
-    """PyBullet ArmPush-v0, filter on: a command that pushes the tool down as hard as the deviation threshold
-    allows (the LQR torque plus 0.99 τ along the W⁻¹-steepest descent of the tool height) puts a link below
-    the table without the table row and not with it."""
+    """PyBullet ArmPush-v0, filter on: the table-seeking :func:`_dive` puts a link below the table without the
+    table row and not with it."""
     gymnasium = pytest.importorskip("gymnasium")
     import sim  # noqa: F401  (registers the environments)
 
@@ -240,7 +252,6 @@ def test_the_table_row_keeps_the_simulated_arm_above_the_table(tmp_path):
     for label, path in (("without", ARM_PUSH), ("with", _arm_push(tmp_path))):
         f = SafetyFilter.from_config(path)
         d, tau = f.design, f.config.fallback.threshold
-        W_inv = np.linalg.inv(d.W)
         env = gymnasium.make(
             "SafetyFilter/ArmPush-v0", render_mode=None, max_episode_steps=600, terminate_on=()
         )
@@ -249,9 +260,7 @@ def test_the_table_row_keeps_the_simulated_arm_above_the_table(tmp_path):
             below = 0
             for _ in range(600):
                 x = obs[:14]
-                _, dz = d.dynamics.point_height(x[:7], TOOL["frame"], np.array(TOOL["offset"]))
-                u = d.lqr(x) - 0.99 * tau * (W_inv @ dz) / np.sqrt(dz @ W_inv @ dz)
-                obs, _, _, _, info = env.step(f.filter(x, u).command)
+                obs, _, _, _, info = env.step(f.filter(x, _dive(d, x, tau)).command)
                 below += info["violations"]["link_below_table"]
         finally:
             env.close()
