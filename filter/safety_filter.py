@@ -166,6 +166,10 @@ class SafetyFilter:
         self._counts = np.zeros(len(MODES) + len(REASONS), dtype=np.int64)
         self.record = np.full(RECORD_SIZE + 2 * d.m, np.nan)
         """The last decision (:mod:`filter.decision`); overwritten by the next one."""
+        self._kernel = (
+            self._qp.data, self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate,
+            self._params, self._memory, self._counts, self._y, self._work,
+        )  # fmt: skip
         b = config.barrier
         self.horizon = b.horizon
         self.predictive = (
@@ -252,6 +256,25 @@ class SafetyFilter:
             why = self._decide(x, self._u_goal, reason.code)
         else:
             why = MALFORMED if u_pi is None else self._decide(x, u_pi, -1)
+        self._settle(why, x, u_pi, reason)
+
+    @property
+    def kernel_arguments(self) -> tuple | None:
+        """The arguments of :func:`filter.kernels.decide` before ``x, u_pi, forced, record``, for a caller
+        that runs the kernel inside its own compiled code and then calls :meth:`complete` (the sidecar's
+        hot path); None when a decision takes more than the kernel (a rigid-body arm, an actuation delay,
+        the predictive engine inside S). The arrays are this filter's own: the kernel updates them."""
+        return None if self._arm is not None or self._delayed.size or self._inside else self._kernel
+
+    def complete(self, why: int, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None) -> None:
+        """Finish a decision whose :func:`filter.kernels.decide` call (with :attr:`kernel_arguments`, the
+        state ``x``, the command ``u_pi`` and ``reason``'s code, or −1) returned ``why``: what
+        :meth:`decide` does after the kernel (the predictive engine outside S, the fallbacks)."""
+        self._settle(why, x, u_pi, reason)
+        self._push_applied()
+
+    def _settle(self, why: int, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None) -> None:
+        """:meth:`_decide_design` after the kernel returned ``why``."""
         if why >= 0:  # decided inside S by the kernel: the one-step condition (or LQR there) holds
             self.certified, self.plan_margin = True, _NAN
         elif self.predictive is not None and self._design.level.c < self._value(x) < math.inf:
@@ -350,10 +373,7 @@ class SafetyFilter:
         capped so that ``cond(W + 2λG) ≤ 1e4`` (ADMM stalls beyond; the cap only slows convergence).
         From a boundary point this converges to the KKT point, quadratically while the cap is inactive;
         for one input the first QP is already exact. ``forced``: an external reason's code, or −1."""
-        return decide(
-            self._qp.data, self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate,
-            self._params, self._memory, self._counts, self._y, self._work, x, u_pi, forced, self.record,
-        )  # fmt: skip
+        return decide(*self._kernel, x, u_pi, forced, self.record)
 
     def _predictive(self, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None) -> None:
         """A decision outside S by the predictive engine (module docstring)."""
@@ -373,7 +393,7 @@ class SafetyFilter:
                     forced, du_pi = _HYSTERESIS, None
                 else:
                     mem[0] = 0.0
-        outcome = p.step(e, du_pi, None if (du_pi is not None or not valid) else None)
+        outcome = p.step(e, du_pi)
         u = d.u_goal + p.u
         if outcome == p.PASS:
             mode, why = _PASS_CODE, _OK

@@ -15,15 +15,19 @@ from __future__ import annotations
 
 import functools
 import logging
+import struct
 import threading
 import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable
 
 import numpy as np
+from numba import njit
 
 from filter import Reason, SafetyFilter
-from filter.decision import R_CODE
+from filter.decision import NOT_RUN, R_CODE, RECORD_SIZE
+from filter.kernels import decide
+from filter.osqp_api import SOLVED
 
 from . import wire
 from .config import ServiceConfig
@@ -31,14 +35,19 @@ from .keys import Keys
 from .wire import (
     FLAG_CERTIFIED,
     FLAG_RESET,
+    KIND_STATE,
+    SOLVE_TIME_AT,
     VERSION,
     ErrorCode,
     Kind,
-    Message,
     WireError,
     decode_message,
     encode_record,
     encode_reply,
+    read_uint,
+    read_vectors,
+    reply_bytes,
+    reply_stamp,
 )
 
 __all__ = ["LatencyWindow", "SidecarCore"]
@@ -46,6 +55,7 @@ __all__ = ["LatencyWindow", "SidecarCore"]
 log = logging.getLogger(__name__)
 
 _FALLBACK_CODES = (ErrorCode.SIZE, ErrorCode.NON_FINITE_STATE, ErrorCode.NON_FINITE_COMMAND)
+_SOLVE_TIME = struct.Struct("<d")
 
 
 class LatencyWindow:
@@ -109,13 +119,18 @@ class SidecarCore:
         self._policy_tokens: set[str] = set()
         self._policy_seen = False
         self._robot_tokens: list[str] = []  # session ids, in order of appearance: the first is the robot
-        self._state_seq = -1
+        self._robot: str | None = None  # the first of them
+        self._seq = np.zeros(2, np.uint64)  # the relay's last accepted state: [any accepted, its seq]
         self._last_state_ns: int | None = None
         self._alarms: dict[str, dict] = {}
         self._errors: Counter[str] = Counter()
         self._last_error: dict | None = None
         self._latency = {"filter": LatencyWindow(), "relay": LatencyWindow()}
         self.alarm_raised = threading.Event()  # set when a new alarm is raised: publish status now
+        self._x = np.empty(self.n)  # the relay's state, read from its message by _read_state
+        self._u_goal = safety_filter.design.u_goal.copy()  # the kernel's command for an external reason
+        self._statuses = tuple(wire.ascii_status(safety_filter.status(code)) for code in (NOT_RUN, SOLVED))
+        _warm_up(safety_filter, self._statuses)
 
     # -- inputs --------------------------------------------------------------------------------
     def on_request(self, payload: bytes) -> tuple[bool, bytes]:
@@ -148,9 +163,9 @@ class SidecarCore:
                 self._refused(
                     "filter", WireError(ErrorCode.STALE, "request older than the deadline", msg.seq)
                 )
-                body = self._reply(f, msg, None, Reason.STALE_COMMAND, int(ErrorCode.STALE))
+                body = self._reply(f, msg.stamp, msg.state, None, Reason.STALE_COMMAND, int(ErrorCode.STALE))
             else:
-                body = self._reply(f, msg, msg.command, None)
+                body = self._reply(f, msg.stamp, msg.state, msg.command, None)
             if body is None:
                 return False, WireError(
                     ErrorCode.INTERNAL, "the filter failed; see the sidecar log", msg.seq
@@ -189,30 +204,38 @@ class SidecarCore:
         """Relay: the safe-command message for a state sample from the robot's session (``source``), or
         None: a state from another session, a replay or a stale state is dropped (counted in ``errors``);
         a malformed one raises an alarm. Flag :data:`~filter.sidecar.wire.FLAG_RESET` starts a new
-        episode (a fresh relay filter) before deciding."""
+        episode (a fresh relay filter) before deciding. Where the filter's decision is the compiled one,
+        reading and checking the message, the decision and the reply are one compiled call."""
         now = self._clock()
-        msg = decode_message(payload, Kind.STATE, self.n, 0)
         with self._lock:
-            if source is None or source != (self._robot_tokens[:1] or [None])[0]:
+            if source is None or source != self._robot:
                 self._refused("state", WireError(ErrorCode.SOURCE, f"state from session {source}"))
                 return None
-            if isinstance(msg, WireError):
-                self._refused("state", msg)
-                self._raise("bad_state", f"malformed state: {msg.message}")
-                return None
-            if msg.seq <= self._state_seq:
-                self._refused("state", WireError(ErrorCode.REPLAY, "state replayed", msg.seq))
-                return None
-            self._state_seq = msg.seq
-            if self._stale(msg.t_ns, now):
-                self._refused("state", WireError(ErrorCode.STALE, "state older than the deadline", msg.seq))
-                return None
-            if msg.flags & FLAG_RESET:
-                self.filter = self._make_filter()
+            t0 = time.perf_counter_ns()
+            stamp, f, x, command = reply_stamp(payload), self.filter, self._x, self._command
+            problem = self._command_problem(now)
+            kernel = f.kernel_arguments
+            if kernel is None:
+                why, reply = _read_state(payload, self.n, self._seq, now, self._deadline_ns, x), _NOTHING
+            else:
+                forced, u = (-1, command) if problem is None else (problem.code, self._u_goal)
+                try:
+                    why, reply = _relay_step(payload, self.n, self._seq, now, self._deadline_ns, stamp,
+                                             self._statuses, *kernel, x, u, forced, f.record)  # fmt: skip
+                except Exception:
+                    return self._failed()
+            if why <= _NOT_FRAMED:
+                return self._dropped(payload, why)
             self._last_state_ns = now
-            self._clear("bad_state")
-            self._clear("no_state")
-            return self._reply(self.filter, msg, self._command, self._command_problem(now))
+            if self._alarms:
+                self._clear("bad_state")
+                self._clear("no_state")
+            if why == _RESET:
+                self.filter = self._make_filter()
+                return self._reply(self.filter, stamp, x, command, problem)
+            if why == _ACCEPTED:
+                return self._reply(f, stamp, x, command, problem)
+            return self._completed(f, why, reply, stamp, x, command, problem, 0, t0)
 
     def on_robot_token(self, key: str, alive: bool) -> None:
         """Relay: a robot liveliness token (``…/alive/robot/<session id>``) appeared or disappeared. The
@@ -225,7 +248,8 @@ class SidecarCore:
             elif not alive and session in self._robot_tokens:
                 self._robot_tokens.remove(session)
             if self._robot_tokens[:1] != robot:
-                self._state_seq = -1
+                self._robot = self._robot_tokens[0] if self._robot_tokens else None
+                self._seq[0] = 0
                 log.info("robot session: %s", self._robot_tokens[0] if self._robot_tokens else None)
             if len(self._robot_tokens) > 1:
                 self._raise(
@@ -320,24 +344,82 @@ class SidecarCore:
         if self._command is None or self._stale(self._command_ns, now):
             self._raise("stale_command", f"no command younger than {self.service.deadline * 1e3:.1f} ms")
             return Reason.STALE_COMMAND
-        self._clear("stale_command")
+        if self._alarms:
+            self._clear("stale_command")
         return None
 
     def _reply(
-        self, f: SafetyFilter, msg: Message, command: np.ndarray | None, reason: Reason | None, error: int = 0
+        self,
+        f: SafetyFilter,
+        stamp: bytes,
+        x: np.ndarray,
+        command: np.ndarray | None,
+        reason: Reason | None,
+        error: int = 0,
     ) -> bytes | None:
-        """The reply to ``msg``: ``f``'s decision for its state and ``command``, or the LQR fallback for
-        ``reason``; None if the filter itself failed (nothing is applied then)."""
+        """The reply (``stamp``: :func:`~filter.sidecar.wire.reply_stamp` of the message it answers):
+        ``f``'s decision for the state ``x`` and ``command``, or the LQR fallback for ``reason``; None if
+        the filter itself failed (nothing is applied then). Where the compiled decision suffices
+        (:attr:`SafetyFilter.kernel_arguments`), it and the reply are one compiled call."""
         t0 = time.perf_counter_ns()
+        kernel = f.kernel_arguments
+        if kernel is None:
+            why, reply = _UNDECIDED, _NOTHING
+        else:
+            forced, u = (-1, command) if reason is None else (reason.code, self._u_goal)
+            try:
+                why, reply = _decide_reply(stamp, self._statuses, error, *kernel, x, u, forced, f.record)
+            except Exception:
+                return self._failed()
+        return self._completed(f, why, reply, stamp, x, command, reason, error, t0)
+
+    def _completed(
+        self,
+        f: SafetyFilter,
+        why: int,
+        reply: np.ndarray,
+        stamp: bytes,
+        x: np.ndarray,
+        command: np.ndarray | None,
+        reason: Reason | None,
+        error: int,
+        t0: int,
+    ) -> bytes | None:
+        """The reply after the compiled step: ``reply`` itself with its solve time (µs since ``t0``, ns)
+        when the kernel wrote it; else the decision completed (``why`` from the kernel) or made
+        (:data:`_UNDECIDED`) by ``f``, and encoded."""
         try:
-            record = f.decide(msg.state, command, reason)
+            if why == _UNDECIDED:
+                f.decide(x, command, reason)
+            else:
+                f.complete(why, x, command, reason)
+            if reply.size:
+                _SOLVE_TIME.pack_into(reply, SOLVE_TIME_AT, (time.perf_counter_ns() - t0) / 1e3)
+                return reply.tobytes()
+            record = f.record
             status = f.status(int(record[R_CODE]))
             flags = FLAG_CERTIFIED if f.certified else 0
-            return encode_record(msg.stamp, record, status, (time.perf_counter_ns() - t0) / 1e3, error, flags)
-        except Exception:  # a bug in the filter must not stop the service; nothing is applied
-            log.exception("the filter raised; no command issued")
-            self._raise("internal", "the filter raised an exception; see the sidecar log")
+            return encode_record(stamp, record, status, (time.perf_counter_ns() - t0) / 1e3, error, flags)
+        except Exception:
+            return self._failed()
+
+    def _failed(self) -> None:
+        """A bug in the filter must not stop the service: log it, raise ``internal``, apply nothing."""
+        log.exception("the filter raised; no command issued")
+        self._raise("internal", "the filter raised an exception; see the sidecar log")
+
+    def _dropped(self, payload: bytes, why: int) -> None:
+        """Count and report a relay state that :func:`_read_state` refused (``why``)."""
+        if why == _NOT_FRAMED:
+            error = decode_message(payload, Kind.STATE, self.n, 0)  # a WireError: what is wrong
+            self._refused("state", error)
+            self._raise("bad_state", f"malformed state: {error.message}")
             return None
+        seq = wire.decode_unchecked(payload, Kind.STATE).seq  # well-formed: read_vectors accepted it
+        replay = why == _REPLAY
+        message = "state replayed" if replay else "state older than the deadline"
+        self._refused("state", WireError(ErrorCode.REPLAY if replay else ErrorCode.STALE, message, seq))
+        return None
 
     def _counters(self) -> dict[str, dict[str, int]]:
         """Decisions per mode and reason, summed over the relay's filter and every requester's."""
@@ -369,3 +451,71 @@ def _remember(table: OrderedDict, key, value, limit: int) -> None:
     table[key] = value
     while len(table) > limit:
         table.popitem(last=False)
+
+
+# _read_state's outcomes, below decide's (filter.kernels: a mode code ≥ 0, MALFORMED, OUTSIDE)
+_ACCEPTED, _RESET, _UNDECIDED, _NOT_FRAMED, _REPLAY, _STALE = -10, -11, -12, -13, -14, -15
+_NOTHING = np.empty(0, np.uint8)  # no reply written by the compiled step
+
+
+@njit(cache=True)
+def _read_state(buf, n, seq, now, deadline, x):
+    """Read a relay state message into ``x`` and check it: its framing, sizes and finite values
+    (:func:`~filter.sidecar.wire.read_vectors`; else ``_NOT_FRAMED``), its seq above the last accepted
+    one (``seq`` = [any accepted, last]; else ``_REPLAY``; an accepted seq is remembered), its ``t_ns``
+    within ``deadline`` ns of ``now`` (else ``_STALE``; compared as floats: an arbitrary ``t_ns`` cannot
+    overflow); ``_RESET`` for an accepted episode start, else ``_ACCEPTED``."""
+    if not read_vectors(buf, KIND_STATE, n, 0, x):
+        return _NOT_FRAMED
+    s = read_uint(buf, 8, 8)
+    if seq[0] != 0 and s <= seq[1]:
+        return _REPLAY
+    seq[0], seq[1] = 1, s
+    t_ns = float(np.int64(read_uint(buf, 16, 8)))
+    if abs(float(now) - t_ns) > deadline:
+        return _STALE
+    return _RESET if read_uint(buf, 6, 2) & np.uint64(FLAG_RESET) else _ACCEPTED
+
+
+@njit(cache=True)
+def _relay_step(buf, n, seq, now, deadline, stamp, statuses, qp, M, z_goal, G, W, E, limits, rate, params,
+                memory, counts, y, work, x, u_pi, forced, record):  # fmt: skip
+    """:func:`_read_state`, then for an accepted state (not an episode start) :func:`_decide_reply`:
+    ``(outcome, reply)``, the outcome being :func:`_read_state`'s or the kernel's ``why``."""
+    outcome = _read_state(buf, n, seq, now, deadline, x)
+    if outcome != _ACCEPTED:
+        return outcome, np.empty(0, np.uint8)
+    return _decide_reply(stamp, statuses, 0, qp, M, z_goal, G, W, E, limits, rate, params, memory, counts,
+                         y, work, x, u_pi, forced, record)  # fmt: skip
+
+
+@njit(cache=True)
+def _decide_reply(stamp, statuses, error, qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y,
+                  work, x, u_pi, forced, record):  # fmt: skip
+    """:func:`filter.kernels.decide` and, in the same compiled call, the reply
+    (:func:`~filter.sidecar.wire.reply_bytes`, solve time 0) when the kernel decided inside S with no
+    solver failure (``statuses``: the ASCII statuses of ``NOT_RUN`` and ``SOLVED``; certified); otherwise
+    an empty array, and the caller completes the decision and encodes it. Returns ``(why, reply)``."""
+    why = decide(
+        qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work, x, u_pi, forced, record
+    )
+    code = int(record[R_CODE])
+    if why < 0 or code >= len(statuses):
+        return why, np.empty(0, np.uint8)
+    m = (record.shape[0] - RECORD_SIZE) // 2
+    return why, reply_bytes(stamp, record, m, statuses[code], 0.0, error, FLAG_CERTIFIED)
+
+
+def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...]) -> None:
+    """Compile (or load) the relay's kernels for ``f``'s argument types, on copies of its arrays: the
+    decisions at the goal leave ``f`` untouched."""
+    x, u = f.design.x_goal.astype(float), f.design.u_goal.astype(float)
+    state = wire.encode_state(1, 0, x)
+    _read_state(state, x.size, np.zeros(2, np.uint64), 0, 1, x.copy())
+    kernel = f.kernel_arguments
+    if kernel is None:
+        return
+    copies = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in kernel)
+    _decide_reply(bytes(32), statuses, 0, *copies, x, u, -1, f.record.copy())
+    _relay_step(state, x.size, np.zeros(2, np.uint64), 0, 1, bytes(32), statuses, *copies, x, u, -1,
+                f.record.copy())  # fmt: skip

@@ -71,6 +71,7 @@ _REPLY = struct.Struct("<BBBBHHIHHQqQQddddd")
 _STAMP = struct.Struct("<QqQ")  # seq, t_ns, sender: bytes 8:32 of a request, state or command message
 HEADER_SIZE = _HEADER.size  # 32
 REPLY_HEADER_SIZE = _REPLY.size  # 88
+SOLVE_TIME_AT = REPLY_HEADER_SIZE - 8  # offset of a reply's solve_time_us (float64)
 _REPLY_VALUES = 13  # index of the first double in a _REPLY unpack
 _REPLY_COMMANDS = _REPLY_VALUES + 5  # ... and of the first command entry
 _F64 = np.dtype("<f8")
@@ -90,7 +91,7 @@ class Kind(IntEnum):
 
 
 # plain ints for the hot path (an enum attribute lookup costs a quarter of a microsecond)
-_KIND_REQUEST, _KIND_REPLY, _KIND_STATE, _KIND_COMMAND = map(
+_KIND_REQUEST, _KIND_REPLY, KIND_STATE, _KIND_COMMAND = map(
     int, (Kind.REQUEST, Kind.REPLY, Kind.STATE, Kind.COMMAND)
 )
 
@@ -206,7 +207,7 @@ def encode_request(seq: int, t_ns: int, state, command, *, sender: int = 0, flag
 
 def encode_state(seq: int, t_ns: int, state, *, sender: int = 0, flags: int = 0) -> bytes:
     """A state sample for ``…/state`` (relay)."""
-    return _encode(_KIND_STATE, seq, t_ns, state, _NONE, sender, flags)
+    return _encode(KIND_STATE, seq, t_ns, state, _NONE, sender, flags)
 
 
 def encode_command(seq: int, t_ns: int, command, *, sender: int = 0) -> bytes:
@@ -231,11 +232,13 @@ def encode_record(
     :meth:`filter.safety_filter.SafetyFilter.decide`), its solver ``status`` and reply ``flags``
     (:data:`FLAG_CERTIFIED`); ``stamp`` as in :func:`encode_reply`."""
     m = (record.shape[0] - RECORD_SIZE) // 2
-    return _reply_bytes(stamp, record, m, _ascii(status), float(solve_time_us), error, flags).tobytes()
+    return reply_bytes(stamp, record, m, ascii_status(status), float(solve_time_us), error, flags).tobytes()
 
 
 @njit(cache=True)
-def _reply_bytes(stamp, record, m, status, solve_time_us, error, flags):
+def reply_bytes(stamp, record, m, status, solve_time_us, error, flags):
+    """The reply of :func:`encode_record` as a uint8 array (compiled: callable from other kernels);
+    ``status`` ASCII bytes, ``m`` the number of inputs."""
     out = np.zeros(REPLY_HEADER_SIZE + 16 * m + len(status), np.uint8)
     out[0], out[1] = VERSION, _KIND_REPLY
     out[2], out[3] = int(record[R_MODE]), int(record[R_REASON])
@@ -267,7 +270,7 @@ def _put(out, at, value, size):
 
 
 @functools.lru_cache(maxsize=64)
-def _ascii(status: str) -> bytes:
+def ascii_status(status: str) -> bytes:
     """A solver status as ASCII (few distinct values: cached), at most 65535 bytes."""
     return status.encode("ascii", errors="replace")[:0xFFFF]
 
@@ -333,11 +336,11 @@ def read_vectors(buf, kind, n, m, out) -> bool:
     k = n + m
     if len(buf) != HEADER_SIZE + 8 * k or buf[0] != VERSION or buf[1] != kind:
         return False
-    if _get(buf, 2, 2) != n or _get(buf, 4, 2) != m:
+    if read_uint(buf, 2, 2) != n or read_uint(buf, 4, 2) != m:
         return False
     bits = np.empty(k, np.uint64)
     for i in range(k):
-        bits[i] = _get(buf, HEADER_SIZE + 8 * i, 8)
+        bits[i] = read_uint(buf, HEADER_SIZE + 8 * i, 8)
     values = bits.view(np.float64)
     for i in range(k):
         if not math.isfinite(values[i]):
@@ -347,7 +350,7 @@ def read_vectors(buf, kind, n, m, out) -> bool:
 
 
 @njit(cache=True)
-def _get(buf, at, size):
+def read_uint(buf, at, size):
     """The little-endian unsigned integer of ``size`` bytes at ``buf[at]``."""
     v = np.uint64(0)
     for i in range(size):

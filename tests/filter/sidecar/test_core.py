@@ -284,13 +284,14 @@ def test_requesters_are_bounded(cfg, clock):
 _CODEC_SIGNATURES = """
 import sys
 from filter import SafetyFilter, load_config
-from filter.sidecar import wire
+from filter.sidecar import core as sidecar_core, wire
 from filter.sidecar.config import service_config
 from filter.sidecar.core import SidecarCore
 from filter.sidecar.wire import encode_command, encode_request, encode_state
 from time import monotonic_ns as now
 def signatures():
-    return {k.__name__: len(k.signatures) for k in (wire.read_vectors, wire._reply_bytes)}
+    kernels = (wire.read_vectors, wire.reply_bytes, sidecar_core._decide_reply)
+    return {k.__name__: len(k.signatures) for k in kernels}
 cfg = load_config(sys.argv[1])
 core = SidecarCore(SafetyFilter(cfg), service_config(cfg))
 print(signatures())  # warmed up at construction
@@ -307,9 +308,11 @@ print(signatures())  # and nothing else was compiled by the messages
 
 @pytest.mark.parametrize("config", [CARTPOLE, ARM])
 def test_no_codec_kernel_compiles_at_a_message(config):
-    """In a fresh process, the codec kernels warmed up with the sidecar are the ones every message uses."""
+    """In a fresh process, the codec kernels warmed up with the sidecar (and the fused decision and
+    reply) are the ones every message uses."""
     out = subprocess.run(
         [sys.executable, "-c", _CODEC_SIGNATURES, str(config)], capture_output=True, text=True, timeout=300
     )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split("\n")[:2] == ["{'read_vectors': 1, '_reply_bytes': 1}"] * 2
+    expected = "{'read_vectors': 1, 'reply_bytes': 1, '_decide_reply': 1}"
+    assert out.stdout.split("\n")[:2] == [expected] * 2
