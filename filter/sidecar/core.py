@@ -7,6 +7,12 @@ each message it receives, on an injectable clock, so that it is tested without Z
   ages from the senders' ``t_ns``, replays refused per sender; one filter fed by the robot's states;
 - telemetry (``status``): counters, alarms, latency windows.
 
+The hot path is compiled: with a filter whose decision is its compiled kernel (not a rigid-body arm, no
+actuation delay, no predictive engine inside S) a relay state is read, checked (framing, sizes, finite
+values, replay, age), decided and answered in one call (``_relay_step``), and a request's decision and
+reply in one (``_decide_reply``); Python around them only routes. Each Python operation costs several
+times its warm cost between messages a millisecond apart (cold caches), so fewer of them is what counts.
+
 A malformed state or command is answered with the safe fallback and its reason; nothing unfiltered is ever
 issued.
 """

@@ -17,8 +17,9 @@ Key expressions (:class:`filter.sidecar.keys.Keys`), all under ``safety/<robot>/
 thread hop). The low-latency options: ``receive: poll``, one loop that busy-polls ring channels (it burns
 one core; run at most one busy-polling process per two cores), and ``low_latency: true``, Zenoh's
 low-latency transport (:func:`filter.sidecar.session.loopback_config`; the clients read the same setting).
-The hot path is compiled: decode (:func:`filter.sidecar.wire.read_vectors`), decide
-(:meth:`filter.safety_filter.SafetyFilter.decide`), encode (:func:`filter.sidecar.wire.encode_record`).
+The hot path is compiled: a relay state is read, checked (framing, replay, age), decided and answered in
+one compiled call, a request's decision and reply in another (:mod:`filter.sidecar.core`), wherever the
+filter's decision is its compiled kernel (:attr:`filter.safety_filter.SafetyFilter.kernel_arguments`).
 Malformed input never stops the service: request/reply answers with an error reply, the relay raises an
 alarm, and neither ever applies an unfiltered command.
 """
