@@ -222,6 +222,23 @@ def test_command_and_state_age_are_the_senders_not_the_arrival(core, clock):
     assert core.status()["errors"] == {"cmd/raw/stale": 1, "state/stale": 1}
 
 
+def test_relay_state_checks_hold_at_the_ends_of_their_ranges(core, clock):
+    """The compiled checks of a relay state: a t_ns at either end of int64 is stale (its difference to
+    the clock cannot overflow), the largest u64 seq is accepted once and nothing after it, and a new
+    robot session starts the sequence again."""
+    command(core)
+    for t_ns in (-(2**63), 2**63 - 1):
+        assert core.on_state(encode_state(next(SEQ), t_ns, X), ROBOT) is None
+    assert core.status()["errors"] == {"state/stale": 2}
+    top = encode_state(2**64 - 1, clock.ns, X)
+    assert decode_reply(core.on_state(top, ROBOT), 1).decision.mode is Mode.PASS
+    assert core.on_state(top, ROBOT) is None and relay(core) is None  # seq 2^64 - 1 is the last one
+    assert core.status()["errors"]["state/replay"] == 2
+    core.on_robot_token(f"safety/cartpole/alive/robot/{ROBOT}", False)
+    core.on_robot_token("safety/cartpole/alive/robot/beef", True)
+    assert relay(core, source="beef").mode is Mode.PASS
+
+
 def test_a_recorded_command_replayed_is_refused(core, clock, cfg):
     recorded = encode_command(next(SEQ), clock.ns, U)
     core.on_command(recorded, POLICY)
