@@ -47,10 +47,12 @@ class FreshSetup(SafetyFilter):
     def decide(self, x, u_pi, reason=None):
         self._qp.close()
         self._qp = self._projection({})
+        self._bind_kernel()
         p = self.predictive
         if p is not None:
             plan, has_plan = p.plan.copy(), p.has_plan
-            p.reset()  # a new planning QP: built and set up again, no warm start
+            p.reset()
+            p._qp.setup()  # a new planning QP: built and set up again, no warm start (reset keeps it)
             p.plan[:], p.has_plan = plan, has_plan
         return super().decide(x, u_pi, reason)
 

@@ -166,10 +166,7 @@ class SafetyFilter:
         self._counts = np.zeros(len(MODES) + len(REASONS), dtype=np.int64)
         self.record = np.full(RECORD_SIZE + 2 * d.m, np.nan)
         """The last decision (:mod:`filter.decision`); overwritten by the next one."""
-        self._kernel = (
-            self._qp.data, self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate,
-            self._params, self._memory, self._counts, self._y, self._work,
-        )  # fmt: skip
+        self._bind_kernel()
         b = config.barrier
         self.horizon = b.horizon
         self.predictive = (
@@ -363,6 +360,14 @@ class SafetyFilter:
         qp = Projection(d.W, self._G, **settings)
         qp.box(d.u_min - d.u_goal, d.u_max - d.u_goal)
         return qp
+
+    def _bind_kernel(self) -> None:
+        """Collect the compiled decision's arguments (:attr:`kernel_arguments`); again after the
+        projection's solver is replaced (its ``data`` is the solver's)."""
+        self._kernel = (
+            self._qp.data, self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate,
+            self._params, self._memory, self._counts, self._y, self._work,
+        )  # fmt: skip
 
     def _decide(self, x: np.ndarray, u_pi: np.ndarray, forced: int) -> int:
         """The compiled decision (:func:`filter.kernels.decide`): pass, deviation, hysteresis, the

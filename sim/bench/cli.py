@@ -5,6 +5,8 @@ worker processes, and writes an evidence record (one folder per run: ``--out``, 
 ``$SAFETY_RUNS/<UTC time>-<config hash>``, else ``runs/…`` in the working directory); re-running the same
 command resumes it. ``safety-bench pid``, ``safety-bench sweep`` and ``safety-bench blend`` run the seed's
 PID comparison, the Q/R lab and the push task's blend lab alone (``run`` includes all three);
+``safety-bench authority`` splits the fallback steps after a push by whether the state is within the
+filter's reach (:mod:`sim.bench.authority`);
 ``safety-bench report DIR`` rebuilds a run's summary, plots and report.
 """
 
@@ -17,8 +19,9 @@ import time
 from pathlib import Path
 
 from sim.bench import report, text
+from sim.bench.authority import authority, format_authority
 from sim.bench.matrix import RunConfig
-from sim.bench.record import runs_root, stamp
+from sim.bench.record import runs_root, stamp, write_json
 from sim.bench.runner import blend_task, pid_task, run, sweep_task
 
 __all__ = ["main"]
@@ -62,6 +65,19 @@ def _parser() -> argparse.ArgumentParser:
             "--out", type=Path, help=f"folder (default $SAFETY_RUNS or runs/, then {name}-<UTC time>)"
         )
         _add_common(s)
+    a = sub.add_parser(
+        "authority",
+        help="fallback steps after a push, predictive vs one-step filter, split by the LP's reach",
+    )
+    a.add_argument("--sim", default="cartpole_tight", choices=sorted(RunConfig().steps))
+    a.add_argument("--policies", nargs="+", default=["lqr", "mlp", "act"])
+    a.add_argument("--seeds", type=int, default=6, help="seeds 0..K-1 (default 6)")
+    a.add_argument("--steps", type=int, help="steps per episode (default: the benchmark's)")
+    a.add_argument("--artifacts", type=Path, help="checkpoint cache (default artifacts/policies)")
+    a.add_argument(
+        "--out", type=Path, help="folder (default $SAFETY_RUNS or runs/, then authority-<UTC time>)"
+    )
+    _add_common(a)
     rep = sub.add_parser("report", help="rebuild the summary, plots and report of a run folder")
     rep.add_argument("run_dir", type=Path)
     _add_common(rep)
@@ -69,7 +85,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``safety-bench``: ``run`` (the matrix and its record), ``pid``, ``sweep``, ``blend``, ``report``."""
+    """``safety-bench``: ``run`` (the matrix and its record), ``pid``, ``sweep``, ``blend``, ``authority``,
+    ``report``."""
     parser = _parser()
     a = parser.parse_args(argv)
     logging.basicConfig(
@@ -104,6 +121,11 @@ def main(argv: list[str] | None = None) -> int:
     out = a.out or runs_root() / f"{a.command}-{stamp()}"
     out.mkdir(parents=True, exist_ok=True)
     path = str(out / f"{a.command}.json")
+    if a.command == "authority":
+        r = authority(out, a.sim, a.policies, a.seeds, a.steps, a.artifacts)
+        write_json(Path(path), r)
+        print(format_authority(r))
+        return 0
     if a.command == "blend":
         blend_task(path, jobs=None)  # on all cores
     else:
