@@ -310,6 +310,23 @@ class RobotLink(_Link):
         """True once the sidecar's state subscriber is known to this session."""
         return self._state_pub.matching_status.matching
 
+    def wait_ready(self, timeout: float = 10.0) -> None:
+        """Block until the relay serves this link: the sidecar's state subscriber is matched and the
+        sidecar takes this session as the robot's (its status' ``robot_session``; states sent before that
+        are refused, not answered); SidecarUnavailable after ``timeout`` s."""
+        end = time.monotonic() + timeout
+        me = str(self.session.zid())
+        while not (self.matching and self._robot_session() == me):
+            if time.monotonic() >= end:
+                raise SidecarUnavailable(self._unreachable(f"to robot session {me} within {timeout:g} s"))
+            time.sleep(0.05)
+
+    def _robot_session(self) -> str | None:
+        try:
+            return self.status()["robot_session"]
+        except SidecarUnavailable:
+            return None
+
     def send_state(self, state) -> int:
         """Publish a state sample; returns its sequence number (echoed in the safe command)."""
         seq, t_ns = self._stamp()

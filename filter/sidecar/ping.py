@@ -136,11 +136,16 @@ class Target:
         self.inputs = sample_inputs(Design.from_config(cfg))
 
     def wait(self, timeout: float) -> None:
+        """Until the target answers: its token (request), and for the relay the robot link served and the
+        policy's token seen (README: when the relay is ready)."""
         self.client.wait(timeout)
+        if self.link is None:
+            return
+        self.link.wait_ready(timeout)
         end = time.monotonic() + timeout
-        while self.link is not None and not self.link.matching:
+        while not self.client.status()["policy_alive"]:
             if time.monotonic() > end:
-                raise SidecarUnavailable(f"no state subscriber at {self.client.endpoint}")
+                raise SidecarUnavailable(f"the sidecar at {self.client.endpoint} never saw the policy token")
             time.sleep(0.05)
 
     def round_trip(self) -> float:

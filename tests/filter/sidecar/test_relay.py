@@ -255,3 +255,22 @@ def test_clients_recover_when_the_sidecar_restarts(free_port):
             assert until(robot, lambda d: d.mode is Mode.PASS, policy).mode is Mode.PASS
     finally:
         assert stop_process(proc) == 0
+
+
+def test_wait_ready_means_the_first_state_is_answered(free_port):
+    """wait_ready returns once the sidecar takes the link's session as the robot's: then its very first
+    state gets its safe command (before that, a state would be refused as another session's)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start(endpoint)
+    try:
+        with (
+            SafetyFilterClient(CONFIG, endpoint, timeout=5.0) as policy,
+            RobotLink(CONFIG, endpoint) as robot,
+        ):
+            robot.wait(30)
+            robot.wait_ready(30)
+            assert policy.status()["robot_session"] == str(robot.session.zid())
+            policy.send_command(U)
+            assert step(robot) is not None
+    finally:
+        assert stop_process(proc) == 0
