@@ -117,20 +117,28 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("arm_push", "act"): {**_PUSH_LEARNING, "steps": 12000, "n_action_steps": 1, "chunk_size": 1},
     # Diffusion: each label past the current one depends on DART noise not yet drawn, so a long horizon
     # is mostly irreducible loss (horizon 8, n_action_steps 4: 0/20, loss ~0.3 with either target);
-    # horizon 4 (t−1 … t+2), re-planned every 2 periods, the denoiser predicting the clean sample: 5/20
-    # (10000 steps: 1/20). It drifts into states the expert's demos rarely visit (low and misaligned, to
-    # be lifted out of): one DAgger round of 8 rollouts, 5 DDIM steps: 7/20.
+    # horizon 4 (t−1 … t+2), re-planned every 2 periods, the denoiser predicting the clean sample: 5/20,
+    # one DAgger round of 8 rollouts: 7/20, its failures systematic (10 of 13 never reach the cube: the
+    # tool descends early, onto the table or the cube's top). First-action error at 200 demo states,
+    # joints 1/2 (N·m): that recipe 3.3/3.3, ACT 0.3/0.9; one observation (the state holds the rates; two
+    # let the model read the last executed torque off the acceleration) and horizon 2 (t, t+1, one U-Net
+    # level) 1.2/3.0; channels 64, batch 256 1.0/2.6 (more frames per CPU-second). DDIM 2-20 steps: the
+    # same error, so 3. Behaviour cloning alone still stalls low over the cube (0/10): each DAgger round
+    # teaches the lift out of those states, 3 rounds of 10 rollouts 13/20 (channels 128, batch 64: 11/20).
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
-        "chunk_size": 4,
+        "batch_size": 256,
+        "obs_steps": 1,
+        "chunk_size": 2,
         "n_action_steps": 2,
+        "unet_dims": (64,),
         "prediction_type": "sample",
-        "inference_steps": 5,
+        "inference_steps": 3,
         "lr_schedule": "cosine",
-        "dagger_rounds": 1,
-        "dagger_episodes": 8,
-        "dagger_steps": 3000,
+        "dagger_rounds": 3,
+        "dagger_episodes": 10,
+        "dagger_steps": 2000,
     },
     ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
 }
