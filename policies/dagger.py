@@ -58,7 +58,28 @@ def dagger(
 
     Round r records ``s.dagger_episodes`` rollouts of ``trainer.policy()`` (:func:`dagger_spec`) to
     ``out/dagger-r``, aggregates them, and takes ``s.dagger_steps`` optimizer steps on the aggregate, a
-    rollout frame drawn ``s.rollout_weight`` times as often as a demo frame.
+    rollout frame drawn ``s.rollout_weight`` times as often as a demo frame (1: uniform draws).
+
+    Parameters
+    ----------
+    trainer
+        The model trained by behaviour cloning; trained on in place.
+    frames
+        The demos' frames (:func:`policies.demos.load_frames` arrays).
+    spec
+        The demos' spec: the rollouts reuse its length and DART noise.
+    s
+        The settings (``dagger_*``, ``rollout_weight`` and the optimizer's).
+    out
+        The checkpoint directory; the rollouts are recorded under it.
+    env
+        The env to roll out in (``None``: each round makes the plant's own).
+    progress
+        Show tqdm progress bars.
+    desc
+        Progress-bar prefix.
+    first
+        Number of the first optimizer step in the loss log.
 
     Returns
     -------
@@ -82,7 +103,9 @@ def dagger(
         trainer.set_frames(frames)
         n = len(frames["state"])
         log.info("DAgger round %d: %d frames", r, n)
-        weights = np.r_[np.ones(n_demo), np.full(n - n_demo, s.rollout_weight)]
+        weights = None
+        if s.rollout_weight != 1.0:
+            weights = np.r_[np.ones(n_demo), np.full(n - n_demo, s.rollout_weight)]
         losses += optimize(
             trainer.model,
             trainer.loss,
@@ -92,6 +115,6 @@ def dagger(
             f"{desc} dagger {r}",
             progress,
             first + len(losses),
-            weights=None if s.rollout_weight == 1.0 else weights,
+            weights=weights,
         )
     return frames, losses, rollout_seconds

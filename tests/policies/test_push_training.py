@@ -159,9 +159,11 @@ def test_dagger_round_aggregates_relabelled_rollouts_and_reloads(demos, tmp_path
         dagger_rounds=1,
         dagger_episodes=1,
         dagger_steps=3,
+        rollout_weight=2.0,  # the weighted draws (uniform draws are behaviour cloning's)
         progress=False,
     )
     info = json.loads((out / "training.json").read_text())
+    assert info["settings"]["rollout_weight"] == 2.0 and info["defaults"] is False
     rollouts = LeRobotDataset("local/arm_push_expert", root=out / "dagger-1")
     assert (
         rollouts.meta.total_episodes == 1
