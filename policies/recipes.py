@@ -126,9 +126,9 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # same error, so 3. Behaviour cloning alone still stalls low over the cube (0/10): each DAgger round
     # teaches the lift out of those states, 3 rounds of 10 rollouts 13/20 (channels 128, batch 64: 11/20).
     # It saturates there: 5 rounds of 8 rollouts 12/20; 8000 steps, 2 rounds with rollout frames drawn 3x
-    # and a plan every period 13/20. What fails is systematic: the tool still descends early and stalls
-    # on the cube's top where the expert lifts (its phase switch is discontinuous in the state), or ends
-    # 2-6 cm short of the target.
+    # and a plan every period 13/20; the denoiser predicting the noise 10/20. What fails is systematic:
+    # the tool still descends early and stalls on the cube's top where the expert lifts (its phase switch
+    # is discontinuous in the state), or the push ends 2-6 cm short of the target.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
