@@ -267,6 +267,7 @@ def test_wait_ready_means_the_first_state_is_answered(free_port):
             SafetyFilterClient(CONFIG, endpoint, timeout=5.0) as policy,
             RobotLink(CONFIG, endpoint) as robot,
         ):
+            policy.wait(30)
             robot.wait(30)
             robot.wait_ready(30)
             assert policy.status()["robot_session"] == str(robot.session.zid())
