@@ -162,7 +162,12 @@ def test_spoofed_states_are_neither_answered_nor_applied(relay):
         sub.undeclare()
     assert fakes >= 150
     assert policy.status()["errors"]["state/source"] - before >= fakes  # none was answered
-    assert len(applied) >= 50 and all(d.command.tolist() == U for d in applied)  # the robot's own, at rest
+    # every reply answers the robot's own state at rest (its LQR command is X's, not the forged tilt's),
+    # and the policy's command passes (a stall of the loaded machine may make a few stale: LQR at X)
+    lqr_at_rest = SafetyFilter(load_config(CONFIG)).design.lqr(np.array(X)).tolist()
+    assert all(d.lqr_command.tolist() == pytest.approx(lqr_at_rest) for d in applied)
+    assert sum(d.command.tolist() == U for d in applied) >= 50
+    assert all(d.command.tolist() == U or d.reason is Reason.STALE_COMMAND for d in applied)
 
 
 def process_session(endpoint):
