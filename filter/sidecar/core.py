@@ -256,7 +256,7 @@ class SidecarCore:
             if self._robot_tokens[:1] != robot:
                 self._robot = self._robot_tokens[0] if self._robot_tokens else None
                 self._seq[0] = 0
-                log.info("robot session: %s", self._robot_tokens[0] if self._robot_tokens else None)
+                log.info("robot session: %s", self._robot)
             if len(self._robot_tokens) > 1:
                 self._raise(
                     "second_robot",
@@ -313,7 +313,7 @@ class SidecarCore:
                 "low_latency": self.service.low_latency,
                 "counters": self._counters(),
                 "requesters": len(self._requesters),
-                "robot_session": self._robot_tokens[0] if self._robot_tokens else None,
+                "robot_session": self._robot,
                 "errors": dict(self._errors),
                 "last_error": self._last_error,
                 "latency_us": {k: v.summary() for k, v in self._latency.items()},
