@@ -59,6 +59,16 @@ class RequestRefused(RuntimeError):
         self.error = error
 
 
+def wait_until(condition: Callable[[], bool], timeout: float, unavailable: Callable[[], str]) -> None:
+    """Poll ``condition`` every 50 ms until it holds; SidecarUnavailable with the message ``unavailable()``
+    once ``timeout`` s have passed without it."""
+    end = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() >= end:
+            raise SidecarUnavailable(unavailable())
+        time.sleep(0.05)
+
+
 class _Link:
     """A Zenoh session connected to one robot's sidecar (it listens nowhere); close it, or use ``with``.
 
@@ -148,14 +158,12 @@ class _Link:
     # control plane ---------------------------------------------------------------------------
     def wait(self, timeout: float = 10.0) -> None:
         """Block until the sidecar's liveliness token is visible; SidecarUnavailable after ``timeout`` s."""
-        end = time.monotonic() + timeout
-        while True:
+
+        def visible() -> bool:
             replies = self.session.liveliness().get(self.keys.sidecar_token, timeout=min(1.0, timeout))
-            if any(r.ok is not None for r in replies):
-                return
-            if time.monotonic() >= end:
-                raise SidecarUnavailable(self._unreachable(f"within {timeout:g} s"))
-            time.sleep(0.05)
+            return any(r.ok is not None for r in replies)
+
+        wait_until(visible, timeout, lambda: self._unreachable(f"within {timeout:g} s"))
 
     def design(self) -> dict:
         """The filter design as JSON (``Design.to_dict()``)."""
@@ -314,12 +322,12 @@ class RobotLink(_Link):
         """Block until the relay serves this link: the sidecar's state subscriber is matched and the
         sidecar takes this session as the robot's (its status' ``robot_session``; states sent before that
         are refused, not answered); SidecarUnavailable after ``timeout`` s."""
-        end = time.monotonic() + timeout
         me = str(self.session.zid())
-        while not (self.matching and self._robot_session() == me):
-            if time.monotonic() >= end:
-                raise SidecarUnavailable(self._unreachable(f"to robot session {me} within {timeout:g} s"))
-            time.sleep(0.05)
+        wait_until(
+            lambda: self.matching and self._robot_session() == me,
+            timeout,
+            lambda: self._unreachable(f"to robot session {me} within {timeout:g} s"),
+        )
 
     def _robot_session(self) -> str | None:
         try:
@@ -393,4 +401,4 @@ def _first_ok(replies, unreachable) -> bytes:
     raise SidecarUnavailable(unreachable("(no reply)"))
 
 
-__all__ = ["RequestRefused", "RobotLink", "SafetyFilterClient", "SidecarUnavailable"]
+__all__ = ["RequestRefused", "RobotLink", "SafetyFilterClient", "SidecarUnavailable", "wait_until"]

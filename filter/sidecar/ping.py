@@ -36,7 +36,7 @@ import zenoh
 
 from filter import Design, FilterConfig
 
-from .client import RobotLink, SafetyFilterClient, SidecarUnavailable
+from .client import RobotLink, SafetyFilterClient, SidecarUnavailable, wait_until
 from .config import ServiceConfig, configure, identity, with_service
 from .process import free_port, spawn, stop_process
 from .service import Sidecar, add_serve_arguments, run_until_signal
@@ -142,11 +142,11 @@ class Target:
         if self.link is None:
             return
         self.link.wait_ready(timeout)
-        end = time.monotonic() + timeout
-        while not self.client.status()["policy_alive"]:
-            if time.monotonic() > end:
-                raise SidecarUnavailable(f"the sidecar at {self.client.endpoint} never saw the policy token")
-            time.sleep(0.05)
+        wait_until(
+            lambda: self.client.status()["policy_alive"],
+            timeout,
+            lambda: f"the sidecar at {self.client.endpoint} never saw the policy token",
+        )
 
     def round_trip(self) -> float:
         """One round trip, µs (NaN: no answer): the client's ``filter`` call (request), or from the state
