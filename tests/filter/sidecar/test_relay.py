@@ -1,5 +1,6 @@
 """Relay mode against a real sidecar subprocess: pass-through, watchdog, bad input, policy loss, restart."""
 
+import contextlib
 import signal
 import subprocess
 import sys
@@ -55,10 +56,12 @@ def until(robot, predicate, policy=None, seconds=15.0):
 RELAY_DEADLINE = 0.25  # s: the module's sidecar; 20 ms let a loaded machine turn fresh commands stale
 
 
-@pytest.fixture(scope="module")
-def relay():
+@contextlib.contextmanager
+def served(*args):
+    """A sidecar on a free loopback port (``args``: its options), a policy client and a robot link that
+    both see it; the sidecar must exit cleanly afterwards."""
     endpoint = f"tcp/127.0.0.1:{process.free_port()}"
-    proc = start(endpoint, "--deadline", str(RELAY_DEADLINE))
+    proc = start(endpoint, *args)
     try:
         with (
             SafetyFilterClient(CONFIG, endpoint, timeout=5.0) as policy,
@@ -66,10 +69,16 @@ def relay():
         ):
             policy.wait(30)
             robot.wait(30)
-            until(robot, lambda d: d.mode is Mode.PASS, policy)  # the sidecar has seen the policy's token
             yield policy, robot
     finally:
         assert stop_process(proc) == 0
+
+
+@pytest.fixture(scope="module")
+def relay():
+    with served("--deadline", str(RELAY_DEADLINE)) as (policy, robot):
+        until(robot, lambda d: d.mode is Mode.PASS, policy)  # the sidecar has seen the policy's token
+        yield policy, robot
 
 
 def test_fresh_command_passes_with_the_state_sequence_number(relay):
@@ -262,21 +271,11 @@ def test_clients_recover_when_the_sidecar_restarts(free_port):
         assert stop_process(proc) == 0
 
 
-def test_wait_ready_means_the_first_state_is_answered(free_port):
+def test_wait_ready_means_the_first_state_is_answered():
     """wait_ready returns once the sidecar takes the link's session as the robot's: then its very first
     state gets its safe command (before that, a state would be refused as another session's)."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = start(endpoint)
-    try:
-        with (
-            SafetyFilterClient(CONFIG, endpoint, timeout=5.0) as policy,
-            RobotLink(CONFIG, endpoint) as robot,
-        ):
-            policy.wait(30)
-            robot.wait(30)
-            robot.wait_ready(30)
-            assert policy.status()["robot_session"] == str(robot.session.zid())
-            policy.send_command(U)
-            assert step(robot) is not None
-    finally:
-        assert stop_process(proc) == 0
+    with served() as (policy, robot):
+        robot.wait_ready(30)
+        assert policy.status()["robot_session"] == str(robot.session.zid())
+        policy.send_command(U)
+        assert step(robot) is not None
