@@ -7,6 +7,7 @@ import sys
 import time
 
 import numpy as np
+import psutil
 import pytest
 import zenoh
 
@@ -195,6 +196,10 @@ def test_a_stalled_sidecar_does_not_apply_an_old_command_as_fresh(spawn, free_po
         assert until(robot, lambda d: d.mode is Mode.PASS, policy).mode is Mode.PASS
         proc.send_signal(signal.SIGSTOP)
         try:
+            stopped = psutil.Process(proc.pid)
+            end = time.monotonic() + 5.0  # the signal is asynchronous: send only once the sidecar is stopped
+            while stopped.status() != psutil.STATUS_STOPPED and time.monotonic() < end:
+                time.sleep(0.001)
             policy.send_command(U)
             seq = robot.send_state(X)
             time.sleep(0.75)
