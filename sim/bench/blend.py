@@ -1,9 +1,10 @@
 """The blend lab (``safety-bench blend``): the fallback's deviation threshold against the push task.
 
 On ``arm_push`` with the filter on, the nominal policies (the scripted ``push_expert`` and the learned
-push policies whose checkpoints are cached) and one stress policy run with ``fallback.threshold`` (the
-‖u_π − u_lqr‖_R beyond which the filter falls back to LQR) swept over :data:`THRESHOLDS` (the last one
-practically ∞: the fallback never fires on deviation). Each episode is a real benchmark episode
+push policies: in ``safety-bench run`` those of its matrix, trained first if missing, alone those cached)
+and one stress policy run with ``fallback.threshold`` (the ‖u_π − u_lqr‖_R beyond which the filter falls
+back to LQR) swept over :data:`THRESHOLDS` (the last one practically ∞: the fallback never fires on
+deviation). Each episode is a real benchmark episode
 (:func:`sim.bench.episode.run_episode` with the threshold as an override). Per policy and threshold:
 push success, unsafe steps, intervention rate and certified fraction; plotted against the threshold.
 
@@ -32,7 +33,18 @@ from sim.bench.episode import run_episode  # noqa: E402
 from sim.bench.matrix import EpisodeSpec  # noqa: E402
 from sim.bench.worker import init_worker  # noqa: E402
 
-__all__ = ["SIM", "THRESHOLDS", "blend", "choose", "plot_blend"]
+__all__ = [
+    "NOMINAL",
+    "SIM",
+    "STRESS",
+    "THRESHOLDS",
+    "blend",
+    "cached_policies",
+    "choose",
+    "plot_blend",
+    "result",
+    "specs",
+]
 
 SIM = "arm_push"
 THRESHOLDS = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 1e6)
@@ -42,11 +54,51 @@ STRESS = "biased"
 METRIC_KEYS = ("success", "unsafe_steps", "intervention_rate", "certified_rate", "violation")
 
 
-def _policies(artifacts: Path) -> list[str]:
+def cached_policies(artifacts: Path) -> list[str]:
+    """The lab's policies when it runs alone: the expert, the learned push policies cached in
+    ``artifacts`` and the stress policy."""
     from policies.train import is_trained
 
     learned = [k for k in NOMINAL[1:] if is_trained(artifacts / f"{SIM}-{k}")]
     return [NOMINAL[0], *learned, STRESS]
+
+
+def specs(
+    policies: Sequence[str],
+    thresholds: Sequence[float] = THRESHOLDS,
+    seeds: Sequence[int] = (0, 1),
+    steps: int = 2400,
+) -> list[EpisodeSpec]:
+    """The lab's episodes: every policy × threshold × seed, filter on, nominal, ``steps`` periods each."""
+    return [
+        EpisodeSpec(SIM, pol, "on", "none", seed, steps, (("fallback.threshold", float(t)),))
+        for pol in policies
+        for t in thresholds
+        for seed in seeds
+    ]
+
+
+def result(episodes: Sequence[EpisodeSpec], records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The lab's rows (per policy and threshold: episodes, errors and the mean of :data:`METRIC_KEYS`
+    over the ``records`` of ``episodes`` that ran) and its chosen setting (:func:`choose`)."""
+    ran = {r["key"]: r for r in records}
+    rows = []
+    for pol in dict.fromkeys(e.policy for e in episodes):
+        for t in dict.fromkeys(dict(e.overrides)["fallback.threshold"] for e in episodes):
+            recs = [
+                ran[e.key]
+                for e in episodes
+                if e.key in ran and e.policy == pol and dict(e.overrides)["fallback.threshold"] == t
+            ]
+            if recs:
+                rows.append(
+                    {"policy": pol, "threshold": t, "episodes": len(recs)}
+                    | {"errors": sum(bool(r["error"]) for r in recs)}
+                    | {k: float(np.mean([float(r[k]) for r in recs])) for k in METRIC_KEYS}
+                )
+    seeds = sorted({e.seed for e in episodes})
+    out = {"sim": SIM, "stress": STRESS, "seeds": seeds, "steps": episodes[0].steps, "rows": rows}
+    return out | {"chosen": choose(out)}
 
 
 def blend(
@@ -58,23 +110,19 @@ def blend(
     artifacts: Path | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run the sweep (episodes and traces under ``out``) and return its rows and chosen setting; learned
-    push policies come from ``artifacts`` (default ``artifacts/policies``) when cached there."""
+    """Run the sweep alone (episodes and traces under ``out``) and return its :func:`result`; learned
+    push policies come from ``artifacts`` (default ``artifacts/policies``) when cached there (the
+    benchmark runner schedules the same :func:`specs` in its own pool instead, training them first)."""
     from policies.train import ARTIFACTS
 
     root = Path(artifacts or ARTIFACTS)
-    specs = [
-        EpisodeSpec(SIM, pol, "on", "none", seed, steps, (("fallback.threshold", float(t)),))
-        for pol in _policies(root)
-        for t in thresholds
-        for seed in seeds
-    ]
+    episodes = specs(cached_policies(root), thresholds, seeds, steps)
     args = [
-        (s, str(out), str(root / f"{SIM}-{s.policy}") if s.policy in NOMINAL[1:] else None) for s in specs
+        (s, str(out), str(root / f"{SIM}-{s.policy}") if s.policy in NOMINAL[1:] else None) for s in episodes
     ]
-    bar = tqdm(total=len(specs), desc="blend", unit="ep", disable=not progress)
+    bar = tqdm(total=len(episodes), desc="blend", unit="ep", disable=not progress)
     records = []
-    if (jobs or os.cpu_count() or 1) == 1:  # in place (also inside a benchmark worker: no nested pool)
+    if (jobs or os.cpu_count() or 1) == 1:  # in place
         for a in args:
             records.append(run_episode(*a))
             bar.update()
@@ -90,30 +138,14 @@ def blend(
                 records.append(fut.result())
                 bar.update()
     bar.close()
-    rows = []
-    for pol in dict.fromkeys(s.policy for s in specs):
-        for t in thresholds:
-            recs = [
-                r for r in records if r["policy"] == pol and r["overrides"]["fallback.threshold"] == float(t)
-            ]
-            rows.append(
-                {
-                    "policy": pol,
-                    "threshold": float(t),
-                    "episodes": len(recs),
-                    "errors": sum(bool(r["error"]) for r in recs),
-                }
-                | {k: float(np.mean([float(r[k]) for r in recs])) for k in METRIC_KEYS}
-            )
-    result = {"sim": SIM, "stress": STRESS, "seeds": list(seeds), "steps": steps, "rows": rows}
-    return result | {"chosen": choose(result)}
+    return result(episodes, records)
 
 
 def choose(result: dict[str, Any]) -> dict[str, Any]:
     """The chosen threshold (module docstring) and the numbers behind the choice."""
     rows = result["rows"]
-    thresholds = sorted({r["threshold"] for r in rows})
     stress = {r["threshold"]: r["unsafe_steps"] for r in rows if r["policy"] == result["stress"]}
+    thresholds = sorted(stress)
     nominal = {
         t: sum(r["success"] for r in rows if r["threshold"] == t and r["policy"] != result["stress"])
         for t in thresholds

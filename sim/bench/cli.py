@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         print(format_authority(r))
         return 0
     if a.command == "blend":
-        blend_task(path, jobs=None)  # on all cores
+        blend_task(path)
     else:
         (pid_task if a.command == "pid" else sweep_task)(path)
     print(report.extras(out))

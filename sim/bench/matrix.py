@@ -84,8 +84,8 @@ class RunConfig:
     for the ``box_starts`` plants, whose starts are drawn in the whole state box and kept only if the
     filter certifies them (:func:`certified_start`). ``onestep`` are the perturbations also run with the
     one-step filter (filter ``on_onestep``, ``barrier.horizon: 0``) for every policy but the stress ones,
-    the comparison for the predictive filter. ``cached_only`` plants run their learned policies only if
-    their checkpoints are cached (the bench does not train them: the push policies take ~20 min each).
+    the comparison for the predictive filter. Every learned policy runs, trained first when its checkpoint
+    is missing (:mod:`sim.bench.runner`).
     """
 
     sims: tuple[str, ...] = ("cartpole", "cartpole_tight", "arm", "arm_push")
@@ -113,7 +113,6 @@ class RunConfig:
     fill: float = 0.5
     box_starts: tuple[str, ...] = ("cartpole_tight",)
     onestep: tuple[str, ...] = ("push",)
-    cached_only: tuple[str, ...] = ("arm_push",)
 
     @classmethod
     def full_matrix(cls) -> RunConfig:
@@ -141,15 +140,14 @@ class RunConfig:
         d["policies"] = {k: list(v) for k, v in self.policies.items()}
         d["sidecar"] = [list(s) for s in self.sidecar]
         d["initial_spread"] = {k: list(v) for k, v in self.initial_spread.items()}
-        for name in ("box_starts", "onestep", "cached_only"):
+        for name in ("box_starts", "onestep"):
             d[name] = list(d[name])
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RunConfig:
-        extra: dict[str, Any] = {
-            name: tuple(d[name]) for name in ("box_starts", "onestep", "cached_only") if name in d
-        }
+        # records written while the push policies ran only from a cache also hold ``cached_only``: ignored
+        extra: dict[str, Any] = {name: tuple(d[name]) for name in ("box_starts", "onestep") if name in d}
         if "initial_spread" in d:  # records written before the spread was part of the config lack it
             extra |= {
                 "initial_spread": {k: tuple(v) for k, v in d["initial_spread"].items()},
@@ -190,7 +188,6 @@ class RunConfig:
             sidecar=sidecar,
             initial_spread={s: self.initial_spread[s] for s in sims},
             box_starts=tuple(s for s in self.box_starts if s in sims),
-            cached_only=tuple(s for s in self.cached_only if s in sims),
         )
 
     def episodes(self) -> list[EpisodeSpec]:

@@ -1,29 +1,42 @@
-"""Running a benchmark matrix: episodes, training and the extras in a pool of worker processes, with a
+"""Running a benchmark matrix: training, episodes and the extras in one pool of worker processes, with a
 progress bar, appending each finished episode to the record and rebuilding the report at the end.
 
-Learned policies are trained first if their checkpoint is missing (``policies.train.ensure_trained``,
-in a worker); re-running the same configuration resumes the newest unfinished run folder (episodes
-already recorded are skipped, nothing is duplicated); workers exit when the parent dies
-(:mod:`sim.bench.worker`).
+The runner keeps at most one task per worker in flight and picks the next one from a :class:`Schedule`:
+
+- learned policies without a current checkpoint are trained first, one thread each
+  (``policies.train.ensure_trained``); a plant's kinds one after another in :data:`TRAINING_ORDER`
+  (they share one demo dataset, collected by the first), the plant whose first kind comes earliest first:
+  the push task's Diffusion is the longest training, the critical path of a run from an empty cache;
+- an episode of a learned policy waits for its checkpoint and goes first once it is trained; every other
+  episode (and the extras) fills the other workers meanwhile, in the matrix's order;
+- the blend lab's episodes (:mod:`sim.bench.blend`) are tasks like the matrix's, recorded in
+  ``blend/episodes.jsonl``; ``blend.json`` is written when the last one is in.
+
+Re-running the same configuration resumes the newest unfinished run folder (episodes already recorded
+are skipped, nothing is duplicated); workers exit when the parent dies (:mod:`sim.bench.worker`).
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import datetime as dt
+import heapq
+import itertools
 import json
 import logging
 import multiprocessing
 import os
 import time
-from collections.abc import Sequence
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from tqdm.auto import tqdm
 
 from policies import LEARNED
-from sim.bench import report
+from sim.bench import blend, report
 from sim.bench.episode import run_episode
 from sim.bench.matrix import CHECKPOINT_SIM, EpisodeSpec, RunConfig, config_hash
 from sim.bench.record import (
@@ -36,25 +49,77 @@ from sim.bench.record import (
 )
 from sim.bench.worker import init_worker
 
-__all__ = ["blend_task", "pid_task", "run", "sweep_task"]
+__all__ = ["TRAINING_ORDER", "Schedule", "Task", "blend_task", "pid_task", "run", "sweep_task"]
 
 log = logging.getLogger(__name__)
 
-TRAINING_ORDER = ("mlp", "act", "diffusion")  # per sim, in one worker: they share the demo dataset
+TRAINING_ORDER = ("diffusion", "act", "mlp")
+"""Learned kinds, longest training first (push task, one thread: Diffusion ~375 s, ACT ~107 s; the MLPs
+seconds)."""
+
+TRAIN, LEARNED_EPISODE, OTHER = 0, 1, 2
+"""Ranks of :class:`Schedule` (lowest first): training, episodes of a learned policy, everything else."""
+
+Checkpoint = tuple[str, str]
+"""``(plant whose checkpoint it is, learned kind)``."""
 
 
-def _train(sim: str, kinds: Sequence[str], root: str) -> dict[str, str]:
-    """Ensure the checkpoints of ``kinds`` for ``sim`` (one demo dataset shared by all of them)."""
+@dataclass(frozen=True)
+class Task:
+    """One call in a worker: ``fn(*args)``; ``kind`` says what its result is (``train``, ``episode``,
+    ``blend`` for a blend-lab episode, ``pid``, ``sweep``), ``item`` what it is for (the checkpoint, the
+    episode)."""
+
+    kind: str
+    item: Any
+    fn: Callable[..., Any]
+    args: tuple[Any, ...]
+
+
+class Schedule:
+    """Which task goes to the pool next: the ready ones by rank (:data:`TRAIN`, :data:`LEARNED_EPISODE`,
+    :data:`OTHER`), then in the order added; a task added ``after`` a checkpoint waits until the
+    checkpoint is trained (:meth:`release`) or will not be (:meth:`drop`: its training failed)."""
+
+    def __init__(self) -> None:
+        self._ready: list[tuple[int, int, Task]] = []
+        self._waiting: dict[Checkpoint, list[tuple[int, Task]]] = defaultdict(list)
+        self._order = itertools.count()
+
+    def add(self, task: Task, rank: int, after: Checkpoint | None = None) -> None:
+        """Queue ``task`` at ``rank``, ready now or once ``after`` is released."""
+        if after is None:
+            heapq.heappush(self._ready, (rank, next(self._order), task))
+        else:
+            self._waiting[after].append((rank, task))
+
+    def release(self, checkpoint: Checkpoint) -> None:
+        """``checkpoint`` is trained: the tasks waiting for it are ready."""
+        for rank, task in self._waiting.pop(checkpoint, []):
+            self.add(task, rank)
+
+    def drop(self, checkpoint: Checkpoint) -> list[Task]:
+        """``checkpoint`` will not exist: remove and return the tasks waiting for it."""
+        return [task for _, task in self._waiting.pop(checkpoint, [])]
+
+    def pop(self) -> Task | None:
+        """The next ready task, or ``None`` if none is ready."""
+        return heapq.heappop(self._ready)[2] if self._ready else None
+
+    def waiting(self) -> int:
+        """How many tasks wait for a checkpoint."""
+        return sum(len(v) for v in self._waiting.values())
+
+
+def _train(sim: str, kind: str, root: str) -> str:
+    """Ensure the checkpoint of ``kind`` for ``sim`` (demos in ``root/<sim>-demos``, shared by its
+    kinds), torch on one thread; returns its folder."""
     import torch
 
     from policies.train import ensure_trained
 
     torch.set_num_threads(1)
-    out = {}
-    for kind in sorted(kinds, key=TRAINING_ORDER.index):
-        path = ensure_trained(sim, kind, root=root, dataset=Path(root) / f"{sim}-demos", progress=False)
-        out[kind] = str(path)
-    return out
+    return str(ensure_trained(sim, kind, root=root, dataset=Path(root) / f"{sim}-demos", progress=False))
 
 
 def pid_task(path: str) -> None:
@@ -71,12 +136,91 @@ def sweep_task(path: str) -> None:
     write_json(Path(path), sweep())
 
 
-def blend_task(path: str, jobs: int | None = 1) -> None:
-    """Write the blend lab (:func:`sim.bench.blend.blend`, its episodes in ``blend/`` beside ``path``) to
-    ``path``; ``jobs=1`` runs it in place (inside a benchmark worker), ``None`` on all cores."""
-    from sim.bench.blend import blend
+def blend_task(path: str) -> None:
+    """Write the blend lab alone (:func:`sim.bench.blend.blend` on all cores, its episodes in ``blend/``
+    beside ``path``) to ``path``."""
+    write_json(Path(path), blend.blend(Path(path).parent / "blend", jobs=None))
 
-    write_json(Path(path), blend(Path(path).parent / "blend", jobs=jobs, progress=jobs != 1))
+
+def _plan_training(
+    needed: set[Checkpoint], root: Path, train: bool
+) -> tuple[dict[str, list[str]], set[Checkpoint]]:
+    """The kinds to train per plant (the ``needed`` checkpoints without a current one in ``root``) in
+    :data:`TRAINING_ORDER`, the plant whose first kind comes earliest first; with ``train=False`` none,
+    and those missing checkpoints are returned instead (their episodes are skipped)."""
+    from policies.train import is_trained
+
+    missing = {ck for ck in needed if not is_trained(root / "-".join(ck))}
+    if not train:
+        return {}, missing
+    chains: dict[str, list[str]] = defaultdict(list)
+    for sim, kind in sorted(missing, key=lambda ck: (TRAINING_ORDER.index(ck[1]), ck[0])):
+        chains[sim].append(kind)
+    return dict(chains), set()
+
+
+def _checkpoint(e: EpisodeSpec) -> Checkpoint | None:
+    """The checkpoint an episode runs (a learned policy's: its plant's, or :data:`CHECKPOINT_SIM`'s)."""
+    return (CHECKPOINT_SIM.get(e.sim, e.sim), e.policy) if e.policy in LEARNED else None
+
+
+def _open(cfg: RunConfig, out: Path | None, resume: Path | None) -> tuple[RunConfig, Path]:
+    """The run's configuration (``resume``'s stored one) and folder, ``run.json`` written or checked
+    against the configuration's hash."""
+    if resume is not None:
+        cfg = RunConfig.from_dict(json.loads((resume / "run.json").read_text())["config"])
+    digest, material = config_hash(cfg)
+    run_dir = choose_run_dir(digest, out, resume)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    meta = run_dir / "run.json"
+    if meta.exists():
+        stored = json.loads(meta.read_text())
+        if stored["config_hash"] != digest:
+            raise SystemExit(
+                f"{run_dir} holds a run of another configuration (hash {stored['config_hash'][:8]}, this one "
+                f"{digest[:8]}): use --resume {run_dir} to continue it, or another --out"
+            )
+    else:
+        created = dt.datetime.now(dt.UTC).isoformat()
+        write_json(
+            meta, {"config": cfg.to_dict(), "config_hash": digest, "hashed": material, "created": created}
+        )
+    link_latest(run_dir)
+    return cfg, run_dir
+
+
+class _Lab:
+    """The blend lab inside a run: its episodes (the expert, the matrix's learned push policies and any
+    other cached one, the stress policy), those recorded in ``blend/``, and ``blend.json`` once all are in."""
+
+    def __init__(self, cfg: RunConfig, run_dir: Path, root: Path) -> None:
+        self.dir, self.path = run_dir / "blend", run_dir / "blend.json"
+        learned = [k for k in blend.NOMINAL[1:] if k in cfg.policies.get(blend.SIM, ())]
+        cached = [k for k in blend.cached_policies(root) if k in blend.NOMINAL[1:] and k not in learned]
+        self.episodes = (
+            [] if self.path.exists() else blend.specs([blend.NOMINAL[0], *learned, *cached, blend.STRESS])
+        )
+        repair(self.dir)
+        keys = {e.key for e in self.episodes}
+        self.records = [r for k, r in load_episodes(self.dir).items() if k in keys]
+        done = {r["key"] for r in self.records}
+        self.todo = [e for e in self.episodes if e.key not in done]
+        self.left = len(self.todo)
+
+    def add(self, record: dict[str, Any] | None) -> None:
+        """One of its episodes finished (``record``) or was dropped (``None``); the last one writes
+        ``blend.json``."""
+        if record is not None:
+            self.dir.mkdir(exist_ok=True)
+            append_record(self.dir / "episodes.jsonl", record)
+            self.records.append(record)
+        self.left -= 1
+        self.finish()
+
+    def finish(self) -> None:
+        """Write ``blend.json`` if every episode is in and it is not written yet."""
+        if self.episodes and not self.left and not self.path.exists():
+            write_json(self.path, blend.result(self.episodes, self.records))
 
 
 def run(
@@ -93,108 +237,97 @@ def run(
     """Run (or resume) the matrix of ``cfg`` and rebuild the record; returns ``(run_dir, summary)``.
 
     ``resume`` continues a run folder with the configuration stored in it. ``artifacts`` is where
-    checkpoints are cached (default ``artifacts/policies``); with ``train=False`` learned policies
-    without one are skipped. ``extras`` also runs the PID comparison, the Q/R lab and the blend lab.
+    checkpoints are cached (default ``artifacts/policies``); learned policies without a current one are
+    trained there first, or with ``train=False`` their episodes are skipped. ``extras`` also runs the
+    PID comparison, the Q/R lab and the blend lab. ``jobs`` worker processes (default: the cores).
     """
-    from policies.train import ARTIFACTS, is_trained
+    from policies.train import ARTIFACTS
 
-    if resume is not None:
-        cfg = RunConfig.from_dict(json.loads((resume / "run.json").read_text())["config"])
-    digest, material = config_hash(cfg)
-    run_dir = choose_run_dir(digest, out, resume)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    meta = run_dir / "run.json"
-    if meta.exists():
-        stored = json.loads(meta.read_text())
-        if stored["config_hash"] != digest:
-            raise SystemExit(
-                f"{run_dir} holds a run of another configuration (hash {stored['config_hash'][:8]}, this one "
-                f"{digest[:8]}): use --resume {run_dir} to continue it, or another --out"
-            )
-    else:
-        write_json(
-            meta,
-            {
-                "config": cfg.to_dict(),
-                "config_hash": digest,
-                "hashed": material,
-                "created": dt.datetime.now(dt.UTC).isoformat(),
-            },
-        )
-    link_latest(run_dir)
-
+    cfg, run_dir = _open(cfg, out, resume)
     root = Path(artifacts or ARTIFACTS)
-    jsonl = run_dir / "episodes.jsonl"
     repair(run_dir)
     done = load_episodes(run_dir)
     todo = [e for e in cfg.episodes() if e.key not in done]
-    owner = {e.sim: CHECKPOINT_SIM.get(e.sim, e.sim) for e in todo}  # whose checkpoints a sim runs
-    needed: dict[str, list[str]] = {}
-    for e in todo:
-        if e.policy in LEARNED and e.policy not in needed.get(owner[e.sim], []):
-            needed.setdefault(owner[e.sim], []).append(e.policy)
-    untrained = {s for s in needed if not train or s in cfg.cached_only}
-    missing = {(s, k) for s in untrained for k in needed[s] if not is_trained(root / f"{s}-{k}")}
-    skipped = [e.key for e in todo if (owner[e.sim], e.policy) in missing]
-    todo = [e for e in todo if (owner[e.sim], e.policy) not in missing]
-    for s, k in sorted(missing):
-        why = "--no-train" if not train else "the bench does not train it"
-        log.warning("no checkpoint %s: skipping its episodes (%s)", root / f"{s}-{k}", why)
-    log.info("%s: %d episodes done, %d to run", run_dir, len(done), len(todo))
+    lab = _Lab(cfg, run_dir, root) if extras else None
+    needed = {ck for e in todo + (lab.todo if lab else []) if (ck := _checkpoint(e))}
+    chains, missing = _plan_training(needed, root, train)
+    for ck in sorted(missing):
+        log.warning("no checkpoint %s: skipping its episodes (--no-train)", root / "-".join(ck))
+    skipped = [e.key for e in todo if _checkpoint(e) in missing]
+    log.info("%s: %d episodes done, %d to run, training %s", run_dir, len(done), len(todo), chains or "none")
+
+    schedule = Schedule()
+    pending = {(s, k) for s, kinds in chains.items() for k in kinds}
+    for s, kinds in chains.items():
+        schedule.add(Task("train", (s, kinds[0]), _train, (s, kinds[0], str(root))), TRAIN)
+    for name, fn in (("pid", pid_task), ("sweep", sweep_task)) if extras else ():
+        if not (run_dir / f"{name}.json").exists():
+            schedule.add(Task(name, None, fn, (str(run_dir / f"{name}.json"),)), OTHER)
+    runs = [("episode", e, run_dir, cfg) for e in todo]
+    runs += [("blend", e, lab.dir, None) for e in lab.todo] if lab else []
+    for kind, e, folder, run_cfg in runs:
+        ck = _checkpoint(e)
+        if ck in missing:
+            if kind == "blend":
+                lab.add(None)
+            continue
+        task = Task(kind, e, run_episode, (e, str(folder), str(root / "-".join(ck)) if ck else None, run_cfg))
+        schedule.add(task, LEARNED_EPISODE if ck else OTHER, after=ck if ck in pending else None)
+    if lab:
+        lab.finish()  # a resumed run whose lab episodes were all recorded
 
     t0 = time.perf_counter()
-    checkpoints = {(s, k): str(root / f"{s}-{k}") for s in needed for k in needed[s]}
-    ctx = multiprocessing.get_context("spawn")
+    workers = jobs or os.cpu_count() or 1
     interrupted = False
-    trainable = {s: [k for k in ks if not is_trained(root / f"{s}-{k}")] for s, ks in needed.items()}
-    trainable = {s: ks for s, ks in trainable.items() if ks and s not in untrained}
     with cf.ProcessPoolExecutor(
-        max_workers=jobs or os.cpu_count() or 1,
-        mp_context=ctx,
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
         initializer=init_worker,
         initargs=(os.getpid(),),
     ) as pool:
-        pending: dict[cf.Future, tuple[str, Any]] = {}
-
-        def submit(e: EpisodeSpec) -> None:
-            ck = checkpoints.get((owner[e.sim], e.policy))
-            fut = pool.submit(run_episode, e, str(run_dir), ck, cfg)
-            pending[fut] = ("ep", e)
-
-        def after_training(sim: str) -> list[EpisodeSpec]:
-            return [e for e in todo if owner[e.sim] == sim and e.policy in LEARNED]
-
-        for s, ks in trainable.items():
-            pending[pool.submit(_train, s, ks, str(root))] = ("train", s)
-        for name, task in (("pid", pid_task), ("sweep", sweep_task), ("blend", blend_task)) if extras else ():
-            if not (run_dir / f"{name}.json").exists():
-                pending[pool.submit(task, str(run_dir / f"{name}.json"))] = (name, None)
-        for e in todo:
-            if e.policy not in LEARNED or owner[e.sim] not in trainable:
-                submit(e)
-        bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress, smoothing=0.05)
+        running: dict[cf.Future, Task] = {}
+        total = len(todo) - len(skipped) + (lab.left if lab else 0)
+        bar = tqdm(total=total, desc="episodes", unit="ep", disable=not progress, smoothing=0.05)
         try:
-            while pending:
-                finished, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+            while True:
+                while len(running) < workers and (task := schedule.pop()) is not None:
+                    running[pool.submit(task.fn, *task.args)] = task
+                if not running:
+                    break
+                finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
                 for fut in finished:
-                    kind, item = pending.pop(fut)
-                    if kind == "ep":  # run_episode records its own errors: anything here is fatal
+                    task = running.pop(fut)
+                    if task.kind in ("episode", "blend"):  # run_episode records its own errors
                         result = fut.result()
-                        append_record(jsonl, result)
+                        if task.kind == "episode":
+                            append_record(run_dir / "episodes.jsonl", result)
+                        else:
+                            lab.add(result)
                         bar.update()
                         if result["error"]:
                             bar.write(f"evaluation error in {result['key']}: {result['error']}")
+                    elif task.kind == "train":
+                        sim, kind = task.item
+                        if fut.exception() is None:
+                            bar.write(f"trained {sim}-{kind}: {fut.result()}")
+                            schedule.release(task.item)
+                        else:
+                            log.error("training %s-%s failed: %s", sim, kind, fut.exception())
+                            dropped = schedule.drop(task.item)
+                            skipped += [t.item.key for t in dropped if t.kind == "episode"]
+                            for t in dropped:
+                                if t.kind == "blend":
+                                    lab.add(None)
+                            bar.total -= len(dropped)
+                        later = chains[sim][chains[sim].index(kind) + 1 :]
+                        if later:
+                            schedule.add(
+                                Task("train", (sim, later[0]), _train, (sim, later[0], str(root))), TRAIN
+                            )
                     elif fut.exception() is not None:
-                        log.error("%s %s failed: %s", kind, item or "", fut.exception())
-                        if kind == "train":
-                            skipped += [e.key for e in after_training(item)]
-                            bar.total -= len(after_training(item))
-                    elif kind == "train":
-                        bar.write(f"trained {item}: {', '.join(fut.result())}")
-                        for e in after_training(item):
-                            submit(e)
+                        log.error("%s failed: %s", task.kind, fut.exception())
                     else:
-                        bar.write(f"{kind} written")
+                        bar.write(f"{task.kind} written")
         except KeyboardInterrupt:
             interrupted = True
             bar.write("interrupted: finished episodes are kept; run the same command again to resume")

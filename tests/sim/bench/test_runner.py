@@ -1,6 +1,7 @@
 """The benchmark through the real runner: a tiny matrix end to end (record fields, headline metrics
-recomputed independently from the traces, sidecar agreement), resume without duplicates, and workers that
-exit when the benchmark is killed."""
+recomputed independently from the traces, sidecar agreement), a missing checkpoint trained in the pool
+while the other episodes run, resume without duplicates, and workers that exit when the benchmark is
+killed."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import psutil
 import pytest
 
 from filter import SafetyFilter
-from policies.train import train
+from policies.train import is_trained, train
 from sim.bench.matrix import RunConfig
 from sim.bench.metrics import METRICS
 from sim.bench.record import load_episodes, read_trace
@@ -104,6 +105,31 @@ def test_tiny_record_has_every_field_and_its_metrics_match_the_traces(tiny_run):
     assert "matched non-LQR episode pairs" in headline_text(summary)
     pair = summary["paired_comparison"]["cartpole/adversarial"]
     assert pair["pairs"] == 2 and pair["violation"] == {"off": 2, "on": 0, "reduction": 1.0}
+
+
+TRAINS = RunConfig(
+    sims=("cartpole",),
+    policies={"cartpole": ("mlp", "lqr", "adversarial")},
+    perturbations=("none",),
+    seeds=(0, 1),
+    steps={"cartpole": 240},
+    sidecar=(),
+)
+
+
+@pytest.mark.slow
+def test_a_missing_checkpoint_is_trained_in_the_pool_while_the_other_episodes_run(tmp_path):
+    root = tmp_path / "artifacts"  # empty: the cart-pole MLP is trained by the run, with its defaults
+    run_dir, summary = run(TRAINS, tmp_path / "run", jobs=2, artifacts=root, extras=False, progress=False)
+    assert is_trained(root / "cartpole-mlp") and (root / "cartpole-demos").is_dir()
+    assert summary["complete"] and not summary["skipped"] and len(summary["episodes"]) == 12
+    trained = (root / "cartpole-mlp" / "training.json").stat().st_mtime
+    finished = {r["key"]: (run_dir / r["trace"]).stat().st_mtime for r in summary["episodes"]}
+    learned = [r for r in summary["episodes"] if r["policy"] == "mlp"]
+    assert len(learned) == 4 and all(r["checkpoint"] == str(root / "cartpole-mlp") for r in learned)
+    assert all(finished[r["key"]] > trained for r in learned)
+    assert any(t < trained for k, t in finished.items() if "/mlp/" not in k)  # run meanwhile
+    assert summary["policies"]["cartpole-mlp"]["train_seconds"] > 0
 
 
 @pytest.mark.slow

@@ -1,0 +1,91 @@
+"""The runner's schedule: training first, episodes of a learned policy once their checkpoint is trained,
+the rest in the order added; the training plan orders the chains longest first."""
+
+from __future__ import annotations
+
+import json
+
+from sim.bench.matrix import RunConfig
+from sim.bench.runner import LEARNED_EPISODE, OTHER, TRAIN, Schedule, Task, _Lab, _plan_training
+
+
+def _task(name: str) -> Task:
+    return Task("episode", name, print, ())
+
+
+def _drain(schedule: Schedule) -> list[str]:
+    out = []
+    while (task := schedule.pop()) is not None:
+        out.append(task.item)
+    return out
+
+
+def test_ready_tasks_go_by_rank_then_in_the_order_added():
+    s = Schedule()
+    s.add(_task("lqr-1"), OTHER)
+    s.add(_task("mlp-1"), LEARNED_EPISODE)
+    s.add(_task("lqr-2"), OTHER)
+    s.add(_task("train"), TRAIN)
+    assert _drain(s) == ["train", "mlp-1", "lqr-1", "lqr-2"]
+
+
+def test_a_task_waits_for_its_checkpoint_then_goes_first_or_is_dropped():
+    s = Schedule()
+    s.add(_task("act-1"), LEARNED_EPISODE, after=("cartpole", "act"))
+    s.add(_task("dp-1"), LEARNED_EPISODE, after=("arm_push", "diffusion"))
+    s.add(_task("lqr-1"), OTHER)
+    s.add(_task("lqr-2"), OTHER)
+    assert s.pop().item == "lqr-1" and s.waiting() == 2
+    s.release(("cartpole", "act"))
+    assert s.pop().item == "act-1"  # ahead of lqr-2, added before it was ready
+    assert [t.item for t in s.drop(("arm_push", "diffusion"))] == ["dp-1"]
+    assert _drain(s) == ["lqr-2"] and s.waiting() == 0
+
+
+def test_training_plan_puts_the_longest_chain_first_and_skips_without_training(tmp_path):
+    needed = {
+        ("cartpole", "mlp"),
+        ("cartpole", "act"),
+        ("arm", "mlp"),
+        ("arm_push", "act"),
+        ("arm_push", "diffusion"),
+    }
+    chains, missing = _plan_training(needed, tmp_path, train=True)
+    assert (
+        list(chains.items())
+        == [
+            ("arm_push", ["diffusion", "act"]),
+            ("cartpole", ["act", "mlp"]),
+            ("arm", ["mlp"]),
+        ]
+        and not missing
+    )
+    done = tmp_path / "cartpole-act"
+    done.mkdir()  # a checkpoint trained with other settings than the defaults is current as it is
+    (done / "training.json").write_text(json.dumps({"sim": "cartpole", "policy": "act", "defaults": False}))
+    chains, missing = _plan_training(needed, tmp_path, train=False)
+    assert chains == {} and missing == needed - {("cartpole", "act")}
+
+
+def test_the_blend_lab_runs_the_matrix_push_policies_and_writes_its_result_when_all_are_in(tmp_path):
+    cfg = RunConfig().restrict(sims=["arm_push"], policies=["push_expert", "act"])
+    lab = _Lab(cfg, tmp_path, tmp_path / "artifacts")
+    assert list(dict.fromkeys(e.policy for e in lab.episodes)) == ["push_expert", "act", "biased"]
+    assert lab.left == len(lab.todo) == len(lab.episodes)
+    metrics = {
+        "success": 1.0,
+        "unsafe_steps": 0,
+        "intervention_rate": 0.1,
+        "certified_rate": 1.0,
+        "violation": 0,
+    }
+    for e in lab.todo:
+        if e.policy == "act":  # as if its training failed
+            lab.add(None)
+        else:
+            lab.add({"key": e.key, "policy": e.policy, "error": None, "trace": "none", **metrics})
+    result = json.loads((tmp_path / "blend.json").read_text())
+    assert {r["policy"] for r in result["rows"]} == {"push_expert", "biased"}
+    assert all(r["episodes"] == 2 for r in result["rows"]) and result["chosen"]["threshold"] == 0.5
+    resumed = _Lab(cfg, tmp_path, tmp_path / "artifacts")
+    assert resumed.episodes == [] and resumed.left == 0  # written: nothing to run again
