@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import logging
 import os
 import time
@@ -38,7 +39,7 @@ from filter.sidecar.process import SidecarProcess
 from policies import LEARNED, STRESS_POLICIES, Policy, make_policy
 from policies.plants import PLANTS
 from sim import env_class
-from sim.bench.filters import build_filter, overrides, write_config
+from sim.bench.filters import episode_filter, overrides, write_config
 from sim.bench.matrix import EpisodeSpec, RunConfig, config_file, initial_state
 from sim.bench.metrics import episode_metrics
 from sim.bench.pid import PIDPolicy
@@ -51,6 +52,12 @@ log = logging.getLogger(__name__)
 
 _POLICY_CACHE: dict[tuple[str, str], Policy] = {}
 _STATE_POLICIES = frozenset(("lqr", "pid", *STRESS_POLICIES))  # policies that act on the filter's state
+
+
+@functools.cache
+def _design(sim: str) -> Design:
+    """The plant's design from its config, loaded once per process (it is not changed by use)."""
+    return Design.load(config_file(sim))
 
 
 def _policy(spec: EpisodeSpec, design: Design, checkpoint: str | None) -> Policy:
@@ -107,8 +114,8 @@ def run_episode(
     t_wall = time.perf_counter()
     plant = PLANTS[spec.sim]
     config = config_file(spec.sim)
-    safety_filter, raw = build_filter(spec)
-    design = Design.load(config)  # the plant's own design: the trace's states, h of the true state, S
+    safety_filter, raw = episode_filter(spec)
+    design = _design(spec.sim)  # the plant's own design: the trace's states, h of the true state, S
     x0 = initial_state(spec.sim, spec.seed, design, cfg)
     n = design.n_plant
     task_success = None

@@ -11,12 +11,17 @@ before :class:`~filter.SafetyFilter` is built.
   for the predictive filter;
 - an episode's own ``overrides`` (the blend lab's ``fallback.threshold``) last.
 
+A worker builds each distinct filter once (:func:`episode_filter`) and resets it before every episode: a
+reset filter decides exactly as a new one (:meth:`filter.SafetyFilter.reset`), and building one (the
+config parsed, the planning problem set up) costs ~0.1 s, as much as a short episode.
+
 For the sidecar path the overridden YAML is written to the run folder (:func:`write_config`) and served.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import logging
 from collections.abc import Mapping
 from pathlib import Path
@@ -29,7 +34,7 @@ from filter.config import FilterConfig
 from sim.bench.matrix import EpisodeSpec, config_file
 from sim.perturbations import DEFAULTS
 
-__all__ = ["DELAY_ROBUSTNESS", "build_filter", "overrides", "raw_config", "write_config"]
+__all__ = ["DELAY_ROBUSTNESS", "build_filter", "episode_filter", "overrides", "raw_config", "write_config"]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +54,7 @@ def overrides(spec: EpisodeSpec) -> dict[str, Any]:
     return out
 
 
+@functools.cache
 def _delay_aware(sim: str) -> bool:
     """Whether the plant's filter can be made delay-aware (not a ``rigid_body`` model)."""
     return yaml.safe_load(config_file(sim).read_text())["model"].get("kind") != "rigid_body"
@@ -89,6 +95,20 @@ def build_filter(spec: EpisodeSpec) -> tuple[SafetyFilter, dict[str, Any]]:
     log.info("%s: barrier.robustness %g refused with a delay, using %g", spec.key, band, DELAY_ROBUSTNESS)
     raw = raw_config(spec.sim, {**changes, "barrier.robustness": min(band, DELAY_ROBUSTNESS)})
     return SafetyFilter(_validated(raw, spec.sim)), raw
+
+
+_BUILT: dict[tuple[str, tuple[tuple[str, Any], ...]], tuple[SafetyFilter, dict[str, Any]]] = {}
+
+
+def episode_filter(spec: EpisodeSpec) -> tuple[SafetyFilter, dict[str, Any]]:
+    """:func:`build_filter` of ``spec``, built once per process for each plant and set of
+    :func:`overrides` and reset before it is returned; the raw config is the caller's own copy."""
+    key = (spec.sim, tuple(overrides(spec).items()))
+    if key not in _BUILT:
+        _BUILT[key] = build_filter(spec)
+    safety_filter, raw = _BUILT[key]
+    safety_filter.reset()
+    return safety_filter, copy.deepcopy(raw)
 
 
 def write_config(raw: Mapping[str, Any], path: Path) -> Path:

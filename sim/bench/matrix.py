@@ -9,6 +9,7 @@ same values.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -105,6 +106,8 @@ class RunConfig:
         ("arm", "adversarial", "none", 0),
         ("arm", "lqr", "latency", 0),
         ("arm_push", "push_expert", "none", 0),
+        ("arm_push", "act", "none", 0),
+        ("arm_push", "diffusion", "none", 0),
         ("arm_push", "adversarial", "none", 0),
     )
     """(sim, policy, perturbation, seed) run a third time through the sidecar."""
@@ -297,6 +300,12 @@ def certified_start(sim: str, seed: int, safety_filter: SafetyFilter) -> np.ndar
     raise RuntimeError(f"{sim}: no certified start in {START_TRIES} draws from the state box (seed {seed})")
 
 
+@functools.cache
+def _box_start(sim: str, seed: int) -> np.ndarray:
+    """:func:`certified_start` with a fresh filter of the plant's config, drawn once per process."""
+    return certified_start(sim, seed, SafetyFilter.from_config(config_file(sim)))
+
+
 def initial_state(sim: str, seed: int, design: Design, cfg: RunConfig | None = None) -> np.ndarray:
     """The initial state of every episode of ``(sim, seed)``: ``x* + δ``, ``δ`` uniform in the run's
     spread box (generator seeded by ``[seed, crc32(sim)]``), scaled radially onto ``V = fill · c`` if
@@ -304,7 +313,7 @@ def initial_state(sim: str, seed: int, design: Design, cfg: RunConfig | None = N
     :func:`certified_start` with a fresh filter of its config instead."""
     cfg = cfg or RunConfig()
     if sim in cfg.box_starts:
-        return certified_start(sim, seed, SafetyFilter.from_config(config_file(sim)))
+        return _box_start(sim, seed).copy()
     rng = np.random.default_rng([seed, zlib.crc32(sim.encode())])
     spread = np.asarray(cfg.initial_spread[sim])
     delta = rng.uniform(-spread, spread)
