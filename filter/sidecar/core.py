@@ -52,8 +52,8 @@ from .wire import (
     encode_reply,
     read_uint,
     read_vectors,
-    reply_bytes,
     reply_stamp,
+    write_reply,
 )
 
 __all__ = ["LatencyWindow", "SidecarCore"]
@@ -136,6 +136,8 @@ class SidecarCore:
         self._x = np.empty(self.n)  # the relay's state, read from its message by _read_state
         self._u_goal = safety_filter.design.u_goal.copy()  # the kernel's command for an external reason
         self._statuses = tuple(wire.ascii_status(safety_filter.status(code)) for code in (NOT_RUN, SOLVED))
+        self._replies = tuple(bytearray(wire.reply_size(self.m, s)) for s in self._statuses)  # written by
+        # the compiled step, copied out under the lock
         _warm_up(safety_filter, self._statuses)
 
     # -- inputs --------------------------------------------------------------------------------
@@ -222,12 +224,13 @@ class SidecarCore:
             problem = self._command_problem(now)
             kernel = f.kernel_arguments
             if kernel is None:
-                why, reply = _read_state(payload, self.n, self._seq, now, self._deadline_ns, x), _NOTHING
+                why, k = _read_state(payload, self.n, self._seq, now, self._deadline_ns, x), _NO_REPLY
             else:
                 forced, u = (-1, command) if problem is None else (problem.code, self._u_goal)
                 try:
-                    why, reply = _relay_step(payload, self.n, self._seq, now, self._deadline_ns, stamp,
-                                             self._statuses, *kernel, x, u, forced, f.record)  # fmt: skip
+                    why, k = _relay_step(payload, self.n, self._seq, now, self._deadline_ns, stamp,
+                                         self._statuses, self._replies, *kernel, x, u, forced,
+                                         f.record)  # fmt: skip
                 except Exception:
                     return self._failed()
             if why <= _NOT_FRAMED:
@@ -241,7 +244,7 @@ class SidecarCore:
                 return self._reply(self.filter, stamp, x, command, problem)
             if why == _ACCEPTED:
                 return self._reply(f, stamp, x, command, problem)
-            return self._completed(f, why, reply, stamp, x, command, problem, 0, t0)
+            return self._completed(f, why, k, stamp, x, command, problem, 0, t0)
 
     def on_robot_token(self, key: str, alive: bool) -> None:
         """Relay: a robot liveliness token (``…/alive/robot/<session id>``) appeared or disappeared. The
@@ -370,20 +373,21 @@ class SidecarCore:
         t0 = time.perf_counter_ns()
         kernel = f.kernel_arguments
         if kernel is None:
-            why, reply = _UNDECIDED, _NOTHING
+            why, k = _UNDECIDED, _NO_REPLY
         else:
             forced, u = (-1, command) if reason is None else (reason.code, self._u_goal)
             try:
-                why, reply = _decide_reply(stamp, self._statuses, error, *kernel, x, u, forced, f.record)
+                why, k = _decide_reply(stamp, self._statuses, self._replies, error, *kernel, x, u, forced,
+                                       f.record)  # fmt: skip
             except Exception:
                 return self._failed()
-        return self._completed(f, why, reply, stamp, x, command, reason, error, t0)
+        return self._completed(f, why, k, stamp, x, command, reason, error, t0)
 
     def _completed(
         self,
         f: SafetyFilter,
         why: int,
-        reply: np.ndarray,
+        k: int,
         stamp: bytes,
         x: np.ndarray,
         command: np.ndarray | None,
@@ -391,17 +395,18 @@ class SidecarCore:
         error: int,
         t0: int,
     ) -> bytes | None:
-        """The reply after the compiled step: ``reply`` itself with its solve time (µs since ``t0``, ns)
-        when the kernel wrote it; else the decision completed (``why`` from the kernel) or made
+        """The reply after the compiled step: the reply buffer ``k`` the kernel wrote (≥ 0) with its
+        solve time (µs since ``t0``, ns); else the decision completed (``why`` from the kernel) or made
         (:data:`_UNDECIDED`) by ``f``, and encoded."""
         try:
             if why == _UNDECIDED:
                 f.decide(x, command, reason)
             else:
                 f.complete(why, x, command, reason)
-            if reply.size:
+            if k >= 0:
+                reply = self._replies[k]
                 _SOLVE_TIME.pack_into(reply, SOLVE_TIME_AT, (time.perf_counter_ns() - t0) / 1e3)
-                return reply.tobytes()
+                return bytes(reply)
             record = f.record
             status = f.status(int(record[R_CODE]))
             flags = FLAG_CERTIFIED if f.certified else 0
@@ -461,7 +466,7 @@ def _remember(table: OrderedDict, key, value, limit: int) -> None:
 
 # _read_state's outcomes, below decide's (filter.kernels: a mode code ≥ 0, MALFORMED, OUTSIDE)
 _ACCEPTED, _RESET, _UNDECIDED, _NOT_FRAMED, _REPLAY, _STALE = -10, -11, -12, -13, -14, -15
-_NOTHING = np.empty(0, np.uint8)  # no reply written by the compiled step
+_NO_REPLY = -1  # the compiled step wrote no reply
 
 
 @njit(cache=True)
@@ -484,32 +489,35 @@ def _read_state(buf, n, seq, now, deadline, x):
 
 
 @njit(cache=True)
-def _relay_step(buf, n, seq, now, deadline, stamp, statuses, qp, M, z_goal, G, W, E, limits, rate, params,
-                memory, counts, y, work, x, u_pi, forced, record):  # fmt: skip
+def _relay_step(buf, n, seq, now, deadline, stamp, statuses, replies, qp, M, z_goal, G, W, E, limits, rate,
+                params, memory, counts, y, work, x, u_pi, forced, record):  # fmt: skip
     """:func:`_read_state`, then for an accepted state (not an episode start) :func:`_decide_reply`:
-    ``(outcome, reply)``, the outcome being :func:`_read_state`'s or the kernel's ``why``."""
+    ``(outcome, k)``, the outcome being :func:`_read_state`'s or the kernel's ``why``."""
     outcome = _read_state(buf, n, seq, now, deadline, x)
     if outcome != _ACCEPTED:
-        return outcome, np.empty(0, np.uint8)
-    return _decide_reply(stamp, statuses, 0, qp, M, z_goal, G, W, E, limits, rate, params, memory, counts,
-                         y, work, x, u_pi, forced, record)  # fmt: skip
+        return outcome, _NO_REPLY
+    return _decide_reply(stamp, statuses, replies, 0, qp, M, z_goal, G, W, E, limits, rate, params, memory,
+                         counts, y, work, x, u_pi, forced, record)  # fmt: skip
 
 
 @njit(cache=True)
-def _decide_reply(stamp, statuses, error, qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y,
-                  work, x, u_pi, forced, record):  # fmt: skip
+def _decide_reply(stamp, statuses, replies, error, qp, M, z_goal, G, W, E, limits, rate, params, memory,
+                  counts, y, work, x, u_pi, forced, record):  # fmt: skip
     """:func:`filter.kernels.decide` and, in the same compiled call, the reply
-    (:func:`~filter.sidecar.wire.reply_bytes`, solve time 0) when the kernel decided inside S with no
-    solver failure (``statuses``: the ASCII statuses of ``NOT_RUN`` and ``SOLVED``; certified); otherwise
-    an empty array, and the caller completes the decision and encodes it. Returns ``(why, reply)``."""
+    (:func:`~filter.sidecar.wire.write_reply`, solve time 0) into ``replies[k]`` when the kernel decided
+    inside S with no solver failure (``statuses``: the ASCII statuses of ``NOT_RUN`` and ``SOLVED``, k
+    the record's code; ``replies``: a buffer of each one's size; certified); otherwise ``k`` =
+    ``_NO_REPLY``, and the caller completes the decision and encodes it. Returns ``(why, k)``: two
+    integers, because an array returned to Python costs microseconds between messages."""
     why = decide(
         qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work, x, u_pi, forced, record
     )
     code = int(record[R_CODE])
     if why < 0 or code >= len(statuses):
-        return why, np.empty(0, np.uint8)
+        return why, _NO_REPLY
     m = (record.shape[0] - RECORD_SIZE) // 2
-    return why, reply_bytes(stamp, record, m, statuses[code], 0.0, error, FLAG_CERTIFIED)
+    write_reply(replies[code], stamp, record, m, statuses[code], 0.0, error, FLAG_CERTIFIED)
+    return why, code
 
 
 def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...]) -> None:
@@ -522,6 +530,7 @@ def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...]) -> None:
     if kernel is None:
         return
     copies = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in kernel)
-    _decide_reply(bytes(32), statuses, 0, *copies, x, u, -1, f.record.copy())
-    _relay_step(state, x.size, np.zeros(2, np.uint64), 0, 1, bytes(32), statuses, *copies, x, u, -1,
+    replies = tuple(bytearray(wire.reply_size(u.size, s)) for s in statuses)
+    _decide_reply(bytes(32), statuses, replies, 0, *copies, x, u, -1, f.record.copy())
+    _relay_step(state, x.size, np.zeros(2, np.uint64), 0, 1, bytes(32), statuses, replies, *copies, x, u, -1,
                 f.record.copy())  # fmt: skip

@@ -231,15 +231,23 @@ def encode_record(
     """The reply carrying a decision record (:mod:`filter.decision`, as written by
     :meth:`filter.safety_filter.SafetyFilter.decide`), its solver ``status`` and reply ``flags``
     (:data:`FLAG_CERTIFIED`); ``stamp`` as in :func:`encode_reply`."""
-    m = (record.shape[0] - RECORD_SIZE) // 2
-    return reply_bytes(stamp, record, m, ascii_status(status), float(solve_time_us), error, flags).tobytes()
+    m, text = (record.shape[0] - RECORD_SIZE) // 2, ascii_status(status)
+    out = bytearray(reply_size(m, text))
+    write_reply(out, stamp, record, m, text, float(solve_time_us), error, flags)
+    return bytes(out)
+
+
+def reply_size(m: int, status: bytes) -> int:
+    """The size (bytes) of a reply with ``m`` inputs and the ASCII solver ``status``."""
+    return REPLY_HEADER_SIZE + 16 * m + len(status)
 
 
 @njit(cache=True)
-def reply_bytes(stamp, record, m, status, solve_time_us, error, flags):
-    """The reply of :func:`encode_record` as a uint8 array (compiled: callable from other kernels);
+def write_reply(out, stamp, record, m, status, solve_time_us, error, flags):
+    """Write the reply of :func:`encode_record` into ``out`` (a writable buffer of
+    :func:`reply_size` bytes; compiled, callable from other kernels, and allocating no array of its
+    own for the caller to receive: a returned array costs microseconds between messages);
     ``status`` ASCII bytes, ``m`` the number of inputs."""
-    out = np.zeros(REPLY_HEADER_SIZE + 16 * m + len(status), np.uint8)
     out[0], out[1] = VERSION, _KIND_REPLY
     out[2], out[3] = int(record[R_MODE]), int(record[R_REASON])
     _put(out, 4, m, 2)
@@ -258,7 +266,6 @@ def reply_bytes(stamp, record, m, status, solve_time_us, error, flags):
         _put(out, 48 + 8 * i, bits[i], 8)
     for i in range(len(status)):
         out[REPLY_HEADER_SIZE + 16 * m + i] = status[i]
-    return out
 
 
 @njit(cache=True)
