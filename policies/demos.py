@@ -17,6 +17,7 @@ through Gymnasium (``gymnasium.make("sim:…")``), never by importing ``sim``.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import json
 import logging
@@ -37,7 +38,16 @@ from .plants import PLANTS, Plant
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-__all__ = ["PLANTS", "DemoSpec", "Plant", "collect_demos", "load_frames", "make_env", "observation_layout"]
+__all__ = [
+    "PLANTS",
+    "DemoSpec",
+    "Plant",
+    "collect_demos",
+    "expert_version",
+    "load_frames",
+    "make_env",
+    "observation_layout",
+]
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +102,14 @@ def _features(sim: str, design) -> dict[str, dict]:
     }
 
 
+@functools.cache
+def expert_version(sim: str) -> int | None:
+    """The version of the law of ``sim``'s demonstrator (its ``version`` attribute, ``None`` if it has
+    none): the demos record it, so demos and checkpoints of an older law are not reused."""
+    plant = PLANTS[sim]
+    return getattr(make_expert(plant.expert, plant.config, **plant.expert_options), "version", None)
+
+
 def collect_demos(
     spec: DemoSpec,
     root: str | Path,
@@ -103,8 +121,8 @@ def collect_demos(
 
     Episode ``e`` starts from ``env.reset(seed=spec.seed + e)`` (the env draws the small initial
     deviation); noise comes from ``numpy.random.default_rng(spec.seed)``. An existing dataset at ``root``
-    with the same ``demos.json`` (the spec, the demonstrator and its options) is reused; any other content
-    at ``root`` is replaced.
+    with the same ``demos.json`` (the spec, the demonstrator, its options and, if it has one, its
+    ``version``) is reused; any other content at ``root`` is replaced.
 
     With an ``actor`` (DAgger: ``TrainSettings.dagger_rounds`` in :mod:`policies.train`) the env executes
     the actor's command plus the same DART noise, and the frames still record the expert's command at
@@ -119,6 +137,8 @@ def collect_demos(
     spec_file = root / SPEC_NAME
     plant = PLANTS[spec.sim]
     record = {**asdict(spec), "expert": plant.expert, "expert_options": plant.expert_options}
+    if (version := expert_version(spec.sim)) is not None:
+        record["expert_version"] = version
     if actor is not None:
         record["actor"] = actor.name
     elif spec_file.is_file() and json.loads(spec_file.read_text()) == json.loads(json.dumps(record)):

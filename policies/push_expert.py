@@ -22,10 +22,12 @@ The environment (``sim.envs.arm_push``) imports this layout; ``policies/`` never
 environment simulates (``kuka_iiwa/model.urdf``, inertias from the file): a desired tool acceleration
 (position and orientation, velocity-limited PD) mapped through the dynamically consistent pseudo-inverse
 of the tool Jacobian, a joint posture in its null space, and ``τ = M(q) q̈ + C(q, q̇) q̇ + g(q)``. It is a
-function of the observation alone (no hidden phase), so a learner can imitate it: each step it picks
-a phase from the geometry — go above the pre-push point behind the cube (on the line cube → target),
-descend to push height, push along the line while steering the contact point against lateral error,
-and, once the cube is at the target, lift and return to the config's goal posture ``q*`` in joint space.
+continuous function of the observation alone (no hidden phase, no switch), so a learner can imitate it:
+smoothstep weights of the geometry blend flying to the pre-push point behind the cube (on the line
+cube → target) and descending there, pushing along the line while steering the contact point against
+lateral error, and, once the cube is at the target, lifting and returning to the config's goal posture
+``q*`` in joint space. (A first version switched between these phases; a learner averaging its labels
+across a switch stalled there.)
 """
 
 from __future__ import annotations
@@ -160,19 +162,39 @@ class ArmModel:
 
 
 class Phase(enum.StrEnum):
-    """What the expert does this step."""
+    """The dominant part of the expert's law this step (the law blends them continuously)."""
 
     APPROACH = "approach"  # fly at the safe height to the pre-push point behind the cube
     DESCEND = "descend"  # lower the tool to push height at the pre-push point
     PUSH = "push"  # push the cube along the line to the target
-    LIFT = "lift"  # raise the tool straight up (done, or misaligned while low)
+    LIFT = "lift"  # raise the tool straight up (done, or low outside the push corridor)
     HOME = "home"  # joint-space return to the goal posture q*
+
+
+def _ramp(x: float, start: float, end: float) -> float:
+    """Smoothstep from 0 at ``x = start`` to 1 at ``x = end`` (either order), C¹, clamped outside."""
+    t = min(1.0, max(0.0, (x - start) / (end - start)))
+    return t * t * (3.0 - 2.0 * t)
 
 
 class PushExpert:
     """Scripted push expert: ``act(observation) -> torques`` (N·m, 7, float64, inside the config's input
     limits); the observation is :data:`OBS_NAMES` (see the module docstring). Deterministic and stateless
-    between steps: ``reset`` has nothing to draw. ``phase`` is the phase of the last ``act``.
+    between steps: ``reset`` has nothing to draw. ``phase`` is the dominant part of the last ``act``.
+
+    The command is a continuous function of the observation (a learner imitating it sees no jump in the
+    demonstrated torque between nearby states): the parts of the law below are blended with smoothstep
+    weights of the geometry, never switched.
+
+    - *Fly*: toward the pre-push point behind the cube at ``safe_height``, descending to ``push_height``
+      within ``descend_radius`` of it; the horizontal part is scaled down to 0 as the tool sinks from
+      ``clear_height`` to the cube's top plus 5 mm (so a tool low beside or on the cube rises first).
+    - *Push*: along the line to the target while steering the contact point; its weight is the product of
+      the tool being in the push corridor (behind the contact point, within the lateral tolerance) and at
+      push height.
+    - *Lift* once the cube is within ``done_distance`` of the target (the threshold grows by
+      ``done_margin`` as the tool rises, so a lift that started completes), then *home*: joint-space
+      return to ``q*``, blended in near ``safe_height``.
 
     Parameters
     ----------
@@ -182,17 +204,23 @@ class PushExpert:
     push_speed
         Tool speed along the push line, m/s (slowed linearly within ``slow_distance`` of the target).
     travel_speed
-        Largest tool speed while flying and lifting, m/s.
+        Largest tool speed while flying and lifting, m/s (horizontal and vertical each).
     joint_speed
         Largest joint rate on the way home, rad/s.
     push_height, safe_height
         Tool point heights above the table while pushing and while flying, m.
+    clear_height
+        Below this tool point height (m) the horizontal flight slows (to 0 at the cube's top plus 5 mm).
+    descend_radius
+        Horizontal distance from the pre-push point (m) within which the flight descends.
     contact_distance
         Tool point to cube centre (horizontal) at contact, m: half the cube plus link 7's radius there.
     standoff
         Extra distance behind the contact point where the descent happens, m.
     done_distance
         The push stops once the cube centre is this close to the target, m (success needs 0.02 m).
+    done_margin
+        How much farther the cube may be (m) for the push to count as done once the tool is high.
     slow_distance
         Within this distance of the target (m) the push slows down, stops steering and tolerates up to
         twice ``lateral_tolerance``.
@@ -200,11 +228,13 @@ class PushExpert:
         Steering: the contact point is offset sideways from the cube centre by ``steer_gain`` (m/rad) times
         the angle from the pushed face's normal to the line to the target, at most ``max_offset`` (m).
     lateral_tolerance
-        Largest sideways error of the tool from its contact point while pushing (m); beyond it the tool
-        lifts and approaches again.
+        Largest sideways error of the tool from its contact point while pushing (m): the push's weight
+        falls from 1 at half of it to 0 at it, and the flight (back to the pre-push point) takes over.
     """
 
     name = "push_expert"
+    version = 2
+    """The law's version: demonstrations record it, so those of an older law are recorded afresh."""
 
     def __init__(
         self,
@@ -214,10 +244,13 @@ class PushExpert:
         travel_speed: float = 0.25,
         joint_speed: float = 0.6,
         push_height: float = 0.016,
-        safe_height: float = 0.09,
+        safe_height: float = 0.1,
+        clear_height: float = 0.08,
+        descend_radius: float = 0.03,
         contact_distance: float = 0.07,
         standoff: float = 0.04,
         done_distance: float = 0.015,
+        done_margin: float = 0.004,
         slow_distance: float = 0.05,
         steer_gain: float = 0.05,
         max_offset: float = 0.015,
@@ -226,9 +259,10 @@ class PushExpert:
         self.design = load_design(config)
         self.q_goal = np.asarray(self.design.x_goal[:7], float)
         self.push_speed, self.travel_speed, self.joint_speed = push_speed, travel_speed, joint_speed
-        self.push_height, self.safe_height = push_height, safe_height
+        self.push_height, self.safe_height, self.clear_height = push_height, safe_height, clear_height
+        self.descend_radius = descend_radius
         self.contact_distance, self.standoff = contact_distance, standoff
-        self.done_distance, self.slow_distance = done_distance, slow_distance
+        self.done_distance, self.done_margin, self.slow_distance = done_distance, done_margin, slow_distance
         self.steer_gain, self.max_offset, self.lateral_tolerance = steer_gain, max_offset, lateral_tolerance
         self.arm = ArmModel()
         _, self.rotation_goal = self.arm.tool_pose(self.q_goal)
@@ -246,11 +280,12 @@ class PushExpert:
         obs = np.asarray(observation, dtype=np.float64)
         q, qd = obs[OBS_Q], obs[OBS_QD]
         M, bias, J, tool, rotation = self.arm.dynamics(q, qd)
-        self.phase, v_des = self._plan(obs, tool)
-        if self.phase is Phase.HOME:
+        v_des, home = self._plan(obs, tool)
+        qdd = np.zeros(7)
+        if home > 0.0:
             qd_des = _clip_norm(self.kp_joint * (self.q_goal - q), self.joint_speed)
-            qdd = self.kd_joint * (qd_des - qd)
-        else:
+            qdd += home * self.kd_joint * (qd_des - qd)
+        if home < 1.0:
             twist = J @ qd
             w_des = _clip_norm(self.kp_rot * pin.log3(self.rotation_goal @ rotation.T), 1.0)
             a_task = np.r_[self.kd * (v_des - twist[:3]), self.kd_rot * (w_des - twist[3:])]
@@ -258,21 +293,27 @@ class PushExpert:
             lam = np.linalg.inv(J @ Minv @ J.T)
             J_bar = Minv @ J.T @ lam  # dynamically consistent pseudo-inverse
             posture = self.kp_null * (self.q_goal - q) - self.kd_null * qd
-            qdd = J_bar @ a_task + (np.eye(7) - J_bar @ J) @ posture
+            qdd += (1.0 - home) * (J_bar @ a_task + (np.eye(7) - J_bar @ J) @ posture)
         tau = M @ qdd + bias
         return np.clip(tau, self.design.u_min, self.design.u_max)
 
-    def _plan(self, obs: np.ndarray, tool: np.ndarray) -> tuple[Phase, np.ndarray]:
-        """The phase and the desired tool velocity (m/s, base frame) for this observation."""
+    def _plan(self, obs: np.ndarray, tool: np.ndarray) -> tuple[np.ndarray, float]:
+        """The desired tool velocity (m/s, base frame) and the weight of the joint-space return home, in
+        [0, 1], for this observation; sets ``phase``."""
         cube, target = obs[OBS_CUBE_POSITION][:2], obs[OBS_TARGET]
         to_target = target - cube
         distance = float(np.linalg.norm(to_target))
         height = float(tool[2])
-        low = height < self.safe_height - 0.01
-        if distance < self.done_distance:
-            if low:
-                return Phase.LIFT, self._fly(tool, np.r_[tool[:2], self.safe_height])
-            return Phase.HOME, np.zeros(3)
+        lift = np.r_[0.0, 0.0, self._climb(self.safe_height - height)]
+        # Done: lift, then home near the safe height. A rising tool raises the threshold (a lift that
+        # started completes even if the cube settles between the thresholds).
+        high = _ramp(height, self.push_height + 0.005, self.push_height + 0.03)
+        threshold = self.done_distance + self.done_margin * high
+        done = _ramp(distance, threshold + 0.003, threshold)
+        home = done * _ramp(height, self.safe_height - 0.02, self.safe_height - 0.005)
+        if done == 1.0:
+            self.phase = Phase.HOME if home > 0.5 else Phase.LIFT
+            return lift, home
         d = to_target / distance
         n = np.array([-d[1], d[0]])  # left of the push line
         rel = tool[:2] - cube
@@ -285,23 +326,40 @@ class PushExpert:
         near = 1.0 - min(1.0, distance / self.slow_distance)
         offset = float(np.clip(-self.steer_gain * turn, -self.max_offset, self.max_offset)) * (1.0 - near)
         tolerance = self.lateral_tolerance * (1.0 + near)
-        aligned = abs(lateral - offset) < tolerance and along < -(self.contact_distance - 0.02)
+        behind = -(self.contact_distance - 0.02)  # the tool is behind the cube's pushed face below this
+        corridor = _ramp(abs(lateral - offset), tolerance, 0.5 * tolerance) * _ramp(
+            along, behind + 0.01, behind - 0.01
+        )
+        push_weight = corridor * _ramp(height, self.push_height + 0.02, self.push_height + 0.005)
+        # Fly to the pre-push point (descending near it); horizontally only when clear of the cube's top
+        # or inside the push corridor.
         pre = cube + offset * n - (self.contact_distance + self.standoff) * d
-        if not low:
-            if np.linalg.norm(tool[:2] - pre) > 0.01:
-                return Phase.APPROACH, self._fly(tool, np.r_[pre, self.safe_height])
-            return Phase.DESCEND, self._fly(tool, np.r_[pre, self.push_height])
-        if not aligned:
-            return Phase.LIFT, self._fly(tool, np.r_[tool[:2], self.safe_height])
-        if height > self.push_height + 0.01:
-            return Phase.DESCEND, self._fly(tool, np.r_[pre, self.push_height])
+        r = float(np.linalg.norm(pre - tool[:2]))
+        fly_height = self.push_height + (self.safe_height - self.push_height) * _ramp(
+            r, 0.2 * self.descend_radius, self.descend_radius
+        )
+        cube_top = float(obs[OBS_CUBE_POSITION][2]) * 2.0
+        clear = max(corridor, _ramp(height, cube_top + 0.005, self.clear_height))
+        fly = np.r_[
+            clear * _clip_norm(self.kp * (pre - tool[:2]), self.travel_speed),
+            self._climb(fly_height - height),
+        ]
         speed = self.push_speed * min(1.0, distance / self.slow_distance)
-        v_lateral = self.kp * (offset - lateral) * n
-        v_z = self.kp * (self.push_height - height)
-        return Phase.PUSH, np.r_[speed * d + v_lateral, v_z]
+        push = np.r_[speed * d + self.kp * (offset - lateral) * n, self.kp * (self.push_height - height)]
+        v = (1.0 - push_weight) * fly + push_weight * push
+        if push_weight > 0.5:
+            self.phase = Phase.PUSH
+        elif clear < 0.5:
+            self.phase = Phase.LIFT
+        else:
+            self.phase = Phase.DESCEND if fly_height < self.safe_height - 0.01 else Phase.APPROACH
+        if done > 0.5:
+            self.phase = Phase.LIFT
+        return (1.0 - done) * v + done * lift, home
 
-    def _fly(self, tool: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        return _clip_norm(self.kp * (goal - tool), self.travel_speed)
+    def _climb(self, dz: float) -> float:
+        """Vertical tool velocity (m/s) closing a height error ``dz`` (m), at most ``travel_speed``."""
+        return float(np.clip(self.kp * dz, -self.travel_speed, self.travel_speed))
 
 
 def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:

@@ -41,7 +41,7 @@ import torch
 
 from .base import Policy
 from .dagger import DAGGER_SEED, aggregate, dagger, dagger_spec
-from .demos import PLANTS, DemoSpec, collect_demos, load_frames
+from .demos import PLANTS, DemoSpec, collect_demos, expert_version, load_frames
 from .recipes import POLICY_KINDS, TrainSettings, default_settings
 from .trainers import lerobot_trainer, mlp_trainer, optimize
 
@@ -133,6 +133,7 @@ def train(
         "config": PLANTS[sim].config,
         "settings": settings_record(sim, s),
         "defaults": settings_record(sim, s) == settings_record(sim, default_settings(sim, policy)),
+        "expert_version": expert_version(sim),
         "dataset": str(ds.root),
         "frames": len(frames["state"]),
         "parameters": n_params,
@@ -194,13 +195,22 @@ def _recorded_settings(info: dict[str, Any]) -> dict[str, Any]:
     return {**json.loads(json.dumps(asdict(TrainSettings()))), **info["settings"]}
 
 
+def _trained_as(info: dict[str, Any], settings: TrainSettings) -> bool:
+    """Whether the checkpoint of ``training.json`` ``info`` was trained with ``settings`` on the demos of
+    today's expert (:func:`policies.demos.expert_version`; none recorded reads as ``None``)."""
+    sim = info["sim"]
+    same_settings = _recorded_settings(info) == settings_record(sim, settings)
+    return same_settings and info.get("expert_version") == expert_version(sim)
+
+
 def is_trained(directory: str | Path) -> bool:
     """Whether ``directory`` holds a finished, current checkpoint.
 
     Finished: ``training.json`` is written last. Current: a checkpoint trained with the defaults of its
     sim and policy (``training.json``'s ``defaults``; checkpoints from before that record count as
-    defaults) must still match today's :func:`default_settings`, so a changed recipe retrains the cached
-    checkpoints instead of reusing them. A checkpoint trained with other settings is current as it is.
+    defaults) must still match today's :func:`default_settings` and expert version, so a changed recipe
+    or expert law retrains the cached checkpoints instead of reusing them. A checkpoint trained with
+    other settings is current as it is.
     """
     path = Path(directory) / "training.json"
     if not path.is_file():
@@ -208,24 +218,25 @@ def is_trained(directory: str | Path) -> bool:
     info = json.loads(path.read_text())
     if not info.get("defaults", True):
         return True
-    return _recorded_settings(info) == settings_record(
-        info["sim"], default_settings(info["sim"], info["policy"])
-    )
+    return _trained_as(info, default_settings(info["sim"], info["policy"]))
 
 
 def ensure_trained(sim: str, policy: str, root: str | Path = ARTIFACTS, **overrides: Any) -> Path:
     """The cached checkpoint ``root/<sim>-<policy>``, (re)trained unless it is finished and was trained
     with the requested settings (the defaults, with the ``overrides`` that are :class:`TrainSettings`
-    fields; the others go to :func:`train`)."""
+    fields; the others go to :func:`train`) on the demos of today's expert."""
     out = Path(root) / f"{sim}-{policy}"
     fields = {f.name for f in dataclasses.fields(TrainSettings)}
     wanted = replace(default_settings(sim, policy), **{k: v for k, v in overrides.items() if k in fields})
     path = out / "training.json"
     if path.is_file():
-        if _recorded_settings(json.loads(path.read_text())) == settings_record(sim, wanted):
+        if _trained_as(json.loads(path.read_text()), wanted):
             return out
         log.warning(
-            "the checkpoint in %s was trained with other settings: retraining %s for %s", out, policy, sim
+            "the checkpoint in %s was trained with other settings or expert: retraining %s for %s",
+            out,
+            policy,
+            sim,
         )
     else:
         log.info("no checkpoint in %s: training %s for %s", out, policy, sim)

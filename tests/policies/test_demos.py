@@ -10,6 +10,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from policies.base import LQRPolicy
 from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames, make_env
+from policies.push_expert import PushExpert
 
 
 @pytest.mark.slow
@@ -61,3 +62,18 @@ def test_demos_are_seeded_dart_expert_episodes(sim, tmp_path):
     mtime = (tmp_path / "a" / "meta" / "info.json").stat().st_mtime_ns
     collect_demos(spec, tmp_path / "a", progress=False)
     assert (tmp_path / "a" / "meta" / "info.json").stat().st_mtime_ns == mtime
+
+
+def test_demos_of_an_older_expert_law_are_recorded_afresh(tmp_path):
+    spec = DemoSpec(sim="arm_push", episodes=1, steps=3, sigma=PLANTS["arm_push"].sigma, seed=0)
+    collect_demos(spec, tmp_path, progress=False)
+    spec_file, info = tmp_path / "demos.json", tmp_path / "meta" / "info.json"
+    record = json.loads(spec_file.read_text())
+    assert record["expert_version"] == PushExpert.version
+    mtime = info.stat().st_mtime_ns
+    collect_demos(spec, tmp_path, progress=False)  # the same law: reused
+    assert info.stat().st_mtime_ns == mtime
+    spec_file.write_text(json.dumps({**record, "expert_version": PushExpert.version - 1}))
+    collect_demos(spec, tmp_path, progress=False)  # an older law's demos: recorded again
+    assert info.stat().st_mtime_ns != mtime
+    assert json.loads(spec_file.read_text())["expert_version"] == PushExpert.version

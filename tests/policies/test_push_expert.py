@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 
 from policies import POLICY_NAMES, make_policy
-from policies.push_expert import OBS_NAMES, OBS_SIZE, OBS_UNITS, Phase, PushExpert
+from policies.push_expert import (
+    OBS_CUBE_POSITION,
+    OBS_NAMES,
+    OBS_SIZE,
+    OBS_TARGET,
+    OBS_UNITS,
+    Phase,
+    PushExpert,
+)
 from sim.envs.arm import TORQUE_LIMITS
 from sim.envs.arm_push import ArmPushEnv
 from tests.conftest import CONFIGS
@@ -60,3 +68,44 @@ def test_zero_torque_is_not_a_success(env):
         if terminated or truncated:
             break
     assert info["success"] is False and info["unsafe_steps"] > 0
+
+
+def _first_observation(env, expert, seed, phase):
+    """The first observation of a seeded expert episode at which the expert is in ``phase``."""
+    obs, _ = env.reset(seed=seed)
+    expert.reset(seed=seed)
+    for _ in range(2400):
+        u = expert.act(obs)
+        if expert.phase is phase:
+            return obs
+        obs, *_ = env.step(u)
+    raise AssertionError(f"no {phase} in episode {seed}")
+
+
+@pytest.mark.parametrize(
+    ("phase", "axis", "span"),
+    [
+        (Phase.PUSH, "lateral", 0.05),  # out of the push corridor sideways: push -> lift and fly back
+        (Phase.DESCEND, "along", 0.06),  # the pre-push point passes under the flying tool: descend
+    ],
+)
+def test_expert_command_is_continuous_across_its_phases(env, phase, axis, span):
+    """Sliding the cube and target (the arm's state fixed) through the geometry where the law changes
+    its dominant part: the torque changes gradually, no step is a jump across the phase change."""
+    expert = PushExpert(CONFIG)
+    obs = _first_observation(env, expert, seed=2, phase=phase)
+    to_target = obs[OBS_TARGET] - obs[OBS_CUBE_POSITION][:2]
+    d = to_target / np.linalg.norm(to_target)
+    direction = np.array([-d[1], d[0]]) if axis == "lateral" else d
+    torques, phases = [], []
+    for s in np.linspace(-span, span, 401):
+        moved = obs.copy()
+        moved[OBS_CUBE_POSITION][:2] += s * direction  # a view: moves the cube in `moved`
+        moved[OBS_TARGET] += s * direction
+        torques.append(expert.act(moved))
+        phases.append(expert.phase)
+    torques = np.array(torques)
+    assert len(set(phases)) >= 2  # the sweep crosses a change of phase
+    steps = np.linalg.norm(np.diff(torques, axis=0), axis=1)
+    spread = np.linalg.norm(np.ptp(torques, axis=0))
+    assert spread > 5.0 and steps.max() < 0.05 * spread, (steps.max(), spread)

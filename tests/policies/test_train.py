@@ -15,6 +15,7 @@ from policies import load_policy, make_policy
 from policies.base import LQRPolicy
 from policies.demos import PLANTS, load_frames
 from policies.mlp import MLP, MLPPolicy
+from policies.push_expert import PushExpert
 from policies.train import (
     default_settings,
     ensure_trained,
@@ -173,3 +174,22 @@ def test_optimize_draws_frames_in_proportion_to_their_weights():
     drawn.clear()
     optimize(model, loss_fn, 30, s, steps=2, desc="uniform", progress=False)
     assert np.mean(torch.cat(drawn).numpy() < 10) == pytest.approx(1 / 3, abs=0.04)
+
+
+def test_a_checkpoint_of_an_older_expert_law_is_stale(tmp_path):
+    """The push expert's law has a version: a default checkpoint trained on an older law's demos (or
+    recorded before checkpoints stored it) is retrained, one of today's is current."""
+    out = tmp_path / "arm_push-mlp"
+    out.mkdir()
+    info = {
+        "sim": "arm_push",
+        "policy": "mlp",
+        "defaults": True,
+        "settings": settings_record("arm_push", default_settings("arm_push", "mlp")),
+        "expert_version": PushExpert.version,
+    }
+    (out / "training.json").write_text(json.dumps(info))
+    assert is_trained(out)
+    for stale in ({**info, "expert_version": PushExpert.version - 1}, {k: info[k] for k in list(info)[:4]}):
+        (out / "training.json").write_text(json.dumps(stale))
+        assert not is_trained(out)
