@@ -32,9 +32,11 @@ import math
 import numpy as np
 import scipy.sparse as sp
 
+from .osqp_api import INFINITY
+
 __all__ = ["CondensedLP", "PlanningQP", "move_blocks"]
 
-_INF = 1e30  # OSQP's infinity
+_INF = INFINITY
 
 
 def move_blocks(horizon: int, hold: int) -> list[int]:

@@ -9,7 +9,7 @@ import yaml
 
 from filter import FilterConfig, Mode, Reason, SafetyFilter
 from filter.invariance import box_sample, campaign, command, random_plant
-from filter.predictive import line_search, lqr_rollout, verify, violation
+from filter.plans import line_search, lqr_rollout, verify, violation
 from tests.conftest import CONFIGS
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -157,7 +157,7 @@ def test_deviation_outside_S_applies_the_backup_plan():
 
 
 def tracking_law(p, e, backup, nominal):
-    """The backup tracked from ``e``, computed independently of :func:`filter.predictive.track`:
+    """The backup tracked from ``e``, computed independently of :func:`filter.plans.track`:
     ``ũ_j = clip(plan_j − K(x̃_j − x̂_{j+1}))`` (the shifted plan's nominal), and its rollout."""
     plan, xs = np.empty_like(backup), np.empty((len(backup) + 1, len(e)))
     xs[0] = e

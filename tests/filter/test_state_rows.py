@@ -17,7 +17,7 @@ from filter.config import ConfigError
 from filter.dynamics import load_arm
 from filter.invariance import COMMANDS, box_sample, command
 from filter.planning import CondensedLP
-from filter.predictive import line_search, verify
+from filter.plans import line_search, verify
 from tests.conftest import CONFIGS
 
 POINT = CONFIGS / "point3d.yaml"
