@@ -109,9 +109,9 @@ def run_episode(
     spec: EpisodeSpec, run_dir: str | Path, checkpoint: str | None = None, cfg: RunConfig | None = None
 ) -> dict[str, Any]:
     """Run one episode, write its trace to ``run_dir/traces`` (atomically) and return its record: the
-    spec, the initial state, the error (if it raised), wall time and
+    spec, the initial state, the error (if it raised), wall and CPU time (s) and
     :func:`~sim.bench.metrics.episode_metrics`. ``cfg`` is the run's matrix (its initial spreads)."""
-    t_wall = time.perf_counter()
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
     plant = PLANTS[spec.sim]
     config = config_file(spec.sim)
     safety_filter, raw = episode_filter(spec)
@@ -215,6 +215,7 @@ def run_episode(
         "initial_state": x0.tolist(),
         "error": error,
         "wall_s": time.perf_counter() - t_wall,
+        "cpu_s": time.process_time() - t_cpu,  # the worker's own (a sidecar's process not included)
         "load_average": os.getloadavg()[0],  # 1-min load at the end: latency tails depend on it
         **metrics,
     }

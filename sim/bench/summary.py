@@ -303,6 +303,7 @@ def summarize(
         "paired_comparison": reduction,
         "sidecar_agreement": _agreement(run_dir, episodes),
         "episode_wall_sum_s": sum(r["wall_s"] for r in records),
+        "episode_cpu_sum_s": sum(r["cpu_s"] for r in records if "cpu_s" in r),  # records before it: none
         "load_average_median": float(np.median(loads))
         if (loads := [r["load_average"] for r in records if "load_average" in r])
         else None,

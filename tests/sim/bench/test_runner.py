@@ -68,8 +68,9 @@ def test_tiny_record_has_every_field_and_its_metrics_match_the_traces(tiny_run):
         "cartpole": ("track", "pole_fell"),
         "arm": ("joint_position", "joint_velocity", "table_contact"),
     }
+    assert summary["episode_cpu_sum_s"] == pytest.approx(sum(r["cpu_s"] for r in summary["episodes"]))
     for rec in summary["episodes"]:
-        assert METRICS.keys() <= rec.keys()
+        assert METRICS.keys() <= rec.keys() and 0 < rec["cpu_s"]
         assert rec["error"] is None, (rec["key"], rec["error"])
         tr = read_trace(run_dir / rec["trace"])
         d = designs[rec["sim"]]
