@@ -118,7 +118,16 @@ def _policy_info(cfg: RunConfig, episodes: dict[str, dict]) -> dict[str, Any]:
             t = json.loads((Path(ck) / "training.json").read_text())
             out[name] = {
                 k: t.get(k)
-                for k in ("settings", "frames", "parameters", "demo_seconds", "train_seconds", "final_loss")
+                for k in (
+                    "settings",
+                    "frames",
+                    "parameters",
+                    "demo_seconds",
+                    "demo_cpu_seconds",
+                    "train_seconds",
+                    "train_cpu_seconds",
+                    "final_loss",
+                )
             } | {"path": ck}
     return out
 
