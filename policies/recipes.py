@@ -54,6 +54,10 @@ class TrainSettings:
         Diffusion: DDIM denoising steps per plan.
     obs_steps
         Diffusion: observations per plan (``n_obs_steps``: the current one and those before it).
+    sample_clip
+        Diffusion: the sampler clips every denoising step to ±``sample_clip`` standard deviations of the
+        demos' actions (``clip_sample_range``), and the training labels are clipped to the same range
+        (a label the sampler cannot reach would only inflate the loss).
     unet_dims
         Diffusion: U-Net channels per level (``down_dims``; the horizon must be a multiple of
         ``2 ** len(unet_dims)``).
@@ -86,6 +90,7 @@ class TrainSettings:
     prediction_type: str = "epsilon"
     inference_steps: int = 10
     obs_steps: int = 2
+    sample_clip: float = 5.0
     unet_dims: tuple[int, ...] = (64, 128)
     dagger_rounds: int = 0
     dagger_episodes: int = 10
@@ -230,7 +235,7 @@ def lerobot_config(
             # would be clipped at ±1 std). MIN_MAX fits [-1, 1] but the push's rare transients stretch the
             # range to ~10 std (joint 1: ±27 N·m, std 2.5 N·m): MEAN_STD, clipped at 5 std, resolves more.
             normalization_mapping=nm,
-            clip_sample_range=5.0,
+            clip_sample_range=s.sample_clip,
             **common,
         )
     raise ValueError(f"unknown LeRobot policy {policy!r}")

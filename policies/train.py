@@ -266,6 +266,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--prediction-type", choices=("epsilon", "sample"), help="Diffusion: denoiser target")
     p.add_argument("--inference-steps", type=int, help="Diffusion: DDIM denoising steps per plan")
     p.add_argument("--obs-steps", type=int, help="Diffusion: observations per plan (n_obs_steps)")
+    p.add_argument(
+        "--sample-clip", type=float, help="Diffusion: sampler and label clip, action standard deviations"
+    )
     p.add_argument("--unet-dims", type=int, nargs="+", help="Diffusion: U-Net channels per level (down_dims)")
     p.add_argument("--dagger-rounds", type=int, help="DAgger rounds after behaviour cloning (default 0)")
     p.add_argument("--dagger-episodes", type=int, help="learner rollouts per DAgger round")
@@ -300,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
         "prediction_type",
         "inference_steps",
         "obs_steps",
+        "sample_clip",
         "unet_dims",
         "rollout_weight",
     )

@@ -112,6 +112,9 @@ def lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Trai
         stats[OBS_ENV_STATE] = _stats(env)
     if s.gravity_residual:
         stats[ACTION] = _stats(targets(frames))
+    # Diffusion's sampler clips its actions to ±sample_clip std: labels beyond are clipped to that range.
+    mean, std = (np.asarray(stats[ACTION][k], dtype=np.float64) for k in ("mean", "std"))
+    reach = s.sample_clip * std if policy_kind == "diffusion" else np.inf
     cfg = lerobot_config(policy_kind, inputs, {ACTION: feats[ACTION]}, s)
     model = get_policy_class(cfg.type)(cfg)
     pre, post = make_pre_post_processors(cfg, dataset_stats=_floored(stats))
@@ -124,7 +127,9 @@ def lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Trai
 
     def set_frames(frames: dict[str, np.ndarray]) -> None:
         data["states"] = torch.as_tensor(frames["state"], dtype=torch.float32)
-        data["actions"] = torch.as_tensor(targets(frames), dtype=torch.float32)
+        data["actions"] = torch.as_tensor(
+            np.clip(targets(frames), mean - reach, mean + reach), dtype=torch.float32
+        )
         data["windows"] = _Windows(frames["episode"])
 
     def loss_fn(idx: torch.Tensor) -> torch.Tensor:

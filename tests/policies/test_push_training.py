@@ -20,6 +20,7 @@ from policies.push_expert import OBS_NAMES, OBS_SIZE, OBS_UNITS, ArmModel, PushE
 from policies.push_features import GravityCompensationStep, PushTaskFeaturesStep, task_features
 from policies.rollout import evaluate
 from policies.train import default_settings, probe, train
+from policies.trainers import lerobot_trainer
 from tests.conftest import CONFIGS, ROOT
 
 CONFIG = CONFIGS / "arm_push.yaml"
@@ -214,3 +215,19 @@ class _Limp:
 
     def act(self, observation):
         return np.zeros(7)
+
+
+def test_diffusion_labels_beyond_the_samplers_reach_are_clipped_to_it(demos):
+    """Diffusion's sampler clips its actions to ±sample_clip std of the demos': a DAgger label far beyond
+    (here 10 kN·m) is trained as the reachable bound, so it cannot swamp the loss of the other frames."""
+    s = default_settings("arm_push", "diffusion")
+    frames = load_frames(demos)
+    torch.manual_seed(0)
+    trainer = lerobot_trainer("diffusion", demos, frames, s)
+    idx = torch.arange(16)
+    torch.manual_seed(1)
+    near = float(trainer.loss(idx))
+    trainer.set_frames({**frames, "action": frames["action"] + 1e4})
+    torch.manual_seed(1)
+    far = float(trainer.loss(idx))
+    assert near < far < (s.sample_clip + 3.0) ** 2  # unclipped: ~(1e4 / std)² ≥ 1e6
