@@ -192,8 +192,8 @@ class PushExpert:
     - *Push*: along the line to the target while steering the contact point; its weight is the product of
       the tool being in the push corridor (behind the contact point, within the lateral tolerance) and at
       push height.
-    - *Lift* once the cube is within ``done_distance`` of the target (the threshold grows by
-      ``done_margin`` as the tool rises, so a lift that started completes), then *home*: joint-space
+    - *Lift* once the cube is within ``done_distance`` of the target (the threshold grows to
+      ``done_high`` as the tool rises, so a lift that started completes), then *home*: joint-space
       return to ``q*``, blended in near ``safe_height``.
 
     Parameters
@@ -219,8 +219,11 @@ class PushExpert:
         Extra distance behind the contact point where the descent happens, m.
     done_distance
         The push stops once the cube centre is this close to the target, m (success needs 0.02 m).
-    done_margin
-        How much farther the cube may be (m) for the push to count as done once the tool is high.
+    done_high
+        The push counts as done with the cube this close to the target (m) once the tool is high: a
+        learner that lifts a little early is taught to go home. Keep it above ``done_distance``: a
+        threshold that does not grow with the tool's height can leave it hovering half-lifted (measured
+        with 0.015 for both: the tool stayed low with the cube at 1.6 cm, never returning home).
     slow_distance
         Within this distance of the target (m) the push slows down, stops steering and tolerates up to
         twice ``lateral_tolerance``.
@@ -233,7 +236,7 @@ class PushExpert:
     """
 
     name = "push_expert"
-    version = 2
+    version = 3
     """The law's version: demonstrations record it, so those of an older law are recorded afresh."""
 
     def __init__(
@@ -243,18 +246,18 @@ class PushExpert:
         push_speed: float = 0.1,
         travel_speed: float = 0.25,
         joint_speed: float = 0.6,
-        push_height: float = 0.016,
+        push_height: float = 0.025,
         safe_height: float = 0.1,
         clear_height: float = 0.08,
         descend_radius: float = 0.03,
         contact_distance: float = 0.07,
         standoff: float = 0.04,
-        done_distance: float = 0.015,
-        done_margin: float = 0.004,
+        done_distance: float = 0.005,
+        done_high: float = 0.015,
         slow_distance: float = 0.05,
         steer_gain: float = 0.05,
         max_offset: float = 0.015,
-        lateral_tolerance: float = 0.02,
+        lateral_tolerance: float = 0.03,
     ) -> None:
         self.design = load_design(config)
         self.q_goal = np.asarray(self.design.x_goal[:7], float)
@@ -262,7 +265,7 @@ class PushExpert:
         self.push_height, self.safe_height, self.clear_height = push_height, safe_height, clear_height
         self.descend_radius = descend_radius
         self.contact_distance, self.standoff = contact_distance, standoff
-        self.done_distance, self.done_margin, self.slow_distance = done_distance, done_margin, slow_distance
+        self.done_distance, self.done_high, self.slow_distance = done_distance, done_high, slow_distance
         self.steer_gain, self.max_offset, self.lateral_tolerance = steer_gain, max_offset, lateral_tolerance
         self.arm = ArmModel()
         _, self.rotation_goal = self.arm.tool_pose(self.q_goal)
@@ -308,7 +311,7 @@ class PushExpert:
         # Done: lift, then home near the safe height. A rising tool raises the threshold (a lift that
         # started completes even if the cube settles between the thresholds).
         high = _ramp(height, self.push_height + 0.005, self.push_height + 0.03)
-        threshold = self.done_distance + self.done_margin * high
+        threshold = max(self.done_distance, self.done_high * high)
         done = _ramp(distance, threshold + 0.003, threshold)
         home = done * _ramp(height, self.safe_height - 0.02, self.safe_height - 0.005)
         if done == 1.0:

@@ -131,9 +131,14 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # same error, so 3. Behaviour cloning alone still stalls low over the cube (0/10): each DAgger round
     # teaches the lift out of those states, 3 rounds of 10 rollouts 13/20 (channels 128, batch 64: 11/20).
     # It saturates there: 5 rounds of 8 rollouts 12/20; 8000 steps, 2 rounds with rollout frames drawn 3x
-    # and a plan every period 13/20; the denoiser predicting the noise 10/20. What fails is systematic:
-    # the tool still descends early and stalls on the cube's top where the expert lifts (its phase switch
-    # is discontinuous in the state), or the push ends 2-6 cm short of the target.
+    # and a plan every period 13/20; the denoiser predicting the noise 10/20. What failed was systematic:
+    # the tool descended early and stalled on the cube's top where the first expert switched to lifting,
+    # or the push ended 2-6 cm short. With the continuous expert (v2) 11/20: the descent overshot onto the
+    # table, and DAgger's relabelled rollouts held labels up to 233 std beyond the sampler's ±5 std that
+    # swamped the loss; labels clipped to that reach (sample_clip) 13/20 (both at ±20 std 7/20), every
+    # failure at the push's end or after (the tool dipping onto the table, joint limits on the way home).
+    # Expert v3 (pushing at 2.5 cm, a lifted tool counting 1.5 cm as done): 14/20, five of the six
+    # failures lift with the cube 2.0-2.9 cm from the target, one exceeds a joint rate on the way home.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
