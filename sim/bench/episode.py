@@ -39,7 +39,7 @@ from filter.sidecar.process import SidecarProcess
 from policies import LEARNED, STRESS_POLICIES, Policy, make_policy
 from policies.plants import PLANTS
 from sim import env_class
-from sim.bench.filters import episode_filter, overrides, write_config
+from sim.bench.filters import build_filter, overrides, write_config
 from sim.bench.matrix import EpisodeSpec, RunConfig, config_file, initial_state
 from sim.bench.metrics import episode_metrics
 from sim.bench.pid import PIDPolicy
@@ -114,7 +114,7 @@ def run_episode(
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     plant = PLANTS[spec.sim]
     config = config_file(spec.sim)
-    safety_filter, raw = episode_filter(spec)
+    safety_filter, raw = build_filter(spec)
     design = _design(spec.sim)  # the plant's own design: the trace's states, h of the true state, S
     x0 = initial_state(spec.sim, spec.seed, design, cfg)
     n = design.n_plant

@@ -11,9 +11,9 @@ before :class:`~filter.SafetyFilter` is built.
   for the predictive filter;
 - an episode's own ``overrides`` (the blend lab's ``fallback.threshold``) last.
 
-A worker builds each distinct filter once (:func:`episode_filter`) and resets it before every episode: a
-reset filter decides exactly as a new one (:meth:`filter.SafetyFilter.reset`), and building one (the
-config parsed, the planning problem set up) costs ~0.1 s, as much as a short episode.
+Every episode builds its filter afresh: a reused one, even reset (:meth:`filter.SafetyFilter.reset`), did
+not decide bit for bit as a new one (the delay-aware arm filtering LQR under latency: 12 of 600 commands
+identical, the others within 2.1e-6 N·m), and the sidecar comparison needs the in-process decisions exact.
 
 For the sidecar path the overridden YAML is written to the run folder (:func:`write_config`) and served.
 """
@@ -34,7 +34,7 @@ from filter.config import FilterConfig
 from sim.bench.matrix import EpisodeSpec, config_file
 from sim.perturbations import DEFAULTS
 
-__all__ = ["DELAY_ROBUSTNESS", "build_filter", "episode_filter", "overrides", "raw_config", "write_config"]
+__all__ = ["DELAY_ROBUSTNESS", "build_filter", "overrides", "raw_config", "write_config"]
 
 log = logging.getLogger(__name__)
 
@@ -95,20 +95,6 @@ def build_filter(spec: EpisodeSpec) -> tuple[SafetyFilter, dict[str, Any]]:
     log.info("%s: barrier.robustness %g refused with a delay, using %g", spec.key, band, DELAY_ROBUSTNESS)
     raw = raw_config(spec.sim, {**changes, "barrier.robustness": min(band, DELAY_ROBUSTNESS)})
     return SafetyFilter(_validated(raw, spec.sim)), raw
-
-
-_BUILT: dict[tuple[str, tuple[tuple[str, Any], ...]], tuple[SafetyFilter, dict[str, Any]]] = {}
-
-
-def episode_filter(spec: EpisodeSpec) -> tuple[SafetyFilter, dict[str, Any]]:
-    """:func:`build_filter` of ``spec``, built once per process for each plant and set of
-    :func:`overrides` and reset before it is returned; the raw config is the caller's own copy."""
-    key = (spec.sim, tuple(overrides(spec).items()))
-    if key not in _BUILT:
-        _BUILT[key] = build_filter(spec)
-    safety_filter, raw = _BUILT[key]
-    safety_filter.reset()
-    return safety_filter, copy.deepcopy(raw)
 
 
 def write_config(raw: Mapping[str, Any], path: Path) -> Path:

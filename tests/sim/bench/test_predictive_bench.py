@@ -81,17 +81,3 @@ def test_blend_on_a_two_point_grid_chooses_from_the_runs_values(tmp_path):
 def extras_text_of(out, result):
     write_json(out / "blend.json", result)
     return extras_text(out, {"blend": "plots/blend.png"})
-
-
-def test_a_worker_reuses_its_filters_and_decides_as_with_new_ones(tmp_path):
-    # planning far outside S (delay-aware arm, unfiltered noisy policy), then another filter, then again
-    far = EpisodeSpec("arm", "noisy", "off", "latency", 1, 60)
-    other = EpisodeSpec("cartpole_tight", "lqr", "on", "push", 0, 60)
-    first, _, again = (
-        read_trace(tmp_path / str(i) / run_episode(s, tmp_path / str(i))["trace"])
-        for i, s in enumerate((far, other, far))
-    )
-    timing = {"wall_ns", "solve_time_us", "latency_us"}
-    assert (first["solver_iterations"] > 0).any()  # the planning QP ran
-    for name in first.keys() - timing:
-        np.testing.assert_array_equal(first[name], again[name], err_msg=name)
