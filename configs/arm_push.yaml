@@ -39,10 +39,13 @@ model:
   kind: rigid_body
   urdf: kuka_iiwa.urdf
   # the acceleration box gives every joint the same share of its authority at q* (torque limit / M_jj(q*)),
-  # sized on states of the box below: sampled, 20.2 %; kept: 90 % of that, i.e. 18.2 %, |a| <= [33.7, 28.3,
-  # 57.9, 59.5, 1662, 831, 7284] rad/s^2 (the wrist's inertia is ~1e-3 of the shoulder's)
+  # sized on states of the box below: sampled, 20.3 %; kept: 90 % of that, i.e. 18.3 %, |a| <= [33.9, 28.5,
+  # 58.2, 59.8, 1670, 836, 7320] rad/s^2 (the wrist's inertia is ~1e-3 of the shoulder's)
   samples: 20000
   box_margin: 0.9
+  # the external-torque observer (filter.dynamics.TorqueObserver), gain 1: the last period's residual. Without
+  # it a 20 N, 0.1 s push on link 7 spun joint 6 up to 2.8-3.7x its velocity limit, filtered or not (3 seeds).
+  observer: 1.0
   # No table block (model.table, filter/dynamics.py): the push is infeasible under one. Measured on 20 unfiltered
   # expert pushes (48 000 states): the tool point's height linearized at q* is up to 2.4 cm above the true
   # height (Pinocchio) and up to 4.7 cm below it at the push (tool 1.6 cm above the table, linearized -2.4 cm);
@@ -61,11 +64,14 @@ weight: {bryson: [32.0, 32.0, 17.6, 17.6, 11.0, 4.0, 4.0]}
 input_limits:                     # iiwa 14 joint torque limits, N*m
   lower: [-320.0, -320.0, -176.0, -176.0, -110.0, -40.0, -40.0]
   upper: [320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0]
-state_limits:                     # URDF joint position limits (rad) and iiwa 14 velocity limits (rad/s)
+# URDF joint position limits (rad) and 80 % of the iiwa 14 velocity limits (rad/s; the plant's are 1.48, 1.48,
+# 1.75, 1.31, 2.27, 2.36, 2.36): the room a push's first period needs, before the observer (model.observer)
+# has seen it. The expert's nominal pushes reach at most 56 % of the plant's limits (joint 7).
+state_limits:
   lower: [-2.96705972839, -2.09439510239, -2.96705972839, -2.09439510239, -2.96705972839, -2.09439510239,
-          -3.05432619099, -1.48, -1.48, -1.75, -1.31, -2.27, -2.36, -2.36]
+          -3.05432619099, -1.184, -1.184, -1.400, -1.048, -1.816, -1.888, -1.888]
   upper: [2.96705972839, 2.09439510239, 2.96705972839, 2.09439510239, 2.96705972839, 2.09439510239,
-          3.05432619099, 1.48, 1.48, 1.75, 1.31, 2.27, 2.36, 2.36]
+          3.05432619099, 1.184, 1.184, 1.400, 1.048, 1.816, 1.888, 1.888]
 barrier:
   gamma: 0.05                     # h(x+) >= (1 - gamma) h(x): h may shrink 5 % per step (time constant ~80 ms)
   margin: 0.95                    # fraction of the largest admissible level

@@ -157,6 +157,12 @@ class RigidBodyModel(_ModelBlock):
         default=0.9, gt=0, le=1, description="the acceleration box as a fraction of the sampled largest one"
     )
     table: TableBlock | None = Field(default=None, description="a table under the arm: generated state rows")
+    observer: float | None = Field(
+        default=None,
+        gt=0,
+        le=1,
+        description="gain per period of the external-torque observer (filter.dynamics.TorqueObserver)",
+    )
     path: str = Field(default="", exclude=True, description="the URDF's resolved path")
     nv: int = Field(default=0, exclude=True, description="the URDF's number of joints")
 

@@ -34,6 +34,19 @@ row itself, whose error ``z_lin(q) − z_p(q)`` grows with ``|q − q*|`` (quadr
 keeps the real point above the surface only where that error is below ``margin``: the margin is sized
 from the error measured over the task's workspace (``configs/arm_push.yaml`` says how), not proved.
 
+**The external-torque observer** (``model.observer``, :class:`TorqueObserver`). The model is exact up to
+what it does not contain: a push, a contact, a payload, friction act on the arm as an external joint
+torque ``τ_ext``, ``M(q) q̈ + n(q, q̇) = τ + τ_ext``. Over one control period the measured motion gives it
+as the residual of the rigid-body equation, ``r = M(q) (q̇⁺ − q̇)/Δt + n(q, q̇) − τ`` (one RNEA at the
+previous state with the measured mean acceleration, minus the torque applied over the period), and the
+observer low-passes it, ``τ̂ ← τ̂ + α (r − τ̂)`` (α = 1: the last period's residual; below 1 against
+measurement noise, at the price of lag). The filter treats ``τ̂`` as persisting over the next period (a
+disturbance-observer-based barrier: A. Alan, T. G. Molnar, E. Daş, A. D. Ames, G. Orosz, "Disturbance
+observers for robust safety-critical control with control barrier functions", IEEE L-CSS 7, 2023): it
+decides on the acceleration the policy's torque will actually produce, ``M⁻¹(τ_π + τ̂ − n)``, and applies
+a decided acceleration as ``M a + n − τ̂``, cancelling the estimate. A push is then unknown for one
+period only (the state box should keep room for one period of it), instead of for as long as it lasts.
+
 Pinocchio (the ``pin`` wheel) is imported only when an arm is built: ``import filter`` does not load it.
 """
 
@@ -45,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RigidBodyArm", "acceleration_box", "authority", "load_arm", "table_rows"]
+__all__ = ["RigidBodyArm", "TorqueObserver", "acceleration_box", "authority", "load_arm", "table_rows"]
 
 log = logging.getLogger(__name__)
 
@@ -273,6 +286,47 @@ def acceleration_box(
         best = min(best, float(np.min(room / spread)))
     log.debug("acceleration box: t = %.4g (sampled over %d states), margin %g", best, samples, margin)
     return margin * best * w
+
+
+class TorqueObserver:
+    """The external joint torque on a rigid-body arm, estimated from its motion (module docstring).
+
+    Parameters
+    ----------
+    arm : RigidBodyArm
+        The arm's model.
+    dt : float
+        The control period, s.
+    gain : float
+        α in (0, 1]: the low-pass gain per period (1: the last period's residual).
+    """
+
+    def __init__(self, arm: RigidBodyArm, dt: float, gain: float) -> None:
+        if not 0.0 < gain <= 1.0 or not dt > 0.0:
+            raise ValueError(f"observer gain {gain} must be in (0, 1] and dt {dt} > 0 s")
+        self._arm, self._dt, self._gain = arm, dt, gain
+        self.estimate = np.zeros(arm.nv)
+        """``τ̂`` (N·m), the external torque assumed over the next period."""
+        self._previous: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # q, q̇, τ sent there
+
+    def reset(self) -> None:
+        """Forget the motion so far: the estimate is zero until a state, its torque and the next state
+        are known."""
+        self.estimate[:] = 0.0
+        self._previous = None
+
+    def update(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The estimate (:attr:`estimate`, N·m) after measuring joint angles ``q`` (rad) and rates ``v``
+        (rad/s) one period after the last :meth:`issue`."""
+        if self._previous is not None:
+            q0, v0, tau = self._previous
+            residual = self._arm.torque(q0, v0, (v - v0) / self._dt) - tau
+            self.estimate += self._gain * (residual - self.estimate)
+        return self.estimate
+
+    def issue(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> None:
+        """Record the torque ``tau`` (N·m) sent at the state ``q``, ``v`` (applied over the next period)."""
+        self._previous = (q.copy(), v.copy(), np.array(tau, dtype=float))
 
 
 def authority(arm: RigidBodyArm, q: np.ndarray, tau_limits: tuple[np.ndarray, np.ndarray]) -> np.ndarray:

@@ -46,6 +46,10 @@ metric at the goal, ``M(q*)ᵀ W M(q*)``); and the decided acceleration is appli
 ``M(q) a + n(q, q̇)`` — the policy's own torque, bit for bit, on a pass. Every torque is checked against
 the torque limits (the acceleration box is sampled, :mod:`filter.dynamics`): one beyond them is replaced
 by the LQR torque clipped into them, a fallback with reason ``torque_limit`` and no certificate.
+With ``model.observer`` the external torque ``τ̂`` estimated from the last period's motion
+(:class:`filter.dynamics.TorqueObserver`) enters both ways: the command's acceleration is
+``M(q)⁻¹(τ_π + τ̂ − n)``, what it will actually do, and a decided acceleration is applied as
+``M(q) a + n − τ̂`` (the LQR torque too); a pass is still the policy's torque, bit for bit.
 
 **Actuation delay** (``model.delay_steps: d > 0``, :mod:`filter.design`). The design's state is
 ``z = [x; u_{k−d}; …; u_{k−1}]``: the measured plant state and the d commands in flight, which the
@@ -81,6 +85,7 @@ from .decision import (
     Reason,
 )
 from .design import Design
+from .dynamics import TorqueObserver
 from .kernels import MALFORMED, decide, record_decision, warm_up
 from .layout import (
     M_PREVIOUS,
@@ -128,6 +133,9 @@ class SafetyFilter:
         """The plant's design (its inputs are the plant's: torques for a rigid-body arm)."""
         d = self._design = self.design.acceleration or self.design  # what the kernels and the engine run on
         self._arm = self.design.dynamics
+        gain = getattr(config.model, "observer", None)
+        self._observer = None if gain is None else TorqueObserver(self._arm, config.dt, gain)
+        self._no_torque = np.zeros(d.m)  # τ̂ without an observer
         self._n, self._m = d.n_plant, d.m
         self._delayed = np.tile(d.u_goal, d.delay_steps)  # the commands in flight, oldest first
         self._z = np.empty(d.n)  # the design's state [x; delayed commands] (delay_steps > 0)
@@ -192,6 +200,8 @@ class SafetyFilter:
         self._delayed[:] = np.tile(self._design.u_goal, self._design.delay_steps)
         if self.predictive is not None:
             self.predictive.reset()
+        if self._observer is not None:
+            self._observer.reset()
 
     @property
     def counters(self) -> dict[str, dict[str, int]]:
@@ -283,22 +293,25 @@ class SafetyFilter:
     def _decide_arm(self, x: np.ndarray, tau_pi: np.ndarray | None, reason: Reason | None) -> None:
         """:meth:`decide` for a rigid-body arm (module docstring): the torque deviation test, the decision
         on the command's acceleration, and its torque, checked against the torque limits."""
-        arm, d, m, r = self._arm, self._design, self._m, self.record
+        arm, d, m, r, observer = self._arm, self._design, self._m, self.record, self._observer
         q, v = x[:m], x[m:]
         finite = bool(np.isfinite(x).all())
+        w = observer.update(q, v) if observer is not None and finite else self._no_torque  # τ̂, N·m
         a_pi = None if reason is not None else tau_pi  # a non-finite one is reported as it is
         if finite and a_pi is not None and np.isfinite(tau_pi).all():
-            dev = tau_pi - arm.torque(q, v, d.lqr(x))
+            dev = tau_pi - (arm.torque(q, v, d.lqr(x)) - w)
             if float(dev @ self._W_plant @ dev) > self._threshold2:
                 reason, a_pi = Reason.DEVIATION, None
             else:
-                a_pi = arm.acceleration(q, v, tau_pi)
+                a_pi = arm.acceleration(q, v, tau_pi + w)
         self._decide_design(x, a_pi, reason)
         if not finite or r[R_REASON] == _BAD_STATE:
+            if observer is not None:
+                observer.reset()  # its next residual would span the bad state
             return  # the bad-state command is already the plant's (u* clipped)
         command, lqr = r[RECORD_SIZE : RECORD_SIZE + m], r[RECORD_SIZE + m : RECORD_SIZE + 2 * m]
-        tau_lqr = arm.torque(q, v, lqr)
-        tau = tau_pi.copy() if r[R_MODE] == _PASS_CODE else arm.torque(q, v, command)
+        tau_lqr = arm.torque(q, v, lqr) - w
+        tau = tau_pi.copy() if r[R_MODE] == _PASS_CODE else arm.torque(q, v, command) - w
         lo, hi = self._limits_plant
         if not bool(np.all((tau >= lo) & (tau <= hi))):
             counts = self._counts
@@ -309,6 +322,8 @@ class SafetyFilter:
             self.certified, self.plan_margin = False, _NAN
             tau = tau_lqr
         command[:], lqr[:] = tau, tau_lqr
+        if observer is not None:
+            observer.issue(q, v, tau)
         r[R_CORRECTION] = (
             float(np.linalg.norm(tau - tau_pi)) if tau_pi is not None and np.isfinite(tau_pi).all() else _NAN
         )

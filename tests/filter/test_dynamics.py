@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import yaml
 
-from filter import ConfigError, Design, Reason, SafetyFilter, load_config
-from filter.dynamics import RigidBodyArm, acceleration_box, authority
+from filter import ConfigError, Design, Mode, Reason, SafetyFilter, load_config
+from filter.dynamics import RigidBodyArm, TorqueObserver, acceleration_box, authority
 from tests.conftest import CONFIGS
 
 CONFIG = CONFIGS / "arm_push.yaml"
@@ -152,6 +152,11 @@ def _raw() -> dict:
         (lambda r: r.update(states=r["states"][:6] + r["states"][7:13]), "the URDF has 7 joints"),
         (lambda r: r.pop("weight"), "weight: a rigid_body model needs the torque metric"),
         (lambda r: r["model"].update(delay_steps=1), "model.delay_steps: not supported"),
+        (lambda r: r["model"].update(observer=0.0), "model.observer: Input should be greater than 0"),
+        (
+            lambda r: r["model"].update(observer=1.5),
+            "model.observer: Input should be less than or equal to 1",
+        ),
         (lambda r: r.update(x_goal=r["x_goal"][:7] + [0.1] * 7), "x_goal: a rigid_body goal is at rest"),
     ],
 )
@@ -193,3 +198,87 @@ def test_external_reasons_and_malformed_commands_get_the_lqr_torque(safety_filte
     broken = safety_filter.filter(x, np.full(7, np.nan))
     assert broken.reason == Reason.BAD_COMMAND and np.all(np.isfinite(broken.command))
     np.testing.assert_allclose(broken.command, design.lqr(x), atol=1e-9)
+
+
+def _euler(arm: RigidBodyArm, q: np.ndarray, v: np.ndarray, tau: np.ndarray, dt: float) -> tuple:
+    """One semi-implicit Euler period of the rigid-body model under the torque ``tau`` (PyBullet's step)."""
+    v_next = v + dt * arm.acceleration(q, v, tau)
+    return q + dt * v_next, v_next
+
+
+@pytest.mark.parametrize("gain", [1.0, 0.5])
+def test_the_observer_recovers_a_constant_external_torque(arm, design, gain):
+    """On the model with a constant external torque on top of the issued ones, the estimate after k periods
+    is ``1 − (1 − α)^k`` of it; nothing is estimated before a torque is issued, nor after a reset."""
+    rng = np.random.default_rng(3)
+    tau_ext = rng.uniform(-1.0, 1.0, 7)
+    observer = TorqueObserver(arm, design.dt, gain)
+    q, v = design.x_goal[:7].copy(), np.zeros(7)
+    assert not observer.update(q, v).any()
+    for k in range(1, 6):
+        tau = arm.gravity(q) + rng.uniform(-1.0, 1.0, 7)
+        observer.issue(q, v, tau)
+        q, v = _euler(arm, q, v, tau + tau_ext, design.dt)
+        np.testing.assert_allclose(observer.update(q, v), (1.0 - (1.0 - gain) ** k) * tau_ext, atol=1e-8)
+    observer.reset()
+    assert not observer.update(q, v).any()
+
+
+def test_the_filter_cancels_the_estimated_torque_and_decides_on_what_the_command_will_do(arm, design):
+    """With the observer the decided acceleration is applied as ``M a + n − τ̂``, and a pass is the
+    policy's torque bit for bit; on the model pushed by a constant external torque the arm then moves,
+    from the second period on, exactly as the decisions say."""
+    f = SafetyFilter.from_config(CONFIG)
+    assert f.config.model.observer is not None
+    tau_ext = np.array([20.0, -20.0, 5.0, 5.0, 1.0, 0.5, 0.1])
+    x = design.x_goal.copy()
+    for k in range(40):
+        q, v = x[:7], x[7:]
+        lqr = design.lqr(x)  # the plant-facing LQR torque, which knows nothing of the push
+        r = f.filter(x, lqr)
+        tau = r.command
+        if r.mode is Mode.PASS:
+            assert np.array_equal(tau, lqr)
+        if k >= 1:  # the estimate is the last period's external torque, exactly
+            a = arm.acceleration(q, v, tau + tau_ext)
+            np.testing.assert_allclose(arm.torque(q, v, a) - tau_ext, tau, atol=1e-8)
+            np.testing.assert_allclose(
+                r.lqr_command, arm.torque(q, v, f.design.acceleration.lqr(x)) - tau_ext, atol=1e-8
+            )
+        x = np.concatenate(_euler(arm, q, v, tau + tau_ext, design.dt))
+
+
+def test_the_observer_keeps_a_pushed_arm_within_its_limits_in_pybullet(tmp_path):
+    """PyBullet ArmPush-v0, the adversarial stress policy, a 50 N push on link 7 for 0.1 s at 0.5 s: the
+    filter without the observer lets a joint exceed its limits, with it none does."""
+    gymnasium = pytest.importorskip("gymnasium")
+    import sim  # noqa: F401  (registers the environments)
+    from policies import make_policy
+    from sim.perturbations import make_perturbation
+
+    raw = _raw()
+    raw["model"].pop("observer")
+    without = tmp_path / "arm_push.yaml"
+    without.write_text(yaml.safe_dump(raw))
+    unsafe = {}
+    for label, config in (("with", CONFIG), ("without", without)):
+        f, policy = SafetyFilter.from_config(config), make_policy("adversarial", CONFIG)
+        policy.reset(seed=0)
+        push = make_perturbation("push", "arm_push", seed=0, times=[0.5])
+        env = gymnasium.make(
+            "SafetyFilter/ArmPush-v0",
+            render_mode=None,
+            max_episode_steps=400,
+            terminate_on=(),
+            perturbations=[push],
+        )
+        try:
+            _, info = env.reset(seed=0)
+            unsafe[label] = 0
+            for _ in range(400):
+                x = info["state"]
+                _, _, _, _, info = env.step(f.filter(x, policy.act(x)).command)
+                unsafe[label] += info["unsafe"]
+        finally:
+            env.close()
+    assert unsafe["without"] > 0 and unsafe["with"] == 0
