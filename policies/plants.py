@@ -101,9 +101,9 @@ PLANTS: dict[str, Plant] = {
         eval_env={},
         settle_tolerance=0.05,  # unused: the env reports info["success"] (cube within 2 cm, no unsafe step)
         expert="push_expert",
-        # Demonstrations push the cube 5 mm from the target (the expert's default stops at 15 mm) and
-        # correct a sideways error of up to 3 cm while pushing instead of lifting off at 2 cm, a branch a
-        # learner drifting sideways never sees (20/20 pushes either way, seeds 1000-1019).
+        # Demonstrations push the cube 5 mm from the target and correct a sideways error of up to 3 cm while
+        # pushing instead of lifting off at 2 cm, a branch a learner drifting sideways never sees (the
+        # expert's own defaults since v3; 40/40 pushes, seeds 1000-1039).
         expert_options={"done_distance": 0.005, "lateral_tolerance": 0.03},
         observation="policies.push_expert",
     ),
