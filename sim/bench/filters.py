@@ -6,7 +6,10 @@ before :class:`~filter.SafetyFilter` is built.
   needs ``barrier.robustness < min(γ, σ)``, and the delay shrinks σ (the arm with 2 steps: σ = 3.1e-4);
   if the design refuses the config's band it is lowered to :data:`DELAY_ROBUSTNESS`;
   a rigid-body arm's filter (``model: {kind: rigid_body}``) cannot be delay-aware (a torque in flight
-  acts at a state not yet known) and runs unchanged under latency;
+  acts at a state not yet known); what it is told of the latency is that its external-torque observer
+  (``model.observer``) does not hold: the observer takes the torque it issued as the one applied, so under
+  a delay the commands in flight enter its estimate, and its compensation fed back on them (9 of 14
+  filtered push-task episodes under latency violated a joint limit, 0 without it);
 - the ``on_onestep`` filter setting is the one-step filter (``barrier.horizon: 0``), the comparison
   for the predictive filter;
 - an episode's own ``overrides`` (the blend lab's ``fallback.threshold``) last.
@@ -46,8 +49,11 @@ arm's rounding bound, below its σ = 3.1e-4 with a 2-step delay)."""
 def overrides(spec: EpisodeSpec) -> dict[str, Any]:
     """The dotted config keys the episode changes (module docstring), in the order applied."""
     out: dict[str, Any] = {}
-    if "latency" in spec.perturbation.split("+") and _delay_aware(spec.sim):
-        out["model.delay_steps"] = int(DEFAULTS[spec.sim]["latency"]["steps"])
+    if "latency" in spec.perturbation.split("+"):
+        if _delay_aware(spec.sim):
+            out["model.delay_steps"] = int(DEFAULTS[spec.sim]["latency"]["steps"])
+        elif _observed(spec.sim):
+            out["model.observer"] = None
     if spec.filter == "on_onestep":
         out["barrier.horizon"] = 0
     out.update(dict(spec.overrides))
@@ -55,9 +61,19 @@ def overrides(spec: EpisodeSpec) -> dict[str, Any]:
 
 
 @functools.cache
+def _model(sim: str) -> dict[str, Any]:
+    """The ``model`` block of the plant's config."""
+    return yaml.safe_load(config_file(sim).read_text())["model"]
+
+
 def _delay_aware(sim: str) -> bool:
     """Whether the plant's filter can be made delay-aware (not a ``rigid_body`` model)."""
-    return yaml.safe_load(config_file(sim).read_text())["model"].get("kind") != "rigid_body"
+    return _model(sim).get("kind") != "rigid_body"
+
+
+def _observed(sim: str) -> bool:
+    """Whether the plant's filter runs an external-torque observer (``model.observer``)."""
+    return _model(sim).get("observer") is not None
 
 
 def raw_config(sim: str, changes: Mapping[str, Any]) -> dict[str, Any]:
