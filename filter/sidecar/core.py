@@ -138,7 +138,7 @@ class SidecarCore:
         self._statuses = tuple(wire.ascii_status(safety_filter.status(code)) for code in (NOT_RUN, SOLVED))
         self._replies = tuple(bytearray(wire.reply_size(self.m, s)) for s in self._statuses)  # written by
         # the compiled step, copied out under the lock
-        _warm_up(safety_filter, self._statuses)
+        _warm_up(safety_filter, self._statuses, self._replies)
 
     # -- inputs --------------------------------------------------------------------------------
     def on_request(self, payload: bytes) -> tuple[bool, bytes]:
@@ -520,9 +520,10 @@ def _decide_reply(stamp, statuses, replies, error, qp, M, z_goal, G, W, E, limit
     return why, code
 
 
-def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...]) -> None:
+def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...], replies: tuple[bytearray, ...]) -> None:
     """Compile (or load) the relay's kernels for ``f``'s argument types, on copies of its arrays: the
-    decisions at the goal leave ``f`` untouched."""
+    decisions at the goal leave ``f`` untouched (``replies``, the core's reply buffers, are scratch that
+    every reply overwrites)."""
     x, u = f.design.x_goal.astype(float), f.design.u_goal.astype(float)
     state = wire.encode_state(1, 0, x)
     _read_state(state, x.size, np.zeros(2, np.uint64), 0, 1, x.copy())
@@ -530,7 +531,6 @@ def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...]) -> None:
     if kernel is None:
         return
     copies = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in kernel)
-    replies = tuple(bytearray(wire.reply_size(u.size, s)) for s in statuses)
     _decide_reply(bytes(32), statuses, replies, 0, *copies, x, u, -1, f.record.copy())
     _relay_step(state, x.size, np.zeros(2, np.uint64), 0, 1, bytes(32), statuses, replies, *copies, x, u, -1,
                 f.record.copy())  # fmt: skip
