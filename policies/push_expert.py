@@ -193,8 +193,8 @@ class PushExpert:
       the tool being in the push corridor (behind the contact point, within the lateral tolerance) and at
       push height.
     - *Lift* once the cube is within ``done_distance`` of the target (the threshold grows to
-      ``done_high`` as the tool rises, so a lift that started completes), then *home*: joint-space
-      return to ``q*``, blended in near ``safe_height``.
+      ``done_high`` and ``done_home`` as the tool rises, so a lift that started completes), then
+      *home*: joint-space return to ``q*``, blended in near ``safe_height``.
 
     Parameters
     ----------
@@ -219,11 +219,14 @@ class PushExpert:
         Extra distance behind the contact point where the descent happens, m.
     done_distance
         The push stops once the cube centre is this close to the target, m (success needs 0.02 m).
-    done_high
-        The push counts as done with the cube this close to the target (m) once the tool is high: a
-        learner that lifts a little early is taught to go home. Keep it above ``done_distance``: a
-        threshold that does not grow with the tool's height can leave it hovering half-lifted (measured
-        with 0.015 for both: the tool stayed low with the cube at 1.6 cm, never returning home).
+    done_high, done_home
+        The push counts as done with the cube this close to the target (m) once the tool is 3 cm above
+        ``push_height``, and growing on to ``done_home`` as it rises from ``safe_height`` to its height
+        at ``q*``: a lift that started completes, and a tool high above a cube short of ``done_high``
+        goes back to push (a learner that lifts early is taught to push on). Keep ``done_distance <
+        done_high < done_home`` (+ 3 mm within 2 cm): where the threshold stops growing with the height the tool can
+        hover half-lifted (measured: 0.015 for both thresholds left the tool low with the cube at 1.6 cm;
+        a threshold constant above 5.5 cm left it at the safe height with the cube at 1.12 cm).
     slow_distance
         Within this distance of the target (m) the push slows down, stops steering and tolerates up to
         twice ``lateral_tolerance``.
@@ -236,7 +239,7 @@ class PushExpert:
     """
 
     name = "push_expert"
-    version = 3
+    version = 4
     """The law's version: demonstrations record it, so those of an older law are recorded afresh."""
 
     def __init__(
@@ -245,7 +248,7 @@ class PushExpert:
         *,
         push_speed: float = 0.1,
         travel_speed: float = 0.25,
-        joint_speed: float = 0.6,
+        joint_speed: float = 1.0,
         push_height: float = 0.025,
         safe_height: float = 0.1,
         clear_height: float = 0.08,
@@ -253,7 +256,8 @@ class PushExpert:
         contact_distance: float = 0.07,
         standoff: float = 0.04,
         done_distance: float = 0.005,
-        done_high: float = 0.015,
+        done_high: float = 0.010,
+        done_home: float = 0.017,
         slow_distance: float = 0.05,
         steer_gain: float = 0.05,
         max_offset: float = 0.015,
@@ -265,10 +269,12 @@ class PushExpert:
         self.push_height, self.safe_height, self.clear_height = push_height, safe_height, clear_height
         self.descend_radius = descend_radius
         self.contact_distance, self.standoff = contact_distance, standoff
-        self.done_distance, self.done_high, self.slow_distance = done_distance, done_high, slow_distance
+        self.done_distance, self.done_high, self.done_home = done_distance, done_high, done_home
+        self.slow_distance = slow_distance
         self.steer_gain, self.max_offset, self.lateral_tolerance = steer_gain, max_offset, lateral_tolerance
         self.arm = ArmModel()
-        _, self.rotation_goal = self.arm.tool_pose(self.q_goal)
+        tool_goal, self.rotation_goal = self.arm.tool_pose(self.q_goal)
+        self.home_height = float(tool_goal[2])
         self.phase = Phase.APPROACH
         # Gains, 1/s: velocity loops (kd) and position-to-velocity loops (kp); posture in the null space.
         self.kd, self.kp, self.kd_rot, self.kp_rot = 40.0, 6.0, 40.0, 6.0
@@ -311,7 +317,9 @@ class PushExpert:
         # Done: lift, then home near the safe height. A rising tool raises the threshold (a lift that
         # started completes even if the cube settles between the thresholds).
         high = _ramp(height, self.push_height + 0.005, self.push_height + 0.03)
+        rising = _ramp(height, self.safe_height, self.home_height)
         threshold = max(self.done_distance, self.done_high * high)
+        threshold += (self.done_home - self.done_high) * rising
         done = _ramp(distance, threshold + 0.003, threshold)
         home = done * _ramp(height, self.safe_height - 0.02, self.safe_height - 0.005)
         if done == 1.0:
