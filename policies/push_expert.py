@@ -224,9 +224,10 @@ class PushExpert:
         ``push_height``, and growing on to ``done_home`` as it rises from ``safe_height`` to its height
         at ``q*``: a lift that started completes, and a tool high above a cube short of ``done_high``
         goes back to push (a learner that lifts early is taught to push on). Keep ``done_distance <
-        done_high < done_home`` (+ 3 mm within 2 cm): where the threshold stops growing with the height the tool can
-        hover half-lifted (measured: 0.015 for both thresholds left the tool low with the cube at 1.6 cm;
-        a threshold constant above 5.5 cm left it at the safe height with the cube at 1.12 cm).
+        done_high < done_home`` (+ 3 mm within 2 cm): where the threshold stops growing with the height
+        the tool can hover half-lifted (measured: 0.015 for both thresholds left the tool low with the
+        cube at 1.6 cm; a threshold constant above 5.5 cm left it at the safe height with the cube at
+        1.12 cm).
     slow_distance
         Within this distance of the target (m) the push slows down, stops steering and tolerates up to
         twice ``lateral_tolerance``.
