@@ -47,6 +47,19 @@ from .layout import (
     F_NEXT,
     F_VALUE,
     FORMS,
+    K_ARRAYS,
+    K_E,
+    K_G,
+    K_LIMITS,
+    K_M,
+    K_MEMORY,
+    K_PARAMS,
+    K_RATE,
+    K_RECORD,
+    K_W,
+    K_WORK,
+    K_Y,
+    K_Z_GOAL,
     M_HAS_PREVIOUS,
     M_LATCHED,
     M_PREVIOUS,
@@ -68,7 +81,7 @@ from .osqp_api import SOLVED
 from .projection import project
 from .qp import Projection
 
-__all__ = ["MALFORMED", "OUTSIDE", "decide", "record_decision", "step_forms", "warm_up"]
+__all__ = ["MALFORMED", "OUTSIDE", "decide", "pack", "record_decision", "step_forms", "unpack", "warm_up"]
 
 # codes as compile-time constants (filter.decision)
 _PASS, _PROJECT, _FALLBACK = (MODE_CODES[mode] for mode in (Mode.PASS, Mode.PROJECT, Mode.FALLBACK))
@@ -78,6 +91,49 @@ _OK, _PROJECTED, _DEVIATION, _SOLVER_FAILURE, _HYSTERESIS = (
 )
 _N_MODES = len(MODE_CODES)
 MALFORMED, OUTSIDE = -1, -2  # what decide leaves to its caller: a non-finite form; a state outside S
+
+
+def pack(arrays: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+    """The kernel block of :func:`decide`'s float64 arrays (``arrays``, in the order ``K_*`` of
+    :mod:`filter.layout`): ``(block, layout, views)``, ``block`` a copy of every array one after the
+    other, ``layout[k] = [offset, rows, columns]`` (columns 0 for a vector) and ``views`` C-contiguous
+    views of ``block`` shaped as ``arrays``, which the owner keeps in their place. :func:`unpack` gives
+    the same views in compiled code."""
+    if len(arrays) != K_ARRAYS or any(a.dtype != np.float64 or a.ndim not in (1, 2) for a in arrays):
+        raise ValueError(f"pack takes the {K_ARRAYS} float64 vectors and matrices of filter.layout's K_*")
+    block = np.empty(sum(a.size for a in arrays))
+    layout = np.zeros((K_ARRAYS, 3), np.int64)
+    views, offset = [], 0
+    for k, a in enumerate(arrays):
+        layout[k] = offset, a.shape[0], a.shape[1] if a.ndim == 2 else 0
+        view = block[offset : offset + a.size].reshape(a.shape)
+        view[...] = a
+        views.append(view)
+        offset += a.size
+    return block, layout, tuple(views)
+
+
+@njit(inline="always")
+def _matrix(block, layout, k):
+    offset, rows, columns = layout[k, 0], layout[k, 1], layout[k, 2]
+    return block[offset : offset + rows * columns].reshape((rows, columns))
+
+
+@njit(inline="always")
+def _vector(block, layout, k):
+    return block[layout[k, 0] : layout[k, 0] + layout[k, 1]]
+
+
+@njit(cache=True)
+def unpack(block, layout):
+    """The views of a kernel block (:func:`pack`), in the order of :func:`decide`'s arguments: ``M,
+    z_goal, G, W, E, limits, rate, params, memory, y, work, record``."""
+    return (
+        _matrix(block, layout, K_M), _vector(block, layout, K_Z_GOAL), _matrix(block, layout, K_G),
+        _matrix(block, layout, K_W), _matrix(block, layout, K_E), _matrix(block, layout, K_LIMITS),
+        _vector(block, layout, K_RATE), _vector(block, layout, K_PARAMS), _vector(block, layout, K_MEMORY),
+        _vector(block, layout, K_Y), _matrix(block, layout, K_WORK), _vector(block, layout, K_RECORD),
+    )  # fmt: skip
 
 
 @njit(cache=True)

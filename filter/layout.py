@@ -12,6 +12,19 @@ from __future__ import annotations
 
 __all__ = [
     "FORMS",
+    "K_ARRAYS",
+    "K_E",
+    "K_G",
+    "K_LIMITS",
+    "K_M",
+    "K_MEMORY",
+    "K_PARAMS",
+    "K_RATE",
+    "K_RECORD",
+    "K_W",
+    "K_WORK",
+    "K_Y",
+    "K_Z_GOAL",
     "F_FREE",
     "F_LQR_NEXT",
     "F_NEXT",
@@ -48,6 +61,23 @@ __all__ = [
     "W_ROWS",
     "W_WEIGHTED",
 ]
+
+# the kernel block (filter.kernels.pack / unpack): the float64 arrays that filter.kernels.decide takes, one
+# after the other in one block, so that a call from Python (the sidecar's, one per message) unboxes one
+# array for twelve: cold, between messages, each argument unboxed costs about 0.4 µs
+K_M = 0  # the stacked fast-path forms (F_* below)
+K_Z_GOAL = 1  # [x*; u*]
+K_G = 2  # the condition's quadratic form in ũ
+K_W = 3  # the metric of the commands
+K_E = 4  # the diagonalization of W against G
+K_LIMITS = 5  # [u_min; u_max]
+K_RATE = 6  # the rate limit per period (empty: none)
+K_PARAMS = 7  # the constants (P_* below)
+K_MEMORY = 8  # what persists across decisions (M_* below)
+K_Y = 9  # the step buffer M z
+K_WORK = 10  # the projection's work buffer (W_* below)
+K_RECORD = 11  # the decision record (filter.decision)
+K_ARRAYS = 12
 
 # params, float64[P_SIZE]: the filter's constants (filter.safety_filter.SafetyFilter)
 P_LEVEL = 0  # c, the barrier level

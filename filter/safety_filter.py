@@ -86,7 +86,7 @@ from .decision import (
 )
 from .design import Design
 from .dynamics import TorqueObserver
-from .kernels import MALFORMED, decide, record_decision, warm_up
+from .kernels import MALFORMED, decide, pack, record_decision, warm_up
 from .layout import (
     M_PREVIOUS,
     P_BAND,
@@ -172,7 +172,14 @@ class SafetyFilter:
         self._work[W_ROW] = 1.0  # the QP's placeholder row
         self._memory = np.zeros(M_PREVIOUS + d.m)  # filter.kernels.decide: hysteresis, previous command
         self._counts = np.zeros(len(MODES) + len(REASONS), dtype=np.int64)
-        self.record = np.full(RECORD_SIZE + 2 * d.m, np.nan)
+        record = np.full(RECORD_SIZE + 2 * d.m, np.nan)
+        # the kernels' float arrays live in one block (filter.kernels.pack): each attribute is a view of it
+        self._block, self._layout, views = pack((
+            self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate, self._params,
+            self._memory, self._y, self._work, record,
+        ))  # fmt: skip
+        self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate, self._params = views[:8]
+        self._memory, self._y, self._work, self.record = views[8:]
         """The last decision (:mod:`filter.decision`); overwritten by the next one."""
         self._bind_kernel()
         b = config.barrier
@@ -267,11 +274,14 @@ class SafetyFilter:
 
     @property
     def kernel_arguments(self) -> tuple | None:
-        """The arguments of :func:`filter.kernels.decide` before ``x, u_pi, forced, record``, for a caller
-        that runs the kernel inside its own compiled code and then calls :meth:`complete` (the sidecar's
-        hot path); None when a decision takes more than the kernel (a rigid-body arm, an actuation delay,
-        the predictive engine inside S). The arrays are this filter's own: the kernel updates them."""
-        return None if self._arm is not None or self._delayed.size or self._inside else self._kernel
+        """``(qp, block, layout, counts)``: the arguments of :func:`filter.kernels.decide` but ``x, u_pi,
+        forced``, packed (the projection solver's data, the kernel block of :func:`filter.kernels.pack`
+        with its layout, the counters; :func:`filter.kernels.unpack` gives the rest and ``record``), for
+        a caller that runs the kernel inside its own compiled code and then calls :meth:`complete` (the
+        sidecar's hot path); None when a decision takes more than the kernel (a rigid-body arm, an
+        actuation delay, the predictive engine inside S). The arrays are this filter's own: the kernel
+        updates them."""
+        return None if self._arm is not None or self._delayed.size or self._inside else self._packed
 
     def complete(self, why: int, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None) -> None:
         """Finish a decision whose :func:`filter.kernels.decide` call (with :attr:`kernel_arguments`, the
@@ -377,12 +387,13 @@ class SafetyFilter:
         return qp
 
     def _bind_kernel(self) -> None:
-        """Collect the compiled decision's arguments (:attr:`kernel_arguments`); again after the
+        """Collect the compiled decision's arguments (and :attr:`kernel_arguments`); again after the
         projection's solver is replaced (its ``data`` is the solver's)."""
         self._kernel = (
             self._qp.data, self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate,
             self._params, self._memory, self._counts, self._y, self._work,
         )  # fmt: skip
+        self._packed = self._qp.data, self._block, self._layout, self._counts
 
     def _decide(self, x: np.ndarray, u_pi: np.ndarray, forced: int) -> int:
         """The compiled decision (:func:`filter.kernels.decide`): pass, deviation, hysteresis, the

@@ -32,7 +32,7 @@ from numba import njit
 
 from filter import Reason, SafetyFilter
 from filter.decision import NOT_RUN, R_CODE, RECORD_SIZE
-from filter.kernels import decide
+from filter.kernels import decide, unpack
 from filter.osqp_api import SOLVED
 
 from . import wire
@@ -228,9 +228,8 @@ class SidecarCore:
             else:
                 forced, u = (-1, command) if problem is None else (problem.code, self._u_goal)
                 try:
-                    why, k = _relay_step(payload, self.n, self._seq, now, self._deadline_ns, stamp,
-                                         self._statuses, self._replies, *kernel, x, u, forced,
-                                         f.record)  # fmt: skip
+                    why, k = _relay_step(payload, self._seq, now, self._deadline_ns, stamp, self._statuses,
+                                         self._replies, *kernel, x, u, forced)  # fmt: skip
                 except Exception:
                     return self._failed()
             if why <= _NOT_FRAMED:
@@ -377,8 +376,7 @@ class SidecarCore:
         else:
             forced, u = (-1, command) if reason is None else (reason.code, self._u_goal)
             try:
-                why, k = _decide_reply(stamp, self._statuses, self._replies, error, *kernel, x, u, forced,
-                                       f.record)  # fmt: skip
+                why, k = _decide_reply(stamp, self._statuses, self._replies, error, *kernel, x, u, forced)
             except Exception:
                 return self._failed()
         return self._completed(f, why, k, stamp, x, command, reason, error, t0)
@@ -489,26 +487,27 @@ def _read_state(buf, n, seq, now, deadline, x):
 
 
 @njit(cache=True)
-def _relay_step(buf, n, seq, now, deadline, stamp, statuses, replies, qp, M, z_goal, G, W, E, limits, rate,
-                params, memory, counts, y, work, x, u_pi, forced, record):  # fmt: skip
-    """:func:`_read_state`, then for an accepted state (not an episode start) :func:`_decide_reply`:
-    ``(outcome, k)``, the outcome being :func:`_read_state`'s or the kernel's ``why``."""
-    outcome = _read_state(buf, n, seq, now, deadline, x)
+def _relay_step(buf, seq, now, deadline, stamp, statuses, replies, qp, block, layout, counts, x, u_pi,
+                forced):  # fmt: skip
+    """:func:`_read_state` into ``x``, then for an accepted state (not an episode start)
+    :func:`_decide_reply`: ``(outcome, k)``, the outcome being :func:`_read_state`'s or the kernel's
+    ``why``."""
+    outcome = _read_state(buf, x.shape[0], seq, now, deadline, x)
     if outcome != _ACCEPTED:
         return outcome, _NO_REPLY
-    return _decide_reply(stamp, statuses, replies, 0, qp, M, z_goal, G, W, E, limits, rate, params, memory,
-                         counts, y, work, x, u_pi, forced, record)  # fmt: skip
+    return _decide_reply(stamp, statuses, replies, 0, qp, block, layout, counts, x, u_pi, forced)
 
 
 @njit(cache=True)
-def _decide_reply(stamp, statuses, replies, error, qp, M, z_goal, G, W, E, limits, rate, params, memory,
-                  counts, y, work, x, u_pi, forced, record):  # fmt: skip
-    """:func:`filter.kernels.decide` and, in the same compiled call, the reply
+def _decide_reply(stamp, statuses, replies, error, qp, block, layout, counts, x, u_pi, forced):
+    """:func:`filter.kernels.decide` (its arguments packed: :attr:`SafetyFilter.kernel_arguments
+    <filter.safety_filter.SafetyFilter.kernel_arguments>`) and, in the same compiled call, the reply
     (:func:`~filter.sidecar.wire.write_reply`, solve time 0) into ``replies[k]`` when the kernel decided
     inside S with no solver failure (``statuses``: the ASCII statuses of ``NOT_RUN`` and ``SOLVED``, k
     the record's code; ``replies``: a buffer of each one's size; certified); otherwise ``k`` =
     ``_NO_REPLY``, and the caller completes the decision and encodes it. Returns ``(why, k)``: two
     integers, because an array returned to Python costs microseconds between messages."""
+    M, z_goal, G, W, E, limits, rate, params, memory, y, work, record = unpack(block, layout)
     why = decide(
         qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work, x, u_pi, forced, record
     )
@@ -531,6 +530,5 @@ def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...], replies: tuple[bytear
     if kernel is None:
         return
     copies = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in kernel)
-    _decide_reply(bytes(32), statuses, replies, 0, *copies, x, u, -1, f.record.copy())
-    _relay_step(state, x.size, np.zeros(2, np.uint64), 0, 1, bytes(32), statuses, replies, *copies, x, u, -1,
-                f.record.copy())  # fmt: skip
+    _decide_reply(bytes(32), statuses, replies, 0, *copies, x, u, -1)
+    _relay_step(state, np.zeros(2, np.uint64), 0, 1, bytes(32), statuses, replies, *copies, x, u, -1)
