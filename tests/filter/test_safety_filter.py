@@ -315,6 +315,40 @@ def test_decide_writes_the_record_of_filter_and_refuses_other_sizes():
             f.decide(*bad)
 
 
+def test_the_packed_kernel_state_is_the_filters_own():
+    """The sidecar's compiled calls take the filter's kernel arrays packed in one block
+    (``kernel_arguments``): ``unpack`` gives views of the block equal to the filter's arrays, and a
+    decision made through them is seen by the filter (its record, counters, memory)."""
+    from filter.kernels import decide, unpack
+
+    f, g = (cartpole_filter(barrier={"rate_limit": [0.5]}) for _ in range(2))
+    qp, block, layout, counts = f.kernel_arguments
+    views = unpack(block, layout)
+    own = (
+        f._M,
+        f._z_goal,
+        f._G,
+        f._W,
+        f._E,
+        f._limits,
+        f._rate,
+        f._params,
+        f._memory,
+        f._y,
+        f._work,
+        f.record,
+    )
+    for view, array in zip(views, own, strict=True):
+        assert view.shape == array.shape and np.shares_memory(view, block) and np.shares_memory(array, block)
+        np.testing.assert_array_equal(view, array)
+    x, u = np.array([0.1, 0.2, 0.05, 0.1]), np.array([-10.0])
+    M, z_goal, G, W, E, limits, rate, params, memory, y, work, record = views
+    why = decide(qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work, x, u, -1, record)
+    f.complete(why, x, u, None)
+    assert f.decision().command.tolist() == g.filter(x, u).command.tolist()
+    assert f.counters == g.counters and f._memory.tolist() == g._memory.tolist()
+
+
 def test_float32_command_is_accepted_and_a_batch_is_refused():
     """A float32 action of shape (m,) is decided in float64; a batch of shape (1, m) is not reinterpreted
     (the LeRobot step flattens its one action itself)."""
