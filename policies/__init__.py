@@ -46,7 +46,7 @@ def make_policy(name: str, config_path: str | Path, **kw: Any) -> Policy:
         return STRESS_POLICIES[name](config_path, **kw)
     if name in LEARNED:
         from .base import load_design
-        from .train import ARTIFACTS, ensure_trained, is_trained
+        from .train import checkpoint_dir, ensure_trained, is_trained
 
         kw.pop("seed", None)
         path = kw.pop("path", None)
@@ -55,7 +55,7 @@ def make_policy(name: str, config_path: str | Path, **kw: Any) -> Policy:
             raise TypeError(f"unexpected options for {name}: {sorted(kw)}")
         if path is None:
             plant = load_design(config_path).plant
-            path = ARTIFACTS / f"{plant}-{name}"
+            path = checkpoint_dir(plant, name)
             if train_if_missing and not is_trained(path):
                 path = ensure_trained(plant, name)
         return load_policy(path, name=name)

@@ -47,6 +47,7 @@ from .trainers import lerobot_trainer, mlp_trainer, optimize
 
 __all__ = [
     "ARTIFACTS",
+    "checkpoint_dir",
     "DAGGER_SEED",
     "POLICY_KINDS",
     "TrainSettings",
@@ -67,6 +68,12 @@ PROBES = 8  # probe states stored in training.json
 #: Where ``ensure_trained`` caches checkpoints: ``artifacts/policies/<sim>-<policy>/``.
 ARTIFACTS = Path(os.environ.get("SAFETY_ARTIFACTS", "artifacts")) / "policies"
 """Trained checkpoints: ``$SAFETY_ARTIFACTS/policies`` (default ``artifacts/`` in the working directory)."""
+
+
+def checkpoint_dir(sim: str, policy: str, root: str | Path | None = None) -> Path:
+    """Where the cache keeps ``policy``'s checkpoint for ``sim``: ``root/<sim>-<policy>`` (default root
+    :data:`ARTIFACTS`); ``policy`` ``demos`` names the demonstrations the sim's policies share."""
+    return Path(root or ARTIFACTS) / f"{sim}-{policy}"
 
 
 def train(
@@ -225,7 +232,7 @@ def ensure_trained(sim: str, policy: str, root: str | Path = ARTIFACTS, **overri
     """The cached checkpoint ``root/<sim>-<policy>``, (re)trained unless it is finished and was trained
     with the requested settings (the defaults, with the ``overrides`` that are :class:`TrainSettings`
     fields; the others go to :func:`train`) on the demos of today's expert."""
-    out = Path(root) / f"{sim}-{policy}"
+    out = checkpoint_dir(sim, policy, root)
     fields = {f.name for f in dataclasses.fields(TrainSettings)}
     wanted = replace(default_settings(sim, policy), **{k: v for k, v in overrides.items() if k in fields})
     path = out / "training.json"

@@ -52,7 +52,7 @@ def authority(
     being the one-step filter's fallback steps over the predictive filter's (None if the latter is 0).
     Learned policies read their checkpoints from ``artifacts`` (default: the training cache).
     """
-    from policies.train import ARTIFACTS
+    from policies.train import checkpoint_dir
 
     run_cfg = RunConfig()
     steps = steps or run_cfg.steps[sim]
@@ -60,13 +60,14 @@ def authority(
     design = Design.from_config(cfg)
     reach = Coverage(cfg, cfg.barrier.horizon, cfg.barrier.hold)
     names = [f"x_{name}" for name in design.state_names]
-    root = Path(artifacts or ARTIFACTS)
     counts = {f: {"episodes": 0, "fallback": 0, "beyond_authority": 0} for f in FILTERS}
     grid = [(p, f, s) for p in policies for f in FILTERS for s in range(seeds)]
     specs = [EpisodeSpec(sim, p, f, "push", s, steps) for p, f, s in grid]
     for spec in tqdm(specs, desc="push episodes", unit="ep", disable=not progress):
         learned = spec.policy in LEARNED
-        checkpoint = str(root / f"{CHECKPOINT_SIM.get(sim, sim)}-{spec.policy}") if learned else None
+        checkpoint = (
+            str(checkpoint_dir(CHECKPOINT_SIM.get(sim, sim), spec.policy, artifacts)) if learned else None
+        )
         record = run_episode(spec, out, checkpoint, run_cfg)
         if record.get("error"):
             raise RuntimeError(f"{spec.key}: {record['error']}")

@@ -57,9 +57,9 @@ METRIC_KEYS = ("success", "unsafe_steps", "intervention_rate", "certified_rate",
 def cached_policies(artifacts: Path) -> list[str]:
     """The lab's policies when it runs alone: the expert, the learned push policies cached in
     ``artifacts`` and the stress policy."""
-    from policies.train import is_trained
+    from policies.train import checkpoint_dir, is_trained
 
-    learned = [k for k in NOMINAL[1:] if is_trained(artifacts / f"{SIM}-{k}")]
+    learned = [k for k in NOMINAL[1:] if is_trained(checkpoint_dir(SIM, k, artifacts))]
     return [NOMINAL[0], *learned, STRESS]
 
 
@@ -113,12 +113,13 @@ def blend(
     """Run the sweep alone (episodes and traces under ``out``) and return its :func:`result`; learned
     push policies come from ``artifacts`` (default ``artifacts/policies``) when cached there (the
     benchmark runner schedules the same :func:`specs` in its own pool instead, training them first)."""
-    from policies.train import ARTIFACTS
+    from policies.train import ARTIFACTS, checkpoint_dir
 
     root = Path(artifacts or ARTIFACTS)
     episodes = specs(cached_policies(root), thresholds, seeds, steps)
     args = [
-        (s, str(out), str(root / f"{SIM}-{s.policy}") if s.policy in NOMINAL[1:] else None) for s in episodes
+        (s, str(out), str(checkpoint_dir(SIM, s.policy, root)) if s.policy in NOMINAL[1:] else None)
+        for s in episodes
     ]
     bar = tqdm(total=len(episodes), desc="blend", unit="ep", disable=not progress)
     records = []

@@ -116,10 +116,12 @@ def _train(sim: str, kind: str, root: str) -> str:
     kinds), torch on one thread; returns its folder."""
     import torch
 
-    from policies.train import ensure_trained
+    from policies.train import checkpoint_dir, ensure_trained
 
     torch.set_num_threads(1)
-    return str(ensure_trained(sim, kind, root=root, dataset=Path(root) / f"{sim}-demos", progress=False))
+    return str(
+        ensure_trained(sim, kind, root=root, dataset=checkpoint_dir(sim, "demos", root), progress=False)
+    )
 
 
 def pid_task(path: str) -> None:
@@ -148,9 +150,9 @@ def _plan_training(
     """The kinds to train per plant (the ``needed`` checkpoints without a current one in ``root``) in
     :data:`TRAINING_ORDER`, the plant whose first kind comes earliest first; with ``train=False`` none,
     and those missing checkpoints are returned instead (their episodes are skipped)."""
-    from policies.train import is_trained
+    from policies.train import checkpoint_dir, is_trained
 
-    missing = {ck for ck in needed if not is_trained(root / "-".join(ck))}
+    missing = {ck for ck in needed if not is_trained(checkpoint_dir(*ck, root))}
     if not train:
         return {}, missing
     chains: dict[str, list[str]] = defaultdict(list)
@@ -241,7 +243,7 @@ def run(
     trained there first, or with ``train=False`` their episodes are skipped. ``extras`` also runs the
     PID comparison, the Q/R lab and the blend lab. ``jobs`` worker processes (default: the cores).
     """
-    from policies.train import ARTIFACTS
+    from policies.train import ARTIFACTS, checkpoint_dir
 
     cfg, run_dir = _open(cfg, out, resume)
     root = Path(artifacts or ARTIFACTS)
@@ -252,7 +254,7 @@ def run(
     needed = {ck for e in todo + (lab.todo if lab else []) if (ck := _checkpoint(e))}
     chains, missing = _plan_training(needed, root, train)
     for ck in sorted(missing):
-        log.warning("no checkpoint %s: skipping its episodes (--no-train)", root / "-".join(ck))
+        log.warning("no checkpoint %s: skipping its episodes (--no-train)", checkpoint_dir(*ck, root))
     skipped = [e.key for e in todo if _checkpoint(e) in missing]
     log.info("%s: %d episodes done, %d to run, training %s", run_dir, len(done), len(todo), chains or "none")
 
@@ -271,7 +273,9 @@ def run(
             if kind == "blend":
                 lab.add(None)
             continue
-        task = Task(kind, e, run_episode, (e, str(folder), str(root / "-".join(ck)) if ck else None, run_cfg))
+        task = Task(
+            kind, e, run_episode, (e, str(folder), str(checkpoint_dir(*ck, root)) if ck else None, run_cfg)
+        )
         schedule.add(task, LEARNED_EPISODE if ck else OTHER, after=ck if ck in pending else None)
     if lab:
         lab.finish()  # a resumed run whose lab episodes were all recorded
