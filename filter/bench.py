@@ -46,8 +46,7 @@ class FreshSetup(SafetyFilter):
 
     def decide(self, x, u_pi, reason=None):
         self._qp.close()
-        self._qp = self._projection({})
-        self._bind_kernel()
+        self._new_projection()
         p = self.predictive
         if p is not None:
             plan, has_plan = p.plan.copy(), p.has_plan

@@ -141,7 +141,7 @@ class SafetyFilter:
         self._z = np.empty(d.n)  # the design's state [x; delayed commands] (delay_steps > 0)
         self._barrier = Barrier(d.P, d.A_d, d.B_d, d.level.c, config.barrier.gamma, config.barrier.robustness)
         self._G = self._barrier.G
-        self._qp = self._projection(solver_settings or {})
+        self._solver_settings = solver_settings or {}
         # writable copies of what the kernels take: they are compiled (warm_up) for writable arrays
         self._W, self._u_goal = d.W.copy(), d.u_goal.copy()
         self._limits = np.vstack([d.u_min, d.u_max])
@@ -168,8 +168,7 @@ class SafetyFilter:
         self._M = _stacked_forms(d)
         self._z_goal = np.concatenate([d.x_goal, d.u_goal])
         self._y = np.empty(self._M.shape[0])  # step buffers: M z, and the projection's (below)
-        self._work = np.zeros((W_ROWS, d.m + 1))  # filter.projection.project
-        self._work[W_ROW] = 1.0  # the QP's placeholder row
+        self._work = np.empty((W_ROWS, d.m + 1))  # filter.projection.project (set by _new_projection)
         self._memory = np.zeros(M_PREVIOUS + d.m)  # filter.kernels.decide: hysteresis, previous command
         self._counts = np.zeros(len(MODES) + len(REASONS), dtype=np.int64)
         record = np.full(RECORD_SIZE + 2 * d.m, np.nan)
@@ -181,7 +180,7 @@ class SafetyFilter:
         self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate, self._params = views[:8]
         self._memory, self._y, self._work, self.record = views[8:]
         """The last decision (:mod:`filter.decision`); overwritten by the next one."""
-        self._bind_kernel()
+        self._new_projection()
         b = config.barrier
         self.horizon = b.horizon
         self.predictive = (
@@ -201,9 +200,14 @@ class SafetyFilter:
         return cls(load_config(path))
 
     def reset(self) -> None:
-        """Forget the episode: hysteresis, previous command, counters."""
+        """Forget the episode: hysteresis, previous command, counters, the commands in flight, the
+        observer's estimate and the solvers' state (the projection's solver is set up afresh; its
+        adaptive rho and warm start would otherwise carry over), so that the filter decides bit for bit
+        as a new one."""
         self._memory[:] = 0.0
         self._counts[:] = 0
+        self._qp.close()
+        self._new_projection()
         self._delayed[:] = np.tile(self._design.u_goal, self._design.delay_steps)
         if self.predictive is not None:
             self.predictive.reset()
@@ -379,16 +383,15 @@ class SafetyFilter:
         return "solved" if code == SOLVED else self._qp.status(code)
 
     # ------------------------------------------------------------------------------------------
-    def _projection(self, settings: dict) -> Projection:
-        """A new solver of the projection's QP (its box: the input limits, in deviation coordinates)."""
+    def _new_projection(self) -> None:
+        """Set the projection's QP solver up afresh (its box: the input limits, in deviation coordinates),
+        with its work buffer, and collect the compiled decision's arguments (and
+        :attr:`kernel_arguments`: the solver's ``data`` is among them)."""
         d = self._design
-        qp = Projection(d.W, self._G, **settings)
-        qp.box(d.u_min - d.u_goal, d.u_max - d.u_goal)
-        return qp
-
-    def _bind_kernel(self) -> None:
-        """Collect the compiled decision's arguments (and :attr:`kernel_arguments`); again after the
-        projection's solver is replaced (its ``data`` is the solver's)."""
+        self._qp = Projection(d.W, self._G, **self._solver_settings)
+        self._qp.box(d.u_min - d.u_goal, d.u_max - d.u_goal)
+        self._work[:] = 0.0
+        self._work[W_ROW] = 1.0  # the QP's placeholder row
         self._kernel = (
             self._qp.data, self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate,
             self._params, self._memory, self._counts, self._y, self._work,

@@ -186,3 +186,28 @@ def test_barrier_of_a_plant_state_counts_the_commands_in_flight():
     assert f.barrier(x) == pytest.approx(f.design.barrier(np.concatenate([x, [0.0, 0.0]])))
     d = f.filter(x, [2.0])
     assert f.barrier(x) == pytest.approx(f.design.barrier(np.concatenate([x, [0.0], d.command])))
+
+
+@pytest.mark.parametrize(("path", "delay", "barrier"), [(CARTPOLE, 0, {}), (ARM, 2, ARM_DELAYED)])
+def test_a_reset_filter_decides_bit_for_bit_as_a_new_one(path, delay, barrier):
+    """After an episode of projections and fallbacks, ``reset`` leaves nothing behind: the next
+    episode's commands equal a new filter's exactly (the projection's solver, its adaptive rho and warm
+    start, included)."""
+
+    def episode(f: SafetyFilter, seed: int) -> list[list[float]]:
+        rng, d = np.random.default_rng(seed), f.design
+        sim = DelayedPlant(Design.load(path), d.x_goal[: d.n_plant], delay)
+        commands = []
+        for k in range(150):
+            z = sim.z() if delay else sim.x
+            u_pi = steepest_growth(f, z, 1.0) if k % 3 else d.lqr(z) + rng.normal(0, 0.3, d.m)
+            dec = f.filter(sim.x, u_pi)
+            sim.step(dec.command)
+            commands.append(dec.command.tolist())
+        return commands
+
+    used = SafetyFilter(config(path, delay, **barrier))
+    episode(used, 1)
+    assert used.counters["mode"].get("project", 0) > 10
+    used.reset()
+    assert episode(used, 2) == episode(SafetyFilter(config(path, delay, **barrier)), 2)
