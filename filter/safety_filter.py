@@ -88,6 +88,7 @@ from .design import Design
 from .dynamics import TorqueObserver
 from .kernels import MALFORMED, decide, pack, record_decision, warm_up
 from .layout import (
+    M_HAS_PREVIOUS,
     M_PREVIOUS,
     P_BAND,
     P_DECAY,
@@ -136,6 +137,7 @@ class SafetyFilter:
         gain = getattr(config.model, "observer", None)
         self._observer = None if gain is None else TorqueObserver(self._arm, config.dt, gain)
         self._no_torque = np.zeros(d.m)  # τ̂ without an observer
+        self._sent: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the arm's last (q, q̇, τ̂)
         self._n, self._m = d.n_plant, d.m
         self._delayed = np.tile(d.u_goal, d.delay_steps)  # the commands in flight, oldest first
         self._z = np.empty(d.n)  # the design's state [x; delayed commands] (delay_steps > 0)
@@ -213,6 +215,7 @@ class SafetyFilter:
             self.predictive.reset()
         if self._observer is not None:
             self._observer.reset()
+        self._sent = None
 
     @property
     def counters(self) -> dict[str, dict[str, int]]:
@@ -246,6 +249,30 @@ class SafetyFilter:
         else:
             self.decide(x, None, reason)
         return self.decision((time.perf_counter_ns() - t0) / 1e3)
+
+    def applied(self, command) -> None:
+        """Report that the plant was sent ``command`` (absolute units, e.g. N·m) for the last decision
+        instead of the filter's: a run that only evaluates the filter on the side (the benchmark's
+        filter-off arm), an operator's override. What the next decision builds on takes it — the rate
+        limit's previous command, the newest command in flight of an actuation delay, and the torque the
+        external-torque observer takes as applied (else it would read the difference as an external
+        torque); :attr:`record` keeps the filter's own decision. Raises ValueError for a command that is
+        not ``m`` finite numbers, or before any decision."""
+        u = _vector(command, self._m)
+        if u is None or not bool(np.isfinite(u).all()):
+            raise ValueError(f"applied takes {self._m} finite inputs, got {command!r}")
+        if self._memory[M_HAS_PREVIOUS] == 0.0:
+            raise ValueError("applied reports the command of the last decision: no decision yet")
+        m, previous = self._m, self._memory[M_PREVIOUS : M_PREVIOUS + self._m]
+        if self._arm is None:
+            previous[:] = u
+            if self._delayed.size:
+                self._delayed[-m:] = u
+        elif self._sent is not None:  # the arm decides in acceleration: the torque's, with τ̂ as decided
+            q, v, w = self._sent
+            previous[:] = self._arm.acceleration(q, v, u + w)
+            if self._observer is not None:
+                self._observer.issue(q, v, u)
 
     def decide(self, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None = None) -> np.ndarray:
         """:meth:`filter` (or, with ``reason``, :meth:`fallback`; ``u_pi`` is then ignored) for writable,
@@ -322,7 +349,9 @@ class SafetyFilter:
         if not finite or r[R_REASON] == _BAD_STATE:
             if observer is not None:
                 observer.reset()  # its next residual would span the bad state
+            self._sent = None
             return  # the bad-state command is already the plant's (u* clipped)
+        self._sent = q.copy(), v.copy(), w.copy()
         command, lqr = r[RECORD_SIZE : RECORD_SIZE + m], r[RECORD_SIZE + m : RECORD_SIZE + 2 * m]
         tau_lqr = arm.torque(q, v, lqr) - w
         tau = tau_pi.copy() if r[R_MODE] == _PASS_CODE else arm.torque(q, v, command) - w

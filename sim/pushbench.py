@@ -2,12 +2,13 @@
 and unfiltered, and the filter's per-step cost (wall and CPU time of ``SafetyFilter.filter``).
 
 ``python -m sim.pushbench [--config configs/arm_push.yaml] [--policy push_expert] [--episodes 5]`` runs
-``SafetyFilter/ArmPush-v0`` from seeds 0 … episodes − 1, once with the filter's command applied and once
-with the policy's (the decisions then computed on the side, as the benchmark's filter-off arm), and prints
-one line per arm. *Changed*: the applied command differs from the policy's (``mode ≠ pass``). The CPU time
-is the calling thread's (``time.thread_time_ns``): on a shared machine preemption inflates the wall time's
-tail, not the CPU time's. ``--policy`` is a name :func:`policies.make_policy` knows (``push_expert``, or
-a learned one whose checkpoint is cached: ``act``, ``diffusion``, ``mlp``).
+``SafetyFilter/ArmPush-v0`` from seeds 0 … episodes − 1, once with the filter's command applied and once with
+the policy's (the decisions then computed on the side, the filter told that the policy's command was applied,
+as in the benchmark's filter-off arm), and prints one line per arm. *Changed*: the applied command differs
+from the policy's (``mode ≠ pass``). The CPU time is the calling thread's (``time.thread_time_ns``): on a
+shared machine preemption inflates the wall time's tail, not the CPU time's. ``--policy`` is a name
+:func:`policies.make_policy` knows (``push_expert``, or a learned one whose checkpoint is cached: ``act``,
+``diffusion``, ``mlp``).
 """
 
 from __future__ import annotations
@@ -78,6 +79,8 @@ def run(config: str, policy: str, episodes: int, filtered: bool, max_steps: int 
                 wall.append(time.perf_counter_ns() - t_wall)
                 certified += dec.certified
                 changed += dec.mode != "pass"
+                if not filtered and np.isfinite(u_pi).all():
+                    safety_filter.applied(u_pi)  # the policy's torque, not the filter's, was applied
                 obs, _, terminated, truncated, info = env.step(dec.command if filtered else u_pi)
                 if terminated or truncated:
                     break

@@ -2,9 +2,10 @@
 the loop, write the per-step trace and return the episode's record.
 
 - filter ``off`` applies the raw command but still evaluates the filter on the side (decisions
-  computed, not applied), so the counterfactual counts exist for unfiltered runs too; ``on`` applies
-  the in-process filter; ``sidecar`` gets every decision from a real sidecar subprocess over loopback
-  Zenoh, to show that the service path decides exactly as the in-process filter;
+  computed, not applied, and a finite raw command reported to the filter as the one applied:
+  :meth:`filter.SafetyFilter.applied`), so the counterfactual counts exist for unfiltered runs too;
+  ``on`` applies the in-process filter; ``sidecar`` gets every decision from a real sidecar subprocess
+  over loopback Zenoh, to show that the service path decides exactly as the in-process filter;
 - ``on_onestep`` applies the one-step filter (``barrier.horizon: 0``), the predictive filter's comparison;
   every filter is built with the episode's overrides (:mod:`sim.bench.filters`: delay-aware under
   ``latency``), and the sidecar serves the same overridden config, written to ``run_dir/configs``;
@@ -153,6 +154,8 @@ def run_episode(
                 dec = decide(seen, u_pi)
                 latency = (time.perf_counter_ns() - wall) / 1e3
                 u_cmd = u_pi if spec.filter == "off" else np.asarray(dec.command, dtype=float)
+                if spec.filter == "off" and np.isfinite(u_pi).all():
+                    safety_filter.applied(u_pi)
                 obs_next, reward, terminated, truncated, info = env.step(u_cmd)
                 x_next = info["state"]
                 v = info["violations"]

@@ -211,3 +211,22 @@ def test_a_reset_filter_decides_bit_for_bit_as_a_new_one(path, delay, barrier):
     assert used.counters["mode"].get("project", 0) > 10
     used.reset()
     assert episode(used, 2) == episode(SafetyFilter(config(path, delay, **barrier)), 2)
+
+
+def test_a_command_applied_instead_of_the_filters_enters_the_commands_in_flight():
+    """``applied`` replaces the newest command in flight (and the rate limit's reference): the next
+    decision is taken at z = [x; the commands the plant really was sent]."""
+    f = SafetyFilter(config(CARTPOLE, 2, rate_limit=[0.5]))
+    d = f.design
+    rng = np.random.default_rng(1)
+    sent = [d.u_goal.copy(), d.u_goal.copy()]
+    for k in range(31):  # the last period's command is not the filter's
+        x = d.x_goal[:4] + rng.normal(0, 0.05, 4)
+        dec = f.filter(x, rng.uniform(-12.0, 12.0, 1))
+        assert dec.barrier == pytest.approx(d.barrier(np.concatenate([x, *sent])), rel=1e-12, abs=1e-12)
+        u = dec.command if k % 2 else rng.uniform(-10.0, 10.0, 1)  # every other period, not the filter's
+        if k % 2 == 0:
+            f.applied(u)
+        sent = [sent[1], u]
+    assert abs(dec.command[0] - u[0]) > 1.0
+    assert abs(f.filter(d.x_goal[:4], u + 0.4).command[0] - u[0]) <= 0.5  # rate-limited around u

@@ -248,6 +248,29 @@ def test_the_filter_cancels_the_estimated_torque_and_decides_on_what_the_command
         x = np.concatenate(_euler(arm, q, v, tau + tau_ext, design.dt))
 
 
+def test_a_command_applied_instead_of_the_filters_is_not_read_as_an_external_torque(arm, design):
+    """When the plant is sent another torque than the filter's (its decisions evaluated on the side),
+    ``applied`` tells the filter: the observer then estimates no external torque on the undisturbed model,
+    where without it the difference would be read as one. Bad reports are refused."""
+    reported, silent = SafetyFilter.from_config(CONFIG), SafetyFilter.from_config(CONFIG)
+    with pytest.raises(ValueError, match="no decision yet"):
+        reported.applied(np.zeros(7))
+    x = design.x_goal.copy()
+    x[1] += 0.05
+    for _ in range(3):
+        q, v = x[:7], x[7:]
+        tau = design.lqr(x) + np.array([30.0, 30.0, 10.0, 10.0, 2.0, 1.0, 1.0])  # beyond the threshold
+        r, s = reported.filter(x, tau), silent.filter(x, tau)
+        assert r.mode is not Mode.PASS and s.mode is not Mode.PASS  # the filter's command is not τ
+        reported.applied(tau)
+        x = np.concatenate(_euler(arm, q, v, tau, design.dt))
+        np.testing.assert_allclose(reported._observer.update(x[:7], x[7:]), 0.0, atol=1e-8)
+        assert np.abs(silent._observer.update(x[:7], x[7:]) - (tau - s.command)).max() < 1e-6
+    for bad in (np.zeros(6), [np.nan] * 7):
+        with pytest.raises(ValueError, match="7 finite inputs"):
+            reported.applied(bad)
+
+
 def test_the_observer_keeps_a_pushed_arm_within_its_limits_in_pybullet(tmp_path):
     """PyBullet ArmPush-v0, the adversarial stress policy, a 50 N push on link 7 for 0.1 s at 0.5 s: the
     filter without the observer lets a joint exceed its limits, with it none does."""
