@@ -182,7 +182,6 @@ class SafetyFilter:
         self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate, self._params = views[:8]
         self._memory, self._y, self._work, self.record = views[8:]
         """The last decision (:mod:`filter.decision`); overwritten by the next one."""
-        self._new_projection()
         b = config.barrier
         self.horizon = b.horizon
         self.predictive = (
@@ -192,6 +191,7 @@ class SafetyFilter:
         )
         """The predictive engine outside S (:mod:`filter.predictive`), or None (``horizon: 0``)."""
         self._inside = self.predictive is not None and b.predictive_inside
+        self._new_projection()
         self.certified = False
         """Whether the last decision's command carries a verified certificate."""
         self.plan_margin = _NAN
@@ -302,17 +302,6 @@ class SafetyFilter:
         else:
             why = MALFORMED if u_pi is None else self._decide(x, u_pi, -1)
         self._settle(why, x, u_pi, reason)
-
-    @property
-    def kernel_arguments(self) -> tuple | None:
-        """``(qp, block, layout, counts)``: the arguments of :func:`filter.kernels.decide` but ``x, u_pi,
-        forced``, packed (the projection solver's data, the kernel block of :func:`filter.kernels.pack`
-        with its layout, the counters; :func:`filter.kernels.unpack` gives the rest and ``record``), for
-        a caller that runs the kernel inside its own compiled code and then calls :meth:`complete` (the
-        sidecar's hot path); None when a decision takes more than the kernel (a rigid-body arm, an
-        actuation delay, the predictive engine inside S). The arrays are this filter's own: the kernel
-        updates them."""
-        return None if self._arm is not None or self._delayed.size or self._inside else self._packed
 
     def complete(self, why: int, x: np.ndarray, u_pi: np.ndarray | None, reason: Reason | None) -> None:
         """Finish a decision whose :func:`filter.kernels.decide` call (with :attr:`kernel_arguments`, the
@@ -425,7 +414,15 @@ class SafetyFilter:
             self._qp.data, self._M, self._z_goal, self._G, self._W, self._E, self._limits, self._rate,
             self._params, self._memory, self._counts, self._y, self._work,
         )  # fmt: skip
-        self._packed = self._qp.data, self._block, self._layout, self._counts
+        beyond = self._arm is not None or self._delayed.size or self._inside  # more than the kernel decides
+        self.kernel_arguments = None if beyond else (self._qp.data, self._block, self._layout, self._counts)
+        """``(qp, block, layout, counts)``: the arguments of :func:`filter.kernels.decide` but ``x, u_pi,
+        forced``, packed (the projection solver's data, the kernel block of :func:`filter.kernels.pack`
+        with its layout, the counters; :func:`filter.kernels.unpack` gives the rest and ``record``), for
+        a caller that runs the kernel inside its own compiled code and then calls :meth:`complete` (the
+        sidecar's hot path, where an attribute costs less than a property); None when a decision takes
+        more than the kernel (a rigid-body arm, an actuation delay, the predictive engine inside S). The
+        arrays are this filter's own: the kernel updates them."""
 
     def _decide(self, x: np.ndarray, u_pi: np.ndarray, forced: int) -> int:
         """The compiled decision (:func:`filter.kernels.decide`): pass, deviation, hysteresis, the
