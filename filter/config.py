@@ -7,7 +7,8 @@ limits, goals and weights are in those units.
 **State constraints.** Besides the box ``state_limits``, ``state_rows`` are general linear rows
 ``row · x ≤ upper`` on the plant state in absolute units (``row`` one coefficient per state, ``upper``
 in the row's own unit); a rigid-body arm's ``model.table`` generates one row per listed point at load
-(:func:`filter.dynamics.table_rows`: its linearized height above the surface). The goal must satisfy
+(:func:`filter.dynamics.table_rows`: its height linearized at the goal, which S respects; the predictive
+filter checks the points' exact heights, :mod:`filter.design`). The goal must satisfy
 every row strictly. :meth:`FilterConfig.state_constraints` lists them all; the filter honours them
 wherever it honours the box (:mod:`filter.design`, :mod:`filter.predictive`).
 """
@@ -131,11 +132,15 @@ class TablePoint(_Strict):
 
 class TableBlock(_Strict):
     """A table under a rigid-body arm: the plane ``z = height`` of the URDF's base frame, and the points
-    kept ``margin`` plus their own ``clearance`` above it by their height linearized at q* (one state row
-    each, :func:`filter.dynamics.table_rows`; the margin absorbs the linearization's error)."""
+    kept ``margin`` plus their own ``clearance`` above it, by their exact heights at every predicted state
+    (:mod:`filter.dynamics`; S by its row at q* with the margin of its linearization error, computed)."""
 
     height: float = Field(default=0.0, description="the surface's z in the URDF's base frame, m")
-    margin: float = Field(ge=0, description="the linearization's error allowed for, m")
+    margin: float = Field(
+        default=0.0,
+        ge=0,
+        description="height kept free above the surface besides each clearance (model error), m",
+    )
     points: list[TablePoint] = Field(min_length=1)
 
 

@@ -33,14 +33,24 @@ linear rows ``H x ≤ h`` on the plant state (zeros on a delayed design's slots)
 box does: ``max_{x̃ᵀPx̃ ≤ c} H_i x̃ = √(c H_i P⁻¹ H_iᵀ)``, so S respects row i iff
 ``c ≤ (h_i − H_i x*)² / (H_i P⁻¹ H_iᵀ)``; the level is ``barrier.margin`` times the smallest of these and
 the box's and inputs' bounds (:func:`filter.barrier.admissible_level`), and ``Level.binding`` names a
-binding row ``state row <name>``. This is exact for the rows as written; a table row is itself a
-linearization (:mod:`filter.dynamics`).
+binding row ``state row <name>``. This is exact for the rows as written.
+
+**A table** (``model.table``, :class:`filter.dynamics.Table`) enters as its points' rows linearized at q*
+(the last rows), which S must respect with the margin ``m_S = κ ĉ`` that bounds the linearization's error
+over S: ``κ = curvature · λ_max((P⁻¹)_qq)`` (m per unit of V; :mod:`filter.dynamics`) and ĉ the smaller of
+the level the box, inputs and other rows admit and the row's own largest level, the root of
+``√(c H P⁻¹ Hᵀ) + κ c = room`` (room = ``h − H x*``). The row is stored with ``h − m_S`` and bounds the level
+like any row (to at most ĉ), so S ⊂ S_ĉ lies inside ``z_p(q) ≥ floor``; the predictive filter checks its
+plans' states with the exact heights (:attr:`Design.table`), and ends them in the larger terminal set of
+states in ``S_T = {V ≤ c_T}`` (``c_T``: the level without the table, :attr:`Design.terminal_level`) from
+which the LQR law keeps the table until it reaches S (:mod:`filter.plans`).
 """
 
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -52,7 +62,7 @@ from .config import FilterConfig, RigidBodyModel, load_config
 from .lqr import controllability_rank, discretize, dlqr, spectral_radius
 
 if TYPE_CHECKING:
-    from .dynamics import RigidBodyArm
+    from .dynamics import RigidBodyArm, Table
 
 __all__ = ["Design", "augment_delay"]
 
@@ -97,6 +107,11 @@ class Design:
         docstring); None for other models.
     dynamics : RigidBodyArm or None
         A rigid-body arm's model (torque ↔ acceleration, :mod:`filter.dynamics`); None for other models.
+    table : Table or None
+        A rigid-body arm's table (its points are the last state rows, module docstring), or None.
+    terminal_level : float
+        The predictive filter's terminal level ``c_T ≥ c``: with a table, the level the box, inputs and
+        other rows admit (module docstring); without one, ``level.c``.
     level : Level
         The barrier level ``c`` of ``S = {V ≤ c}`` and the limit that binds it.
     decrease_rate : float
@@ -140,6 +155,8 @@ class Design:
     delay_steps: int = 0
     acceleration: Design | None = None
     dynamics: RigidBodyArm | None = None
+    table: Table | None = None
+    terminal_level: float = math.nan
 
     @classmethod
     def from_config(cls, cfg: FilterConfig) -> Design:
@@ -235,6 +252,7 @@ class Design:
             state_upper=_frozen(h),
             state_row_names=tuple(name for name, _, _ in rows),
             level=level,
+            terminal_level=level.c,
             decrease_rate=sigma,
             evaluation_error=error,
             state_names=tuple(state_names),
@@ -360,21 +378,36 @@ def _rigid_body_design(cfg: FilterConfig) -> Design:
     Q, _, W = cfg.weights()
     M_goal = arm.mass_matrix(q_goal)
     A_a, B_a = cfg.matrices()
-    inner = FilterConfig.model_validate(
-        {
-            **cfg.model_dump(exclude=_PLANT_FACING),
-            "model": {"kind": "matrices", "A": A_a.tolist(), "B": B_a.tolist()},
-            "inputs": [{"name": f"{c.name}_ddot", "unit": f"{c.unit}/s^2"} for c in cfg.states[:nv]],
-            "u_goal": [0.0] * nv,
-            "input_limits": {"lower": (-a_bar).tolist(), "upper": a_bar.tolist()},
-            "weight": (M_goal.T @ W @ M_goal).tolist(),
-            "state_rows": [
-                {"name": name, "row": row.tolist(), "upper": upper}
-                for name, row, upper in cfg.state_constraints()
-            ],
-        }
-    )
-    acc = Design.from_config(inner)
+    rows = cfg.state_constraints()
+
+    def design(rows: list[tuple[str, np.ndarray, float]]) -> Design:
+        inner = FilterConfig.model_validate(
+            {
+                **cfg.model_dump(exclude=_PLANT_FACING),
+                "model": {"kind": "matrices", "A": A_a.tolist(), "B": B_a.tolist()},
+                "inputs": [{"name": f"{c.name}_ddot", "unit": f"{c.unit}/s^2"} for c in cfg.states[:nv]],
+                "u_goal": [0.0] * nv,
+                "input_limits": {"lower": (-a_bar).tolist(), "upper": a_bar.tolist()},
+                "weight": (M_goal.T @ W @ M_goal).tolist(),
+                "state_rows": [
+                    {"name": name, "row": row.tolist(), "upper": upper} for name, row, upper in rows
+                ],
+            }
+        )
+        return Design.from_config(inner)
+
+    table = cfg.model.table
+    if table is None:
+        acc = design(rows)
+    else:
+        from .dynamics import Table
+
+        low = [table.height + table.margin + p.clearance for p in table.points]
+        kin = Table(arm, [(p.frame, np.array(p.offset), f) for p, f in zip(table.points, low, strict=True)])
+        k = len(rows) - len(table.points)
+        free = design(rows[:k])  # P, and the level without the table
+        rows = rows[:k] + _table_margins(free, kin, rows[k:])
+        acc = replace(design(rows), table=kin, terminal_level=free.level.c)
     A, B = arm.linearization(q_goal)
     A_d, B_d = discretize(A, B, cfg.dt)
     K = M_goal @ acc.K - np.hstack([arm.gravity_stiffness(q_goal), np.zeros((nv, nv))])
@@ -389,7 +422,24 @@ def _rigid_body_design(cfg: FilterConfig) -> Design:
         **_input_channels(cfg),
         acceleration=acc,
         dynamics=arm,
+        table=acc.table,
+        terminal_level=acc.terminal_level,
     )
+
+
+def _table_margins(d: Design, table: Table, rows: list[tuple[str, np.ndarray, float]]) -> list[tuple]:
+    """The table's rows at q* with the margin ``m_S`` of S subtracted (module docstring), for the design ``d``
+    without them (its P; its level, unlowered by the margin factor, that the other limits admit)."""
+    P_inv = np.linalg.inv(d.P)
+    nv = len(table.kinematics[4])
+    kappa = table.curvature * float(np.linalg.eigvalsh(P_inv[:nv, :nv]).max())
+    out = []
+    for (name, row, upper), k in zip(rows, kappa, strict=True):
+        a = float(row @ P_inv[: len(row), : len(row)] @ row)
+        room = upper - float(row @ d.x_goal[: len(row)])
+        s = 2.0 * room / (math.sqrt(a) + math.sqrt(a + 4.0 * k * room))  # √c: √(c a) + κ c = room
+        out.append((name, row, upper - k * min(d.level.c_max, s * s)))
+    return out
 
 
 _PLANT_FACING = {"model", "source", "service", "inputs", "input_limits", "weight", "u_goal", "state_rows"}

@@ -24,15 +24,24 @@ sampled minimum. A sample is not a proof, so the filter checks the torque of eve
 against the torque limits (:class:`filter.safety_filter.SafetyFilter`): a violation is a fallback
 with reason ``torque_limit``, never an unchecked command.
 
-**The table rows** (``model.table``, :func:`table_rows`). The filter's state constraints are linear rows
-``H x ≤ h`` on ``x = [q; q̇]`` (:mod:`filter.config`); a table is a plane ``z = surface`` in the URDF's base
-frame, and the height of a point on the arm, ``z_p(q)`` (forward kinematics), is not linear in q. Each
-point's row is the first-order model at the goal, ``z_p(q*) + J_z(q*)(q − q*) ≥ surface + margin`` with
-``J_z = ∂z_p/∂q`` (the z row of the point's Jacobian, base-frame axes): *exact on the model* are
-``z_p(q*)`` and ``J_z(q*)`` (Pinocchio's kinematics of the URDF, to rounding); *a linearization* is the
-row itself, whose error ``z_lin(q) − z_p(q)`` grows with ``|q − q*|`` (quadratically near q*). The row
-keeps the real point above the surface only where that error is below ``margin``: the margin is sized
-from the error measured over the task's workspace (``configs/arm_push.yaml`` says how), not proved.
+**The table** (``model.table``, :class:`Table`, :func:`table_rows`). A table is a plane ``z = surface`` in the
+URDF's base frame; the height of a point on the arm, ``z_p(q)`` (forward kinematics), is not linear in q. The
+filter keeps each listed point at ``z_p(q) ≥ floor = surface + margin + clearance`` *exactly on the model*:
+every predicted state of a plan is checked with the point's true height (:func:`point_height`, the URDF's
+kinematics compiled, equal to Pinocchio's to rounding), and the planners and the line search use the height
+re-linearized at each predicted state of a reference rollout (:func:`point_gradient`; the exact check then
+decides). Only the terminal set S meets the table through a linear row: the first-order model at the goal,
+``z_p(q*) + J_z(q*)(q − q*) ≥ floor + m_S`` (:func:`table_rows` without ``m_S``; ``J_z = ∂z_p/∂q``, the z row
+of the point's Jacobian), where ``m_S`` bounds the linearization's error over S, so that S lies inside the
+exact constraint. The bound: for revolute joints i ≤ j on the point's chain
+``∂²p/∂q_i∂q_j = a_i × (a_j × (p − o_j))`` (``a`` the axes, ``o_j`` joint j's origin), so
+``|∂²z_p/∂q_i∂q_j| ≤ ℓ_{max(i, j)}`` with ``ℓ_j`` the summed link offsets from joint j to the point (a bound
+on ``|p − o_j|`` in every configuration; for the point's own joint its distance from the axis, ``|a_j × (p −
+o_j)|``, constant; 0 for a root joint about the vertical, which does not move any height), and by Taylor's
+theorem ``|z_p(q) − z_lin(q)| ≤ ½ λ_max(Λ) |q − q*|²``
+with ``Λ_ij = ℓ_{max(i, j)}`` (:attr:`Table.curvature`); over S, ``|q − q*|² ≤ c λ_max((P⁻¹)_qq)``
+(:mod:`filter.design` sizes the level and ``m_S`` together). The same offsets bound the gradient,
+``|∂z_p/∂q_j| ≤ ℓ_j`` (:attr:`Table.reach`).
 
 **The external-torque observer** (``model.observer``, :class:`TorqueObserver`). The model is exact up to
 what it does not contain: a push, a contact, a payload, friction act on the arm as an external joint
@@ -54,11 +63,23 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
-__all__ = ["RigidBodyArm", "TorqueObserver", "acceleration_box", "authority", "load_arm", "table_rows"]
+__all__ = [
+    "RigidBodyArm",
+    "Table",
+    "TorqueObserver",
+    "acceleration_box",
+    "authority",
+    "load_arm",
+    "point_gradient",
+    "point_height",
+    "table_rows",
+]
 
 log = logging.getLogger(__name__)
 
@@ -191,8 +212,8 @@ def load_arm(urdf: str) -> RigidBodyArm:
 def table_rows(
     arm: RigidBodyArm, q_goal: np.ndarray, surface: float, points: list[tuple[str, str, tuple, float]]
 ) -> list[tuple[str, np.ndarray, float]]:
-    """The table's linear state rows (module docstring): per point, ``H x ≤ h`` on ``x = [q; q̇]`` meaning
-    ``z_p(q*) + J_z(q*)(q − q*) ≥ surface + margin``.
+    """The table's rows linearized at the goal (module docstring): per point, ``H x ≤ h`` on ``x = [q; q̇]``
+    meaning ``z_p(q*) + J_z(q*)(q − q*) ≥ surface + margin``.
 
     Parameters
     ----------
@@ -203,8 +224,8 @@ def table_rows(
     surface : float
         The table surface's z in the URDF's base frame, m.
     points : list of (name, frame, offset, margin)
-        The points: a name for messages, a frame of the URDF, the offset in it (m) and the clearance
-        the point's linearized height keeps above the surface (m).
+        The points: a name for messages, a frame of the URDF, the offset in it (m) and the height the
+        point keeps above the surface (m).
 
     Returns
     -------
@@ -218,6 +239,151 @@ def table_rows(
         z, dz = arm.point_height(q_goal, frame, np.asarray(offset, float))
         rows.append((name, np.r_[-dz, np.zeros(arm.nv)], float(z - dz @ q_goal - surface - margin)))
     return rows
+
+
+class Table:
+    """The table's points on the arm, their floors and the arm's kinematics compiled (module docstring).
+
+    Parameters
+    ----------
+    arm : RigidBodyArm
+        The model (revolute joints on every point's chain).
+    points : list of (frame, offset, floor)
+        Each point: a frame of the URDF, the offset in it (m), and the lowest height it may take (m,
+        base frame: the surface plus the margin and the point's clearance).
+
+    Raises
+    ------
+    ValueError
+        If a frame is missing or a point's chain has a joint that is not revolute.
+    """
+
+    def __init__(self, arm: RigidBodyArm, points: list[tuple[str, np.ndarray, float]]) -> None:
+        pin, model = arm._pin, arm.model
+        nj, nv = model.njoints - 1, arm.nv
+        data = model.createData()
+        pin.forwardKinematics(model, data, np.ones(model.nq))
+        parent = np.array([model.parents[i] - 1 for i in range(1, nj + 1)], np.int64)
+        rot = np.array([model.jointPlacements[i].rotation for i in range(1, nj + 1)])
+        trans = np.array([model.jointPlacements[i].translation for i in range(1, nj + 1)])
+        # each joint's motion at q_i = 1 rad: a rotation about its axis (revolute), or not
+        motion = [model.jointPlacements[i].inverse() * data.liMi[i] for i in range(1, nj + 1)]
+        axis = np.array([pin.log3(M.rotation) for M in motion])
+        revolute = np.array(
+            [abs(np.linalg.norm(a) - 1.0) < 1e-9 and np.linalg.norm(M.translation) < 1e-12
+             for a, M in zip(axis, motion, strict=True)]
+        )  # fmt: skip
+        qidx = np.array([model.joints[i].idx_q for i in range(1, nj + 1)], np.int64)
+        joint, local, floor = [], [], []
+        self.reach = np.zeros((len(points), nv))
+        """``ℓ`` (m) per point and joint: the bound on ``|∂z_p/∂q_j|`` (0 off the point's chain)."""
+        self.curvature = np.zeros(len(points))
+        """``½ λ_max(Λ)`` per point (m/rad²): ``|z_p(q) − z_lin(q)| ≤ curvature · |q − q*|²``."""
+        for k, (frame, offset, low) in enumerate(points):
+            if not model.existFrame(frame):
+                arm.point_height(np.zeros(nv), frame, np.zeros(3))  # raises with the frames' names
+            f = model.frames[model.getFrameId(frame)]
+            r = f.placement.rotation @ np.asarray(offset, float) + f.placement.translation
+            joint.append(f.parentJoint - 1)
+            local.append(r)
+            floor.append(float(low))
+            j, length = f.parentJoint - 1, float(np.linalg.norm(r))
+            ell = float(
+                np.linalg.norm(np.cross(axis[j], r))
+            )  # the point's own joint: its distance from the axis
+            while j >= 0:
+                if not revolute[j]:
+                    raise ValueError(f"table point on {frame}: joint {model.names[j + 1]} is not revolute")
+                vertical = (
+                    parent[j] < 0 and np.linalg.norm(np.cross(rot[j] @ axis[j], (0.0, 0.0, 1.0))) < 1e-12
+                )
+                self.reach[k, qidx[j]] = 0.0 if vertical else ell
+                length += float(np.linalg.norm(trans[j]))
+                ell, j = length, parent[j]
+            ell = self.reach[
+                k
+            ]  # non-increasing down the chain but for a vertical root's 0: Λ_ij = min(ℓ_i, ℓ_j)
+            self.curvature[k] = 0.5 * float(np.linalg.eigvalsh(np.minimum.outer(ell, ell)).max())
+        self.floor = np.array(floor)
+        """The lowest height of each point, m."""
+        self.kinematics = (parent, rot, trans, axis, qidx, np.array(joint, np.int64), np.array(local))
+        """The compiled kernels' argument: parents, placements (rotations, translations), axes, angle
+        indices of the joints, and each point's joint and position in that joint's frame."""
+
+    def heights(self, q: np.ndarray) -> np.ndarray:
+        """Every point's height at the joint angles ``q`` (rad), m (:func:`point_height`)."""
+        q = np.ascontiguousarray(q, float)
+        zero = np.zeros_like(q)
+        return np.array([point_height(self.kinematics, q, zero, i) for i in range(len(self.floor))])
+
+
+@njit(cache=True)
+def point_height(kin, q_goal, x, i):
+    """The height (m) of point ``i`` of the kinematics ``kin`` (:attr:`Table.kinematics`) at the joint
+    angles ``q_goal + x[:nv]`` (rad; ``x`` may be longer: a state), from the point down its chain."""
+    parent, rot, trans, axis, qidx, joint, local = kin
+    v0, v1, v2 = local[i, 0], local[i, 1], local[i, 2]
+    j = joint[i]
+    while j >= 0:
+        k = qidx[j]
+        th = q_goal[k] + x[k]
+        c, s = math.cos(th), math.sin(th)
+        a0, a1, a2 = axis[j, 0], axis[j, 1], axis[j, 2]
+        d = (a0 * v0 + a1 * v1 + a2 * v2) * (1.0 - c)
+        w0 = v0 * c + (a1 * v2 - a2 * v1) * s + a0 * d
+        w1 = v1 * c + (a2 * v0 - a0 * v2) * s + a1 * d
+        w2 = v2 * c + (a0 * v1 - a1 * v0) * s + a2 * d
+        R, t = rot[j], trans[j]
+        v0 = R[0, 0] * w0 + R[0, 1] * w1 + R[0, 2] * w2 + t[0]
+        v1 = R[1, 0] * w0 + R[1, 1] * w1 + R[1, 2] * w2 + t[1]
+        v2 = R[2, 0] * w0 + R[2, 1] * w1 + R[2, 2] * w2 + t[2]
+        j = parent[j]
+    return v2
+
+
+@njit(cache=True)
+def point_gradient(kin, q_goal, x, i, grad):
+    """:func:`point_height` of point ``i`` at ``q_goal + x[:nv]``, returned, and ``∂z/∂q`` (m/rad) written
+    into ``grad`` (nv,): ``(a_j × (p − o_j))_z`` on the point's chain (world axis and origin of joint j),
+    0 elsewhere."""
+    parent, rot, trans, axis, qidx, joint, local = kin
+    chain = np.empty(rot.shape[0], np.int64)
+    depth = 0
+    j = joint[i]
+    while j >= 0:
+        chain[depth] = j
+        depth += 1
+        j = parent[j]
+    R = np.eye(3)
+    t = np.zeros(3)
+    origins = np.empty((depth, 3))
+    axes = np.empty((depth, 3))
+    turn = np.empty((3, 3))
+    for step in range(depth - 1, -1, -1):
+        j = chain[step]
+        t = t + R @ trans[j]
+        R = R @ rot[j]
+        a = axis[j]
+        axes[step] = R @ a
+        origins[step] = t
+        th = q_goal[qidx[j]] + x[qidx[j]]
+        c, s = math.cos(th), math.sin(th)
+        for r in range(3):  # Rodrigues: c I + s [a]x + (1 − c) a aᵀ
+            for q in range(3):
+                turn[r, q] = (1.0 - c) * a[r] * a[q] + (c if r == q else 0.0)
+        turn[0, 1] -= s * a[2]
+        turn[0, 2] += s * a[1]
+        turn[1, 0] += s * a[2]
+        turn[1, 2] -= s * a[0]
+        turn[2, 0] -= s * a[1]
+        turn[2, 1] += s * a[0]
+        R = R @ turn
+    p = R @ local[i] + t
+    grad[:] = 0.0
+    for step in range(depth):
+        a, o = axes[step], origins[step]
+        grad[qidx[chain[step]]] = a[0] * (p[1] - o[1]) - a[1] * (p[0] - o[0])
+    return p[2]
 
 
 def acceleration_box(

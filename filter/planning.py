@@ -22,7 +22,9 @@ room at the goal, so that ``h`` is 1 minus the engine's tightening and a row's t
 channel's, is a fraction of that room. With ``every_period=False`` the state constraints are kept only at
 the ends of the blocks (a quarter of the rows with hold 4: measured on the arm, 25 × 4 blocks, 0.10 s
 per LP instead of 0.55 s, and 20 of 20 plans from the ±0.3 rad / ±1 rad/s box still verified on the
-whole grid). A solution is only a candidate: the caller verifies it on the control-period grid.
+whole grid). A solution is only a candidate: the caller verifies it on the control-period grid. Rows that
+differ from state to state (a table's, linearized along a rollout: :func:`filter.plans.linearize_rows`) are
+passed per solve, ``G_j x̃_j ≤ b_j`` in place of ``H x̃_j ≤ h``.
 """
 
 from __future__ import annotations
@@ -92,10 +94,11 @@ class CondensedLP:
         self._Phi_F = Phi[:, F, :].reshape(-1, n)
         self._Phi_T = self._Lt @ Phi[-1]
         H, h = (np.zeros((0, n)), np.zeros(0)) if rows is None else rows
-        self._Phi_H = (H @ Phi).reshape(-1, n)
-        self._h = np.tile(h, len(steps))
+        self._steps, self._Phi, self._Gam = steps, Phi, Gam
+        self._rows = (np.broadcast_to(H, (len(steps), *H.shape)), np.broadcast_to(h, (len(steps), len(h))))
         two_sided = np.vstack([Gam[:, F, :].reshape(-1, horizon * m), self._Lt @ Gam[-1]])
         one_sided = (H @ Gam).reshape(-1, horizon * m)
+        self._one_sided = slice(2 * two_sided.shape[0], 2 * two_sided.shape[0] + one_sided.shape[0])
         # [box and cube rows, upper then lower; state rows] over v, then |v_0 − target| ≤ t over (v, t)
         first = np.zeros((m, horizon * m))
         first[:, :m] = np.eye(m)
@@ -114,7 +117,7 @@ class CondensedLP:
         self._bounds += [(0.0, None)] * m
 
     def solve(
-        self, x0: np.ndarray, target: np.ndarray, *, tightening: float = 0.0, shrink: float = 1.0
+        self, x0: np.ndarray, target: np.ndarray, *, tightening: float = 0.0, shrink: float = 1.0, rows=None
     ) -> np.ndarray | None:
         """The LP's plan from ``x0`` as a (T, m) control-period array, or None if it is infeasible.
 
@@ -129,15 +132,21 @@ class CondensedLP:
             kept free (a margin for the exact verification that follows).
         shrink : float
             The cube's level as a fraction of c (≤ 1).
+        rows : (ndarray, ndarray), shapes (T + 1, r, n), (T + 1, r), optional
+            The normalized rows at each state ``x̃_0 … x̃_T`` (module docstring), in place of the constant ones.
         """
         from scipy.optimize import linprog
 
         m = self.m
+        G, g = self._rows if rows is None else (rows[0][self._steps + 1], rows[1][self._steps + 1])
+        self._A_ub[self._one_sided, : self.N * m] = np.einsum("sri,sik->srk", G, self._Gam).reshape(
+            -1, self.N * m
+        )
         pf, pt = self._Phi_F @ x0, self._Phi_T @ x0
         hi = self._xhi - tightening * self._half - pf
         lo = self._xlo + tightening * self._half - pf
         r = np.full(self.n, np.sqrt(shrink * self.c / self.n))
-        rows = self._h - tightening - self._Phi_H @ x0
+        rows = (g - tightening - np.einsum("sri,sij,j->sr", G, self._Phi, x0)).ravel()
         b = np.concatenate([hi, r - pt, -lo, r + pt, rows, target, -target])
         cost = np.concatenate([np.zeros(self.N * m), np.ones(m)])
         res = linprog(cost, A_ub=self._A_ub, b_ub=b, bounds=self._bounds, method="highs")
@@ -150,7 +159,8 @@ class CondensedLP:
 class PlanningQP:
     """The planning / recovery QP of the predictive filter (module docstring of
     :mod:`filter.predictive`): sparse OSQP over the N free inputs, the block-start states and ℓ1 slacks,
-    set up once; per solve only ``q``, ``l``, ``u`` and the terminal tangent's values change.
+    set up once; per solve only ``q``, ``l``, ``u`` and the values of the terminal tangent (and, with
+    ``linearize``, of the state rows) change.
 
     Parameters
     ----------
@@ -170,10 +180,15 @@ class PlanningQP:
         The terminal set's level as a fraction of c.
     settings : dict
         OSQP settings.
+    linearize : callable, optional
+        ``linearize(xs) -> (G, b)``: the normalized rows at each state of a rollout ``xs`` ((T + 1) × n;
+        shapes (T + 1, r, n), (T + 1, r), :func:`filter.plans.linearize_rows`), set before each solve at the
+        reference rollout (every entry of the rows over q and q̇ is then in the sparsity pattern); None:
+        the constant rows.
     """
 
     def __init__(self, A, B, P, c, W, ulo, uhi, xlo, xhi, half, rows, horizon: int, hold: int, *,
-                 tightening: float, shrink: float, settings: dict):  # fmt: skip
+                 tightening: float, shrink: float, settings: dict, linearize=None):  # fmt: skip
         self.A, self.B, self.P, self.c, self.W = A, B, P, c, W
         self.ulo, self.uhi, self.xlo, self.xhi, self._half = ulo, uhi, xlo, xhi, half
         self._H, self._h = rows
@@ -182,6 +197,7 @@ class PlanningQP:
         self.blocks = move_blocks(horizon, hold)
         self.finite = np.flatnonzero(np.abs(xhi) < 1e29)
         self._tightening, self._shrink, self._settings = tightening, shrink, settings
+        self._linearize = linearize
         self.iterations, self.status = 0, "not_run"
         self.setup()
 
@@ -198,10 +214,11 @@ class PlanningQP:
         self._layout = (iv, ix, isg, nz)
         rows, cols, vals = [], [], []
         lo_l, up_l = [], []
+        entries = []  # per control-period state: its rows' first entry and first constraint
         r = 0
 
-        def add(block, r0, c0):
-            ii, jj = np.nonzero(block)
+        def add(block, r0, c0, dense=False):
+            ii, jj = np.nonzero(np.ones_like(block) if dense else block)
             rows.extend((ii + r0).tolist())
             cols.extend((jj + c0).tolist())
             vals.extend(block[ii, jj].tolist())
@@ -244,9 +261,11 @@ class PlanningQP:
                     lo_l += [-_INF] * nf
                     up_l += bound.tolist()
                     r += nf
-                # the state rows, one-sided, their slacks after the box's
-                add(self._H @ powers[j], r, ix + b * n)
-                add(self._H @ gammas[j], r, iv + b * m)
+                # the state rows, one-sided, their slacks after the box's (with linearize: every entry kept)
+                dense = self._linearize is not None
+                entries.append((len(vals), r))
+                add(self._H @ powers[j], r, ix + b * n, dense)
+                add(self._H @ gammas[j], r, iv + b * m, dense)
                 add(-np.eye(nr), r, isg + N * nf + b * nr)
                 lo_l += [-_INF] * nr
                 up_l += (self._h - tight).tolist()
@@ -276,6 +295,23 @@ class PlanningQP:
             seg = slice(Acon.indptr[col], Acon.indptr[col + 1])
             term_idx.append(Acon.indptr[col] + int(np.flatnonzero(Acon.indices[seg] == self._r_term)[0]))
         self._term_idx = np.array(term_idx)
+        if self._linearize is not None:  # where each state's row entries land in Acon.data
+            ids = sp.csc_matrix((np.arange(1.0, len(vals) + 1), (rows, cols)), shape=(r, nz))
+            ids.sort_indices()
+            where = np.empty(len(vals), np.int64)
+            where[ids.data.astype(np.int64) - 1] = np.arange(len(vals))
+            xe, ue = nr * n, nr * (n + m)  # each state's x-block entries, then its u-block's
+            self._row_entries = np.array(
+                [
+                    np.hstack([where[k : k + xe].reshape(nr, n), where[k + xe : k + ue].reshape(nr, m)])
+                    for k, _ in entries
+                ]
+            )
+            self._row_bounds = np.array([np.arange(r0, r0 + nr) for _, r0 in entries])
+            j = np.concatenate([np.arange(1, L + 1) for L in self.blocks])
+            self._row_maps = np.concatenate(
+                [np.array(powers)[j], np.array(gammas)[j]], axis=2
+            )  # (T, n, n + m)
         self._Ax = Acon.data.copy()
         # cost
         Pc = sp.lil_matrix((nz, nz))
@@ -319,12 +355,12 @@ class PlanningQP:
             s.warm_start(x=zeros, y=np.zeros(len(self._l)))
         self._solved = False
 
-    def solve(self, e, target, terminal, verify, relinearizations: int):
+    def solve(self, e, target, reference, verify, relinearizations: int):
         """Plan from ``e`` toward the first input ``target``: the tangent starts at the radial projection of
-        ``terminal`` (e.g. saturated LQR's predicted terminal state) and moves to each candidate's
-        terminal state while the candidate does not verify. ``verify(plan) -> (ok, terminal state)``.
-        Returns ``(plan, ok)``: the last solved QP's plan on the control-period grid (None if no QP
-        solved) and whether it verified."""
+        the terminal state of the rollout ``reference`` ((T + 1) × n, e.g. saturated LQR's), the rows (with
+        ``linearize``) at its states, and both move to each candidate's rollout while the candidate does not
+        verify. ``verify(plan) -> (ok, rollout)``. Returns ``(plan, ok)``: the last solved QP's plan on the
+        control-period grid (None if no QP solved) and whether it verified."""
         import osqp
 
         iv, ix, isg, nz = self._layout
@@ -333,10 +369,15 @@ class PlanningQP:
         self._u[self._r_x0 : self._r_x0 + n] = e
         q = self._q
         q[iv : iv + m] = -self.W @ target
-        xT = np.array(terminal, float)
+        xs = np.array(reference, float)
         self.iterations, plan = 0, None
         self._solved = True
         for _ in range(relinearizations):
+            if self._linearize is not None:
+                G, b = self._linearize(xs)
+                self._Ax[self._row_entries] = np.einsum("kri,kij->krj", G[1:], self._row_maps)
+                self._u[self._row_bounds] = b[1:] - self._tightening
+            xT = xs[-1]
             V = float(xT @ self.P @ xT)
             if not (V > 0.0 and math.isfinite(V)):
                 xT = np.ones(n) * 1e-6
@@ -354,7 +395,7 @@ class PlanningQP:
                 break
             v = np.clip(res.x[iv : iv + N * m].reshape(N, m), self.ulo, self.uhi)
             plan = np.repeat(v, self.blocks, axis=0)
-            ok, xT = verify(plan)
+            ok, xs = verify(plan)
             if ok:
                 return plan, True
         return plan, False

@@ -3,8 +3,21 @@ the predictive engine (:mod:`filter.predictive`, whose docstring states what eac
 the model rollout and the exact verification (:func:`verify`), the predicted violation of a plan
 (:func:`violation`), the saturated-LQR rollout (:func:`lqr_rollout`), the shifted backup
 (:func:`shift`), the tracked backup (:func:`track`), the exact line search along the first input
-(:func:`line_search`) and its candidate (:func:`blend_first`). Plain IEEE arithmetic, no fastmath:
-a verification must mean the same on every machine.
+(:func:`line_search`) and its candidate (:func:`blend_first`), and the state rows linearized along a
+rollout for the planners (:func:`linearize_rows`). Plain IEEE arithmetic, no fastmath: a verification must
+mean the same on every machine.
+
+**A table's rows** (``table``: :mod:`filter.dynamics`; None: none) are the last rows of ``H``, one per point,
+and are evaluated exactly, not by their row: point i's value is ``1 − (z_i(q* + x̃_q) − floor_i) / room_i``
+(its true height by :func:`filter.dynamics.point_height`, normalized like its row, whose room at the goal is
+``room_i``), tested against ``h`` as a row's value ``H_r x̃`` is. With a table the terminal test is
+``x̃_T ∈ S_T`` (the level ``c`` passed, at which the LQR law is admissible) *and* the unsaturated LQR
+continuation ``x̃_{T+1} = (A − BK) x̃_T, …`` keeps every point above its floor until it reaches the inner
+level ``c_in`` (whose set lies inside the exact constraint, :mod:`filter.design`): the terminal set is the
+set of states from which LQR keeps the table (a finitely determined output-admissible set: E. G. Gilbert,
+K. T. Tan, "Linear systems with state and control constraints: the theory and application of maximal output
+admissible sets", IEEE TAC 36, 1991), invariant under LQR like S. ``table = (kinematics, q*, floor, room,
+A − BK, c_in)``.
 """
 
 from __future__ import annotations
@@ -14,9 +27,19 @@ import math
 import numpy as np
 from numba import njit
 
+from .dynamics import point_gradient, point_height
 from .osqp_api import INFINITY as _INF  # a state limit at ±_INF is none
 
-__all__ = ["blend_first", "line_search", "lqr_rollout", "shift", "track", "verify", "violation"]
+__all__ = [
+    "blend_first",
+    "line_search",
+    "linearize_rows",
+    "lqr_rollout",
+    "shift",
+    "track",
+    "verify",
+    "violation",
+]
 
 
 @njit(cache=True)
@@ -53,14 +76,47 @@ def _dot(a, x):
 
 
 @njit(cache=True)
-def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None):
+def _linear_rows(H, table):
+    """How many rows of ``H`` are linear (a table's are the last ones)."""
+    return H.shape[0] - table[2].shape[0]
+
+
+@njit(cache=True)
+def _table_value(table, x, i):
+    """The exact value of the table's point ``i`` at the state ``x`` (module docstring)."""
+    kin, q_goal, floor, room = table[0], table[1], table[2], table[3]
+    return 1.0 - (point_height(kin, q_goal, x, i) - floor[i]) / room[i]
+
+
+@njit(cache=True)
+def _row_slacks(H, h, table, x):
+    """``(worst, excess)``: the smallest slack ``h_r − value_r(x)`` and the summed excess ``max(0, −slack)``
+    over the rows at the (finite) state ``x``, a linear row's value ``H_r x``, a table point's its exact
+    value (module docstring)."""
+    worst, excess = math.inf, 0.0
+    nlin = H.shape[0]
+    if table is not None:
+        nlin = _linear_rows(H, table)
+    for r in range(H.shape[0]):
+        if r < nlin:
+            s = h[r] - _dot(H[r], x)
+        elif table is not None:
+            s = h[r] - _table_value(table, x, r - nlin)
+        worst = min(worst, s)
+        excess += max(-s, 0.0)
+    return worst, excess
+
+
+@njit(cache=True)
+def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=None):
     """Roll ``plan`` (T × m) forward from ``x0`` on the model and check it (module docstring).
 
     ``xs`` ((T + 1) × n) receives the predicted states; ``H``, ``h`` ((r, n), (r,)) are the normalized
-    state rows ``H x̃ ≤ h`` (None: none). Returns ``(ok, margin)``: ``margin`` is the worst normalized
-    slack — inputs relative to their half-range, states to their tightened half-width (unbounded
-    channels skipped), rows in their normalized units, the terminal test as ``(c − V) / c`` — and
-    ``ok`` is True iff every test holds (then ``margin ≥ 0``). Non-finite data never verify."""
+    state rows ``H x̃ ≤ h`` (None: none), the last of them the ``table``'s, evaluated exactly (module
+    docstring). Returns ``(ok, margin)``: ``margin`` is the worst normalized slack — inputs relative to
+    their half-range, states to their tightened half-width (unbounded channels skipped), rows in their
+    normalized units, the terminal test as ``(c − V) / c`` — and ``ok`` is True iff every test holds
+    (then ``margin ≥ 0``). Non-finite data never verify."""
     T, m = plan.shape
     n = x0.shape[0]
     margin = math.inf
@@ -90,27 +146,50 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None):
                     ok = False
                 margin = min(margin, s / half)
         if H is not None:
-            for r in range(H.shape[0]):
-                s = h[r] - _dot(H[r], xs[k + 1])
-                if not (s >= 0.0):
-                    ok = False
-                margin = min(margin, s)
+            s, _ = _row_slacks(H, h, table, xs[k + 1])
+            if not (s >= 0.0):
+                ok = False
+            margin = min(margin, s)
     V = _quad(P, xs[T])
     s = (c - V) / c
     if not (s >= 0.0):
         ok = False
     margin = min(margin, s)
+    if table is not None:
+        if ok:
+            ok, margin = _continuation(P, H, h, table, xs[T], margin)
     if not ok:
         margin = min(margin, -0.0)
     return ok, margin
 
 
 @njit(cache=True)
-def violation(P, c, ulo, uhi, xlo, xhi, xs, plan, H=None, h=None):
+def _continuation(P, H, h, table, x_T, margin):
+    """The table along the LQR continuation from ``x_T`` (in S_T) until it is inside the inner level
+    (module docstring): ``(ok, margin)`` with the continuation's worst table slack in ``margin``."""
+    A_cl, c_in = table[4], table[5]
+    nlin = _linear_rows(H, table)
+    x, y = x_T.copy(), np.empty(x_T.shape[0])
+    for _ in range(1_000_000):  # V shrinks by 1 − σ per step: the inner level is reached
+        if not (_quad(P, x) > c_in):
+            return True, margin
+        for i in range(x.shape[0]):
+            y[i] = _dot(A_cl[i], x)
+        x, y = y, x
+        for i in range(H.shape[0] - nlin):
+            s = h[nlin + i] - _table_value(table, x, i)
+            margin = min(margin, s)
+            if not (s >= 0.0):
+                return False, margin
+    return False, margin
+
+
+@njit(cache=True)
+def violation(P, c, ulo, uhi, xlo, xhi, xs, plan, H=None, h=None, table=None):
     """Total predicted violation of a rollout ``xs`` of ``plan``: Σ over states j ≥ 1 and finite
     channels of the excess beyond the (tightened) limits relative to the half-width, and of the excess
-    beyond the normalized state rows ``H x̃ ≤ h`` (None: none), plus the terminal excess
-    ``max(0, V − c) / c`` (inputs are clipped by construction)."""
+    beyond the normalized state rows ``H x̃ ≤ h`` (None: none; the ``table``'s exactly), plus the terminal
+    excess ``max(0, V − c) / c`` (inputs are clipped by construction)."""
     T = plan.shape[0]
     n = xs.shape[1]
     total = 0.0
@@ -121,8 +200,7 @@ def violation(P, c, ulo, uhi, xlo, xhi, xs, plan, H=None, h=None):
                 v = xs[k, i]
                 total += (max(v - xhi[i], 0.0) + max(xlo[i] - v, 0.0)) / half
         if H is not None:
-            for r in range(H.shape[0]):
-                total += max(_dot(H[r], xs[k]) - h[r], 0.0)
+            total += _row_slacks(H, h, table, xs[k])[1]
     V = _quad(P, xs[T])
     total += max(V - c, 0.0) / c
     return total
@@ -171,12 +249,14 @@ def track(A, B, K, ulo, uhi, x0, plan, xs_nom, out, xs):
 
 
 @njit(cache=True)
-def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=None, h=None):
+def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=None, h=None, table=None):
     """The largest α ∈ [0, 1] for which ``(b_0 + α(ũ_π − b_0), backup tail)`` passes every test of
     :func:`verify` (with the normalized state rows ``H``, ``h``; None: none), in closed form (module
-    docstring). ``xs_b``: the verified rollout of ``backup``."""
+    docstring of :mod:`filter.predictive`); a ``table``'s rows by their linearization at each state of the
+    backup (the caller verifies the candidate exactly). ``xs_b``: the verified rollout of ``backup``."""
     T, m = backup.shape
     n = xs_b.shape[1]
+    grad = np.empty(0 if table is None else table[1].shape[0])
     alpha = 1.0
     d = np.empty(m)
     for j in range(m):
@@ -206,10 +286,19 @@ def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=Non
                 elif s < 0.0:
                     alpha = min(alpha, (xlo[i] - xs_b[k, i]) / s)
         if H is not None:
-            for r in range(H.shape[0]):
+            nlin = H.shape[0]
+            if table is not None:
+                nlin = _linear_rows(H, table)
+            for r in range(nlin):
                 s = _dot(H[r], s_buf[k])
                 if s > 0.0:
                     alpha = min(alpha, (h[r] - _dot(H[r], xs_b[k])) / s)
+            if table is not None:
+                for i in range(H.shape[0] - nlin):
+                    value, _ = _table_linear(table, xs_b[k], i, grad)
+                    s = -_dot(grad, s_buf[k]) / table[3][i]
+                    if s > 0.0:
+                        alpha = min(alpha, (h[nlin + i] - value) / s)
     sT = s_buf[T]
     a = _quad(P, sT)
     b = 0.0
@@ -224,6 +313,37 @@ def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=Non
         if den > 0.0:
             alpha = min(alpha, max(slack, 0.0) / den)
     return max(alpha, 0.0)
+
+
+@njit(cache=True)
+def _table_linear(table, x, i, grad):
+    """The exact value of the table's point ``i`` at ``x`` and ``∂z_i/∂q`` into ``grad`` (m/rad)."""
+    kin, q_goal, floor, room = table[0], table[1], table[2], table[3]
+    z = point_gradient(kin, q_goal, x, i, grad)
+    return 1.0 - (z - floor[i]) / room[i], z
+
+
+@njit(cache=True)
+def linearize_rows(H, h, table, xs, G, b):
+    """The normalized state rows linearized at every state of the rollout ``xs`` ((T + 1) × n):
+    ``G[k] x̃ ≤ b[k]`` (``G`` (T + 1, r, n), ``b`` (T + 1, r)), the linear rows as they are, a ``table``'s as
+    the first-order model of its exact value at ``xs[k]`` (module docstring)."""
+    nlin = _linear_rows(H, table)
+    r = H.shape[0]
+    grad = np.empty(table[1].shape[0])
+    room = table[3]
+    for k in range(xs.shape[0]):
+        for q in range(nlin):
+            G[k, q] = H[q]
+            b[k, q] = h[q]
+        for i in range(r - nlin):
+            value, _ = _table_linear(table, xs[k], i, grad)
+            G[k, nlin + i] = 0.0
+            acc = 0.0
+            for j in range(grad.shape[0]):
+                G[k, nlin + i, j] = -grad[j] / room[i]
+                acc += G[k, nlin + i, j] * xs[k, j]
+            b[k, nlin + i] = h[nlin + i] - value + acc
 
 
 @njit(cache=True)

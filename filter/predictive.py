@@ -28,8 +28,18 @@ of that room: the engine's rows are ``H̄ x̃ ≤ 1 − τ``, and every test, ma
 row as a one-sided box channel in those units (the QP with its own slack per block and row, tightened by
 ``τ_qp`` more). S lies inside the tightened rows (checked at construction; the level already respects the
 rows, :mod:`filter.design`), so recursive feasibility holds for the rows as for the box. The verification
-is exact for the rows as written; what they stand for — e.g. a link above a table — may be a
-linearization (:mod:`filter.dynamics`).
+is exact for the rows as written.
+
+**A table** (``model.table``, :attr:`filter.design.Design.table`): its points' rows are the last rows, and
+every test on them — verification, violation — uses the points' true heights on the model, not the rows
+(:mod:`filter.plans`): a plan is verified only if every point of every predicted state is above its floor
+(tightened like a row). The row at q* (with the margin that covers S's linearization error,
+:mod:`filter.design`) keeps S, hence the terminal state and the shifted backup's LQR step, inside the exact
+constraint. Where a closed form or a QP needs a linear row, each predicted state gets the height
+linearized at the matching state of a reference rollout (:func:`filter.plans.linearize_rows`, sequential
+linearization): the line search at the backup's states, the LP at saturated LQR's, the QP at LQR's and
+then at each candidate's rollout (a value update of its rows, the sparsity fixed), each result verified
+exactly.
 
 **Recursive feasibility.** S = {x̃ᵀPx̃ ≤ c} lies inside the tightened state box (checked at
 construction) and inside S the unsaturated LQR law is admissible and decreases V by the factor
@@ -104,7 +114,7 @@ import numpy as np
 
 from .osqp_api import INFINITY
 from .planning import CondensedLP, PlanningQP, move_blocks
-from .plans import blend_first, line_search, lqr_rollout, shift, track, verify, violation
+from .plans import blend_first, line_search, linearize_rows, lqr_rollout, shift, track, verify, violation
 
 __all__ = ["PredictiveFilter"]
 
@@ -149,7 +159,7 @@ class PredictiveFilter:
         self.T = T = sum(move_blocks(horizon, hold))
         self.A, self.B = np.array(d.A_d, float), np.array(d.B_d, float)
         self.K, self.P = np.array(d.K, float), np.array(d.P, float)
-        self.c = float(d.level.c)
+        self.c = float(d.terminal_level)
         self.W = np.array(d.W, float)
         self.ulo, self.uhi = np.array(d.u_min - d.u_goal), np.array(d.u_max - d.u_goal)
         lo, hi = np.array(d.x_min - d.x_goal), np.array(d.x_max - d.x_goal)
@@ -171,7 +181,10 @@ class PredictiveFilter:
         room = d.state_upper - d.state_rows @ d.x_goal  # > 0 (filter.config)
         self.H = np.ascontiguousarray(d.state_rows / room[:, None])
         self.h = np.full(len(room), 1.0 - tightening)
-        reach = np.sqrt(self.c * np.einsum("ri,ij,rj->r", self.H, np.linalg.inv(self.P), self.H))
+        # S_T inside the linear rows, S inside a table's (module docstring)
+        level = np.where(np.arange(len(room)) < len(room) - (0 if d.table is None else len(d.table.floor)),
+                         self.c, d.level.c)  # fmt: skip
+        reach = np.sqrt(level * np.einsum("ri,ij,rj->r", self.H, np.linalg.inv(self.P), self.H))
         if np.any(reach > self.h):
             names = [name for name, out in zip(d.state_row_names, reach > self.h, strict=True) if out]
             raise ValueError(
@@ -179,6 +192,13 @@ class PredictiveFilter:
                 "lower the tightening or the barrier margin"
             )
         self._half = half
+        tab = d.table
+        self._table = None if tab is None else (
+            tab.kinematics, np.array(d.x_goal[: len(tab.kinematics[4])]), tab.floor.copy(),
+            np.ascontiguousarray(room[len(room) - len(tab.floor) :]), self.A - self.B @ self.K,
+            float(d.level.c),
+        )  # fmt: skip
+        self._G, self._b = np.zeros((T + 1, len(room), n)), np.zeros((T + 1, len(room)))
         # the limits as verified: (state box, state rows, level) for new plans and for backups (module
         # constants)
         self._limits = {
@@ -230,7 +250,7 @@ class PredictiveFilter:
         self._qp = PlanningQP(
             self.A, self.B, self.P, self.c, self.W, self.ulo, self.uhi, self.xlo, self.xhi, half,
             (self.H, self.h), horizon, hold, tightening=qp_tightening, shrink=terminal_shrink,
-            settings=self._settings,
+            settings=self._settings, linearize=None if tab is None else self._rows_along,
         )  # fmt: skip
         self._warm_up()
 
@@ -239,8 +259,9 @@ class PredictiveFilter:
         z = np.zeros(self.n)
         self.lqr_plan(z)
         xlo, xhi, h, c = self._limits[True]
-        line_search(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
-                    self._lqr_plan, self._xs_lqr, np.zeros(self.m), self._s, self.H, h)  # fmt: skip
+        line_search(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi, self._lqr_plan, self._xs_lqr,
+                    np.zeros(self.m), self._s, self.H, h, self._table)  # fmt: skip
+        self._rows_along(self._xs_lqr)
         blend_first(self._lqr_plan, np.zeros(self.m), 0.5, self._cand)
         self._violation(self._xs_lqr, self._lqr_plan)
         shift(self.K, self.ulo, self.uhi, self._cand, self._xs_lqr)
@@ -269,12 +290,22 @@ class PredictiveFilter:
         xlo, xhi, h, c = self._limits[strict]
         ok, self._last_margin = verify(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
                       np.ascontiguousarray(x0, float), np.ascontiguousarray(plan, float), xs,
-                      self.H, h)  # fmt: skip
+                      self.H, h, self._table)  # fmt: skip
         return ok, self._last_margin
 
     def _violation(self, xs: np.ndarray, plan: np.ndarray) -> float:
         """:func:`violation` of the rollout ``xs`` of ``plan`` beyond the tightened box and rows and S."""
-        return violation(self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, xs, plan, self.H, self.h)
+        return violation(
+            self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, xs, plan, self.H, self.h, self._table
+        )
+
+    def _rows_along(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The state rows linearized at every state of the rollout ``xs`` (:func:`linearize_rows`, into the
+        engine's buffers), or None without a table (the rows are then the same everywhere)."""
+        if self._table is None:
+            return None
+        linearize_rows(self.H, self.h, self._table, xs, self._G, self._b)
+        return self._G, self._b
 
     def lqr_plan(self, e: np.ndarray) -> tuple[bool, float]:
         """The saturated-LQR rollout from ``e`` into the engine's buffers; verified?"""
@@ -318,7 +349,13 @@ class PredictiveFilter:
     def _plan_lp(self, e: np.ndarray, du_target: np.ndarray) -> bool:
         """The planner of last resort (:mod:`filter.planning`): True iff its plan verifies (then it is
         :attr:`plan`); otherwise the QP's plan stays for the recovery comparison."""
-        plan = self._lp.solve(e, du_target, tightening=self._qp_tightening, shrink=self._shrink)
+        plan = self._lp.solve(
+            e,
+            du_target,
+            tightening=self._qp_tightening,
+            shrink=self._shrink,
+            rows=self._rows_along(self._xs_lqr),
+        )
         if plan is None:
             return False
         plan = np.clip(plan, self.ulo, self.uhi)
@@ -354,7 +391,7 @@ class PredictiveFilter:
             return self._apply(self.PASS)
         xlo, xhi, h, c = self._limits[True]
         alpha = line_search(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
-                            self.plan, self._xs, du_pi, self._s, self.H, h)  # fmt: skip
+                            self.plan, self._xs, du_pi, self._s, self.H, h, self._table)  # fmt: skip
         for _ in range(60):
             if alpha <= 0.0:
                 break
@@ -422,9 +459,9 @@ class PredictiveFilter:
 
         def verified(plan: np.ndarray) -> tuple[bool, np.ndarray]:
             ok, _ = self.verify(e, plan, self._xs)
-            return ok, self._xs[-1].copy()
+            return ok, self._xs.copy()
 
-        plan, ok = self._qp.solve(e, du_target, self._xs_lqr[-1], verified, self._relin)
+        plan, ok = self._qp.solve(e, du_target, self._xs_lqr, verified, self._relin)
         self.qp_iterations, self.qp_status = self._qp.iterations, self._qp.status
         self._qp_ok = plan is not None
         if plan is not None:
