@@ -46,13 +46,18 @@ model:
   # the external-torque observer (filter.dynamics.TorqueObserver), gain 1: the last period's residual. Without
   # it a 20 N, 0.1 s push on link 7 spun joint 6 up to 2.8-3.7x its velocity limit, filtered or not (3 seeds).
   observer: 1.0
-  # No table block (model.table, filter/dynamics.py): the push is infeasible under one. Measured on 20 unfiltered
-  # expert pushes (48 000 states): the tool point's height linearized at q* is up to 2.4 cm above the true
-  # height (Pinocchio) and up to 4.7 cm below it at the push (tool 1.6 cm above the table, linearized -2.4 cm);
-  # link 7's flange reaches 0.8 cm below the tool point (PyBullet AABB). The sound row, table: {height: 0.0,
-  # margin: 0.024, points: [{name: tool, frame: lbr_iiwa_link_7, offset: [0, 0, 0.045], clearance: 0.008}]},
-  # cuts 28 % of those states (even margin 0 cuts 2 %, in 12 of 20 pushes): filtered expert success 10/10 -> 0/10,
-  # changed 0.0 % -> 80 % (python -m sim.pushbench, 10 episodes). A row re-linearized along the push is needed.
+  # The table (model.table, filter/dynamics.py): the tool point (link 7's flange reaches 0.8 cm below it, PyBullet
+  # AABB) kept above the surface (z = 0 in the URDF's base frame) by its exact height at every predicted state;
+  # S by the tool's height linearized at q*, with the margin that bounds its error over S (computed: 5.5 cm, the
+  # level 48.9 -> 11.6), and plans end in S_T (V <= 48.9) with the LQR continuation above the table until S.
+  # Links 5 and 6 are not listed: over 5 unfiltered expert pushes their AABBs stay >= 6.3 cm above the table
+  # (the flange's >= 2.1 cm, the tool point's height >= 2.5 cm). With the row linearized at q* alone (the old
+  # table block) the push was infeasible: filtered expert success 10/10 -> 0/10 (python -m sim.pushbench).
+  table:
+    height: 0.0
+    margin: 0.0
+    points:
+      - {name: tool, frame: lbr_iiwa_link_7, offset: [0.0, 0.0, 0.045], clearance: 0.008}
 x_goal: [0.0, 0.8398, 0.0, -1.6353, 0.0, 0.6665, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
 # The LQR in acceleration coordinates, Bryson's rule: 1 rad, 1 rad/s and 5 rad/s^2 acceptable deviation per
 # joint (a soft law, ~0.5 s time constant, so that its rollouts from anywhere along the push verify).

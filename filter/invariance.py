@@ -14,9 +14,10 @@ One campaign on one filter:
 2. apply the decided command to the filter's own discrete model (:meth:`filter.design.Design.step`)
    and, for ``steps`` control periods, ask the filter for one of the :data:`COMMANDS` (:func:`command`)
    and apply what it decides;
-3. after every applied command count a *violation* if any state is beyond its limit (exactly, no
-   tolerance), a *lost* step if that decision was not certified, and a *non-finite* command (which
-   ends the start); keep the worst normalized state margin and the modes and reasons of all decisions.
+3. after every applied command count a *violation* if any state is beyond its limit or its state rows (a
+   table's points by their exact heights, :mod:`filter.dynamics`; exactly, no tolerance), a *lost* step if
+   that decision was not certified, and a *non-finite* command (which ends the start); keep the worst
+   normalized state margin and the modes and reasons of all decisions.
 
 The commands cycle over the starts: ``grow`` is the adversary of the LQR value — every input at the
 limit that increases ``V(x⁺)``, the sign of ``∂V(x⁺)/∂u = 2 B_dᵀ P (A_d x̃ + B_d ũ)`` at ``ũ = 0`` —
@@ -83,15 +84,17 @@ class Invariance:
     decisions : int
         Decisions in all, first ones included.
     violations : int
-        Applied commands after which the model state was beyond a state limit.
+        Applied commands after which the model state was beyond a state limit or a state row (a table's
+        point below its floor).
     lost : int
         Decisions after a start's first whose ``certified`` was False.
     non_finite : int
         Decisions whose command had a NaN or an infinity (each ends its start).
     worst_margin : float
         The smallest normalized state margin after any applied command, ``min(x − x_min, x_max − x)``
-        over the channels with limits divided by the limits' half-width (dimensionless; < 0 is a
-        violation, 1 is the box's centre); inf if no step ran.
+        over the channels with limits divided by the limits' half-width, and each state row's slack
+        divided by its slack at x* (a table's point: its height above its floor, exact; dimensionless; < 0
+        is a violation, 1 is the box's centre); inf if no step ran.
     modes, reasons : dict of str to int
         Decisions per :class:`filter.Mode` and per :class:`filter.Reason` value.
     seconds : float
@@ -279,9 +282,20 @@ def command(
     raise ValueError(f"unknown command kind {kind!r}: one of {COMMANDS}")
 
 
-def _margin(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, half: np.ndarray) -> float:
-    """The normalized state margin of ``x`` over the channels with limits (:class:`Invariance`)."""
-    return float(np.min(np.minimum(x - lo, hi - x) / half)) if half.size else float("inf")
+def _margin(d: Design, x: np.ndarray) -> float:
+    """The normalized state margin of the model state ``x`` over the channels with limits and the state rows
+    (:class:`Invariance`)."""
+    finite = np.isfinite(d.x_min) & np.isfinite(d.x_max)
+    lo, hi = d.x_min[finite], d.x_max[finite]
+    margins = [np.minimum(x[finite] - lo, hi - x[finite]) / (0.5 * (hi - lo))]
+    k = len(d.state_upper) - (0 if d.table is None else len(d.table.floor))
+    H, h = d.state_rows[:k], d.state_upper[:k]
+    margins.append((h - H @ x) / (h - H @ d.x_goal))
+    if d.table is not None:
+        nv = len(d.table.kinematics[4])
+        low = d.table.floor
+        margins.append((d.table.heights(x[:nv]) - low) / (d.table.heights(d.x_goal[:nv]) - low))
+    return float(np.min(np.concatenate(margins), initial=np.inf))
 
 
 def campaign(
@@ -323,9 +337,6 @@ def campaign(
     """
     d, rng = f.design, np.random.default_rng(seed)
     k, threshold = d.n_plant, f.config.fallback.threshold
-    finite = np.isfinite(d.x_min) & np.isfinite(d.x_max)
-    lo, hi = d.x_min[finite], d.x_max[finite]
-    half = 0.5 * (hi - lo)
     p = f.predictive
     r = Invariance(
         plant=d.plant,
@@ -362,7 +373,7 @@ def campaign(
                 r.non_finite += 1
                 break
             x = d.step(x, dec.command)
-            margin = _margin(x[finite], lo, hi, half)
+            margin = _margin(d, x)
             r.violations += not margin >= 0.0  # a NaN state counts too
             r.worst_margin = min(r.worst_margin, margin)
         counts = f.counters

@@ -1,6 +1,8 @@
 """Linear state rows ``H x ≤ h`` (``state_rows``, ``model.table``): validated at load, respected by the level
 of S, by the predictive engine's verification, line search, planners and recovery, and never violated by the
-filter's model under adversarial commands; the table row on the arm keeps the real (PyBullet) arm above the
+filter's model under adversarial commands. The table on the arm: its compiled heights are Pinocchio's, S lies
+inside the exact constraint (the computed margin), plans are verified by the exact heights (not the row at
+q*), the planners' re-linearized rows give plans above the table, and the real (PyBullet) arm stays above the
 table under a table-seeking command."""
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import yaml
 
 from filter import Design, SafetyFilter, load_config
 from filter.config import ConfigError
-from filter.dynamics import load_arm
+from filter.dynamics import load_arm, point_gradient, point_height
 from filter.invariance import COMMANDS, box_sample, command
 from filter.planning import CondensedLP
 from filter.plans import line_search, verify
@@ -43,16 +45,23 @@ def _point(tmp_path: Path, rows=ROWS, **barrier) -> Path:
 
 
 def _arm_push(tmp_path: Path, table=TABLE) -> Path:
-    """configs/arm_push.yaml with a table block (the URDF by its absolute path)."""
+    """configs/arm_push.yaml with the table block ``table`` (None: none; the URDF by its absolute path)."""
     raw = yaml.safe_load(ARM_PUSH.read_text())
     raw["model"] = {**raw["model"], "urdf": str(CONFIGS / "kuka_iiwa.urdf"), "table": table}
-    path = tmp_path / "arm_push_table.yaml"
+    if table is None:
+        del raw["model"]["table"]
+    path = tmp_path / f"arm_push_{'table' if table else 'bare'}.yaml"
     path.write_text(yaml.safe_dump(raw))
     return path
 
 
 def _rows_hold(d: Design, x: np.ndarray) -> bool:
-    return bool(np.all(d.state_rows[:, : len(x)] @ x <= d.state_upper))
+    """The state rows at ``x``: the linear ones, and a table's points by their exact heights."""
+    if d.table is None:
+        return bool(np.all(d.state_rows[:, : len(x)] @ x <= d.state_upper))
+    k = len(d.state_upper) - len(d.table.floor)
+    linear = np.all(d.state_rows[:k, : len(x)] @ x <= d.state_upper[:k])
+    return bool(linear and np.all(d.table.heights(x[:7]) >= d.table.floor))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -85,7 +94,7 @@ def test_a_bad_table_is_refused_with_its_field(tmp_path):
 
 def test_the_table_row_is_the_tool_height_linearized_at_the_goal(tmp_path):
     """Exact on the model at q* (height and gradient, against finite differences of the kinematics);
-    a first-order model elsewhere, whose error the margin must cover."""
+    a first-order model elsewhere, second order in |q − q*|."""
     cfg = load_config(_arm_push(tmp_path))
     ((name, row, upper),) = cfg.state_constraints()
     arm, q0 = load_arm(cfg.model.path), np.array(cfg.x_goal[:7])
@@ -127,6 +136,147 @@ def test_the_level_is_lowered_by_a_binding_row_only(tmp_path):
     assert with_rows.level.c < without.level.c and with_rows.level.binding == "state row wall"
     loose = [{"name": "far", "row": [1.0, 0, 0, 0, 0, 0], "upper": 10.0}]
     assert Design.load(_point(tmp_path, loose)).level == without.level
+
+
+def test_the_compiled_heights_and_gradients_are_pinocchios(tmp_path):
+    d = Design.load(
+        _arm_push(tmp_path, {**TABLE, "points": [TOOL, {"name": "wrist", "frame": "lbr_iiwa_link_5"}]})
+    )
+    arm, kin = d.dynamics, d.table.kinematics
+    rng = np.random.default_rng(0)
+    grad = np.zeros(7)
+    for _ in range(50):
+        q = rng.uniform(-2.5, 2.5, 7)
+        for i, (frame, offset) in enumerate(
+            [(TOOL["frame"], TOOL["offset"]), ("lbr_iiwa_link_5", [0.0] * 3)]
+        ):
+            z, dz = arm.point_height(q, frame, np.array(offset))
+            x = np.r_[q - d.x_goal[:7], np.zeros(7)]
+            assert point_height(kin, d.x_goal[:7], x, i) == pytest.approx(z, abs=1e-12)
+            assert point_gradient(kin, d.x_goal[:7], x, i, grad) == pytest.approx(z, abs=1e-12)
+            np.testing.assert_allclose(grad, dz, atol=1e-12)
+            assert np.all(np.abs(dz) <= d.table.reach[i] + 1e-12)  # the gradient bound ℓ
+
+
+def test_s_lies_inside_the_exact_table_and_the_terminal_set_needs_the_continuation(tmp_path):
+    """The curvature bound holds on sampled configurations; S (its level lowered by the computed margin)
+    keeps the tool above its floor on its boundary, S_T (the level without the table) does not."""
+    plant = Design.load(_arm_push(tmp_path))
+    d = plant.acceleration
+    tab, q0 = d.table, d.x_goal[:7]
+    z0 = tab.heights(q0)[0]
+    _, dz0 = plant.dynamics.point_height(q0, TOOL["frame"], np.array(TOOL["offset"]))
+    rng = np.random.default_rng(0)
+    dq = rng.normal(size=(2000, 7)) * rng.uniform(0, 0.6, (2000, 1))
+    error = np.array([abs(tab.heights(q0 + v)[0] - z0 - dz0 @ v) for v in dq])
+    assert np.all(error <= tab.curvature[0] * np.sum(dq**2, axis=1))
+    assert d.level.c < d.terminal_level and d.level.binding == "state row table tool"
+    L = np.linalg.cholesky(np.linalg.inv(d.P))  # x̃ = √c L u, |u| = 1: S's boundary
+
+    def lowest(c: float) -> float:
+        u = rng.normal(size=(4000, 14))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        return min(tab.heights(q0 + np.sqrt(c) * (L @ v)[:7])[0] for v in u)
+
+    assert lowest(d.level.c) > tab.floor[0] + 0.03  # the bound is conservative, not tight
+    assert lowest(d.terminal_level) < tab.floor[0]
+
+
+def test_plans_are_verified_by_the_exact_heights_not_the_row_at_the_goal(tmp_path):
+    """:func:`verify` on a model that holds its state (A = I, B = 0, a continuation to x*): a configuration
+    verifies iff Pinocchio's tool height is above the floor. The height linearized at q* refuses many
+    configurations above the floor, and accepts the lowest tool within ±0.5 rad of q* on its plane 1 mm above
+    the floor, 2.7 cm below it."""
+    from scipy.optimize import minimize
+
+    cfg = load_config(_arm_push(tmp_path))
+    ((_, row, upper),) = cfg.state_constraints()  # the height linearized at q*, no margin for S
+    p, d = SafetyFilter(cfg).predictive, Design.from_config(cfg)
+    kin, q0, floor, room = p._table[:4]
+    table = (kin, q0, floor, room, np.zeros((14, 14)), 1.0)
+    _, dz = d.dynamics.point_height(q0, TOOL["frame"], np.array(TOOL["offset"]))
+    free = np.full(14, 1e30)
+
+    def verified(q: np.ndarray) -> bool:
+        x, plan, xs = np.r_[q - q0, np.zeros(7)], np.zeros((5, 7)), np.zeros((6, 14))
+        return verify(np.eye(14), np.zeros((14, 7)), np.eye(14), 1e9, p.ulo, p.uhi, -free, free, x, plan, xs,
+                      p.H, p.h, table)[0]  # fmt: skip
+
+    def height(q: np.ndarray) -> float:
+        return d.dynamics.point_height(q, TOOL["frame"], np.array(TOOL["offset"]))[0]
+
+    rng = np.random.default_rng(2)
+    refused = 0  # by the row, above the floor
+    for _ in range(200):
+        q = q0 - rng.uniform(0.0, 0.2) * dz / (dz @ dz) + rng.uniform(-0.6, 0.6, 7)  # the tool lower
+        assert verified(q) == (height(q) >= floor[0])
+        refused += verified(q) and not row[:7] @ q <= upper
+    plane = {"type": "eq", "fun": lambda q: upper - row[:7] @ q - 0.001}
+    lowest = minimize(
+        height, q0, method="SLSQP", bounds=[(a - 0.5, a + 0.5) for a in q0], constraints=[plane]
+    ).x
+    assert row[:7] @ lowest < upper and height(lowest) < floor[0] - 0.02 and not verified(lowest)
+    assert refused >= 10
+
+
+def test_the_engine_verifies_lqr_rollouts_as_an_independent_check_does(tmp_path):
+    """Saturated LQR's rollouts from states around S_T: the engine verifies one iff an independent check
+    does — box, terminal state in S_T, and Pinocchio's tool height above its floor at every predicted state
+    and along the LQR continuation until S."""
+    f = SafetyFilter(load_config(_arm_push(tmp_path)))
+    p, d = f.predictive, f.design
+    arm, floor, q0 = d.dynamics, d.table.floor[0], d.x_goal[:7]
+
+    def above(x: np.ndarray) -> bool:
+        return arm.point_height(q0 + x[:7], TOOL["frame"], np.array(TOOL["offset"]))[0] >= floor
+
+    def oracle(xs: np.ndarray) -> bool:
+        x, ok = xs[-1].copy(), xs[-1] @ p.P @ xs[-1] <= p.c and all(map(above, xs[1:]))
+        ok = ok and bool(np.all((xs[1:] >= p.xlo) & (xs[1:] <= p.xhi)))
+        while ok and x @ p.P @ x > d.level.c:
+            x = (p.A - p.B @ p.K) @ x
+            ok = above(x)
+        return ok
+
+    rng = np.random.default_rng(2)
+    L = np.linalg.cholesky(np.linalg.inv(p.P))
+    verified = 0
+    for _ in range(100):
+        u = rng.normal(size=14)
+        e = rng.uniform(1.0, 6.0) * np.sqrt(p.c) * L @ (u / np.linalg.norm(u))
+        ok, _ = p.lqr_plan(e)
+        assert ok == oracle(p._xs_lqr)
+        verified += ok
+    assert 0 < verified < 100
+
+
+def test_the_re_linearized_planners_plan_above_the_table(tmp_path):
+    """From states falling toward the table where saturated LQR's rollout goes below it, the LP and the QP
+    (its rows re-linearized at each candidate's rollout) plan from scratch: every plan that verifies keeps the
+    tool's exact height above its floor at every predicted state."""
+    f = SafetyFilter(load_config(_arm_push(tmp_path)))
+    p, d = f.predictive, f.design
+    tab, q0 = d.table, d.x_goal[:7]
+    _, dz = d.dynamics.point_height(q0, TOOL["frame"], np.array(TOOL["offset"]))
+    rng = np.random.default_rng(4)
+    starts = planned = 0
+    for _ in range(400):
+        e = np.r_[rng.uniform(-0.1, 0.1, 7) - rng.uniform(0.08, 0.15) * dz / (dz @ dz), np.zeros(7)]
+        e[7:] = -rng.uniform(0.6, 1.0) * dz / np.abs(dz).max()  # falling toward the table
+        if tab.heights(q0 + e[:7])[0] < tab.floor[0] + 0.02 or p.lqr_plan(e)[0]:
+            continue
+        if np.min([tab.heights(q0 + x[:7])[0] for x in p._xs_lqr]) >= tab.floor[0]:
+            continue  # LQR fails for another reason
+        starts += 1
+        for planner in (p._plan_lp, p._plan_qp):
+            p.reset()
+            p.lqr_plan(e)
+            if planner(e, np.zeros(7)) and p.verify(e, p.plan, p._xs2)[0]:
+                planned += 1
+                assert min(tab.heights(q0 + x[:7])[0] for x in p._xs2) >= tab.floor[0]
+        if starts == 6:
+            break
+    assert starts == 6 and planned >= 3
 
 
 # ------------------------------------------------------------------------------------------------
@@ -244,12 +394,12 @@ def test_no_adversarial_command_makes_the_model_cross_a_row(tmp_path, config):
 # ------------------------------------------------------------------------------------------------
 def test_the_table_row_keeps_the_simulated_arm_above_the_table(tmp_path):
     """PyBullet ArmPush-v0, filter on: the table-seeking :func:`_dive` puts a link below the table without the
-    table row and not with it."""
+    table and not with it (configs/arm_push.yaml's)."""
     gymnasium = pytest.importorskip("gymnasium")
     import sim  # noqa: F401  (registers the environments)
 
     lowest = {}
-    for label, path in (("without", ARM_PUSH), ("with", _arm_push(tmp_path))):
+    for label, path in (("without", _arm_push(tmp_path, None)), ("with", ARM_PUSH)):
         f = SafetyFilter.from_config(path)
         d, tau = f.design, f.config.fallback.threshold
         env = gymnasium.make(
