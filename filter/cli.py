@@ -213,8 +213,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
         help="invariance campaign on the model: certified random starts x adversarial commands",
         description="From random box states whose first decision is certified, drive the filter's own"
         " discrete model with adversarial (grow V), bang-bang and beyond-the-limits random commands and"
-        " count state-limit violations, lost certificates and non-finite commands. Exit 0 if there are"
-        " none, 1 if any, 2 on a bad config or option.",
+        " count state-limit and state-row (table) violations, lost certificates and non-finite commands. Exit"
+        " 0 if there are none, 1 if any, 2 on a bad config or option.",
     )
     p.add_argument("config", nargs="*", help="plant configuration(s) (YAML)")
     p.add_argument(

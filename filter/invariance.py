@@ -440,7 +440,7 @@ def format_invariance(r: Invariance) -> str:
         [
             f"{name}: {verdict} — {r.starts} of {r.requested} certified starts"
             f" ({r.samples} draws{box}) x {r.steps} steps, horizon {r.horizon} hold {r.hold}",
-            f"  state-limit violations {r.violations}, certified lost {r.lost}, non-finite commands"
+            f"  state-limit/row violations {r.violations}, certified lost {r.lost}, non-finite commands"
             f" {r.non_finite}; worst state margin {margin} (fraction of the half-width)",
             f"  {r.decisions} decisions in {r.seconds:.1f} s: modes {modes}; reasons {reasons}",
         ]

@@ -146,8 +146,8 @@ class CondensedLP:
         hi = self._xhi - tightening * self._half - pf
         lo = self._xlo + tightening * self._half - pf
         r = np.full(self.n, np.sqrt(shrink * self.c / self.n))
-        rows = (g - tightening - np.einsum("sri,sij,j->sr", G, self._Phi, x0)).ravel()
-        b = np.concatenate([hi, r - pt, -lo, r + pt, rows, target, -target])
+        room = (g - tightening - np.einsum("sri,sij,j->sr", G, self._Phi, x0)).ravel()
+        b = np.concatenate([hi, r - pt, -lo, r + pt, room, target, -target])
         cost = np.concatenate([np.zeros(self.N * m), np.ones(m)])
         res = linprog(cost, A_ub=self._A_ub, b_ub=b, bounds=self._bounds, method="highs")
         if res.status != 0:
@@ -215,6 +215,7 @@ class PlanningQP:
         rows, cols, vals = [], [], []
         lo_l, up_l = [], []
         entries = []  # per control-period state: its rows' first entry and first constraint
+        dense = self._linearize is not None  # every entry of the state rows kept (their values change)
         r = 0
 
         def add(block, r0, c0, dense=False):
@@ -261,8 +262,7 @@ class PlanningQP:
                     lo_l += [-_INF] * nf
                     up_l += bound.tolist()
                     r += nf
-                # the state rows, one-sided, their slacks after the box's (with linearize: every entry kept)
-                dense = self._linearize is not None
+                # the state rows, one-sided, their slacks after the box's
                 entries.append((len(vals), r))
                 add(self._H @ powers[j], r, ix + b * n, dense)
                 add(self._H @ gammas[j], r, iv + b * m, dense)

@@ -296,7 +296,7 @@ def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=Non
             if table is not None:
                 for i in range(H.shape[0] - nlin):
                     value, _ = _table_linear(table, xs_b[k], i, grad)
-                    s = -_dot(grad, s_buf[k]) / table[3][i]
+                    s = -_dot(s_buf[k], grad) / table[3][i]  # over the nv angles
                     if s > 0.0:
                         alpha = min(alpha, (h[nlin + i] - value) / s)
     sT = s_buf[T]

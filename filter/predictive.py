@@ -33,13 +33,16 @@ is exact for the rows as written.
 **A table** (``model.table``, :attr:`filter.design.Design.table`): its points' rows are the last rows, and
 every test on them — verification, violation — uses the points' true heights on the model, not the rows
 (:mod:`filter.plans`): a plan is verified only if every point of every predicted state is above its floor
-(tightened like a row). The row at q* (with the margin that covers S's linearization error,
-:mod:`filter.design`) keeps S, hence the terminal state and the shifted backup's LQR step, inside the exact
-constraint. Where a closed form or a QP needs a linear row, each predicted state gets the height
-linearized at the matching state of a reference rollout (:func:`filter.plans.linearize_rows`, sequential
-linearization): the line search at the backup's states, the LP at saturated LQR's, the QP at LQR's and
-then at each candidate's rollout (a value update of its rows, the sparsity fixed), each result verified
-exactly.
+(tightened like a row). S lies inside the exact constraint (its row at q* has the margin of its
+linearization error, :mod:`filter.design`); the terminal set is larger: x̃_T in ``S_T = {V ≤ c_T}``
+(:attr:`filter.design.Design.terminal_level`, the level without the table, where the unsaturated LQR law is
+admissible) from which the LQR continuation keeps the table until it reaches S, which the verification
+checks exactly too (:func:`filter.plans.verify`). It is invariant under LQR (a successor's continuation is a
+suffix of its predecessor's), so recursive feasibility holds as below with S_T for S. Where a closed form or
+a QP needs a linear row, each predicted state gets the height linearized at the matching state of a
+reference rollout (:func:`filter.plans.linearize_rows`, sequential linearization): the line search at the
+backup's states, the LP at saturated LQR's, the QP at LQR's and then at each candidate's rollout (a value
+update of its rows, the sparsity fixed), each result verified exactly.
 
 **Recursive feasibility.** S = {x̃ᵀPx̃ ≤ c} lies inside the tightened state box (checked at
 construction) and inside S the unsaturated LQR law is admissible and decreases V by the factor
