@@ -50,6 +50,11 @@ def format_design(d: Design) -> str:
             f"  spectral radius: {d.spectral_radius:.6f} ({verdict})",
             f"  barrier level c = {d.level.c:.6g} (margin {d.level.margin} x {d.level.c_max:.6g}),"
             f" bound by {d.level.binding}",
+            *(
+                [f"  predictive terminal level c_T = {d.terminal_level:.6g} (the table checked on to S)"]
+                if d.table is not None
+                else []
+            ),
             f"  LQR decrease rate sigma = {d.decrease_rate:.6g} per step (V(x+) <= (1 - sigma) V(x) in S)",
         ]
     )

@@ -353,6 +353,7 @@ class Design:
             "ctrb_rank": self.ctrb_rank,
             "level": self.level.c,
             "level_max": self.level.c_max,
+            "terminal_level": self.terminal_level,
             "binding": self.level.binding,
             "decrease_rate": self.decrease_rate,
             "evaluation_error": self.evaluation_error,
