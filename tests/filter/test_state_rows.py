@@ -345,6 +345,42 @@ def test_the_planners_plans_keep_the_rows(tmp_path):
     assert planned >= 5
 
 
+def test_the_qp_takes_rows_per_state_as_value_updates(tmp_path):
+    """The planning QP with ``linearize`` (every row entry in the pattern, values set per solve) solves the
+    same problem as the QP built with the rows: given the rows tightened by 0.05 at every state, its plans
+    equal those of a QP set up with the tightened rows (and differ from the untightened QP's), from states
+    where saturated LQR crosses a row."""
+    from filter.planning import PlanningQP
+
+    d = Design.load(_point(tmp_path))
+    p = SafetyFilter(load_config(_point(tmp_path))).predictive
+    tight = (p.H, p.h - 0.05)
+    per_state = (np.broadcast_to(p.H, (p.T + 1, *p.H.shape)), np.broadcast_to(tight[1], (p.T + 1, len(p.h))))
+    args = (p.A, p.B, p.P, p.c, p.W, p.ulo, p.uhi, p.xlo, p.xhi, p._half)
+    kw = dict(tightening=0.01, shrink=0.9, settings=p._settings)
+    built, loose = (PlanningQP(*args, rows, p.N, p.hold, **kw) for rows in (tight, (p.H, p.h)))
+    updated = PlanningQP(*args, (p.H, p.h), p.N, p.hold, **kw, linearize=lambda xs: per_state)
+    rng = np.random.default_rng(3)
+    compared = differ = 0
+    for _ in range(200):
+        e = box_sample(d, rng, [0.25, 0.25, 0.25, 0.6, 0.6, 0.6]) - d.x_goal
+        if p.lqr_plan(e)[0]:
+            continue
+        xs = p._xs_lqr.copy()
+        plans = [
+            qp.solve(e, np.zeros(3), xs, lambda plan, xs=xs: (False, xs), 1)[0]
+            for qp in (built, updated, loose)
+        ]
+        if plans[0] is None:
+            continue
+        np.testing.assert_allclose(plans[1], plans[0], atol=1e-9)
+        compared += 1
+        differ += plans[2] is not None and not np.allclose(plans[2], plans[0], atol=1e-3)
+        if compared == 5:
+            break
+    assert compared == 5 and differ > 0
+
+
 def _dive(d: Design, x: np.ndarray, threshold: float) -> np.ndarray:
     """The table-seeking command: the LQR torque plus 0.99 τ along the W⁻¹-steepest descent of the tool's
     height (within the deviation threshold τ, so the filter weighs it), N·m."""
