@@ -54,7 +54,7 @@ model:
   # (the flange's >= 2.1 cm, the tool point's height >= 2.5 cm). With the row linearized at q* alone (the old
   # table block) the push was infeasible: filtered expert success 10/10 -> 0/10. With this one (python -m
   # sim.pushbench --policy push_expert --episodes 10): filtered 10/10, certified 100 %, changed 0.5 % (as
-  # without a table), CPU per step p50/p99 498-574/983-1031 us (229/460 without); the table-seeking dive of
+  # without a table), CPU per step p50/p99 377/676 us (229/460 without); the table-seeking dive of
   # tests/filter/test_state_rows.py puts a link below the table on 294 of 600 steps without it, 0 with it.
   table:
     height: 0.0

@@ -75,20 +75,20 @@ def _dot(a, x):
     return acc
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _linear_rows(H, table):
     """How many rows of ``H`` are linear (a table's are the last ones)."""
     return H.shape[0] - table[2].shape[0]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _table_value(table, x, i):
     """The exact value of the table's point ``i`` at the state ``x`` (module docstring)."""
     kin, q_goal, floor, room = table[0], table[1], table[2], table[3]
     return 1.0 - (point_height(kin, q_goal, x, i) - floor[i]) / room[i]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _row_slacks(H, h, table, x):
     """``(worst, excess)``: the smallest slack ``h_r − value_r(x)`` and the summed excess ``max(0, −slack)``
     over the rows at the (finite) state ``x``, a linear row's value ``H_r x``, a table point's its exact
