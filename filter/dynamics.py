@@ -30,16 +30,16 @@ filter keeps each listed point at ``z_p(q) ≥ floor = surface + margin + cleara
 every predicted state of a plan is checked with the point's true height (:func:`point_height`, the URDF's
 kinematics compiled, equal to Pinocchio's to rounding), and the planners and the line search use the height
 re-linearized at each predicted state of a reference rollout (:func:`point_gradient`; the exact check then
-decides). Only the terminal set S meets the table through a linear row: the first-order model at the goal,
-``z_p(q*) + J_z(q*)(q − q*) ≥ floor + m_S`` (:func:`table_rows` without ``m_S``; ``J_z = ∂z_p/∂q``, the z row
-of the point's Jacobian), where ``m_S`` bounds the linearization's error over S, so that S lies inside the
-exact constraint. The bound: for revolute joints i ≤ j on the point's chain
-``∂²p/∂q_i∂q_j = a_i × (a_j × (p − o_j))`` (``a`` the axes, ``o_j`` joint j's origin), so
-``|∂²z_p/∂q_i∂q_j| ≤ ℓ_{max(i, j)}`` with ``ℓ_j`` the summed link offsets from joint j to the point (a bound
-on ``|p − o_j|`` in every configuration; for the point's own joint its distance from the axis, ``|a_j × (p −
-o_j)|``, constant; 0 for a root joint about the vertical, which does not move any height), and by Taylor's
-theorem ``|z_p(q) − z_lin(q)| ≤ ½ λ_max(Λ) |q − q*|²``
-with ``Λ_ij = ℓ_{max(i, j)}`` (:attr:`Table.curvature`); over S, ``|q − q*|² ≤ c λ_max((P⁻¹)_qq)``
+decides). Only the safe set S meets the table through a linear row (the predictive filter's terminal set
+reaches beyond S, the table checked exactly there too: :mod:`filter.plans`): the first-order model at the
+goal, ``z_p(q*) + J_z(q*)(q − q*) ≥ floor + m_S`` (:func:`table_rows` without ``m_S``; ``J_z = ∂z_p/∂q``, the
+z row of the point's Jacobian), where ``m_S`` bounds the linearization's error over S, so that S lies inside
+the exact constraint. The bound: for revolute joints i ≤ j on the point's chain ``∂²p/∂q_i∂q_j = a_i × (a_j ×
+(p − o_j))`` (``a`` the axes, ``o_j`` joint j's origin), so ``|∂²z_p/∂q_i∂q_j| ≤ ℓ_{max(i, j)}`` with ``ℓ_j``
+the summed link offsets from joint j to the point (a bound on ``|p − o_j|`` in every configuration; for the
+point's own joint its distance from the axis, ``|a_j × (p − o_j)|``, constant; 0 for a root joint about the
+vertical, which does not move any height), and by Taylor's theorem ``|z_p(q) − z_lin(q)| ≤ ½ λ_max(Λ) |q −
+q*|²`` with ``Λ_ij = ℓ_{max(i, j)}`` (:attr:`Table.curvature`); over S, ``|q − q*|² ≤ c λ_max((P⁻¹)_qq)``
 (:mod:`filter.design` sizes the level and ``m_S`` together). The same offsets bound the gradient,
 ``|∂z_p/∂q_j| ≤ ℓ_j`` (:attr:`Table.reach`).
 
