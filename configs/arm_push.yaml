@@ -61,6 +61,14 @@ model:
     margin: 0.0
     points:
       - {name: tool, frame: lbr_iiwa_link_7, offset: [0.0, 0.0, 0.045], clearance: 0.008}
+  # The workspace box (model.workspace): the env's WORKSPACE (sim/envs/arm_push.py, base frame) on the tool point,
+  # 1 cm inside it, by its exact coordinates like the table's height (z from below: the table above).
+  workspace:
+    margin: 0.01
+    lower: [0.25, -0.45, null]
+    upper: [0.85, 0.45, 0.6]
+    points:
+      - {name: tool, frame: lbr_iiwa_link_7, offset: [0.0, 0.0, 0.045]}
 x_goal: [0.0, 0.8398, 0.0, -1.6353, 0.0, 0.6665, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
 # The LQR in acceleration coordinates, Bryson's rule: 1 rad, 1 rad/s and 5 rad/s^2 acceptable deviation per
 # joint (a soft law, ~0.5 s time constant, so that its rollouts from anywhere along the push verify).

@@ -6,9 +6,10 @@ limits, goals and weights are in those units.
 
 **State constraints.** Besides the box ``state_limits``, ``state_rows`` are general linear rows
 ``row · x ≤ upper`` on the plant state in absolute units (``row`` one coefficient per state, ``upper``
-in the row's own unit); a rigid-body arm's ``model.table`` generates one row per listed point at load
-(:func:`filter.dynamics.table_rows`: its height linearized at the goal, which S respects; the predictive
-filter checks the points' exact heights, :mod:`filter.design`). The goal must satisfy
+in the row's own unit); a rigid-body arm's ``model.table`` generates one row per listed point at load, and
+its ``model.workspace`` one per point and bound of a box (:func:`filter.dynamics.table_rows`: the height, or
+the coordinate, linearized at the goal, which S respects; the predictive filter checks the exact
+coordinates, :mod:`filter.design`). The goal must satisfy
 every row strictly. :meth:`FilterConfig.state_constraints` lists them all; the filter honours them
 wherever it honours the box (:mod:`filter.design`, :mod:`filter.predictive`).
 """
@@ -144,6 +145,26 @@ class TableBlock(_Strict):
     points: list[TablePoint] = Field(min_length=1)
 
 
+class WorkspaceBlock(_Strict):
+    """A box of the URDF's base frame that points of a rigid-body arm stay in: per coordinate (x, y, z) a
+    lower and an upper bound (m; null: none), each point kept ``margin`` plus its own ``clearance`` inside
+    it, by its exact coordinates at every predicted state (as the table's heights, :mod:`filter.dynamics`)."""
+
+    points: list[TablePoint] = Field(min_length=1)
+    lower: list[float | None] = Field(min_length=3, max_length=3, description="x, y, z lower bounds, m")
+    upper: list[float | None] = Field(min_length=3, max_length=3, description="x, y, z upper bounds, m")
+    margin: float = Field(default=0.0, ge=0, description="kept free inside the box besides each clearance, m")
+
+    @model_validator(mode="after")
+    def _check(self) -> WorkspaceBlock:
+        if all(v is None for v in (*self.lower, *self.upper)):
+            raise ValueError("workspace: lower and upper give no bound")
+        for a, (lo, hi) in enumerate(zip(self.lower, self.upper, strict=True)):
+            if lo is not None and hi is not None and not lo < hi:
+                raise ValueError(f"workspace: lower[{a}] = {lo} must be below upper[{a}] = {hi} (m)")
+        return self
+
+
 class RigidBodyModel(_ModelBlock):
     """A fixed-base arm's rigid-body model from a URDF (path relative to the YAML file), designed in
     acceleration coordinates (:mod:`filter.dynamics`): the model is the double integrator
@@ -162,6 +183,9 @@ class RigidBodyModel(_ModelBlock):
         default=0.9, gt=0, le=1, description="the acceleration box as a fraction of the sampled largest one"
     )
     table: TableBlock | None = Field(default=None, description="a table under the arm: generated state rows")
+    workspace: WorkspaceBlock | None = Field(
+        default=None, description="a box the arm's points stay in: generated state rows"
+    )
     observer: float | None = Field(
         default=None,
         gt=0,
@@ -432,12 +456,9 @@ class FilterConfig(_Strict):
                 raise ValueError(
                     f"state_rows.{i} ({r.name}): row has {len(r.row)} entries but {n} states are declared"
                 )
-        try:
-            rows = self.state_constraints()
-        except ValueError as e:
-            raise ValueError(f"model.table: {e}") from None
+        rows = self.state_constraints()
         for i, (name, row, upper) in enumerate(rows):
-            where = f"state_rows.{i}" if i < len(self.state_rows) else "model.table"
+            where = f"state_rows.{i}" if i < len(self.state_rows) else f"model.{name.split()[0]}"
             at_goal = float(row @ np.array(self.x_goal, float))
             if not at_goal < upper:
                 raise ValueError(
@@ -445,22 +466,47 @@ class FilterConfig(_Strict):
                     f"{upper:.6g}: the goal must satisfy every state row strictly"
                 )
 
+    def point_bounds(self) -> list[tuple[str, str, tuple, int, float, float]]:
+        """The bounds on the arm's points that ``model.table`` and ``model.workspace`` set (none without a
+        rigid-body arm), in that order, as ``(name, frame, offset, axis, sign, floor)`` (the meaning of
+        :func:`filter.dynamics.table_rows`): a table point's ``table <point>``, z ≥ surface + margin +
+        clearance; a workspace point's ``workspace <point> <x|y|z> >= | <= <bound>`` per finite bound, kept
+        margin + clearance inside it."""
+        out = []
+        table = getattr(self.model, "table", None)
+        if table is not None:
+            low = table.height + table.margin
+            out += [
+                (f"table {p.name}", p.frame, tuple(p.offset), 2, 1.0, low + p.clearance) for p in table.points
+            ]
+        box = getattr(self.model, "workspace", None)
+        if box is not None:
+            for p in box.points:
+                inside = box.margin + p.clearance
+                for a, (lo, hi) in enumerate(zip(box.lower, box.upper, strict=True)):
+                    for sign, bound in ((1.0, lo), (-1.0, hi)):
+                        if bound is not None:
+                            name = f"workspace {p.name} {'xyz'[a]} {'>=' if sign > 0 else '<='} {bound:g}"
+                            out.append((name, p.frame, tuple(p.offset), a, sign, sign * bound + inside))
+        return out
+
     def state_constraints(self) -> list[tuple[str, np.ndarray, float]]:
         """Every linear state row ``row · x ≤ upper`` on the plant state (absolute units), as ``(name,
-        row, upper)``: ``state_rows``, then those ``model.table`` generates at x*
-        (:func:`filter.dynamics.table_rows`, named ``table <point>``). Raises ValueError for a table
-        point whose frame the URDF lacks."""
+        row, upper)``: ``state_rows``, then those ``model.table`` and ``model.workspace`` generate at x*
+        (:meth:`point_bounds`, :func:`filter.dynamics.table_rows`). Raises ValueError, naming the block, for
+        a point whose frame the URDF lacks."""
         rows = [(r.name, np.array(r.row, float), float(r.upper)) for r in self.state_rows]
-        table = getattr(self.model, "table", None)
-        if table is None:
-            return rows
-        from .dynamics import load_arm, table_rows
+        q_goal = np.array(self.x_goal[: getattr(self.model, "nv", 0)], float)
+        for block in ("table", "workspace"):
+            bounds = [b for b in self.point_bounds() if b[0].split()[0] == block]
+            if bounds:
+                from .dynamics import load_arm, table_rows
 
-        points = [
-            (f"table {p.name}", p.frame, tuple(p.offset), table.margin + p.clearance) for p in table.points
-        ]
-        q_goal = np.array(self.x_goal[: self.model.nv], float)
-        return rows + table_rows(load_arm(self.model.path), q_goal, table.height, points)
+                try:
+                    rows += table_rows(load_arm(self.model.path), q_goal, bounds)
+                except ValueError as e:
+                    raise ValueError(f"model.{block}: {e}") from None
+        return rows
 
     def _check_rigid_body(self, n: int, m: int) -> None:
         """What acceleration coordinates need besides the common checks (:class:`RigidBodyModel`)."""

@@ -43,7 +43,9 @@ the level the box, inputs and other rows admit and the row's own largest level, 
 like any row (to at most ĉ), so S ⊂ S_ĉ lies inside ``z_p(q) ≥ floor``; the predictive filter checks its
 plans' states with the exact heights (:attr:`Design.table`), and ends them in the larger terminal set of
 states in ``S_T = {V ≤ c_T}`` (``c_T``: the level without the table, :attr:`Design.terminal_level`) from
-which the LQR law keeps the table until it reaches S (:mod:`filter.plans`).
+which the LQR law keeps the table until it reaches S (:mod:`filter.plans`). A workspace box
+(``model.workspace``) is the same for each of its points' bounds on a coordinate (``s p_a(q) ≥ floor``,
+:mod:`filter.dynamics`): its rows follow the table's, and :attr:`Design.table` holds them all.
 """
 
 from __future__ import annotations
@@ -99,7 +101,8 @@ class Design:
     state_rows, state_upper : ndarray, shapes (r, n), (r,)
         The linear state rows ``H x ≤ h`` in absolute units (module docstring), zero on delayed slots.
     state_row_names : tuple of str
-        Their names (``table <point>`` for a table's).
+        Their names (``table <point>`` for a table's, ``workspace <point> <axis> <op> <bound>`` for a
+        workspace box's).
     delay_steps : int
         The actuation delay d, in control periods.
     acceleration : Design or None
@@ -108,7 +111,8 @@ class Design:
     dynamics : RigidBodyArm or None
         A rigid-body arm's model (torque ↔ acceleration, :mod:`filter.dynamics`); None for other models.
     table : Table or None
-        A rigid-body arm's table (its points are the last state rows, module docstring), or None.
+        A rigid-body arm's bounds on points, the table's and the workspace box's (the last state rows, module
+        docstring), or None.
     terminal_level : float
         The predictive filter's terminal level ``c_T ≥ c``: with a table, the level the box, inputs and
         other rows admit (module docstring); without one, ``level.c``.
@@ -397,15 +401,14 @@ def _rigid_body_design(cfg: FilterConfig) -> Design:
         )
         return Design.from_config(inner)
 
-    table = cfg.model.table
-    if table is None:
+    bounds = cfg.point_bounds()
+    if not bounds:
         acc = design(rows)
     else:
         from .dynamics import Table
 
-        low = [table.height + table.margin + p.clearance for p in table.points]
-        kin = Table(arm, [(p.frame, np.array(p.offset), f) for p, f in zip(table.points, low, strict=True)])
-        k = len(rows) - len(table.points)
+        kin = Table(arm, [(frame, np.array(offset), a, sign, f) for _, frame, offset, a, sign, f in bounds])
+        k = len(rows) - len(bounds)
         free = design(rows[:k])  # P, and the level without the table
         rows = rows[:k] + _table_margins(free, kin, rows[k:])
         acc = replace(design(rows), table=kin, terminal_level=free.level.c)

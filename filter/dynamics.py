@@ -43,6 +43,14 @@ q*|²`` with ``Λ_ij = ℓ_{max(i, j)}`` (:attr:`Table.curvature`); over S, ``|q
 (:mod:`filter.design` sizes the level and ``m_S`` together). The same offsets bound the gradient,
 ``|∂z_p/∂q_j| ≤ ℓ_j`` (:attr:`Table.reach`).
 
+**The workspace** (``model.workspace``) is the same constraint on any coordinate: a point's bound is
+``s p_a(q) ≥ floor`` on the coordinate ``a`` (x, y or z) of the point, with ``s = +1`` for a lower bound
+(floor = the bound) and ``s = −1`` for an upper one (floor = −the bound); a table point is ``a = z``,
+``s = +1``.
+:class:`Table` holds every bound, the table's and the workspace box's, and its heights, gradients and rows are
+those of ``s p_a``. The second-derivative bound holds for any component of ``∂²p/∂q_i∂q_j``; only a vertical
+root joint's 0 is particular to z (it moves x and y).
+
 **The external-torque observer** (``model.observer``, :class:`TorqueObserver`). The model is exact up to
 what it does not contain: a push, a contact, a payload, friction act on the arm as an external joint
 torque ``τ_ext``, ``M(q) q̈ + n(q, q̇) = τ + τ_ext``. Over one control period the measured motion gives it
@@ -163,7 +171,14 @@ class RigidBodyArm:
         return np.array(self._gravity_derivatives(self.model, self.data, np.asarray(q, float)))
 
     def point_height(self, q: np.ndarray, frame: str, offset: np.ndarray) -> tuple[float, np.ndarray]:
-        """The height of a point fixed on the arm and its gradient at ``q`` (rad).
+        """The height of a point fixed on the arm and its gradient at ``q`` (rad): :meth:`point_coordinate`
+        with ``axis = 2`` (z, m; ``∂z/∂q``, m/rad)."""
+        return self.point_coordinate(q, frame, offset, 2)
+
+    def point_coordinate(
+        self, q: np.ndarray, frame: str, offset: np.ndarray, axis: int
+    ) -> tuple[float, np.ndarray]:
+        """One coordinate of a point fixed on the arm and its gradient at ``q`` (rad).
 
         Parameters
         ----------
@@ -173,14 +188,16 @@ class RigidBodyArm:
             A frame of the URDF (a link, a joint), e.g. ``lbr_iiwa_link_7``.
         offset : ndarray, shape (3,)
             The point in that frame's axes, from its origin, m.
+        axis : int
+            The coordinate: 0, 1, 2 for x, y, z of the URDF's base frame.
 
         Returns
         -------
-        z : float
-            The point's z in the URDF's base frame, m.
-        dz_dq : ndarray, shape (nv,)
-            ``∂z/∂q``, m/rad: the z row of the point's linear Jacobian in base-frame axes,
-            ``J_v,z + (ω × R r)_z``: ``J_v``, ``ω`` the frame origin's, ``R r`` the offset in base axes.
+        p_a : float
+            The point's coordinate in the URDF's base frame, m.
+        dp_dq : ndarray, shape (nv,)
+            ``∂p_a/∂q``, m/rad: the row ``a`` of the point's linear Jacobian in base-frame axes,
+            ``J_v + ω × R r``: ``J_v``, ``ω`` the frame origin's, ``R r`` the offset in base axes.
 
         Raises
         ------
@@ -198,8 +215,9 @@ class RigidBodyArm:
         placement = data.oMf[fid]
         r = placement.rotation @ np.asarray(offset, float)
         J = pin.getFrameJacobian(model, data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-        dz = J[2] + J[3] * r[1] - J[4] * r[0]
-        return float(placement.translation[2] + r[2]), np.array(dz)
+        b, c = (axis + 1) % 3, (axis + 2) % 3  # (ω × r)_a = ω_b r_c − ω_c r_b
+        dp = J[axis] + J[3 + b] * r[c] - J[3 + c] * r[b]
+        return float(placement.translation[axis] + r[axis]), np.array(dp)
 
 
 @functools.cache
@@ -210,10 +228,10 @@ def load_arm(urdf: str) -> RigidBodyArm:
 
 
 def table_rows(
-    arm: RigidBodyArm, q_goal: np.ndarray, surface: float, points: list[tuple[str, str, tuple, float]]
+    arm: RigidBodyArm, q_goal: np.ndarray, points: list[tuple[str, str, tuple, int, float, float]]
 ) -> list[tuple[str, np.ndarray, float]]:
-    """The table's rows linearized at the goal (module docstring): per point, ``H x ≤ h`` on ``x = [q; q̇]``
-    meaning ``z_p(q*) + J_z(q*)(q − q*) ≥ surface + margin``.
+    """The bounds' rows linearized at the goal (module docstring): per bound, ``H x ≤ h`` on ``x = [q; q̇]``
+    meaning ``s (p_a(q*) + J_a(q*)(q − q*)) ≥ floor``.
 
     Parameters
     ----------
@@ -221,36 +239,37 @@ def table_rows(
         The model.
     q_goal : ndarray, shape (nv,)
         The linearization point q* (the goal posture), rad.
-    surface : float
-        The table surface's z in the URDF's base frame, m.
-    points : list of (name, frame, offset, margin)
-        The points: a name for messages, a frame of the URDF, the offset in it (m) and the height the
-        point keeps above the surface (m).
+    points : list of (name, frame, offset, axis, sign, floor)
+        The bounds: a name for messages, a frame of the URDF, the offset in it (m), the coordinate (0, 1, 2:
+        x, y, z of the base frame), ``s`` (+1: a lower bound, −1: an upper one) and the floor, m: the lowest
+        value of ``s p_a`` (a lower bound itself, an upper one negated, clearances included).
 
     Returns
     -------
     list of (name, row, upper)
-        ``row`` (2 nv,) = ``[−J_z(q*), 0]`` (m/rad on q, 0 on q̇) and ``upper`` (m)
-        ``= z_p(q*) − J_z(q*) q* − surface − margin``, so that ``row · x ≤ upper``.
+        ``row`` (2 nv,) = ``[−s J_a(q*), 0]`` (m/rad on q, 0 on q̇) and ``upper`` (m)
+        ``= s (p_a(q*) − J_a(q*) q*) − floor``, so that ``row · x ≤ upper``.
     """
     q_goal = np.asarray(q_goal, float)
     rows = []
-    for name, frame, offset, margin in points:
-        z, dz = arm.point_height(q_goal, frame, np.asarray(offset, float))
-        rows.append((name, np.r_[-dz, np.zeros(arm.nv)], float(z - dz @ q_goal - surface - margin)))
+    for name, frame, offset, axis, sign, floor in points:
+        p, dp = arm.point_coordinate(q_goal, frame, np.asarray(offset, float), axis)
+        rows.append((name, np.r_[-sign * dp, np.zeros(arm.nv)], float(sign * (p - dp @ q_goal) - floor)))
     return rows
 
 
 class Table:
-    """The table's points on the arm, their floors and the arm's kinematics compiled (module docstring).
+    """The bounds on points of the arm (the table's, the workspace's), their floors and the arm's kinematics
+    compiled (module docstring).
 
     Parameters
     ----------
     arm : RigidBodyArm
         The model (revolute joints on every point's chain).
-    points : list of (frame, offset, floor)
-        Each point: a frame of the URDF, the offset in it (m), and the lowest height it may take (m,
-        base frame: the surface plus the margin and the point's clearance).
+    points : list of (frame, offset, axis, sign, floor)
+        Each bound: a frame of the URDF, the offset in it (m), the coordinate (0, 1, 2: x, y, z of the base
+        frame), ``s`` (+1: a lower bound, −1: an upper one) and the lowest value of ``s p_a`` (m: for the
+        table the surface plus the margin and the point's clearance).
 
     Raises
     ------
@@ -258,7 +277,7 @@ class Table:
         If a frame is missing or a point's chain has a joint that is not revolute.
     """
 
-    def __init__(self, arm: RigidBodyArm, points: list[tuple[str, np.ndarray, float]]) -> None:
+    def __init__(self, arm: RigidBodyArm, points: list[tuple[str, np.ndarray, int, float, float]]) -> None:
         pin, model = arm._pin, arm.model
         nj, nv = model.njoints - 1, arm.nv
         data = model.createData()
@@ -276,10 +295,11 @@ class Table:
         qidx = np.array([model.joints[i].idx_q for i in range(1, nj + 1)], np.int64)
         joint, local, floor = [], [], []
         self.reach = np.zeros((len(points), nv))
-        """``ℓ`` (m) per point and joint: the bound on ``|∂z_p/∂q_j|`` (0 off the point's chain)."""
+        """``ℓ`` (m) per bound and joint: the bound on ``|∂p_a/∂q_j|`` (0 off the point's chain)."""
         self.curvature = np.zeros(len(points))
-        """``½ λ_max(Λ)`` per point (m/rad²): ``|z_p(q) − z_lin(q)| ≤ curvature · |q − q*|²``."""
-        for k, (frame, offset, low) in enumerate(points):
+        """``½ λ_max(Λ)`` per bound (m/rad²): ``|p_a(q) − p_a,lin(q)| ≤ curvature · |q − q*|²``."""
+        coord, sign = np.array([p[2] for p in points], np.int64), np.array([float(p[3]) for p in points])
+        for k, (frame, offset, a, _, low) in enumerate(points):
             if not model.existFrame(frame):
                 arm.point_height(np.zeros(nv), frame, np.zeros(3))  # raises with the frames' names
             f = model.frames[model.getFrameId(frame)]
@@ -293,9 +313,11 @@ class Table:
             )  # the point's own joint: its distance from the axis
             while j >= 0:
                 if not revolute[j]:
-                    raise ValueError(f"table point on {frame}: joint {model.names[j + 1]} is not revolute")
-                vertical = (
-                    parent[j] < 0 and np.linalg.norm(np.cross(rot[j] @ axis[j], (0.0, 0.0, 1.0))) < 1e-12
+                    raise ValueError(f"point on {frame}: joint {model.names[j + 1]} is not revolute")
+                vertical = (  # moves no height
+                    a == 2
+                    and parent[j] < 0
+                    and np.linalg.norm(np.cross(rot[j] @ axis[j], (0.0, 0.0, 1.0))) < 1e-12
                 )
                 self.reach[k, qidx[j]] = 0.0 if vertical else ell
                 length += float(np.linalg.norm(trans[j]))
@@ -305,13 +327,16 @@ class Table:
             ]  # non-increasing down the chain but for a vertical root's 0: Λ_ij = min(ℓ_i, ℓ_j)
             self.curvature[k] = 0.5 * float(np.linalg.eigvalsh(np.minimum.outer(ell, ell)).max())
         self.floor = np.array(floor)
-        """The lowest height of each point, m."""
-        self.kinematics = (parent, rot, trans, axis, qidx, np.array(joint, np.int64), np.array(local))
+        """The lowest value of each bound's ``s p_a``, m."""
+        self.kinematics = (
+            parent, rot, trans, axis, qidx, np.array(joint, np.int64), np.array(local), coord, sign
+        )  # fmt: skip
         """The compiled kernels' argument: parents, placements (rotations, translations), axes, angle
-        indices of the joints, and each point's joint and position in that joint's frame."""
+        indices of the joints, each bound's joint and point in that joint's frame, its coordinate and
+        sign."""
 
     def heights(self, q: np.ndarray) -> np.ndarray:
-        """Every point's height at the joint angles ``q`` (rad), m (:func:`point_height`)."""
+        """Every bound's value ``s p_a`` at the joint angles ``q`` (rad), m (:func:`point_height`)."""
         q = np.ascontiguousarray(q, float)
         zero = np.zeros_like(q)
         return np.array([point_height(self.kinematics, q, zero, i) for i in range(len(self.floor))])
@@ -319,9 +344,10 @@ class Table:
 
 @njit(cache=True)
 def point_height(kin, q_goal, x, i):
-    """The height (m) of point ``i`` of the kinematics ``kin`` (:attr:`Table.kinematics`) at the joint
-    angles ``q_goal + x[:nv]`` (rad; ``x`` may be longer: a state), from the point down its chain."""
-    parent, rot, trans, axis, qidx, joint, local = kin
+    """The value ``s p_a`` (m) of bound ``i`` of the kinematics ``kin`` (:attr:`Table.kinematics`; the
+    height for a table's) at the joint angles ``q_goal + x[:nv]`` (rad; ``x`` may be longer: a state), from
+    the point down its chain."""
+    parent, rot, trans, axis, qidx, joint, local, coord, sign = kin
     v0, v1, v2 = local[i, 0], local[i, 1], local[i, 2]
     j = joint[i]
     while j >= 0:
@@ -338,15 +364,16 @@ def point_height(kin, q_goal, x, i):
         v1 = R[1, 0] * w0 + R[1, 1] * w1 + R[1, 2] * w2 + t[1]
         v2 = R[2, 0] * w0 + R[2, 1] * w1 + R[2, 2] * w2 + t[2]
         j = parent[j]
-    return v2
+    a = coord[i]
+    return sign[i] * (v0 if a == 0 else v1 if a == 1 else v2)
 
 
 @njit(cache=True)
 def point_gradient(kin, q_goal, x, i, grad):
-    """:func:`point_height` of point ``i`` at ``q_goal + x[:nv]``, returned, and ``∂z/∂q`` (m/rad) written
-    into ``grad`` (nv,): ``(a_j × (p − o_j))_z`` on the point's chain (world axis and origin of joint j),
-    0 elsewhere."""
-    parent, rot, trans, axis, qidx, joint, local = kin
+    """:func:`point_height` of bound ``i`` at ``q_goal + x[:nv]``, returned, and its gradient (m/rad)
+    written into ``grad`` (nv,): ``s (a_j × (p − o_j))_a`` on the point's chain (world axis and origin of
+    joint j), 0 elsewhere."""
+    parent, rot, trans, axis, qidx, joint, local, coord, sign = kin
     chain = np.empty(rot.shape[0], np.int64)
     depth = 0
     j = joint[i]
@@ -379,11 +406,12 @@ def point_gradient(kin, q_goal, x, i, grad):
         turn[2, 1] += s * a[0]
         R = R @ turn
     p = R @ local[i] + t
+    b, c, s = (coord[i] + 1) % 3, (coord[i] + 2) % 3, sign[i]
     grad[:] = 0.0
     for step in range(depth):
         a, o = axes[step], origins[step]
-        grad[qidx[chain[step]]] = a[0] * (p[1] - o[1]) - a[1] * (p[0] - o[0])
-    return p[2]
+        grad[qidx[chain[step]]] = s * (a[b] * (p[c] - o[c]) - a[c] * (p[b] - o[b]))
+    return s * p[coord[i]]
 
 
 def acceleration_box(

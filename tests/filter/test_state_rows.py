@@ -44,13 +44,16 @@ def _point(tmp_path: Path, rows=ROWS, **barrier) -> Path:
     return path
 
 
-def _arm_push(tmp_path: Path, table=TABLE) -> Path:
-    """configs/arm_push.yaml with the table block ``table`` (None: none; the URDF by its absolute path)."""
+def _arm_push(tmp_path: Path, table=TABLE, workspace=None) -> Path:
+    """configs/arm_push.yaml with the table block ``table`` and the workspace block ``workspace`` (None:
+    none; the URDF by its absolute path)."""
     raw = yaml.safe_load(ARM_PUSH.read_text())
     raw["model"] = {**raw["model"], "urdf": str(CONFIGS / "kuka_iiwa.urdf"), "table": table}
-    if table is None:
-        del raw["model"]["table"]
-    path = tmp_path / f"arm_push_{'table' if table else 'bare'}.yaml"
+    raw["model"]["workspace"] = workspace
+    for key, block in (("table", table), ("workspace", workspace)):
+        if block is None:
+            del raw["model"][key]
+    path = tmp_path / f"arm_push_{'table' if table else 'bare'}{'_box' if workspace else ''}.yaml"
     path.write_text(yaml.safe_dump(raw))
     return path
 
@@ -452,3 +455,109 @@ def test_the_table_row_keeps_the_simulated_arm_above_the_table(tmp_path):
             env.close()
         lowest[label] = below
     assert lowest["without"] > 0 and lowest["with"] == 0
+
+
+# ------------------------------------------------------------------------------------------------
+WORKSPACE = {"margin": 0.01, "lower": [0.25, -0.45, None], "upper": [0.85, 0.45, 0.6], "points": [TOOL]}
+
+
+@pytest.mark.parametrize(
+    ("workspace", "fragment"),
+    [
+        (
+            {**WORKSPACE, "lower": [0.9, -0.45, None]},
+            "workspace: lower[0] = 0.9 must be below upper[0] = 0.85",
+        ),
+        ({**WORKSPACE, "lower": [None] * 3, "upper": [None] * 3}, "workspace: lower and upper give no bound"),
+        ({**WORKSPACE, "points": [{**TOOL, "frame": "tool0"}]}, "model.workspace: no frame 'tool0'"),
+        (
+            {**WORKSPACE, "upper": [0.85, -0.1, 0.6]},
+            "model.workspace (workspace tool y <= -0.1): at x_goal the row gives",
+        ),
+    ],
+)
+def test_a_bad_workspace_is_refused_with_its_field(tmp_path, workspace, fragment):
+    with pytest.raises(ConfigError, match=re.escape(fragment)):
+        load_config(_arm_push(tmp_path, TABLE, workspace))
+
+
+def test_the_workspace_bounds_are_the_tool_coordinates_exact_and_bounded(tmp_path):
+    """configs/arm_push.yaml's bounds (the table's z, then the box's x ≥, x ≤, y ≥, y ≤, z ≤): the compiled
+    value ``s p_a`` and gradient are Pinocchio's (its gradient against finite differences), the gradient
+    bound ℓ and the curvature bound hold on sampled configurations (for x and y the vertical root joint
+    counts), and the rows at q* are the coordinates linearized there."""
+    cfg = load_config(ARM_PUSH)
+    bounds = cfg.point_bounds()
+    assert [(a, s) for _, _, _, a, s, _ in bounds] == [
+        (2, 1.0),
+        (0, 1.0),
+        (0, -1.0),
+        (1, 1.0),
+        (1, -1.0),
+        (2, -1.0),
+    ]
+    assert [f for *_, f in bounds] == pytest.approx([0.008, 0.26, -0.84, -0.44, -0.44, -0.59], abs=1e-12)
+    d = Design.from_config(cfg)
+    tab, arm, q0 = d.table, d.dynamics, d.x_goal[:7]
+    rows = cfg.state_constraints()
+    assert [name for name, _, _ in rows] == [b[0] for b in bounds]
+    rng = np.random.default_rng(5)
+    grad, off = np.zeros(7), np.array(TOOL["offset"])
+    for i, (_, frame, _, a, s, _) in enumerate(bounds):
+        p0, dp0 = arm.point_coordinate(q0, frame, off, a)
+        fd = [
+            (arm.point_coordinate(q0 + h, frame, off, a)[0] - arm.point_coordinate(q0 - h, frame, off, a)[0])
+            / 2e-6
+            for h in 1e-6 * np.eye(7)
+        ]
+        np.testing.assert_allclose(dp0, fd, atol=1e-8)
+        _, row, upper = rows[i]
+        np.testing.assert_allclose(row[:7], -s * dp0, atol=1e-12)
+        assert upper - row[:7] @ q0 == pytest.approx(s * p0 - tab.floor[i], abs=1e-12)
+        for _ in range(30):
+            q = rng.uniform(-2.5, 2.5, 7)
+            p, dp = arm.point_coordinate(q, frame, off, a)
+            x = np.r_[q - q0, np.zeros(7)]
+            assert point_height(tab.kinematics, q0, x, i) == pytest.approx(s * p, abs=1e-12)
+            assert point_gradient(tab.kinematics, q0, x, i, grad) == pytest.approx(s * p, abs=1e-12)
+            np.testing.assert_allclose(grad, s * dp, atol=1e-12)
+            assert np.all(np.abs(dp) <= tab.reach[i] + 1e-12)
+            dq = (q - q0) * rng.uniform(0.0, 0.3)
+            exact = arm.point_coordinate(q0 + dq, frame, off, a)[0]
+            assert abs(exact - p0 - dp0 @ dq) <= tab.curvature[i] * (dq @ dq) + 1e-12
+    assert tab.curvature[1] > tab.curvature[0]  # x: the vertical root joint moves it
+    # the box's rows leave S as the table alone does (the table binds)
+    assert d.level.binding == "state row table tool"
+    assert d.level.c == pytest.approx(Design.load(_arm_push(tmp_path, cfg.model.table.model_dump())).level.c)
+
+
+def test_a_plan_leaving_the_workspace_is_refused_on_the_model(tmp_path):
+    """:func:`verify` on a model that holds its state (A = I, B = 0, a continuation to x*): with
+    configs/arm_push.yaml's workspace a configuration verifies iff the tool's exact coordinates (Pinocchio's)
+    are inside the box (1 cm in) and above the table; with the table alone, configurations with the tool
+    outside the box verify."""
+    table_only = _arm_push(tmp_path, yaml.safe_load(ARM_PUSH.read_text())["model"]["table"])
+    paths = {"box": ARM_PUSH, "table": table_only}
+    engines = {label: SafetyFilter(load_config(path)).predictive for label, path in paths.items()}
+    arm, free = load_arm(str(CONFIGS / "kuka_iiwa.urdf")), np.full(14, 1e30)
+    q0 = engines["box"]._table[1]
+
+    def verified(p, q: np.ndarray) -> bool:
+        kin, _, floor, room = p._table[:4]
+        table = (kin, q0, floor, room, np.zeros((14, 14)), 1.0)
+        x, plan, xs = np.r_[q - q0, np.zeros(7)], np.zeros((5, 7)), np.zeros((6, 14))
+        return verify(np.eye(14), np.zeros((14, 7)), np.eye(14), 1e9, p.ulo, p.uhi, -free, free, x, plan, xs,
+                      p.H, p.h, table)[0]  # fmt: skip
+
+    def inside(q: np.ndarray) -> bool:
+        x, y, z = (arm.point_coordinate(q, TOOL["frame"], np.array(TOOL["offset"]), a)[0] for a in range(3))
+        return 0.26 <= x <= 0.84 and -0.44 <= y <= 0.44 and 0.008 <= z <= 0.59
+
+    rng = np.random.default_rng(3)
+    outside = accepted = 0
+    for _ in range(300):  # the tool swung about the base and reached in or out
+        q = q0 + np.r_[rng.uniform(-1.2, 1.2), rng.uniform(-0.5, 0.5, 6)]
+        assert verified(engines["box"], q) == inside(q)
+        outside += not inside(q)
+        accepted += verified(engines["table"], q) and not inside(q)
+    assert outside >= 50 and accepted >= 20
