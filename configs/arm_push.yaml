@@ -62,7 +62,12 @@ model:
     points:
       - {name: tool, frame: lbr_iiwa_link_7, offset: [0.0, 0.0, 0.045], clearance: 0.008}
   # The workspace box (model.workspace): the env's WORKSPACE (sim/envs/arm_push.py, base frame) on the tool point,
-  # 1 cm inside it, by its exact coordinates like the table's height (z from below: the table above).
+  # 1 cm inside it, by its exact coordinates like the table's height (z from below: the table above). S keeps
+  # the level 11.6 (the box's rows, with their computed margins, do not bind). Under the bench's 50 N push on
+  # link 7 (adversarial, biased, noisy policies, seeds 0-1, filtered) the tool left the box for 92-110 steps
+  # per episode without it (to y = 0.52 m), 0 with it (y <= 0.42 m); the expert push is unchanged (python -m
+  # sim.pushbench --policy push_expert --episodes 10: filtered 10/10, certified 100 %, changed 0.5 %, CPU p99
+  # 714 us).
   workspace:
     margin: 0.01
     lower: [0.25, -0.45, null]

@@ -17,7 +17,8 @@ level ``c_in`` (whose set lies inside the exact constraint, :mod:`filter.design`
 set of states from which LQR keeps the table (a finitely determined output-admissible set: E. G. Gilbert,
 K. T. Tan, "Linear systems with state and control constraints: the theory and application of maximal output
 admissible sets", IEEE TAC 36, 1991), invariant under LQR like S. ``table = (kinematics, q*, floor, room,
-A − BK, c_in)``.
+A − BK, c_in)``. A workspace box's bounds are such rows too (``model.workspace``): point i's value is then its
+bounded coordinate ``s p_a`` (:class:`filter.dynamics.Table`) in place of its height.
 """
 
 from __future__ import annotations
