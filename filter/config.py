@@ -158,10 +158,10 @@ class WorkspaceBlock(_Strict):
     @model_validator(mode="after")
     def _check(self) -> WorkspaceBlock:
         if all(v is None for v in (*self.lower, *self.upper)):
-            raise ValueError("workspace: lower and upper give no bound")
+            raise ValueError("lower and upper give no bound")
         for a, (lo, hi) in enumerate(zip(self.lower, self.upper, strict=True)):
             if lo is not None and hi is not None and not lo < hi:
-                raise ValueError(f"workspace: lower[{a}] = {lo} must be below upper[{a}] = {hi} (m)")
+                raise ValueError(f"lower[{a}] = {lo} must be below upper[{a}] = {hi} (m)")
         return self
 
 

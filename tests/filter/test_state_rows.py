@@ -466,9 +466,12 @@ WORKSPACE = {"margin": 0.01, "lower": [0.25, -0.45, None], "upper": [0.85, 0.45,
     [
         (
             {**WORKSPACE, "lower": [0.9, -0.45, None]},
-            "workspace: lower[0] = 0.9 must be below upper[0] = 0.85",
+            "model.workspace: lower[0] = 0.9 must be below upper[0] = 0.85 (m)",
         ),
-        ({**WORKSPACE, "lower": [None] * 3, "upper": [None] * 3}, "workspace: lower and upper give no bound"),
+        (
+            {**WORKSPACE, "lower": [None] * 3, "upper": [None] * 3},
+            "model.workspace: lower and upper give no bound",
+        ),
         ({**WORKSPACE, "points": [{**TOOL, "frame": "tool0"}]}, "model.workspace: no frame 'tool0'"),
         (
             {**WORKSPACE, "upper": [0.85, -0.1, 0.6]},
