@@ -67,7 +67,9 @@ model:
   # link 7 (adversarial, biased, noisy policies, seeds 0-1, filtered) the tool left the box for 92-110 steps
   # per episode without it (to y = 0.52 m), 0 with it (y <= 0.42 m); the expert push is unchanged (python -m
   # sim.pushbench --policy push_expert --episodes 10: filtered 10/10, certified 100 %, changed 0.5 %, CPU p99
-  # 714 us).
+  # 714 us). Invariance (python -m filter.cli invariance configs/arm_push.yaml --random-plants 0 --starts 60
+  # --steps 200, seeds 0 and 1): 0 violations of the box, the rows or the exact bounds, 0 certificates lost;
+  # most box draws now start with the tool outside the workspace (55 and 58 certified starts of 1200 draws).
   workspace:
     margin: 0.01
     lower: [0.25, -0.45, null]
