@@ -497,8 +497,9 @@ class FilterConfig(_Strict):
         a point whose frame the URDF lacks."""
         rows = [(r.name, np.array(r.row, float), float(r.upper)) for r in self.state_rows]
         q_goal = np.array(self.x_goal[: getattr(self.model, "nv", 0)], float)
+        every = self.point_bounds()
         for block in ("table", "workspace"):
-            bounds = [b for b in self.point_bounds() if b[0].split()[0] == block]
+            bounds = [b for b in every if b[0].split()[0] == block]
             if bounds:
                 from .dynamics import load_arm, table_rows
 

@@ -308,9 +308,8 @@ class Table:
             local.append(r)
             floor.append(float(low))
             j, length = f.parentJoint - 1, float(np.linalg.norm(r))
-            ell = float(
-                np.linalg.norm(np.cross(axis[j], r))
-            )  # the point's own joint: its distance from the axis
+            # the point's own joint: its distance from the axis
+            ell = float(np.linalg.norm(np.cross(axis[j], r)))
             while j >= 0:
                 if not revolute[j]:
                     raise ValueError(f"point on {frame}: joint {model.names[j + 1]} is not revolute")
@@ -322,9 +321,8 @@ class Table:
                 self.reach[k, qidx[j]] = 0.0 if vertical else ell
                 length += float(np.linalg.norm(trans[j]))
                 ell, j = length, parent[j]
-            ell = self.reach[
-                k
-            ]  # non-increasing down the chain but for a vertical root's 0: Λ_ij = min(ℓ_i, ℓ_j)
+            # non-increasing down the chain but for a vertical root's 0: Λ_ij = min(ℓ_i, ℓ_j)
+            ell = self.reach[k]
             self.curvature[k] = 0.5 * float(np.linalg.eigvalsh(np.minimum.outer(ell, ell)).max())
         self.floor = np.array(floor)
         """The lowest value of each bound's ``s p_a``, m."""

@@ -296,7 +296,7 @@ def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=Non
                     alpha = min(alpha, (h[r] - _dot(H[r], xs_b[k])) / s)
             if table is not None:
                 for i in range(H.shape[0] - nlin):
-                    value, _ = _table_linear(table, xs_b[k], i, grad)
+                    value = _table_linear(table, xs_b[k], i, grad)
                     s = -_dot(s_buf[k], grad) / table[3][i]  # over the nv angles
                     if s > 0.0:
                         alpha = min(alpha, (h[nlin + i] - value) / s)
@@ -318,10 +318,9 @@ def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=Non
 
 @njit(cache=True)
 def _table_linear(table, x, i, grad):
-    """The exact value of the table's point ``i`` at ``x`` and ``∂z_i/∂q`` into ``grad`` (m/rad)."""
+    """The exact value of the table's point ``i`` at ``x``, and ``∂z_i/∂q`` into ``grad`` (m/rad)."""
     kin, q_goal, floor, room = table[0], table[1], table[2], table[3]
-    z = point_gradient(kin, q_goal, x, i, grad)
-    return 1.0 - (z - floor[i]) / room[i], z
+    return 1.0 - (point_gradient(kin, q_goal, x, i, grad) - floor[i]) / room[i]
 
 
 @njit(cache=True)
@@ -338,7 +337,7 @@ def linearize_rows(H, h, table, xs, G, b):
             G[k, q] = H[q]
             b[k, q] = h[q]
         for i in range(r - nlin):
-            value, _ = _table_linear(table, xs[k], i, grad)
+            value = _table_linear(table, xs[k], i, grad)
             G[k, nlin + i] = 0.0
             acc = 0.0
             for j in range(grad.shape[0]):
