@@ -173,11 +173,14 @@ def test_spoofed_states_are_neither_answered_nor_applied(relay):
     assert fakes >= 150
     assert policy.status()["errors"]["state/source"] - before >= fakes  # none was answered
     # every reply answers the robot's own state at rest (its LQR command is X's, not the forged tilt's),
-    # and the policy's command passes (a stall of the loaded machine may make a few stale: LQR at X)
+    # and applies the policy's command; a stall of the loaded machine may make a few stale, and the
+    # hysteresis then holds the fallback for a few periods: LQR at X, never the tilt's push
     lqr_at_rest = SafetyFilter(load_config(CONFIG)).design.lqr(np.array(X)).tolist()
     assert all(d.lqr_command.tolist() == pytest.approx(lqr_at_rest) for d in applied)
     assert sum(d.command.tolist() == U for d in applied) >= 50
-    assert all(d.command.tolist() == U or d.reason is Reason.STALE_COMMAND for d in applied)
+    held = [d for d in applied if d.command.tolist() != U]
+    assert all(d.reason in (Reason.STALE_COMMAND, Reason.HYSTERESIS) for d in held), [d.reason for d in held]
+    assert all(d.command.tolist() == pytest.approx(lqr_at_rest) for d in held)
 
 
 def process_session(endpoint):
