@@ -27,10 +27,11 @@ with reason ``torque_limit``, never an unchecked command.
 **The table** (``model.table``, :class:`Table`, :func:`table_rows`). A table is a plane ``z = surface`` in the
 URDF's base frame; the height of a point on the arm, ``z_p(q)`` (forward kinematics), is not linear in q. The
 filter keeps each listed point at ``z_p(q) ≥ floor = surface + margin + clearance`` *exactly on the model*:
-every predicted state of a plan is checked with the point's true height (:func:`point_height`, the URDF's
+every predicted state of a plan is checked with the point's true height (:func:`bound_values`, the URDF's
 kinematics compiled, equal to Pinocchio's to rounding), and the planners and the line search use the height
-re-linearized at each predicted state of a reference rollout (:func:`point_gradient`; the exact check then
-decides). Only the safe set S meets the table through a linear row (the predictive filter's terminal set
+re-linearized at each predicted state of a reference rollout (:func:`bound_gradients`; the exact check then
+decides). Both read the joint frames that one pass of :func:`forward_kinematics` gives per state, for all
+bounds at once. Only the safe set S meets the table through a linear row (the predictive filter's terminal set
 reaches beyond S, the table checked exactly there too: :mod:`filter.plans`): the first-order model at the
 goal, ``z_p(q*) + J_z(q*)(q − q*) ≥ floor + m_S`` (:func:`table_rows` without ``m_S``; ``J_z = ∂z_p/∂q``, the
 z row of the point's Jacobian), where ``m_S`` bounds the linearization's error over S, so that S lies inside
@@ -83,9 +84,10 @@ __all__ = [
     "TorqueObserver",
     "acceleration_box",
     "authority",
+    "bound_gradients",
+    "bound_values",
+    "forward_kinematics",
     "load_arm",
-    "point_gradient",
-    "point_height",
     "table_rows",
 ]
 
@@ -283,6 +285,7 @@ class Table:
         data = model.createData()
         pin.forwardKinematics(model, data, np.ones(model.nq))
         parent = np.array([model.parents[i] - 1 for i in range(1, nj + 1)], np.int64)
+        assert np.all(parent < np.arange(nj)), "Pinocchio orders a joint's parent before it"
         rot = np.array([model.jointPlacements[i].rotation for i in range(1, nj + 1)])
         trans = np.array([model.jointPlacements[i].translation for i in range(1, nj + 1)])
         # each joint's motion at q_i = 1 rad: a rotation about its axis (revolute), or not
@@ -293,7 +296,7 @@ class Table:
              for a, M in zip(axis, motion, strict=True)]
         )  # fmt: skip
         qidx = np.array([model.joints[i].idx_q for i in range(1, nj + 1)], np.int64)
-        joint, local, floor = [], [], []
+        floor, point, index = [], [], []  # the distinct points (joint, position in its frame); each bound's
         self.reach = np.zeros((len(points), nv))
         """``ℓ`` (m) per bound and joint: the bound on ``|∂p_a/∂q_j|`` (0 off the point's chain)."""
         self.curvature = np.zeros(len(points))
@@ -304,8 +307,10 @@ class Table:
                 arm.point_height(np.zeros(nv), frame, np.zeros(3))  # raises with the frames' names
             f = model.frames[model.getFrameId(frame)]
             r = f.placement.rotation @ np.asarray(offset, float) + f.placement.translation
-            joint.append(f.parentJoint - 1)
-            local.append(r)
+            key = (f.parentJoint - 1, tuple(r))
+            if key not in point:  # the workspace box's bounds share their point's position
+                point.append(key)
+            index.append(point.index(key))
             floor.append(float(low))
             j, length = f.parentJoint - 1, float(np.linalg.norm(r))
             # the point's own joint: its distance from the axis
@@ -327,89 +332,122 @@ class Table:
         self.floor = np.array(floor)
         """The lowest value of each bound's ``s p_a``, m."""
         self.kinematics = (
-            parent, rot, trans, axis, qidx, np.array(joint, np.int64), np.array(local), coord, sign
+            parent, rot, trans, axis, qidx, np.array([j for j, _ in point], np.int64),
+            np.array([r for _, r in point]), np.array(index, np.int64), coord, sign,
         )  # fmt: skip
         """The compiled kernels' argument: parents, placements (rotations, translations), axes, angle
-        indices of the joints, each bound's joint and point in that joint's frame, its coordinate and
-        sign."""
+        indices of the joints; each point's joint and its position in that joint's frame; each bound's point,
+        coordinate and sign."""
 
     def heights(self, q: np.ndarray) -> np.ndarray:
-        """Every bound's value ``s p_a`` at the joint angles ``q`` (rad), m (:func:`point_height`)."""
+        """Every bound's value ``s p_a`` at the joint angles ``q`` (rad), m (:func:`bound_values`)."""
         q = np.ascontiguousarray(q, float)
-        zero = np.zeros_like(q)
-        return np.array([point_height(self.kinematics, q, zero, i) for i in range(len(self.floor))])
+        pos = np.empty((len(self.kinematics[5]), 3))
+        point_positions(self.kinematics, q, np.zeros_like(q), pos)
+        out = np.empty(len(self.floor))
+        bound_values(self.kinematics, pos, out)
+        return out
 
 
-@njit(cache=True)
-def point_height(kin, q_goal, x, i):
-    """The value ``s p_a`` (m) of bound ``i`` of the kinematics ``kin`` (:attr:`Table.kinematics`; the
-    height for a table's) at the joint angles ``q_goal + x[:nv]`` (rad; ``x`` may be longer: a state), from
-    the point down its chain."""
-    parent, rot, trans, axis, qidx, joint, local, coord, sign = kin
-    v0, v1, v2 = local[i, 0], local[i, 1], local[i, 2]
-    j = joint[i]
-    while j >= 0:
+@njit(cache=True, inline="always")
+def point_positions(kin, q_goal, x, pos):
+    """Every point's position in the base frame (m) at the joint angles ``q_goal + x[:nv]`` (rad; ``x`` may
+    be longer: a state) into ``pos`` (points, 3): each carried from its joint's frame toward the root, 18
+    multiplications per joint (the values need no frames, :func:`forward_kinematics`)."""
+    parent, rot, trans, axis, qidx, joint, local = kin[0], kin[1], kin[2], kin[3], kin[4], kin[5], kin[6]
+    for i in range(joint.shape[0]):
+        v0, v1, v2 = local[i, 0], local[i, 1], local[i, 2]
+        j = joint[i]
+        while j >= 0:
+            k = qidx[j]
+            th = q_goal[k] + x[k]
+            c, s = math.cos(th), math.sin(th)
+            a0, a1, a2 = axis[j, 0], axis[j, 1], axis[j, 2]
+            d = (a0 * v0 + a1 * v1 + a2 * v2) * (1.0 - c)
+            w0 = v0 * c + (a1 * v2 - a2 * v1) * s + a0 * d
+            w1 = v1 * c + (a2 * v0 - a0 * v2) * s + a1 * d
+            w2 = v2 * c + (a0 * v1 - a1 * v0) * s + a2 * d
+            R, t = rot[j], trans[j]
+            v0 = R[0, 0] * w0 + R[0, 1] * w1 + R[0, 2] * w2 + t[0]
+            v1 = R[1, 0] * w0 + R[1, 1] * w1 + R[1, 2] * w2 + t[1]
+            v2 = R[2, 0] * w0 + R[2, 1] * w1 + R[2, 2] * w2 + t[2]
+            j = parent[j]
+        pos[i, 0], pos[i, 1], pos[i, 2] = v0, v1, v2
+
+
+@njit(cache=True, inline="always")
+def bound_values(kin, pos, out):
+    """Every bound's value ``s p_a`` (m; the height for a table's) from the points' positions ``pos``
+    (:func:`point_positions`), written into ``out`` (bounds,)."""
+    point, coord, sign = kin[7], kin[8], kin[9]
+    for b in range(out.shape[0]):
+        out[b] = sign[b] * pos[point[b], coord[b]]
+
+
+@njit(cache=True, inline="always")
+def forward_kinematics(kin, q_goal, x, R, t):
+    """Every joint's frame in the base frame at the joint angles ``q_goal + x[:nv]`` (rad; ``x`` may be
+    longer: a state), once for all bounds: ``R[j]`` the rotation of joint j's child frame (after its own
+    rotation), ``t[j]`` its origin (m), written in place (shapes (joints, 3, 3), (joints, 3)). Joints are in
+    Pinocchio's order, a parent before its children."""
+    parent, rot, trans, axis, qidx = kin[0], kin[1], kin[2], kin[3], kin[4]
+    for j in range(rot.shape[0]):
+        p = parent[j]
+        # the joint's placement in the base frame: R_p rot_j, t_p + R_p trans_j (rot_j, trans_j at a root)
+        for r in range(3):
+            if p < 0:
+                t[j, r] = trans[j, r]
+                for q in range(3):
+                    R[j, r, q] = rot[j, r, q]
+            else:
+                e0, e1, e2 = R[p, r, 0], R[p, r, 1], R[p, r, 2]
+                t[j, r] = t[p, r] + e0 * trans[j, 0] + e1 * trans[j, 1] + e2 * trans[j, 2]
+                for q in range(3):
+                    R[j, r, q] = e0 * rot[j, 0, q] + e1 * rot[j, 1, q] + e2 * rot[j, 2, q]
+        # then its rotation about the axis a by q_j (Rodrigues: c I + s [a]x + (1 − c) a aᵀ)
         k = qidx[j]
         th = q_goal[k] + x[k]
         c, s = math.cos(th), math.sin(th)
         a0, a1, a2 = axis[j, 0], axis[j, 1], axis[j, 2]
-        d = (a0 * v0 + a1 * v1 + a2 * v2) * (1.0 - c)
-        w0 = v0 * c + (a1 * v2 - a2 * v1) * s + a0 * d
-        w1 = v1 * c + (a2 * v0 - a0 * v2) * s + a1 * d
-        w2 = v2 * c + (a0 * v1 - a1 * v0) * s + a2 * d
-        R, t = rot[j], trans[j]
-        v0 = R[0, 0] * w0 + R[0, 1] * w1 + R[0, 2] * w2 + t[0]
-        v1 = R[1, 0] * w0 + R[1, 1] * w1 + R[1, 2] * w2 + t[1]
-        v2 = R[2, 0] * w0 + R[2, 1] * w1 + R[2, 2] * w2 + t[2]
-        j = parent[j]
-    a = coord[i]
-    return sign[i] * (v0 if a == 0 else v1 if a == 1 else v2)
+        d = 1.0 - c
+        m00, m01, m02 = c + d * a0 * a0, d * a0 * a1 - s * a2, d * a0 * a2 + s * a1
+        m10, m11, m12 = d * a1 * a0 + s * a2, c + d * a1 * a1, d * a1 * a2 - s * a0
+        m20, m21, m22 = d * a2 * a0 - s * a1, d * a2 * a1 + s * a0, c + d * a2 * a2
+        for r in range(3):
+            e0, e1, e2 = R[j, r, 0], R[j, r, 1], R[j, r, 2]
+            R[j, r, 0] = e0 * m00 + e1 * m10 + e2 * m20
+            R[j, r, 1] = e0 * m01 + e1 * m11 + e2 * m21
+            R[j, r, 2] = e0 * m02 + e1 * m12 + e2 * m22
 
 
-@njit(cache=True)
-def point_gradient(kin, q_goal, x, i, grad):
-    """:func:`point_height` of bound ``i`` at ``q_goal + x[:nv]``, returned, and its gradient (m/rad)
-    written into ``grad`` (nv,): ``s (a_j × (p − o_j))_a`` on the point's chain (world axis and origin of
-    joint j), 0 elsewhere."""
-    parent, rot, trans, axis, qidx, joint, local, coord, sign = kin
-    chain = np.empty(rot.shape[0], np.int64)
-    depth = 0
-    j = joint[i]
-    while j >= 0:
-        chain[depth] = j
-        depth += 1
-        j = parent[j]
-    R = np.eye(3)
-    t = np.zeros(3)
-    origins = np.empty((depth, 3))
-    axes = np.empty((depth, 3))
-    turn = np.empty((3, 3))
-    for step in range(depth - 1, -1, -1):
-        j = chain[step]
-        t = t + R @ trans[j]
-        R = R @ rot[j]
-        a = axis[j]
-        axes[step] = R @ a
-        origins[step] = t
-        th = q_goal[qidx[j]] + x[qidx[j]]
-        c, s = math.cos(th), math.sin(th)
-        for r in range(3):  # Rodrigues: c I + s [a]x + (1 − c) a aᵀ
-            for q in range(3):
-                turn[r, q] = (1.0 - c) * a[r] * a[q] + (c if r == q else 0.0)
-        turn[0, 1] -= s * a[2]
-        turn[0, 2] += s * a[1]
-        turn[1, 0] += s * a[2]
-        turn[1, 2] -= s * a[0]
-        turn[2, 0] -= s * a[1]
-        turn[2, 1] += s * a[0]
-        R = R @ turn
-    p = R @ local[i] + t
-    b, c, s = (coord[i] + 1) % 3, (coord[i] + 2) % 3, sign[i]
-    grad[:] = 0.0
-    for step in range(depth):
-        a, o = axes[step], origins[step]
-        grad[qidx[chain[step]]] = s * (a[b] * (p[c] - o[c]) - a[c] * (p[b] - o[b]))
-    return s * p[coord[i]]
+@njit(cache=True, inline="always")
+def _coordinate(kin, R, t, b, i):
+    """Coordinate ``i`` (base frame, m) of bound ``b``'s point, from the joint frames ``R``, ``t``."""
+    j, v = kin[5][kin[7][b]], kin[6][kin[7][b]]
+    return R[j, i, 0] * v[0] + R[j, i, 1] * v[1] + R[j, i, 2] * v[2] + t[j, i]
+
+
+@njit(cache=True, inline="always")
+def bound_gradients(kin, R, t, out, grad):
+    """Every bound's value (:func:`bound_values`) from the joint frames ``R``, ``t``
+    (:func:`forward_kinematics`) into ``out``, and its gradient ``∂(s p_a)/∂q`` (m/rad) into ``grad``
+    (bounds, nv): ``s (a_j × (p − o_j))_a`` for the joints j on the point's chain (``a_j`` the world axis,
+    ``o_j`` the origin of joint j), 0 elsewhere."""
+    parent, axis, qidx, joint, point, coord, sign = kin[0], kin[3], kin[4], kin[5], kin[7], kin[8], kin[9]
+    for b in range(out.shape[0]):
+        a, s = coord[b], sign[b]
+        u, w = (a + 1) % 3, (a + 2) % 3
+        p_a, p_u, p_w = (_coordinate(kin, R, t, b, a), _coordinate(kin, R, t, b, u),
+                         _coordinate(kin, R, t, b, w))  # fmt: skip
+        out[b] = s * p_a
+        for k in range(grad.shape[1]):
+            grad[b, k] = 0.0
+        j = joint[point[b]]
+        while j >= 0:  # R[j] a_j is the world axis: the joint's own rotation leaves it
+            n_u = R[j, u, 0] * axis[j, 0] + R[j, u, 1] * axis[j, 1] + R[j, u, 2] * axis[j, 2]
+            n_w = R[j, w, 0] * axis[j, 0] + R[j, w, 1] * axis[j, 1] + R[j, w, 2] * axis[j, 2]
+            grad[b, qidx[j]] = s * (n_u * (p_w - t[j, w]) - n_w * (p_u - t[j, u]))
+            j = parent[j]
 
 
 def acceleration_box(

@@ -9,16 +9,17 @@ mean the same on every machine.
 
 **A table's rows** (``table``: :mod:`filter.dynamics`; None: none) are the last rows of ``H``, one per point,
 and are evaluated exactly, not by their row: point i's value is ``1 − (z_i(q* + x̃_q) − floor_i) / room_i``
-(its true height by :func:`filter.dynamics.point_height`, normalized like its row, whose room at the goal is
-``room_i``), tested against ``h`` as a row's value ``H_r x̃`` is. With a table the terminal test is
-``x̃_T ∈ S_T`` (the level ``c`` passed, at which the LQR law is admissible) *and* the unsaturated LQR
-continuation ``x̃_{T+1} = (A − BK) x̃_T, …`` keeps every point above its floor until it reaches the inner
-level ``c_in`` (whose set lies inside the exact constraint, :mod:`filter.design`): the terminal set is the
-set of states from which LQR keeps the table (a finitely determined output-admissible set: E. G. Gilbert,
-K. T. Tan, "Linear systems with state and control constraints: the theory and application of maximal output
-admissible sets", IEEE TAC 36, 1991), invariant under LQR like S. ``table = (kinematics, q*, floor, room,
-A − BK, c_in)``. A workspace box's bounds are such rows too (``model.workspace``): point i's value is then its
-bounded coordinate ``s p_a`` (:class:`filter.dynamics.Table`) in place of its height.
+(its true height by :func:`filter.dynamics.bound_values`, normalized like its row, whose room at the goal is
+``room_i``; each point's position is computed once per state for all of its bounds), tested against ``h`` as a
+row's value ``H_r x̃`` is. With a table the terminal test is ``x̃_T ∈ S_T`` (the level ``c`` passed, at which
+the LQR law is admissible) *and* the unsaturated LQR continuation ``x̃_{T+1} = (A − BK) x̃_T, …`` keeps every
+point above its floor until it reaches the inner level ``c_in`` (whose set lies inside the exact constraint,
+:mod:`filter.design`): the terminal set is the set of states from which LQR keeps the table (a finitely
+determined output-admissible set: E. G. Gilbert, K. T. Tan, "Linear systems with state and control
+constraints: the theory and application of maximal output admissible sets", IEEE TAC 36, 1991), invariant
+under LQR like S. ``table = (kinematics, q*, floor, room, A − BK, c_in)``. A workspace box's bounds are such
+rows too (``model.workspace``): point i's value is then its bounded coordinate ``s p_a``
+(:class:`filter.dynamics.Table`) in place of its height.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .dynamics import point_gradient, point_height
+from .dynamics import bound_gradients, bound_values, forward_kinematics, point_positions
 from .osqp_api import INFINITY as _INF  # a state limit at ±_INF is none
 
 __all__ = [
@@ -82,29 +83,69 @@ def _linear_rows(H, table):
     return H.shape[0] - table[2].shape[0]
 
 
-@njit(cache=True, inline="always")
-def _table_value(table, x, i):
-    """The exact value of the table's point ``i`` at the state ``x`` (module docstring)."""
-    kin, q_goal, floor, room = table[0], table[1], table[2], table[3]
-    return 1.0 - (point_height(kin, q_goal, x, i) - floor[i]) / room[i]
+@njit(cache=True)
+def _scratch(table):
+    """Room for a table's exact values at one state: the joint frames ``(R, t)``, the bounds' values and
+    their gradients, the points' positions (empty without a table)."""
+    if table is None:
+        return np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty((0, 0)), np.empty((0, 3))
+    nj, nb, nv, npts = table[0][1].shape[0], table[2].shape[0], table[1].shape[0], table[0][5].shape[0]
+    return np.empty((nj, 3, 3)), np.empty((nj, 3)), np.empty(nb), np.empty((nb, nv)), np.empty((npts, 3))
 
 
 @njit(cache=True, inline="always")
-def _row_slacks(H, h, table, x):
+def _normalize(table, values):
+    """A table's point values (m) as their rows' values, in place (module docstring)."""
+    floor, room = table[2], table[3]
+    for i in range(values.shape[0]):
+        values[i] = 1.0 - (values[i] - floor[i]) / room[i]
+
+
+@njit(cache=True, inline="always")
+def _table_values(table, x, scratch):
+    """The exact value of every table point at the state ``x`` (module docstring) into ``scratch[2]``: each
+    point's position once."""
+    point_positions(table[0], table[1], x, scratch[4])
+    bound_values(table[0], scratch[4], scratch[2])
+    _normalize(table, scratch[2])
+
+
+@njit(cache=True, inline="always")
+def _table_gradients(table, x, scratch):
+    """:func:`_table_values`, and each point's ``∂z_i/∂q`` (m/rad) into ``scratch[3]``: one forward
+    kinematics."""
+    forward_kinematics(table[0], table[1], x, scratch[0], scratch[1])
+    bound_gradients(table[0], scratch[0], scratch[1], scratch[2], scratch[3])
+    _normalize(table, scratch[2])
+
+
+@njit(cache=True)
+def _row_slacks(H, h, table, xs):
     """``(worst, excess)``: the smallest slack ``h_r − value_r(x)`` and the summed excess ``max(0, −slack)``
-    over the rows at the (finite) state ``x``, a linear row's value ``H_r x``, a table point's its exact
-    value (module docstring)."""
+    over the rows and the (finite) states ``xs[1:]``, a linear row's value ``H_r x``, a table point's its
+    exact value (module docstring). The linear rows and the table are separate passes over the states: one
+    loop holding both compiles to slower code for each."""
     worst, excess = math.inf, 0.0
     nlin = H.shape[0]
     if table is not None:
         nlin = _linear_rows(H, table)
-    for r in range(H.shape[0]):
-        if r < nlin:
-            s = h[r] - _dot(H[r], x)
-        elif table is not None:
-            s = h[r] - _table_value(table, x, r - nlin)
-        worst = min(worst, s)
-        excess += max(-s, 0.0)
+    for k in range(1, xs.shape[0]):
+        for r in range(nlin):
+            acc = 0.0
+            for j in range(xs.shape[1]):
+                acc += H[r, j] * xs[k, j]
+            s = h[r] - acc
+            worst = min(worst, s)
+            excess += max(-s, 0.0)
+    if table is not None:
+        scratch = _scratch(table)
+        values = scratch[2]
+        for k in range(1, xs.shape[0]):
+            _table_values(table, xs[k], scratch)
+            for i in range(values.shape[0]):
+                s = h[nlin + i] - values[i]
+                worst = min(worst, s)
+                excess += max(-s, 0.0)
     return worst, excess
 
 
@@ -146,11 +187,11 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
                 if s < 0.0:
                     ok = False
                 margin = min(margin, s / half)
-        if H is not None:
-            s, _ = _row_slacks(H, h, table, xs[k + 1])
-            if not (s >= 0.0):
-                ok = False
-            margin = min(margin, s)
+    if H is not None:
+        s, _ = _row_slacks(H, h, table, xs)
+        if not (s >= 0.0):
+            ok = False
+        margin = min(margin, s)
     V = _quad(P, xs[T])
     s = (c - V) / c
     if not (s >= 0.0):
@@ -170,6 +211,7 @@ def _continuation(P, H, h, table, x_T, margin):
     (module docstring): ``(ok, margin)`` with the continuation's worst table slack in ``margin``."""
     A_cl, c_in = table[4], table[5]
     nlin = _linear_rows(H, table)
+    scratch = _scratch(table)
     x, y = x_T.copy(), np.empty(x_T.shape[0])
     for _ in range(1_000_000):  # V shrinks by 1 − σ per step: the inner level is reached
         if not (_quad(P, x) > c_in):
@@ -177,8 +219,9 @@ def _continuation(P, H, h, table, x_T, margin):
         for i in range(x.shape[0]):
             y[i] = _dot(A_cl[i], x)
         x, y = y, x
+        _table_values(table, x, scratch)
         for i in range(H.shape[0] - nlin):
-            s = h[nlin + i] - _table_value(table, x, i)
+            s = h[nlin + i] - scratch[2][i]
             margin = min(margin, s)
             if not (s >= 0.0):
                 return False, margin
@@ -200,8 +243,8 @@ def violation(P, c, ulo, uhi, xlo, xhi, xs, plan, H=None, h=None, table=None):
                 half = 0.5 * (xhi[i] - xlo[i])
                 v = xs[k, i]
                 total += (max(v - xhi[i], 0.0) + max(xlo[i] - v, 0.0)) / half
-        if H is not None:
-            total += _row_slacks(H, h, table, xs[k])[1]
+    if H is not None:
+        total += _row_slacks(H, h, table, xs)[1]
     V = _quad(P, xs[T])
     total += max(V - c, 0.0) / c
     return total
@@ -257,7 +300,7 @@ def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=Non
     backup (the caller verifies the candidate exactly). ``xs_b``: the verified rollout of ``backup``."""
     T, m = backup.shape
     n = xs_b.shape[1]
-    grad = np.empty(0 if table is None else table[1].shape[0])
+    scratch = _scratch(table)
     alpha = 1.0
     d = np.empty(m)
     for j in range(m):
@@ -295,11 +338,11 @@ def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=Non
                 if s > 0.0:
                     alpha = min(alpha, (h[r] - _dot(H[r], xs_b[k])) / s)
             if table is not None:
+                _table_gradients(table, xs_b[k], scratch)
                 for i in range(H.shape[0] - nlin):
-                    value = _table_linear(table, xs_b[k], i, grad)
-                    s = -_dot(s_buf[k], grad) / table[3][i]  # over the nv angles
+                    s = -_dot(s_buf[k], scratch[3][i]) / table[3][i]  # over the nv angles
                     if s > 0.0:
-                        alpha = min(alpha, (h[nlin + i] - value) / s)
+                        alpha = min(alpha, (h[nlin + i] - scratch[2][i]) / s)
     sT = s_buf[T]
     a = _quad(P, sT)
     b = 0.0
@@ -317,33 +360,27 @@ def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=Non
 
 
 @njit(cache=True)
-def _table_linear(table, x, i, grad):
-    """The exact value of the table's point ``i`` at ``x``, and ``∂z_i/∂q`` into ``grad`` (m/rad)."""
-    kin, q_goal, floor, room = table[0], table[1], table[2], table[3]
-    return 1.0 - (point_gradient(kin, q_goal, x, i, grad) - floor[i]) / room[i]
-
-
-@njit(cache=True)
 def linearize_rows(H, h, table, xs, G, b):
     """The normalized state rows linearized at every state of the rollout ``xs`` ((T + 1) × n):
     ``G[k] x̃ ≤ b[k]`` (``G`` (T + 1, r, n), ``b`` (T + 1, r)), the linear rows as they are, a ``table``'s as
     the first-order model of its exact value at ``xs[k]`` (module docstring)."""
     nlin = _linear_rows(H, table)
     r = H.shape[0]
-    grad = np.empty(table[1].shape[0])
     room = table[3]
+    scratch = _scratch(table)
+    values, grad = scratch[2], scratch[3]
     for k in range(xs.shape[0]):
         for q in range(nlin):
             G[k, q] = H[q]
             b[k, q] = h[q]
+        _table_gradients(table, xs[k], scratch)
         for i in range(r - nlin):
-            value = _table_linear(table, xs[k], i, grad)
             G[k, nlin + i] = 0.0
             acc = 0.0
-            for j in range(grad.shape[0]):
-                G[k, nlin + i, j] = -grad[j] / room[i]
+            for j in range(grad.shape[1]):
+                G[k, nlin + i, j] = -grad[i, j] / room[i]
                 acc += G[k, nlin + i, j] * xs[k, j]
-            b[k, nlin + i] = h[nlin + i] - value + acc
+            b[k, nlin + i] = h[nlin + i] - values[i] + acc
 
 
 @njit(cache=True)

@@ -16,7 +16,13 @@ import yaml
 
 from filter import Design, SafetyFilter, load_config
 from filter.config import ConfigError
-from filter.dynamics import load_arm, point_gradient, point_height
+from filter.dynamics import (
+    bound_gradients,
+    bound_values,
+    forward_kinematics,
+    load_arm,
+    point_positions,
+)
 from filter.invariance import COMMANDS, box_sample, command
 from filter.planning import CondensedLP
 from filter.plans import line_search, verify
@@ -141,23 +147,36 @@ def test_the_level_is_lowered_by_a_binding_row_only(tmp_path):
     assert Design.load(_point(tmp_path, loose)).level == without.level
 
 
+def _compiled(kin, q_goal, x):
+    """Every bound's value by the compiled point positions, and again with its gradient by the compiled
+    joint frames."""
+    pos, values = np.empty((len(kin[5]), 3)), np.empty(len(kin[7]))
+    point_positions(kin, q_goal, x, pos)
+    bound_values(kin, pos, values)
+    R, t = np.empty((len(kin[0]), 3, 3)), np.empty((len(kin[0]), 3))
+    again, grad = np.empty_like(values), np.empty((len(values), len(q_goal)))
+    forward_kinematics(kin, q_goal, x, R, t)
+    bound_gradients(kin, R, t, again, grad)
+    return values, again, grad
+
+
 def test_the_compiled_heights_and_gradients_are_pinocchios(tmp_path):
     d = Design.load(
         _arm_push(tmp_path, {**TABLE, "points": [TOOL, {"name": "wrist", "frame": "lbr_iiwa_link_5"}]})
     )
     arm, kin = d.dynamics, d.table.kinematics
     rng = np.random.default_rng(0)
-    grad = np.zeros(7)
     for _ in range(50):
         q = rng.uniform(-2.5, 2.5, 7)
+        x = np.r_[q - d.x_goal[:7], np.zeros(7)]
+        values, again, grad = _compiled(kin, np.array(d.x_goal[:7]), x)
         for i, (frame, offset) in enumerate(
             [(TOOL["frame"], TOOL["offset"]), ("lbr_iiwa_link_5", [0.0] * 3)]
         ):
             z, dz = arm.point_height(q, frame, np.array(offset))
-            x = np.r_[q - d.x_goal[:7], np.zeros(7)]
-            assert point_height(kin, d.x_goal[:7], x, i) == pytest.approx(z, abs=1e-12)
-            assert point_gradient(kin, d.x_goal[:7], x, i, grad) == pytest.approx(z, abs=1e-12)
-            np.testing.assert_allclose(grad, dz, atol=1e-12)
+            assert values[i] == pytest.approx(z, abs=1e-12)
+            assert again[i] == pytest.approx(z, abs=1e-12)
+            np.testing.assert_allclose(grad[i], dz, atol=1e-12)
             assert np.all(np.abs(dz) <= d.table.reach[i] + 1e-12)  # the gradient bound ℓ
 
 
@@ -505,7 +524,8 @@ def test_the_workspace_bounds_are_the_tool_coordinates_exact_and_bounded(tmp_pat
     rows = cfg.state_constraints()
     assert [name for name, _, _ in rows] == [b[0] for b in bounds]
     rng = np.random.default_rng(5)
-    grad, off = np.zeros(7), np.array(TOOL["offset"])
+    off = np.array(TOOL["offset"])
+    assert len(tab.kinematics[5]) == 1  # one point: its position serves all of its bounds
     for i, (_, frame, _, a, s, _) in enumerate(bounds):
         p0, dp0 = arm.point_coordinate(q0, frame, off, a)
         fd = [
@@ -520,10 +540,10 @@ def test_the_workspace_bounds_are_the_tool_coordinates_exact_and_bounded(tmp_pat
         for _ in range(30):
             q = rng.uniform(-2.5, 2.5, 7)
             p, dp = arm.point_coordinate(q, frame, off, a)
-            x = np.r_[q - q0, np.zeros(7)]
-            assert point_height(tab.kinematics, q0, x, i) == pytest.approx(s * p, abs=1e-12)
-            assert point_gradient(tab.kinematics, q0, x, i, grad) == pytest.approx(s * p, abs=1e-12)
-            np.testing.assert_allclose(grad, s * dp, atol=1e-12)
+            values, again, grad = _compiled(tab.kinematics, q0, np.r_[q - q0, np.zeros(7)])
+            assert values[i] == pytest.approx(s * p, abs=1e-12)
+            assert again[i] == pytest.approx(s * p, abs=1e-12)
+            np.testing.assert_allclose(grad[i], s * dp, atol=1e-12)
             assert np.all(np.abs(dp) <= tab.reach[i] + 1e-12)
             dq = (q - q0) * rng.uniform(0.0, 0.3)
             exact = arm.point_coordinate(q0 + dq, frame, off, a)[0]
