@@ -472,22 +472,27 @@ class FilterConfig(_Strict):
         :func:`filter.dynamics.table_rows`): a table point's ``table <point>``, z ≥ surface + margin +
         clearance; a workspace point's ``workspace <point> <x|y|z> >= | <= <bound>`` per finite bound, kept
         margin + clearance inside it."""
-        out = []
+        return [b for bounds in self._point_bounds_by_block().values() for b in bounds]
+
+    def _point_bounds_by_block(self) -> dict[str, list[tuple[str, str, tuple, int, float, float]]]:
+        """:meth:`point_bounds` under the name of the block that sets them (``table``, ``workspace``)."""
+        out = {}
         table = getattr(self.model, "table", None)
         if table is not None:
             low = table.height + table.margin
-            out += [
+            out["table"] = [
                 (f"table {p.name}", p.frame, tuple(p.offset), 2, 1.0, low + p.clearance) for p in table.points
             ]
         box = getattr(self.model, "workspace", None)
         if box is not None:
-            for p in box.points:
-                inside = box.margin + p.clearance
-                for a, (lo, hi) in enumerate(zip(box.lower, box.upper, strict=True)):
-                    for sign, bound in ((1.0, lo), (-1.0, hi)):
-                        if bound is not None:
-                            name = f"workspace {p.name} {'xyz'[a]} {'>=' if sign > 0 else '<='} {bound:g}"
-                            out.append((name, p.frame, tuple(p.offset), a, sign, sign * bound + inside))
+            out["workspace"] = [
+                (f"workspace {p.name} {'xyz'[a]} {'>=' if sign > 0 else '<='} {bound:g}", p.frame,
+                 tuple(p.offset), a, sign, sign * bound + box.margin + p.clearance)
+                for p in box.points
+                for a, (lo, hi) in enumerate(zip(box.lower, box.upper, strict=True))
+                for sign, bound in ((1.0, lo), (-1.0, hi))
+                if bound is not None
+            ]  # fmt: skip
         return out
 
     def state_constraints(self) -> list[tuple[str, np.ndarray, float]]:
@@ -497,16 +502,14 @@ class FilterConfig(_Strict):
         a point whose frame the URDF lacks."""
         rows = [(r.name, np.array(r.row, float), float(r.upper)) for r in self.state_rows]
         q_goal = np.array(self.x_goal[: getattr(self.model, "nv", 0)], float)
-        every = self.point_bounds()
-        for block in ("table", "workspace"):
-            bounds = [b for b in every if b[0].split()[0] == block]
-            if bounds:
-                from .dynamics import load_arm, table_rows
-
-                try:
-                    rows += table_rows(load_arm(self.model.path), q_goal, bounds)
-                except ValueError as e:
-                    raise ValueError(f"model.{block}: {e}") from None
+        blocks = self._point_bounds_by_block()
+        if blocks:
+            from .dynamics import load_arm, table_rows
+        for block, bounds in blocks.items():
+            try:
+                rows += table_rows(load_arm(self.model.path), q_goal, bounds)
+            except ValueError as e:
+                raise ValueError(f"model.{block}: {e}") from None
         return rows
 
     def _check_rigid_body(self, n: int, m: int) -> None:
