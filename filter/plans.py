@@ -45,14 +45,32 @@ __all__ = [
 
 
 @njit(cache=True)
-def _step(A, B, x, u, out):
+def _model(A, B):
+    """The model ``x⁺ = A x + B u`` by its nonzero entries: per row of ``[A B]``, the columns (``u``'s after
+    ``x``'s), the values and their count, in the order of the row (``A_d`` of a double integrator is 21 of
+    196 entries on the arm)."""
     n, m = B.shape
+    cols, vals, count = np.empty((n, n + m), np.int64), np.empty((n, n + m)), np.zeros(n, np.int64)
     for i in range(n):
+        for j in range(n + m):
+            a = A[i, j] if j < n else B[i, j - n]
+            if a != 0.0:
+                cols[i, count[i]], vals[i, count[i]] = j, a
+                count[i] += 1
+    return cols, vals, count
+
+
+@njit(cache=True, inline="always")
+def _step(model, x, u, out):
+    """``out = A x + B u`` of the :func:`_model`: each element summed in the order of its row, the zero
+    terms left out (the same sum for finite ``x``, ``u``)."""
+    cols, vals, count = model
+    n = x.shape[0]
+    for i in range(out.shape[0]):
         acc = 0.0
-        for j in range(n):
-            acc += A[i, j] * x[j]
-        for j in range(m):
-            acc += B[i, j] * u[j]
+        for k in range(count[i]):
+            j = cols[i, k]
+            acc += vals[i, k] * (x[j] if j < n else u[j - n])
         out[i] = acc
 
 
@@ -163,6 +181,7 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
     n = x0.shape[0]
     margin = math.inf
     ok = True
+    model = _model(A, B)
     for i in range(n):
         xs[0, i] = x0[i]
         if not math.isfinite(x0[i]):
@@ -175,7 +194,7 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
             if not (s >= 0.0):  # also catches NaN
                 ok = False
             margin = min(margin, s / half)
-        _step(A, B, xs[k], plan[k], xs[k + 1])
+        _step(model, xs[k], plan[k], xs[k + 1])
         for i in range(n):
             v = xs[k + 1, i]
             if not math.isfinite(v):
@@ -281,6 +300,7 @@ def track(A, B, K, ulo, uhi, x0, plan, xs_nom, out, xs):
     them): ``ũ_j = clip(plan_j − K (x̃_j − x̂_j))``, written into ``out``, ``xs`` (module docstring)."""
     T, m = plan.shape
     n = x0.shape[0]
+    model = _model(A, B)
     for i in range(n):
         xs[0, i] = x0[i]
     for k in range(T):
@@ -289,7 +309,7 @@ def track(A, B, K, ulo, uhi, x0, plan, xs_nom, out, xs):
             for i in range(n):
                 acc -= K[j, i] * (xs[k, i] - xs_nom[k + 1, i])
             out[k, j] = min(max(acc, ulo[j]), uhi[j])
-        _step(A, B, xs[k], out[k], xs[k + 1])
+        _step(model, xs[k], out[k], xs[k + 1])
 
 
 @njit(cache=True)
