@@ -9,9 +9,11 @@ each message it receives, on an injectable clock, so that it is tested without Z
 
 The hot path is compiled: with a filter whose decision is its compiled kernel (not a rigid-body arm, no
 actuation delay, no predictive engine inside S) a relay state is read, checked (framing, sizes, finite
-values, replay, age), decided and answered in one call (``_relay_step``), and a request's decision and
-reply in one (``_decide_reply``); Python around them only routes. Each Python operation costs several
-times its warm cost between messages a millisecond apart (cold caches), so fewer of them is what counts.
+values, replay, age; the command's age), decided and answered in one call (``_relay_step``), and a
+request's decision and reply in one (``_decide_reply``), both called through their compiled entry points
+(no type dispatch); the relay's reply is published before the bookkeeping. Python around them only
+routes. Each Python operation costs several times its warm cost between messages a millisecond apart
+(cold caches), so fewer of them is what counts.
 
 A malformed state or command is answered with the safe fallback and its reason; nothing unfiltered is ever
 issued.
@@ -31,7 +33,7 @@ import numpy as np
 from numba import njit
 
 from filter import Reason, SafetyFilter
-from filter.decision import NOT_RUN, R_CODE, RECORD_SIZE
+from filter.decision import NOT_RUN, R_CODE, REASON_CODES, REASONS, RECORD_SIZE
 from filter.kernels import decide, unpack
 from filter.osqp_api import SOLVED
 
@@ -124,6 +126,7 @@ class SidecarCore:
         self._command_seqs: OrderedDict[tuple[str | None, int], int] = OrderedDict()
         self._policy_tokens: set[str] = set()
         self._policy_seen = False
+        self._command_code = self._command_reason()  # updated wherever what it depends on changes
         self._robot_tokens: list[str] = []  # session ids, in order of appearance: the first is the robot
         self._robot: str | None = None  # the first of them
         self._seq = np.zeros(2, np.uint64)  # the relay's last accepted state: [any accepted, its seq]
@@ -138,7 +141,7 @@ class SidecarCore:
         self._statuses = tuple(wire.ascii_status(safety_filter.status(code)) for code in (NOT_RUN, SOLVED))
         self._replies = tuple(bytearray(wire.reply_size(self.m, s)) for s in self._statuses)  # written by
         # the compiled step, copied out under the lock
-        _warm_up(safety_filter, self._statuses, self._replies)
+        self._relay_step, self._decide_reply = _warm_up(safety_filter, self._statuses, self._replies)
 
     # -- inputs --------------------------------------------------------------------------------
     def on_request(self, payload: bytes) -> tuple[bool, bytes]:
@@ -193,6 +196,7 @@ class SidecarCore:
             if isinstance(msg, WireError):
                 self._refused("cmd/raw", msg)
                 self._command_bad = True
+                self._command_code = self._command_reason()
                 self._raise("bad_command", f"malformed command: {msg.message}")
                 return
             key = (source, msg.sender)
@@ -206,14 +210,20 @@ class SidecarCore:
                 )
                 return
             self._command, self._command_ns, self._command_bad = msg.command, msg.t_ns, False
+            self._command_code = self._command_reason()
             self._clear("bad_command")
 
-    def on_state(self, payload: bytes, source: str | None = None) -> bytes | None:
+    def on_state(
+        self, payload: bytes, source: str | None = None, publish: Callable[[bytes], None] | None = None
+    ) -> bytes | None:
         """Relay: the safe-command message for a state sample from the robot's session (``source``), or
         None: a state from another session, a replay or a stale state is dropped (counted in ``errors``);
         a malformed one raises an alarm. Flag :data:`~filter.sidecar.wire.FLAG_RESET` starts a new
         episode (a fresh relay filter) before deciding. Where the filter's decision is the compiled one,
-        reading and checking the message, the decision and the reply are one compiled call."""
+        reading and checking the message, the command's age, the decision and the reply are one compiled
+        call. ``publish`` (e.g. the ``…/cmd/safe`` publisher's ``put``), if given, is called with the
+        reply as soon as it is written, under the lock (replies leave in the order of the decisions);
+        the bookkeeping (the filter's flags, alarms) follows it."""
         now = self._clock()
         with self._lock:
             if source is None or source != self._robot:
@@ -221,29 +231,35 @@ class SidecarCore:
                 return None
             t0 = time.perf_counter_ns()
             stamp, f, x, command = reply_stamp(payload), self.filter, self._x, self._command
-            problem = self._command_problem(now)
             kernel = f.kernel_arguments
             if kernel is None:
+                problem = self._command_problem(now)
                 why, k = _read_state(payload, self.n, self._seq, now, self._deadline_ns, x), _NO_REPLY
             else:
-                forced, u = (-1, command) if problem is None else (problem.code, self._u_goal)
+                u = self._u_goal if command is None else command
                 try:
-                    why, k = _relay_step(payload, self._seq, now, self._deadline_ns, stamp, self._statuses,
-                                         self._replies, *kernel, x, u, forced)  # fmt: skip
+                    why, k, forced = self._relay_step(payload, self._seq, now, self._deadline_ns, stamp,
+                                                      self._statuses, self._replies, *kernel, x, u,
+                                                      self._command_code, self._command_ns)  # fmt: skip
                 except Exception:
                     return self._failed()
+                problem = None if forced < 0 else REASONS[forced]
             if why <= _NOT_FRAMED:
-                return self._dropped(payload, why)
-            self._last_state_ns = now
-            if self._alarms:
-                self._clear("bad_state")
-                self._clear("no_state")
-            if why == _RESET:
-                self.filter = self._make_filter()
-                return self._reply(self.filter, stamp, x, command, problem)
-            if why == _ACCEPTED:
-                return self._reply(f, stamp, x, command, problem)
-            return self._completed(f, why, k, stamp, x, command, problem, 0, t0)
+                out = self._dropped(payload, why)
+            else:
+                if why == _RESET:
+                    f = self.filter = self._make_filter()
+                if why == _RESET or why == _ACCEPTED:
+                    out = self._reply(f, stamp, x, command, problem, 0, publish)
+                else:
+                    out = self._completed(f, why, k, stamp, x, command, problem, 0, t0, publish)
+                self._last_state_ns = now
+                if self._alarms:
+                    self._clear("bad_state")
+                    self._clear("no_state")
+            if kernel is not None:
+                self._command_alarm(problem)
+            return out
 
     def on_robot_token(self, key: str, alive: bool) -> None:
         """Relay: a robot liveliness token (``…/alive/robot/<session id>``) appeared or disappeared. The
@@ -276,6 +292,7 @@ class SidecarCore:
             if alive:
                 self._policy_tokens.add(session)
                 self._policy_seen = True
+                self._command_code = self._command_reason()
                 self._clear("policy_lost")
                 log.info("policy token %s: alive", key)
                 return
@@ -283,6 +300,7 @@ class SidecarCore:
             level = logging.WARNING if self._last_state_ns is not None else logging.INFO  # relay in use?
             if not self._policy_tokens:
                 self._command = None  # a returning policy must send a fresh command
+                self._command_code = self._command_reason()
                 self._raise("policy_lost", f"policy token {key} disappeared", level)
             log.log(level, "policy token %s: gone (%d left)", key, len(self._policy_tokens))
 
@@ -344,17 +362,30 @@ class SidecarCore:
             log.info("requester %d evicted (more than %d)", evicted, self.service.max_requesters)
         return requester
 
-    def _command_problem(self, now: int) -> Reason | None:
+    def _command_reason(self) -> int:
+        """The reason code for which the relay cannot use its command (policy lost, a malformed command,
+        none at all), or −1: the command is used while it is younger than the deadline."""
         if not self._policy_tokens and (self.service.require_policy_token or self._policy_seen):
-            return Reason.POLICY_LOST
+            return _POLICY_LOST
         if self._command_bad:
-            return Reason.BAD_COMMAND
-        if self._command is None or self._stale(self._command_ns, now):
+            return _BAD_COMMAND
+        return _STALE_COMMAND if self._command is None else -1
+
+    def _command_problem(self, now: int) -> Reason | None:
+        """Why the relay cannot use its command at ``now`` (None: it can), its alarm updated."""
+        code = self._command_code
+        if code < 0 and self._stale(self._command_ns, now):
+            code = _STALE_COMMAND
+        problem = None if code < 0 else REASONS[code]
+        self._command_alarm(problem)
+        return problem
+
+    def _command_alarm(self, problem: Reason | None) -> None:
+        """Raise ``stale_command`` for that ``problem``, clear it when there is none."""
+        if problem is Reason.STALE_COMMAND:
             self._raise("stale_command", f"no command younger than {self.service.deadline * 1e3:.1f} ms")
-            return Reason.STALE_COMMAND
-        if self._alarms:
+        elif problem is None and self._alarms:
             self._clear("stale_command")
-        return None
 
     def _reply(
         self,
@@ -364,11 +395,13 @@ class SidecarCore:
         command: np.ndarray | None,
         reason: Reason | None,
         error: int = 0,
+        publish: Callable[[bytes], None] | None = None,
     ) -> bytes | None:
         """The reply (``stamp``: :func:`~filter.sidecar.wire.reply_stamp` of the message it answers):
         ``f``'s decision for the state ``x`` and ``command``, or the LQR fallback for ``reason``; None if
         the filter itself failed (nothing is applied then). Where the compiled decision suffices
-        (:attr:`SafetyFilter.kernel_arguments`), it and the reply are one compiled call."""
+        (:attr:`SafetyFilter.kernel_arguments`), it and the reply are one compiled call. ``publish``: as
+        in :meth:`on_state`."""
         t0 = time.perf_counter_ns()
         kernel = f.kernel_arguments
         if kernel is None:
@@ -376,10 +409,12 @@ class SidecarCore:
         else:
             forced, u = (-1, command) if reason is None else (reason.code, self._u_goal)
             try:
-                why, k = _decide_reply(stamp, self._statuses, self._replies, error, *kernel, x, u, forced)
+                why, k = self._decide_reply(
+                    stamp, self._statuses, self._replies, error, *kernel, x, u, forced
+                )
             except Exception:
                 return self._failed()
-        return self._completed(f, why, k, stamp, x, command, reason, error, t0)
+        return self._completed(f, why, k, stamp, x, command, reason, error, t0, publish)
 
     def _completed(
         self,
@@ -392,25 +427,36 @@ class SidecarCore:
         reason: Reason | None,
         error: int,
         t0: int,
+        publish: Callable[[bytes], None] | None = None,
     ) -> bytes | None:
         """The reply after the compiled step: the reply buffer ``k`` the kernel wrote (≥ 0) with its
-        solve time (µs since ``t0``, ns); else the decision completed (``why`` from the kernel) or made
-        (:data:`_UNDECIDED`) by ``f``, and encoded."""
+        solve time (µs since ``t0``, ns), published (``publish``, if given) before ``f`` completes the
+        kernel's decision (which sets only its flags: the reply stands); else the decision completed
+        (``why`` from the kernel) or made (:data:`_UNDECIDED`) by ``f``, encoded and published."""
         try:
-            if why == _UNDECIDED:
-                f.decide(x, command, reason)
-            else:
-                f.complete(why, x, command, reason)
             if k >= 0:
                 reply = self._replies[k]
                 _SOLVE_TIME.pack_into(reply, SOLVE_TIME_AT, (time.perf_counter_ns() - t0) / 1e3)
-                return bytes(reply)
-            record = f.record
-            status = f.status(int(record[R_CODE]))
-            flags = FLAG_CERTIFIED if f.certified else 0
-            return encode_record(stamp, record, status, (time.perf_counter_ns() - t0) / 1e3, error, flags)
+                out = bytes(reply)
+            else:
+                if why == _UNDECIDED:
+                    f.decide(x, command, reason)
+                else:
+                    f.complete(why, x, command, reason)
+                record = f.record
+                status = f.status(int(record[R_CODE]))
+                flags = FLAG_CERTIFIED if f.certified else 0
+                out = encode_record(stamp, record, status, (time.perf_counter_ns() - t0) / 1e3, error, flags)
         except Exception:
             return self._failed()
+        if publish is not None:
+            publish(out)
+        if k >= 0:
+            try:
+                f.complete(why, x, command, reason)
+            except Exception:
+                return self._failed()
+        return out
 
     def _failed(self) -> None:
         """A bug in the filter must not stop the service: log it, raise ``internal``, apply nothing."""
@@ -465,6 +511,9 @@ def _remember(table: OrderedDict, key, value, limit: int) -> None:
 # _read_state's outcomes, below decide's (filter.kernels: a mode code ≥ 0, MALFORMED, OUTSIDE)
 _ACCEPTED, _RESET, _UNDECIDED, _NOT_FRAMED, _REPLAY, _STALE = -10, -11, -12, -13, -14, -15
 _NO_REPLY = -1  # the compiled step wrote no reply
+_POLICY_LOST, _BAD_COMMAND, _STALE_COMMAND = (
+    REASON_CODES[r] for r in (Reason.POLICY_LOST, Reason.BAD_COMMAND, Reason.STALE_COMMAND)
+)
 
 
 @njit(cache=True)
@@ -488,14 +537,22 @@ def _read_state(buf, n, seq, now, deadline, x):
 
 @njit(cache=True)
 def _relay_step(buf, seq, now, deadline, stamp, statuses, replies, qp, block, layout, counts, x, u_pi,
-                forced):  # fmt: skip
-    """:func:`_read_state` into ``x``, then for an accepted state (not an episode start)
-    :func:`_decide_reply`: ``(outcome, k)``, the outcome being :func:`_read_state`'s or the kernel's
-    ``why``."""
+                reason, t_pi):  # fmt: skip
+    """The command's reason code ``forced``: ``reason`` (:meth:`SidecarCore._command_reason`), or for
+    −1 (a command ``u_pi`` stamped ``t_pi``) ``STALE_COMMAND`` when ``t_pi`` is more than ``deadline``
+    ns from ``now`` (exact int64 arithmetic: an accepted command's ``t_pi`` was within the deadline of
+    the clock); then :func:`_read_state` into ``x``, and for an accepted state (not an episode start)
+    :func:`_decide_reply` (u* for a forced reason): ``(outcome, k, forced)``, the outcome being
+    :func:`_read_state`'s or the kernel's ``why``."""
+    forced = reason
+    if forced < 0 and abs(now - t_pi) > deadline:
+        forced = _STALE_COMMAND
     outcome = _read_state(buf, x.shape[0], seq, now, deadline, x)
     if outcome != _ACCEPTED:
-        return outcome, _NO_REPLY
-    return _decide_reply(stamp, statuses, replies, 0, qp, block, layout, counts, x, u_pi, forced)
+        return outcome, _NO_REPLY, forced
+    u = u_pi if forced < 0 else unpack(block, layout)[1][x.shape[0] :]  # z_goal's u*
+    why, k = _decide_reply(stamp, statuses, replies, 0, qp, block, layout, counts, x, u, forced)
+    return why, k, forced
 
 
 @njit(cache=True)
@@ -519,16 +576,29 @@ def _decide_reply(stamp, statuses, replies, error, qp, block, layout, counts, x,
     return why, code
 
 
-def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...], replies: tuple[bytearray, ...]) -> None:
+def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...], replies: tuple[bytearray, ...]) -> tuple:
     """Compile (or load) the relay's kernels for ``f``'s argument types, on copies of its arrays: the
     decisions at the goal leave ``f`` untouched (``replies``, the core's reply buffers, are scratch that
-    every reply overwrites)."""
+    every reply overwrites). Returns ``(relay_step, decide_reply)``: the entry points of
+    :func:`_relay_step` and :func:`_decide_reply` for those types (:func:`_entry`), or the dispatchers
+    themselves when ``f``'s decision is not the compiled one."""
     x, u = f.design.x_goal.astype(float), f.design.u_goal.astype(float)
     state = wire.encode_state(1, 0, x)
     _read_state(state, x.size, np.zeros(2, np.uint64), 0, 1, x.copy())
     kernel = f.kernel_arguments
     if kernel is None:
-        return
+        return _relay_step, _decide_reply
     copies = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in kernel)
-    _decide_reply(bytes(32), statuses, replies, 0, *copies, x, u, -1)
-    _relay_step(state, np.zeros(2, np.uint64), 0, 1, bytes(32), statuses, replies, *copies, x, u, -1)
+    seq = np.zeros(2, np.uint64)
+    return (
+        _entry(_relay_step, state, seq, 0, 1, bytes(32), statuses, replies, *copies, x, u, -1, 0),
+        _entry(_decide_reply, bytes(32), statuses, replies, 0, *copies, x, u, -1),
+    )
+
+
+def _entry(kernel, *args) -> Callable:
+    """``kernel`` called on ``args`` (compiled or loaded for their types), and its compiled entry point for
+    those types: called directly, it skips the dispatcher's resolution of the argument types (about 4 µs
+    for the relay step's 15 arguments between messages a millisecond apart); it takes only those types."""
+    kernel(*args)
+    return kernel.overloads[tuple(kernel.typeof_pyval(a) for a in args)].entry_point

@@ -173,9 +173,7 @@ class Sidecar:
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         t0 = time.perf_counter_ns()
-        out = self.core.on_state(sample.payload.to_bytes(), _source(sample))
-        if out is not None:
-            self._safe_pub.put(out)
+        if self.core.on_state(sample.payload.to_bytes(), _source(sample), self._safe_pub.put) is not None:
             self.core.record_latency("relay", (time.perf_counter_ns() - t0) / 1e3)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
