@@ -55,6 +55,7 @@ from .wire import (
     read_uint,
     read_vectors,
     reply_stamp,
+    write_binding,
     write_reply,
 )
 
@@ -174,9 +175,9 @@ class SidecarCore:
                 self._refused(
                     "filter", WireError(ErrorCode.STALE, "request older than the deadline", msg.seq)
                 )
-                body = self._reply(f, msg.stamp, msg.state, None, Reason.STALE_COMMAND, int(ErrorCode.STALE))
+                body = self._reply(f, payload, msg.state, None, Reason.STALE_COMMAND, int(ErrorCode.STALE))
             else:
-                body = self._reply(f, msg.stamp, msg.state, msg.command, None)
+                body = self._reply(f, payload, msg.state, msg.command, None)
             if body is None:
                 return False, WireError(
                     ErrorCode.INTERNAL, "the filter failed; see the sidecar log", msg.seq
@@ -230,7 +231,7 @@ class SidecarCore:
                 self._refused("state", WireError(ErrorCode.SOURCE, f"state from session {source}"))
                 return None
             t0 = time.perf_counter_ns()
-            stamp, f, x, command = reply_stamp(payload), self.filter, self._x, self._command
+            f, x, command = self.filter, self._x, self._command
             kernel = f.kernel_arguments
             if kernel is None:
                 problem = self._command_problem(now)
@@ -238,7 +239,7 @@ class SidecarCore:
             else:
                 u = self._u_goal if command is None else command
                 try:
-                    why, k, forced = self._relay_step(payload, self._seq, now, self._deadline_ns, stamp,
+                    why, k, forced = self._relay_step(payload, self._seq, now, self._deadline_ns,
                                                       self._statuses, self._replies, *kernel, x, u,
                                                       self._command_code, self._command_ns)  # fmt: skip
                 except Exception:
@@ -250,9 +251,9 @@ class SidecarCore:
                 if why == _RESET:
                     f = self.filter = self._make_filter()
                 if why == _RESET or why == _ACCEPTED:
-                    out = self._reply(f, stamp, x, command, problem, 0, publish)
+                    out = self._reply(f, payload, x, command, problem, 0, publish)
                 else:
-                    out = self._completed(f, why, k, stamp, x, command, problem, 0, t0, publish)
+                    out = self._completed(f, why, k, payload, x, command, problem, 0, t0, publish)
                 self._last_state_ns = now
                 if self._alarms:
                     self._clear("bad_state")
@@ -390,14 +391,14 @@ class SidecarCore:
     def _reply(
         self,
         f: SafetyFilter,
-        stamp: bytes,
+        message: bytes,
         x: np.ndarray,
         command: np.ndarray | None,
         reason: Reason | None,
         error: int = 0,
         publish: Callable[[bytes], None] | None = None,
     ) -> bytes | None:
-        """The reply (``stamp``: :func:`~filter.sidecar.wire.reply_stamp` of the message it answers):
+        """The reply to ``message`` (the request or state it answers, bound to it):
         ``f``'s decision for the state ``x`` and ``command``, or the LQR fallback for ``reason``; None if
         the filter itself failed (nothing is applied then). Where the compiled decision suffices
         (:attr:`SafetyFilter.kernel_arguments`), it and the reply are one compiled call. ``publish``: as
@@ -410,18 +411,18 @@ class SidecarCore:
             forced, u = (-1, command) if reason is None else (reason.code, self._u_goal)
             try:
                 why, k = self._decide_reply(
-                    stamp, self._statuses, self._replies, error, *kernel, x, u, forced
+                    message, self._statuses, self._replies, error, *kernel, x, u, forced
                 )
             except Exception:
                 return self._failed()
-        return self._completed(f, why, k, stamp, x, command, reason, error, t0, publish)
+        return self._completed(f, why, k, message, x, command, reason, error, t0, publish)
 
     def _completed(
         self,
         f: SafetyFilter,
         why: int,
         k: int,
-        stamp: bytes,
+        message: bytes,
         x: np.ndarray,
         command: np.ndarray | None,
         reason: Reason | None,
@@ -446,7 +447,8 @@ class SidecarCore:
                 record = f.record
                 status = f.status(int(record[R_CODE]))
                 flags = FLAG_CERTIFIED if f.certified else 0
-                out = encode_record(stamp, record, status, (time.perf_counter_ns() - t0) / 1e3, error, flags)
+                solve_time_us = (time.perf_counter_ns() - t0) / 1e3
+                out = encode_record(reply_stamp(message), record, status, solve_time_us, error, flags)
         except Exception:
             return self._failed()
         if publish is not None:
@@ -536,14 +538,14 @@ def _read_state(buf, n, seq, now, deadline, x):
 
 
 @njit(cache=True)
-def _relay_step(buf, seq, now, deadline, stamp, statuses, replies, qp, block, layout, counts, x, u_pi,
+def _relay_step(buf, seq, now, deadline, statuses, replies, qp, block, layout, counts, x, u_pi,
                 reason, t_pi):  # fmt: skip
     """The command's reason code ``forced``: ``reason`` (:meth:`SidecarCore._command_reason`), or for
     −1 (a command ``u_pi`` stamped ``t_pi``) ``STALE_COMMAND`` when ``t_pi`` is more than ``deadline``
     ns from ``now`` (exact int64 arithmetic: an accepted command's ``t_pi`` was within the deadline of
     the clock); then :func:`_read_state` into ``x``, and for an accepted state (not an episode start)
-    :func:`_decide_reply` (u* for a forced reason): ``(outcome, k, forced)``, the outcome being
-    :func:`_read_state`'s or the kernel's ``why``."""
+    :func:`_decide_reply` (u* for a forced reason; the reply bound to ``buf``): ``(outcome, k, forced)``,
+    the outcome being :func:`_read_state`'s or the kernel's ``why``."""
     forced = reason
     if forced < 0 and abs(now - t_pi) > deadline:
         forced = _STALE_COMMAND
@@ -551,15 +553,16 @@ def _relay_step(buf, seq, now, deadline, stamp, statuses, replies, qp, block, la
     if outcome != _ACCEPTED:
         return outcome, _NO_REPLY, forced
     u = u_pi if forced < 0 else unpack(block, layout)[1][x.shape[0] :]  # z_goal's u*
-    why, k = _decide_reply(stamp, statuses, replies, 0, qp, block, layout, counts, x, u, forced)
+    why, k = _decide_reply(buf, statuses, replies, 0, qp, block, layout, counts, x, u, forced)
     return why, k, forced
 
 
 @njit(cache=True)
-def _decide_reply(stamp, statuses, replies, error, qp, block, layout, counts, x, u_pi, forced):
+def _decide_reply(message, statuses, replies, error, qp, block, layout, counts, x, u_pi, forced):
     """:func:`filter.kernels.decide` (its arguments packed: :attr:`SafetyFilter.kernel_arguments
     <filter.safety_filter.SafetyFilter.kernel_arguments>`) and, in the same compiled call, the reply
-    (:func:`~filter.sidecar.wire.write_reply`, solve time 0) into ``replies[k]`` when the kernel decided
+    (:func:`~filter.sidecar.wire.write_reply`, solve time 0, bound to ``message``, the request or state
+    it answers: :func:`~filter.sidecar.wire.write_binding`) into ``replies[k]`` when the kernel decided
     inside S with no solver failure (``statuses``: the ASCII statuses of ``NOT_RUN`` and ``SOLVED``, k
     the record's code; ``replies``: a buffer of each one's size; certified); otherwise ``k`` =
     ``_NO_REPLY``, and the caller completes the decision and encodes it. Returns ``(why, k)``: two
@@ -572,7 +575,8 @@ def _decide_reply(stamp, statuses, replies, error, qp, block, layout, counts, x,
     if why < 0 or code >= len(statuses):
         return why, _NO_REPLY
     m = (record.shape[0] - RECORD_SIZE) // 2
-    write_reply(replies[code], stamp, record, m, statuses[code], 0.0, error, FLAG_CERTIFIED)
+    write_reply(replies[code], record, m, statuses[code], 0.0, error, FLAG_CERTIFIED)
+    write_binding(replies[code], message)
     return why, code
 
 
@@ -591,14 +595,14 @@ def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...], replies: tuple[bytear
     copies = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in kernel)
     seq = np.zeros(2, np.uint64)
     return (
-        _entry(_relay_step, state, seq, 0, 1, bytes(32), statuses, replies, *copies, x, u, -1, 0),
-        _entry(_decide_reply, bytes(32), statuses, replies, 0, *copies, x, u, -1),
+        _entry(_relay_step, state, seq, 0, 1, statuses, replies, *copies, x, u, -1, 0),
+        _entry(_decide_reply, state, statuses, replies, 0, *copies, x, u, -1),
     )
 
 
 def _entry(kernel, *args) -> Callable:
     """``kernel`` called on ``args`` (compiled or loaded for their types), and its compiled entry point for
     those types: called directly, it skips the dispatcher's resolution of the argument types (about 4 µs
-    for the relay step's 15 arguments between messages a millisecond apart); it takes only those types."""
+    for the relay step's 14 arguments between messages a millisecond apart); it takes only those types."""
     kernel(*args)
     return kernel.overloads[tuple(kernel.typeof_pyval(a) for a in args)].entry_point

@@ -233,7 +233,8 @@ def encode_record(
     (:data:`FLAG_CERTIFIED`); ``stamp`` as in :func:`encode_reply`."""
     m, text = (record.shape[0] - RECORD_SIZE) // 2, ascii_status(status)
     out = bytearray(reply_size(m, text))
-    write_reply(out, stamp, record, m, text, float(solve_time_us), error, flags)
+    write_reply(out, record, m, text, float(solve_time_us), error, flags)
+    out[16:48] = stamp
     return bytes(out)
 
 
@@ -243,11 +244,11 @@ def reply_size(m: int, status: bytes) -> int:
 
 
 @njit(cache=True)
-def write_reply(out, stamp, record, m, status, solve_time_us, error, flags):
-    """Write the reply of :func:`encode_record` into ``out`` (a writable buffer of
-    :func:`reply_size` bytes; compiled, callable from other kernels, and allocating no array of its
-    own for the caller to receive: a returned array costs microseconds between messages);
-    ``status`` ASCII bytes, ``m`` the number of inputs."""
+def write_reply(out, record, m, status, solve_time_us, error, flags):
+    """Write the reply of :func:`encode_record` but its binding (bytes 16:48: :func:`write_binding`)
+    into ``out`` (a writable buffer of :func:`reply_size` bytes; compiled, callable from other kernels,
+    and allocating no array of its own for the caller to receive: a returned array costs microseconds
+    between messages); ``status`` ASCII bytes, ``m`` the number of inputs."""
     out[0], out[1] = VERSION, _KIND_REPLY
     out[2], out[3] = int(record[R_MODE]), int(record[R_REASON])
     _put(out, 4, m, 2)
@@ -255,8 +256,6 @@ def write_reply(out, stamp, record, m, status, solve_time_us, error, flags):
     _put(out, 8, min(int(record[R_ITERS]), 0xFFFFFFFF), 4)
     _put(out, 12, flags, 2)
     _put(out, 14, error, 2)
-    for i in range(32):
-        out[16 + i] = stamp[i]
     values = np.empty(5 + 2 * m)
     values[:4] = record[R_BARRIER : R_BARRIER + 4]  # h, h next, raw h next, correction
     values[4] = solve_time_us
@@ -266,6 +265,92 @@ def write_reply(out, stamp, record, m, status, solve_time_us, error, flags):
         _put(out, 48 + 8 * i, bits[i], 8)
     for i in range(len(status)):
         out[REPLY_HEADER_SIZE + 16 * m + i] = status[i]
+
+
+@njit(cache=True)
+def write_binding(out, message):
+    """Bytes 16:48 of a reply to ``message`` (32 bytes or more) into ``out``: :func:`reply_stamp`, in
+    compiled code (the digest by :func:`_blake2b_64`)."""
+    for i in range(24):
+        out[16 + i] = message[8 + i]
+    _put(out, 40, _blake2b_64(message), 8)
+
+
+# BLAKE2b (RFC 7693), unkeyed, 8-byte digest: the parameter block's first word is 0x01010000 | digest size
+_IV = np.array(
+    [
+        0x6A09E667F3BCC908, 0xBB67AE8584CAA73B, 0x3C6EF372FE94F82B, 0xA54FF53A5F1D36F1,
+        0x510E527FADE682D1, 0x9B05688C2B3E6C1F, 0x1F83D9ABFB41BD6B, 0x5BE0CD19137E2179,
+    ],
+    np.uint64,
+)  # fmt: skip
+_SIGMA = np.array(
+    [
+        [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15],
+        [14, 10, 4, 8, 9, 15, 13, 6, 1, 12, 0, 2, 11, 7, 5, 3],
+        [11, 8, 12, 0, 5, 2, 15, 13, 10, 14, 3, 6, 7, 1, 9, 4],
+        [7, 9, 3, 1, 13, 12, 11, 14, 2, 6, 5, 10, 4, 0, 15, 8],
+        [9, 0, 5, 7, 2, 4, 10, 15, 14, 1, 11, 12, 6, 8, 3, 13],
+        [2, 12, 6, 10, 0, 11, 8, 3, 4, 13, 7, 5, 15, 14, 1, 9],
+        [12, 5, 1, 15, 14, 13, 4, 10, 0, 7, 6, 3, 9, 2, 8, 11],
+        [13, 11, 7, 14, 12, 1, 3, 9, 5, 0, 15, 4, 8, 6, 2, 10],
+        [6, 15, 14, 9, 11, 3, 0, 8, 12, 2, 13, 7, 1, 4, 10, 5],
+        [10, 2, 8, 4, 7, 6, 1, 5, 15, 11, 9, 14, 3, 12, 13, 0],
+    ],
+    np.int64,
+)
+_G_LANES = np.array(
+    [[0, 4, 8, 12], [1, 5, 9, 13], [2, 6, 10, 14], [3, 7, 11, 15],
+     [0, 5, 10, 15], [1, 6, 11, 12], [2, 7, 8, 13], [3, 4, 9, 14]],
+    np.int64,
+)  # fmt: skip
+_BLOCK = 128
+
+
+@njit(cache=True)
+def _rotr(x, n):
+    return (x >> np.uint64(n)) | (x << np.uint64(64 - n))
+
+
+@njit(cache=True)
+def _blake2b_64(message):
+    """:func:`digest` of ``message`` as a u64 (its little-endian value), compiled."""
+    h = _IV.copy()
+    h[0] ^= np.uint64(0x01010008)
+    v, w = np.empty(16, np.uint64), np.empty(16, np.uint64)
+    size = len(message)
+    start = 0
+    while True:
+        last = size - start <= _BLOCK
+        for i in range(16):  # the block's words, little-endian, zero-padded
+            word = np.uint64(0)
+            for b in range(8):
+                at = start + 8 * i + b
+                if at < size:
+                    word |= np.uint64(message[at]) << np.uint64(8 * b)
+            w[i] = word
+        v[:8] = h
+        v[8:] = _IV
+        v[12] ^= np.uint64(min(start + _BLOCK, size))  # bytes so far (the high words stay 0)
+        if last:
+            v[14] = ~v[14]
+        for r in range(12):
+            s = _SIGMA[r % 10]
+            for g in range(8):
+                a, b, c, d = _G_LANES[g, 0], _G_LANES[g, 1], _G_LANES[g, 2], _G_LANES[g, 3]
+                v[a] = v[a] + v[b] + w[s[2 * g]]
+                v[d] = _rotr(v[d] ^ v[a], 32)
+                v[c] = v[c] + v[d]
+                v[b] = _rotr(v[b] ^ v[c], 24)
+                v[a] = v[a] + v[b] + w[s[2 * g + 1]]
+                v[d] = _rotr(v[d] ^ v[a], 16)
+                v[c] = v[c] + v[d]
+                v[b] = _rotr(v[b] ^ v[c], 63)
+        for i in range(8):
+            h[i] ^= v[i] ^ v[i + 8]
+        if last:
+            return h[0]
+        start += _BLOCK
 
 
 @njit(cache=True)
@@ -443,4 +528,5 @@ def warm_up() -> None:
     process."""
     record = np.zeros(RECORD_SIZE + 2)
     encode_record(bytes(32), record, "not_run", 0.0)
+    write_binding(bytearray(reply_size(1, b"")), bytes(32))
     decode_message(encode_request(0, 0, [0.0], [0.0]), Kind.REQUEST, 1, 1)

@@ -34,6 +34,7 @@ from filter.sidecar.wire import (
     encode_state,
     reply_stamp,
     warm_up,
+    write_binding,
 )
 from tests.conftest import CARTPOLE
 
@@ -82,6 +83,15 @@ def test_a_reply_is_bound_to_the_message_it_answers(safety_filter):
     assert reply.digest == int.from_bytes(hashlib.blake2b(buf, digest_size=8).digest(), "little")
     other = encode_request(3, 4, [0.0, 0.0, 0.3, 0.0], [0.0], sender=5)  # same seq, another state
     assert reply_stamp(other)[:24] == reply_stamp(buf)[:24] and digest(other) != digest(buf)
+
+
+@settings(max_examples=300)
+@given(message=st.binary(min_size=32, max_size=600))
+def test_the_compiled_binding_is_reply_stamp(message):
+    """The sidecar's compiled binding (BLAKE2b-64 in numba) is hashlib's, across block boundaries."""
+    out = bytearray(REPLY_HEADER_SIZE)
+    write_binding(out, message)
+    assert bytes(out[16:48]) == reply_stamp(message) and not any(out[:16]) and not any(out[48:])
 
 
 @given(
