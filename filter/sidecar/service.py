@@ -73,6 +73,7 @@ class Sidecar:
         self.keys = self.core.keys
         self._design_json = json.dumps(self.core.filter.design.to_dict()).encode()
         self._safe_pub: zenoh.Publisher | None = None
+        self._state_source, self._command_source = _Source(), _Source()
 
     def run(self, stop: threading.Event) -> None:
         """Open the session, declare everything, serve until ``stop`` is set, then close cleanly."""
@@ -173,11 +174,12 @@ class Sidecar:
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         t0 = time.perf_counter_ns()
-        if self.core.on_state(sample.payload.to_bytes(), _source(sample), self._safe_pub.put) is not None:
+        source = self._state_source(sample)
+        if self.core.on_state(sample.payload.to_bytes(), source, self._safe_pub.put) is not None:
             self.core.record_latency("relay", (time.perf_counter_ns() - t0) / 1e3)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
-        self.core.on_command(sample.payload.to_bytes(), _source(sample))
+        self.core.on_command(sample.payload.to_bytes(), self._command_source(sample))
 
     def _on_policy_token(self, sample: zenoh.Sample) -> None:
         self.core.on_policy_token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
@@ -197,10 +199,28 @@ class Sidecar:
         return json.dumps(self.core.status(), default=_json_default).encode()
 
 
-def _source(sample: zenoh.Sample) -> str | None:
-    """The session id (ZID, hex) in a sample's source info, None without one."""
-    info = sample.source_info
-    return None if info is None else str(info.source_id.zid)
+class _Source:
+    """The session id (ZID, hex) in a sample's source info, None without one; the last ZID seen and its
+    text are remembered (one attribute: consistent across Zenoh's threads), because comparing a ZID costs
+    about 3 µs less than formatting it between messages a millisecond apart, and one handler's samples
+    mostly come from one session."""
+
+    __slots__ = ("_last",)
+
+    def __init__(self) -> None:
+        self._last: tuple[zenoh.ZenohId | None, str | None] = (None, None)
+
+    def __call__(self, sample: zenoh.Sample) -> str | None:
+        info = sample.source_info
+        if info is None:
+            return None
+        zid = info.source_id.zid
+        last = self._last
+        if zid == last[0]:
+            return last[1]
+        name = str(zid)
+        self._last = (zid, name)
+        return name
 
 
 def _guarded(fn: Callable[[object], None]) -> Callable[[object], None]:
