@@ -87,14 +87,26 @@ weight: {bryson: [32.0, 32.0, 17.6, 17.6, 11.0, 4.0, 4.0]}
 input_limits:                     # iiwa 14 joint torque limits, N*m
   lower: [-320.0, -320.0, -176.0, -176.0, -110.0, -40.0, -40.0]
   upper: [320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0]
-# URDF joint position limits (rad) and 80 % of the iiwa 14 velocity limits (rad/s; the plant's are 1.48, 1.48,
-# 1.75, 1.31, 2.27, 2.36, 2.36): the room a push's first period needs, before the observer (model.observer)
-# has seen it. The expert's nominal pushes reach at most 56 % of the plant's limits (joint 7).
+# URDF joint position limits (rad), and rate limits with room for one control period of the bench's push (50 N,
+# horizontal, random direction, at link 7's centre of mass), which the observer (model.observer) sees a period
+# late, when it starts and again when it ends (the estimate then cancels a force that is gone). That period
+# changes the rates by dt M(q)^-1 J(q)^T F (python -m sim.push_kick: the worst direction's |dqd| per joint, at q*
+# and the largest over 16235 sampled configurations with the tool in the workspace): [0.03, 0.02, 0.20, 0.11,
+# 0.99, 2.20, 0.67] and [0.13, 0.05, 0.31, 0.26, 1.50, 2.43, 0.79] rad/s, against the plant's limits [1.48, 1.48,
+# 1.75, 1.31, 2.27, 2.36, 2.36]. Joints 1-4 keep 80 % of theirs (room 0.30, 0.30, 0.35, 0.26 rad/s >= the kicks);
+# joint 7 takes its limit minus the kick, 2.36 - 0.79 = 1.57 (80 %, 1.888, left 0.47). Joints 5 and 6 keep 80 %
+# (room 0.45, 0.47), less than their kicks: 0.77 rad/s on joint 5 (limit - kick) made the filter change 12.5 % of
+# the expert's nominal commands (python -m sim.pushbench --policy push_expert --episodes 10; 0.5 % at 80 %), and
+# on joint 6 the kick is 93 % of the limit at q* (103 % at worst): the 0.12 rad/s it leaves took the filtered
+# expert from 10/10 to 0/10 successes (changed 98.7 %, the level 11.6 -> 0.67, binding q6_dot). So a push can
+# still take joint 6 past its limit in those two periods whenever it moves at more than ~0.16 rad/s along the
+# push (the bench's push row, seed 0: 5 -> 4 of 7 violating filtered episodes, all joint 6, at a push's start or
+# end). The expert's nominal pushes reach at most 56 % of the plant's limits (joint 7, 1.31 rad/s).
 state_limits:
   lower: [-2.96705972839, -2.09439510239, -2.96705972839, -2.09439510239, -2.96705972839, -2.09439510239,
-          -3.05432619099, -1.184, -1.184, -1.400, -1.048, -1.816, -1.888, -1.888]
+          -3.05432619099, -1.184, -1.184, -1.400, -1.048, -1.816, -1.888, -1.570]
   upper: [2.96705972839, 2.09439510239, 2.96705972839, 2.09439510239, 2.96705972839, 2.09439510239,
-          3.05432619099, 1.184, 1.184, 1.400, 1.048, 1.816, 1.888, 1.888]
+          3.05432619099, 1.184, 1.184, 1.400, 1.048, 1.816, 1.888, 1.570]
 barrier:
   gamma: 0.05                     # h(x+) >= (1 - gamma) h(x): h may shrink 5 % per step (time constant ~80 ms)
   margin: 0.95                    # fraction of the largest admissible level
