@@ -101,7 +101,8 @@ input_limits:                     # iiwa 14 joint torque limits, N*m
 # expert from 10/10 to 0/10 successes (changed 98.7 %, the level 11.6 -> 0.67, binding q6_dot). So a push can
 # still take joint 6 past its limit in those two periods whenever it moves at more than ~0.16 rad/s along the
 # push (safety-bench run --sims arm_push --perturbations push, seeds 0-1: 5 -> 4 of 14 filtered episodes violate,
-# 14 of 14 unfiltered; each of the 4 by joint 6, in the period a push starts or ends). The expert's nominal pushes reach at most 56 % of the plant's limits (joint 7, 1.31 rad/s).
+# 14 of 14 unfiltered; each of the 4 by joint 6, in the period a push starts or ends). The expert's nominal pushes
+# reach at most 56 % of the plant's limits (joint 7, 1.31 rad/s).
 state_limits:
   lower: [-2.96705972839, -2.09439510239, -2.96705972839, -2.09439510239, -2.96705972839, -2.09439510239,
           -3.05432619099, -1.184, -1.184, -1.400, -1.048, -1.816, -1.888, -1.570]
