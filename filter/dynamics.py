@@ -64,6 +64,9 @@ observers for robust safety-critical control with control barrier functions", IE
 decides on the acceleration the policy's torque will actually produce, ``M⁻¹(τ_π + τ̂ − n)``, and applies
 a decided acceleration as ``M a + n − τ̂``, cancelling the estimate. A push is then unknown for one
 period only (the state box should keep room for one period of it), instead of for as long as it lasts.
+Its end is unknown for one period too: the cancellation then pushes back, and the predictive filter
+keeps the first predicted state inside the box with and without it (:mod:`filter.predictive`, the end
+of a disturbance).
 
 Pinocchio (the ``pin`` wheel) is imported only when an arm is built: ``import filter`` does not load it.
 """

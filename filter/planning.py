@@ -117,7 +117,14 @@ class CondensedLP:
         self._bounds += [(0.0, None)] * m
 
     def solve(
-        self, x0: np.ndarray, target: np.ndarray, *, tightening: float = 0.0, shrink: float = 1.0, rows=None
+        self,
+        x0: np.ndarray,
+        target: np.ndarray,
+        *,
+        tightening: float = 0.0,
+        shrink: float = 1.0,
+        rows=None,
+        kick: np.ndarray | None = None,
     ) -> np.ndarray | None:
         """The LP's plan from ``x0`` as a (T, m) control-period array, or None if it is infeasible.
 
@@ -134,6 +141,9 @@ class CondensedLP:
             The cube's level as a fraction of c (≤ 1).
         rows : (ndarray, ndarray), shapes (T + 1, r, n), (T + 1, r), optional
             The normalized rows at each state ``x̃_0 … x̃_T`` (module docstring), in place of the constant ones.
+        kick : ndarray, shape (n,), optional
+            ``x̃_1 + kick`` must lie in the state box too
+            (:meth:`filter.predictive.PredictiveFilter.release`).
         """
         from scipy.optimize import linprog
 
@@ -145,6 +155,10 @@ class CondensedLP:
         pf, pt = self._Phi_F @ x0, self._Phi_T @ x0
         hi = self._xhi - tightening * self._half - pf
         lo = self._xlo + tightening * self._half - pf
+        if kick is not None:  # the first constrained state is x̃_1 (its block is one period)
+            F = self.finite
+            hi[: len(F)] -= np.maximum(kick[F], 0.0)
+            lo[: len(F)] -= np.minimum(kick[F], 0.0)
         r = np.full(self.n, np.sqrt(shrink * self.c / self.n))
         room = (g - tightening - np.einsum("sri,sij,j->sr", G, self._Phi, x0)).ravel()
         b = np.concatenate([hi, r - pt, -lo, r + pt, room, target, -target])
@@ -250,6 +264,7 @@ class PlanningQP:
         tight = self._tightening
         xhi_q = self.xhi - tight * self._half
         xlo_q = self.xlo + tight * self._half
+        self._r_first = r  # x̃_1's box rows, upper then lower (its block is one period)
         for b, L in enumerate(self.blocks):
             for j in range(1, L + 1):
                 Mx = powers[j][F] / self._half[F, None]
@@ -330,6 +345,8 @@ class PlanningQP:
         q[isg:] = self._rho1
         self._q = q
         self._l, self._u = np.array(lo_l), np.array(up_l)
+        r1 = self._r_first
+        self._box_first = self._u[r1 : r1 + nf].copy(), self._u[r1 + nf : r1 + 2 * nf].copy()
         # what reset() restores: the matrices' values as set up (every solve sets q, l, u and the tangent)
         self._Px0, self._Ax0 = Pc.data.copy(), self._Ax.copy()
         self._solver = osqp.OSQP()
@@ -355,18 +372,24 @@ class PlanningQP:
             s.warm_start(x=zeros, y=np.zeros(len(self._l)))
         self._solved = False
 
-    def solve(self, e, target, reference, verify, relinearizations: int):
+    def solve(self, e, target, reference, verify, relinearizations: int, kick=None):
         """Plan from ``e`` toward the first input ``target``: the tangent starts at the radial projection of
         the terminal state of the rollout ``reference`` ((T + 1) × n, e.g. saturated LQR's), the rows (with
         ``linearize``) at its states, and both move to each candidate's rollout while the candidate does not
-        verify. ``verify(plan) -> (ok, rollout)``. Returns ``(plan, ok)``: the last solved QP's plan on the
-        control-period grid (None if no QP solved) and whether it verified."""
+        verify. ``verify(plan) -> (ok, rollout)``; ``kick`` (n,): ``x̃_1 + kick`` in the box too (None:
+        only ``x̃_1``, :meth:`filter.predictive.PredictiveFilter.release`). Returns ``(plan, ok)``: the last
+        solved QP's plan on the control-period grid (None if no QP solved) and whether it verified."""
         import osqp
 
         iv, ix, isg, nz = self._layout
         n, m, N = self.n, self.m, self.N
         self._l[self._r_x0 : self._r_x0 + n] = e
         self._u[self._r_x0 : self._r_x0 + n] = e
+        F, nf, r1 = self.finite, len(self.finite), self._r_first
+        up, low = self._box_first
+        k = np.zeros(nf) if kick is None else kick[F] / self._half[F]
+        self._u[r1 : r1 + nf] = up - np.maximum(k, 0.0)
+        self._u[r1 + nf : r1 + 2 * nf] = low + np.minimum(k, 0.0)
         q = self._q
         q[iv : iv + m] = -self.W @ target
         xs = np.array(reference, float)

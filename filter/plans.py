@@ -168,15 +168,16 @@ def _row_slacks(H, h, table, xs):
 
 
 @njit(cache=True)
-def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=None):
+def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=None, first=None):
     """Roll ``plan`` (T × m) forward from ``x0`` on the model and check it (module docstring).
 
-    ``xs`` ((T + 1) × n) receives the predicted states; ``H``, ``h`` ((r, n), (r,)) are the normalized
-    state rows ``H x̃ ≤ h`` (None: none), the last of them the ``table``'s, evaluated exactly (module
-    docstring). Returns ``(ok, margin)``: ``margin`` is the worst normalized slack — inputs relative to
-    their half-range, states to their tightened half-width (unbounded channels skipped), rows in their
-    normalized units, the terminal test as ``(c − V) / c`` — and ``ok`` is True iff every test holds
-    (then ``margin ≥ 0``). Non-finite data never verify."""
+    ``xs`` ((T + 1) × n) receives the predicted states; ``H``, ``h`` ((r, n), (r,)) are the normalized state
+    rows ``H x̃ ≤ h`` (None: none), the last of them the ``table``'s, evaluated exactly (module docstring);
+    ``first`` = ``(lo, hi)``, the state box of ``x̃_1`` in place of ``xlo``, ``xhi`` (a narrower one,
+    :meth:`filter.predictive.PredictiveFilter.release`; None: the same). Returns ``(ok, margin)``: ``margin``
+    is the worst normalized slack — inputs relative to their half-range, states to their tightened half-width
+    (unbounded channels skipped), rows in their normalized units, the terminal test as ``(c − V) / c`` — and
+    ``ok`` is True iff every test holds (then ``margin ≥ 0``). Non-finite data never verify."""
     T, m = plan.shape
     n = x0.shape[0]
     margin = math.inf
@@ -195,6 +196,10 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
                 ok = False
             margin = min(margin, s / half)
         _step(model, xs[k], plan[k], xs[k + 1])
+        lo, hi = xlo, xhi
+        if first is not None:
+            if k == 0:
+                lo, hi = first[0], first[1]
         for i in range(n):
             v = xs[k + 1, i]
             if not math.isfinite(v):
@@ -202,7 +207,7 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
                 continue
             if xhi[i] < _INF:
                 half = 0.5 * (xhi[i] - xlo[i])
-                s = min(v - xlo[i], xhi[i] - v)
+                s = min(v - lo[i], hi[i] - v)
                 if s < 0.0:
                     ok = False
                 margin = min(margin, s / half)
@@ -313,11 +318,14 @@ def track(A, B, K, ulo, uhi, x0, plan, xs_nom, out, xs):
 
 
 @njit(cache=True)
-def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=None, h=None, table=None):
+def line_search(
+    A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=None, h=None, table=None, first=None
+):
     """The largest α ∈ [0, 1] for which ``(b_0 + α(ũ_π − b_0), backup tail)`` passes every test of
-    :func:`verify` (with the normalized state rows ``H``, ``h``; None: none), in closed form (module
-    docstring of :mod:`filter.predictive`); a ``table``'s rows by their linearization at each state of the
-    backup (the caller verifies the candidate exactly). ``xs_b``: the verified rollout of ``backup``."""
+    :func:`verify` (with the normalized state rows ``H``, ``h``; None: none; ``first`` as there), in closed
+    form (module docstring of :mod:`filter.predictive`); a ``table``'s rows by their linearization at each
+    state of the backup (the caller verifies the candidate exactly). ``xs_b``: the verified rollout of
+    ``backup``."""
     T, m = backup.shape
     n = xs_b.shape[1]
     scratch = _scratch(table)
@@ -342,13 +350,17 @@ def line_search(A, B, P, c, ulo, uhi, xlo, xhi, backup, xs_b, u_pi, s_buf, H=Non
                 for j in range(n):
                     acc += A[i, j] * s_buf[k - 1, j]
                 s_buf[k, i] = acc
+        lo, hi = xlo, xhi
+        if first is not None:
+            if k == 1:
+                lo, hi = first[0], first[1]
         for i in range(n):
             if xhi[i] < _INF:
                 s = s_buf[k, i]
                 if s > 0.0:
-                    alpha = min(alpha, (xhi[i] - xs_b[k, i]) / s)
+                    alpha = min(alpha, (hi[i] - xs_b[k, i]) / s)
                 elif s < 0.0:
-                    alpha = min(alpha, (xlo[i] - xs_b[k, i]) / s)
+                    alpha = min(alpha, (lo[i] - xs_b[k, i]) / s)
         if H is not None:
             nlin = H.shape[0]
             if table is not None:

@@ -53,6 +53,16 @@ inside (V shrinks by 1 − σ, far above rounding). This shifted plan is the *ba
 for the next step that exists whatever the policy does. On the real plant the state differs from
 the prediction, so the backup is re-verified from the measured state at every step.
 
+**The end of a disturbance** (:meth:`PredictiveFilter.release`). A disturbance the model carries over the
+coming period — an arm's external-torque estimate τ̂, which the applied torque cancels
+(:class:`filter.dynamics.TorqueObserver`) — may end within it; the next state is then ``x̃_1 + kick``
+instead of ``x̃_1`` (on the arm ``kick = −B_d M(q)⁻¹ τ̂``: a 50 N push on the iiwa's link 7 is up to 2.2 rad/s
+on joint 6 in one period, ``python -m sim.push_kick``). With a kick set, a plan's first predicted state must
+meet the state box both ways, ``x̃_1`` and ``x̃_1 + kick``: its box narrowed by the kick, in the verification,
+the line search, the LP and the QP alike. Only the first state: one period later the observer has seen the
+end and the next decision plans from the measured state. A channel whose kick exceeds the box's width keeps
+its box (no state meets both).
+
 **Tracking the backup** (the ancillary feedback of tube MPC: Mayne, Seron, Raković, "Robust model
 predictive control of constrained linear systems with bounded disturbances", Automatica 41, 2005).
 Off the predicted state the open-loop backup drifts: on the cart-pole the unstable pole amplifies a
@@ -213,6 +223,9 @@ class PredictiveFilter:
             )
             for strict, floor in ((True, _STRICT), (False, _BACKUP))
         }
+        self._finite_box = finite
+        self._first: dict[bool, tuple[np.ndarray, np.ndarray]] | None = None  # release(): x̃_1's box
+        self._kick: np.ndarray | None = None
         self.plan = np.zeros((T, m))
         self.has_plan = False
         self.u = np.zeros(m)
@@ -278,22 +291,43 @@ class PredictiveFilter:
         without rebuilding it), so that the engine decides exactly as a new one. What else an episode
         leaves (the plan buffers' contents) is overwritten before it is read."""
         self.has_plan = self._qp_ok = False
+        self._first = self._kick = None
         self._since = self._replan_period
         self._recovery_plan = None
         self.margin = self.alpha = math.nan
         self.qp_iterations, self.qp_status = 0, "not_run"
         self._qp.reset()
 
+    def release(self, kick: np.ndarray | None) -> None:
+        """Guard the next step against the end of an estimated disturbance (module docstring): ``kick``
+        (n,) is how far the next state moves from its prediction if the disturbance the model assumes for
+        this period is gone (an arm's observer: ``−B_d M(q)⁻¹ τ̂``), so every plan's first predicted state
+        must lie in the state box both without and with it, ``x̃_1`` and ``x̃_1 + kick``; None (or zeros):
+        no guard. Holds for the decisions until the next call; a channel whose kick exceeds its box's
+        width keeps its box (no state can meet both)."""
+        if kick is None or not np.any(kick):
+            self._first = self._kick = None
+            return
+        kick = np.where(self._finite_box, np.asarray(kick, float), 0.0)
+        xlo, xhi = self._limits[True][:2]
+        self._kick = kick = np.where(np.abs(kick) > xhi - xlo, 0.0, kick)
+        self._first = {
+            strict: (lim[0] - np.minimum(kick, 0.0), lim[1] - np.maximum(kick, 0.0))
+            for strict, lim in self._limits.items()
+        }
+
     def verify(
         self, x0: np.ndarray, plan: np.ndarray, xs: np.ndarray | None = None, *, strict: bool = True
     ) -> tuple[bool, float]:
         """:func:`verify` of ``plan`` from the deviation state ``x0``, with the margin of a new plan
-        (``strict``) or of a backup (module constants ``_STRICT``, ``_BACKUP``)."""
+        (``strict``) or of a backup (module constants ``_STRICT``, ``_BACKUP``), and the first state's box
+        of :meth:`release`."""
         xs = self._xs2 if xs is None else xs
         xlo, xhi, h, c = self._limits[strict]
+        first = None if self._first is None else self._first[strict]
         ok, self._last_margin = verify(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
                       np.ascontiguousarray(x0, float), np.ascontiguousarray(plan, float), xs,
-                      self.H, h, self._table)  # fmt: skip
+                      self.H, h, self._table, first)  # fmt: skip
         return ok, self._last_margin
 
     def _violation(self, xs: np.ndarray, plan: np.ndarray) -> float:
@@ -358,6 +392,7 @@ class PredictiveFilter:
             tightening=self._qp_tightening,
             shrink=self._shrink,
             rows=self._rows_along(self._xs_lqr),
+            kick=self._kick,
         )
         if plan is None:
             return False
@@ -393,8 +428,9 @@ class PredictiveFilter:
             self._plan_margin = margin
             return self._apply(self.PASS)
         xlo, xhi, h, c = self._limits[True]
+        first = None if self._first is None else self._first[True]
         alpha = line_search(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi,
-                            self.plan, self._xs, du_pi, self._s, self.H, h, self._table)  # fmt: skip
+                            self.plan, self._xs, du_pi, self._s, self.H, h, self._table, first)  # fmt: skip
         for _ in range(60):
             if alpha <= 0.0:
                 break
@@ -464,7 +500,7 @@ class PredictiveFilter:
             ok, _ = self.verify(e, plan, self._xs)
             return ok, self._xs.copy()
 
-        plan, ok = self._qp.solve(e, du_target, self._xs_lqr, verified, self._relin)
+        plan, ok = self._qp.solve(e, du_target, self._xs_lqr, verified, self._relin, kick=self._kick)
         self.qp_iterations, self.qp_status = self._qp.iterations, self._qp.status
         self._qp_ok = plan is not None
         if plan is not None:

@@ -327,6 +327,14 @@ class SafetyFilter:
         q, v = x[:m], x[m:]
         finite = bool(np.isfinite(x).all())
         w = observer.update(q, v) if observer is not None and finite else self._no_torque  # τ̂, N·m
+        p = self.predictive
+        if p is not None:  # should τ̂ be gone this period: x̃_1 moves by −B_d M(q)⁻¹ τ̂
+            guard = observer is not None and finite and bool(w.any())
+            p.release(
+                -p.B @ (arm.acceleration(q, v, w) - arm.acceleration(q, v, self._no_torque))
+                if guard
+                else None
+            )
         a_pi = None if reason is not None else tau_pi  # a non-finite one is reported as it is
         if finite and a_pi is not None and np.isfinite(tau_pi).all():
             dev = tau_pi - (arm.torque(q, v, d.lqr(x)) - w)

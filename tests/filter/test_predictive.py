@@ -315,3 +315,37 @@ def test_a_reset_filter_decides_as_a_new_one_bit_for_bit(monkeypatch):
         qps += a.reason is Reason.RECOVERY and a.solver_iterations > 0
         differ += a.command.tobytes() != c.command.tobytes()
     assert qps > 0 and differ > 0  # the planning QP ran; its stale state changed commands
+
+
+def test_a_release_kick_keeps_the_first_state_in_the_box_both_ways():
+    """``PredictiveFilter.release``: should the disturbance the model assumes end within the period, the next
+    state moves by the kick; every certified decision then keeps ``x̃_1`` and ``x̃_1 + kick`` in the box,
+    which the same decisions without the guard do not."""
+    f = make(CONFIGS / "cartpole_tight.yaml")
+    p, rng = f.predictive, np.random.default_rng(11)
+    half = 0.5 * (p.xhi - p.xlo)
+
+    def inside(x):
+        return bool(np.all((x >= p.xlo) & (x <= p.xhi)))
+
+    kept = left = 0
+    for _ in range(60):
+        e = rng.uniform(-0.6, 0.6, 4) * half
+        du = rng.uniform(p.ulo, p.uhi)
+        kick = np.zeros(4)
+        kick[1] = rng.choice([-1.0, 1.0]) * 0.6 * half[1]  # the cart's speed, m/s
+        for guard in (False, True):
+            p.reset()
+            p.release(kick if guard else None)
+            if p.step(e, du) == p.RECOVERY:
+                continue
+            x1 = p.A @ e + p.B @ p.u
+            assert inside(x1)
+            if guard:
+                assert inside(x1 + kick)
+                kept += 1
+            else:
+                left += not inside(x1 + kick)
+    assert kept >= 20 and left >= 3
+    p.release(np.zeros(4))  # no kick: no guard
+    assert p._first is None

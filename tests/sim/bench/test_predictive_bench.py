@@ -1,8 +1,10 @@
 """The benchmark's new pieces through the real episode runner: the tight-box cart-pole from a certified
 box start, the delay-aware filter under latency (in process and as the YAML a sidecar serves), a push
-episode with the expert, and the blend lab on a 2-point grid."""
+episode with the expert, the end of a push, and the blend lab on a 2-point grid."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import yaml
@@ -81,3 +83,15 @@ def test_blend_on_a_two_point_grid_chooses_from_the_runs_values(tmp_path):
 def extras_text_of(out, result):
     write_json(out / "blend.json", result)
     return extras_text(out, {"blend": "plots/blend.png"})
+
+
+def test_the_end_of_a_push_does_not_take_a_joint_past_its_rate_limit(tmp_path):
+    """The bench's 50 N push on link 7 (seed 0) ends before step 982 of this episode; the observer's estimate
+    then cancels, for one period, a force that is gone. Without the guard on the first predicted state
+    (``PredictiveFilter.release``) joint 6 went from −0.52 to −2.69 rad/s there (limit 2.36); with it the
+    filtered episode keeps every rate limit, which the unfiltered one does not."""
+    spec = EpisodeSpec("arm_push", "adversarial", "on", "push", 0, 1100)
+    on = run_episode(spec, tmp_path)
+    assert on["error"] is None and on["violations"]["joint_velocity"] == 0
+    off = run_episode(dataclasses.replace(spec, filter="off"), tmp_path)
+    assert off["violations"]["joint_velocity"] > 0
