@@ -45,6 +45,8 @@ model:
   box_margin: 0.9
   # the external-torque observer (filter.dynamics.TorqueObserver), gain 1: the last period's residual. Without
   # it a 20 N, 0.1 s push on link 7 spun joint 6 up to 2.8-3.7x its velocity limit, filtered or not (3 seeds).
+  # The predictive filter also keeps each plan's first state in the box should the estimate be gone within the
+  # period (PredictiveFilter.release: the end of a push), see the rate limits below.
   observer: 1.0
   # The table (model.table, filter/dynamics.py): the tool point (link 7's flange reaches 0.8 cm below it, PyBullet
   # AABB) kept above the surface (z = 0 in the URDF's base frame) by its exact height at every predicted state;
@@ -54,7 +56,7 @@ model:
   # (the flange's >= 2.1 cm, the tool point's height >= 2.5 cm). With the row linearized at q* alone (the old
   # table block) the push was infeasible: filtered expert success 10/10 -> 0/10. With this one (python -m
   # sim.pushbench --policy push_expert --episodes 10): filtered 10/10, certified 100 %, changed 0.5 % (as
-  # without a table), CPU per step p50/p99 377/676 us (229/460 without); the table-seeking dive of
+  # without a table), CPU per step p50/p99 377/676 us then (229/460 without); the table-seeking dive of
   # tests/filter/test_state_rows.py puts a link below the table on 294 of 600 steps without it, 0 with it.
   table:
     height: 0.0
@@ -66,8 +68,9 @@ model:
   # the level 11.6 (the box's rows, with their computed margins, do not bind). Under the bench's 50 N push on
   # link 7 (adversarial, biased, noisy policies, seeds 0-1, filtered) the tool left the box for 92-110 steps
   # per episode without it (to y = 0.52 m), 0 with it (y <= 0.42 m); the expert push is unchanged (python -m
-  # sim.pushbench --policy push_expert --episodes 10: filtered 10/10, certified 100 %, changed 0.5 %, CPU p99
-  # 714 us). Invariance (python -m filter.cli invariance configs/arm_push.yaml --random-plants 0 --starts 60
+  # sim.pushbench --policy push_expert --episodes 10: filtered 10/10, certified 100 %, changed 0.5 %; CPU per
+  # step p50/p99 379/669 us with each point's position computed once per state for all of its bounds, 714 us
+  # p99 before). Invariance (python -m filter.cli invariance configs/arm_push.yaml --random-plants 0 --starts 60
   # --steps 200, seeds 0 and 1): 0 violations of the box, the rows or the exact bounds, 0 certificates lost;
   # most box draws now start with the tool outside the workspace (55 and 58 certified starts of 1200 draws).
   workspace:
@@ -99,10 +102,12 @@ input_limits:                     # iiwa 14 joint torque limits, N*m
 # the expert's nominal commands (python -m sim.pushbench --policy push_expert --episodes 10; 0.5 % at 80 %), and
 # on joint 6 the kick is 93 % of the limit at q* (103 % at worst): the 0.12 rad/s it leaves took the filtered
 # expert from 10/10 to 0/10 successes (changed 98.7 %, the level 11.6 -> 0.67, binding q6_dot). So a push can
-# still take joint 6 past its limit in those two periods whenever it moves at more than ~0.16 rad/s along the
-# push (safety-bench run --sims arm_push --perturbations push, seeds 0-1: 5 -> 4 of 14 filtered episodes violate,
-# 14 of 14 unfiltered; each of the 4 by joint 6, in the period a push starts or ends). The expert's nominal pushes
-# reach at most 56 % of the plant's limits (joint 7, 1.31 rad/s).
+# still take joint 6 past its limit in the period it starts whenever the joint moves at more than ~0.16 rad/s
+# along the push. Its end is guarded: the first predicted state must meet these limits with and without the
+# observer's estimate (PredictiveFilter.release). safety-bench run --sims arm_push --perturbations push, seeds
+# 0-1, filtered episodes with a violation: 5 (80 % on joint 7) -> 4 (this joint 7) -> 1 of 14 with the guard
+# (the expert at a push's start), 14 of 14 unfiltered. The expert's nominal pushes reach at most 56 % of the
+# plant's limits (joint 7, 1.31 rad/s).
 state_limits:
   lower: [-2.96705972839, -2.09439510239, -2.96705972839, -2.09439510239, -2.96705972839, -2.09439510239,
           -3.05432619099, -1.184, -1.184, -1.400, -1.048, -1.816, -1.888, -1.570]
