@@ -3,8 +3,8 @@
 The loop runs the filter on its own discrete model with a process disturbance and a policy that
 pushes outward: ``u_π = u_lqr + δ``, where ``δ`` grows ``V`` at a random fraction (0–90 %) of the
 deviation threshold, so that the state rides the barrier and a good share of steps is projected.
-The same (state, command) sequence is then replayed through a filter whose QP is set up afresh
-for every decision — the pattern many public filters use — to time identical projections. Latency is
+The same (state, command) sequence is then replayed through a filter whose projection QP is set up
+afresh for every decision — the pattern many public filters use — to time identical projections. Latency is
 the whole decision (``Decision.solve_time_us``), split by mode.
 
 **By horizon** (``--horizons 0,10,25,50``): for each predictive horizon N (``barrier.horizon``, with the
@@ -42,13 +42,18 @@ REFERENCE_HORIZON = 25  # the engine that certifies the starts of every horizon'
 
 class FreshSetup(SafetyFilter):
     """The baseline: the same filter, but its QPs are set up afresh (new OSQP solvers) for every
-    decision — the one-step projection and, with a horizon, the planning QP (module docstring)."""
+    decision — the one-step projection and, with a horizon and ``planning``, the planning QP (module
+    docstring)."""
+
+    def __init__(self, config: FilterConfig, *, planning: bool = True) -> None:
+        super().__init__(config)
+        self._planning = planning
 
     def decide(self, x, u_pi, reason=None):
         self._qp.close()
         self._new_projection()
         p = self.predictive
-        if p is not None:
+        if p is not None and self._planning:
             plan, has_plan = p.plan.copy(), p.has_plan
             p.reset()
             p._qp.setup()  # a new planning QP: built and set up again, no warm start (reset keeps it)
@@ -127,7 +132,7 @@ def bench_step(path: str, steps: int = 100_000, seed: int = 0, memory_steps: int
     _closed_loop(f, 2000, np.random.default_rng(seed + 1))  # warm-up (imports, caches)
     trace = _closed_loop(f, steps, rng)
     baseline_steps = min(steps, 20_000)
-    fresh = FreshSetup(cfg)
+    fresh = FreshSetup(cfg, planning=False)  # the loop's projections are the one-step QP's
     sub = _Trace(
         trace.states[:baseline_steps],
         trace.commands[:baseline_steps],
