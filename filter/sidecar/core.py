@@ -9,8 +9,8 @@ each message it receives, on an injectable clock, so that it is tested without Z
 
 The hot path is compiled: with a filter whose decision is its compiled kernel (not a rigid-body arm, no
 actuation delay, no predictive engine inside S) a relay state is read, checked (framing, sizes, finite
-values, replay, age; the command's age), decided and answered in one call (``_relay_step``), and a
-request's decision and reply in one (``_decide_reply``), both called through their compiled entry points
+values, replay, age; the command's age), decided and answered in one call, and a request's decision and
+reply in one (:mod:`filter.sidecar.steps`), both called through their compiled entry points
 (no type dispatch); the relay's reply is published before the bookkeeping. Python around them only
 routes. Each Python operation costs several times its warm cost between messages a millisecond apart
 (cold caches), so fewer of them is what counts.
@@ -30,20 +30,30 @@ from collections import Counter, OrderedDict
 from collections.abc import Callable
 
 import numpy as np
-from numba import njit
 
 from filter import Reason, SafetyFilter
-from filter.decision import NOT_RUN, R_CODE, REASON_CODES, REASONS, RECORD_SIZE
-from filter.kernels import decide, unpack
+from filter.decision import NOT_RUN, R_CODE, REASONS
 from filter.osqp_api import SOLVED
 
 from . import wire
 from .config import ServiceConfig
 from .keys import Keys
+from .steps import (
+    ACCEPTED,
+    BAD_COMMAND,
+    NO_REPLY,
+    NOT_FRAMED,
+    POLICY_LOST,
+    REPLAY,
+    RESET,
+    STALE_COMMAND,
+    UNDECIDED,
+    read_state,
+    warm_up,
+)
 from .wire import (
     FLAG_CERTIFIED,
     FLAG_RESET,
-    KIND_STATE,
     SOLVE_TIME_AT,
     VERSION,
     ErrorCode,
@@ -52,11 +62,7 @@ from .wire import (
     decode_message,
     encode_record,
     encode_reply,
-    read_uint,
-    read_vectors,
     reply_stamp,
-    write_binding,
-    write_reply,
 )
 
 __all__ = ["LatencyWindow", "SidecarCore"]
@@ -137,12 +143,12 @@ class SidecarCore:
         self._last_error: dict | None = None
         self._latency = {"filter": LatencyWindow(), "relay": LatencyWindow()}
         self.alarm_raised = threading.Event()  # set when a new alarm is raised: publish status now
-        self._x = np.empty(self.n)  # the relay's state, read from its message by _read_state
+        self._x = np.empty(self.n)  # the relay's state, read from its message by read_state
         self._u_goal = safety_filter.design.u_goal.copy()  # the kernel's command for an external reason
         self._statuses = tuple(wire.ascii_status(safety_filter.status(code)) for code in (NOT_RUN, SOLVED))
         self._replies = tuple(bytearray(wire.reply_size(self.m, s)) for s in self._statuses)  # written by
         # the compiled step, copied out under the lock
-        self._relay_step, self._decide_reply = _warm_up(safety_filter, self._statuses, self._replies)
+        self._relay_step, self._decide_reply = warm_up(safety_filter, self._statuses, self._replies)
 
     # -- inputs --------------------------------------------------------------------------------
     def on_request(self, payload: bytes) -> tuple[bool, bytes]:
@@ -235,7 +241,7 @@ class SidecarCore:
             kernel = f.kernel_arguments
             if kernel is None:
                 problem = self._command_problem(now)
-                why, k = _read_state(payload, self.n, self._seq, now, self._deadline_ns, x), _NO_REPLY
+                why, k = read_state(payload, self.n, self._seq, now, self._deadline_ns, x), NO_REPLY
             else:
                 u = self._u_goal if command is None else command
                 try:
@@ -245,12 +251,12 @@ class SidecarCore:
                 except Exception:
                     return self._failed()
                 problem = None if forced < 0 else REASONS[forced]
-            if why <= _NOT_FRAMED:
+            if why <= NOT_FRAMED:
                 out = self._dropped(payload, why)
             else:
-                if why == _RESET:
+                if why == RESET:
                     f = self.filter = self._make_filter()
-                if why == _RESET or why == _ACCEPTED:
+                if why == RESET or why == ACCEPTED:
                     out = self._reply(f, payload, x, command, problem, 0, publish)
                 else:
                     out = self._completed(f, why, k, payload, x, command, problem, 0, t0, publish)
@@ -367,16 +373,16 @@ class SidecarCore:
         """The reason code for which the relay cannot use its command (policy lost, a malformed command,
         none at all), or −1: the command is used while it is younger than the deadline."""
         if not self._policy_tokens and (self.service.require_policy_token or self._policy_seen):
-            return _POLICY_LOST
+            return POLICY_LOST
         if self._command_bad:
-            return _BAD_COMMAND
-        return _STALE_COMMAND if self._command is None else -1
+            return BAD_COMMAND
+        return STALE_COMMAND if self._command is None else -1
 
     def _command_problem(self, now: int) -> Reason | None:
         """Why the relay cannot use its command at ``now`` (None: it can), its alarm updated."""
         code = self._command_code
         if code < 0 and self._stale(self._command_ns, now):
-            code = _STALE_COMMAND
+            code = STALE_COMMAND
         problem = None if code < 0 else REASONS[code]
         self._command_alarm(problem)
         return problem
@@ -406,7 +412,7 @@ class SidecarCore:
         t0 = time.perf_counter_ns()
         kernel = f.kernel_arguments
         if kernel is None:
-            why, k = _UNDECIDED, _NO_REPLY
+            why, k = UNDECIDED, NO_REPLY
         else:
             forced, u = (-1, command) if reason is None else (reason.code, self._u_goal)
             try:
@@ -433,14 +439,14 @@ class SidecarCore:
         """The reply after the compiled step: the reply buffer ``k`` the kernel wrote (≥ 0) with its
         solve time (µs since ``t0``, ns), published (``publish``, if given) before ``f`` completes the
         kernel's decision (which sets only its flags: the reply stands); else the decision completed
-        (``why`` from the kernel) or made (:data:`_UNDECIDED`) by ``f``, encoded and published."""
+        (``why`` from the kernel) or made (:data:`UNDECIDED`) by ``f``, encoded and published."""
         try:
             if k >= 0:
                 reply = self._replies[k]
                 _SOLVE_TIME.pack_into(reply, SOLVE_TIME_AT, (time.perf_counter_ns() - t0) / 1e3)
                 out = bytes(reply)
             else:
-                if why == _UNDECIDED:
+                if why == UNDECIDED:
                     f.decide(x, command, reason)
                 else:
                     f.complete(why, x, command, reason)
@@ -466,14 +472,14 @@ class SidecarCore:
         self._raise("internal", "the filter raised an exception; see the sidecar log")
 
     def _dropped(self, payload: bytes, why: int) -> None:
-        """Count and report a relay state that :func:`_read_state` refused (``why``)."""
-        if why == _NOT_FRAMED:
+        """Count and report a relay state that :func:`read_state` refused (``why``)."""
+        if why == NOT_FRAMED:
             error = decode_message(payload, Kind.STATE, self.n, 0)  # a WireError: what is wrong
             self._refused("state", error)
             self._raise("bad_state", f"malformed state: {error.message}")
             return None
         seq = wire.decode_unchecked(payload, Kind.STATE).seq  # well-formed: read_vectors accepted it
-        replay = why == _REPLAY
+        replay = why == REPLAY
         message = "state replayed" if replay else "state older than the deadline"
         self._refused("state", WireError(ErrorCode.REPLAY if replay else ErrorCode.STALE, message, seq))
         return None
@@ -508,101 +514,3 @@ def _remember(table: OrderedDict, key, value, limit: int) -> None:
     table[key] = value
     while len(table) > limit:
         table.popitem(last=False)
-
-
-# _read_state's outcomes, below decide's (filter.kernels: a mode code ≥ 0, MALFORMED, OUTSIDE)
-_ACCEPTED, _RESET, _UNDECIDED, _NOT_FRAMED, _REPLAY, _STALE = -10, -11, -12, -13, -14, -15
-_NO_REPLY = -1  # the compiled step wrote no reply
-_POLICY_LOST, _BAD_COMMAND, _STALE_COMMAND = (
-    REASON_CODES[r] for r in (Reason.POLICY_LOST, Reason.BAD_COMMAND, Reason.STALE_COMMAND)
-)
-
-
-@njit(cache=True)
-def _read_state(buf, n, seq, now, deadline, x):
-    """Read a relay state message into ``x`` and check it: its framing, sizes and finite values
-    (:func:`~filter.sidecar.wire.read_vectors`; else ``_NOT_FRAMED``), its seq above the last accepted
-    one (``seq`` = [any accepted, last]; else ``_REPLAY``; an accepted seq is remembered), its ``t_ns``
-    within ``deadline`` ns of ``now`` (else ``_STALE``; compared as floats: an arbitrary ``t_ns`` cannot
-    overflow); ``_RESET`` for an accepted episode start, else ``_ACCEPTED``."""
-    if not read_vectors(buf, KIND_STATE, n, 0, x):
-        return _NOT_FRAMED
-    s = read_uint(buf, 8, 8)
-    if seq[0] != 0 and s <= seq[1]:
-        return _REPLAY
-    seq[0], seq[1] = 1, s
-    t_ns = float(np.int64(read_uint(buf, 16, 8)))
-    if abs(float(now) - t_ns) > deadline:
-        return _STALE
-    return _RESET if read_uint(buf, 6, 2) & np.uint64(FLAG_RESET) else _ACCEPTED
-
-
-@njit(cache=True)
-def _relay_step(buf, seq, now, deadline, statuses, replies, qp, block, layout, counts, x, u_pi,
-                reason, t_pi):  # fmt: skip
-    """The command's reason code ``forced``: ``reason`` (:meth:`SidecarCore._command_reason`), or for
-    −1 (a command ``u_pi`` stamped ``t_pi``) ``STALE_COMMAND`` when ``t_pi`` is more than ``deadline``
-    ns from ``now`` (exact int64 arithmetic: an accepted command's ``t_pi`` was within the deadline of
-    the clock); then :func:`_read_state` into ``x``, and for an accepted state (not an episode start)
-    :func:`_decide_reply` (u* for a forced reason; the reply bound to ``buf``): ``(outcome, k, forced)``,
-    the outcome being :func:`_read_state`'s or the kernel's ``why``."""
-    forced = reason
-    if forced < 0 and abs(now - t_pi) > deadline:
-        forced = _STALE_COMMAND
-    outcome = _read_state(buf, x.shape[0], seq, now, deadline, x)
-    if outcome != _ACCEPTED:
-        return outcome, _NO_REPLY, forced
-    u = u_pi if forced < 0 else unpack(block, layout)[1][x.shape[0] :]  # z_goal's u*
-    why, k = _decide_reply(buf, statuses, replies, 0, qp, block, layout, counts, x, u, forced)
-    return why, k, forced
-
-
-@njit(cache=True)
-def _decide_reply(message, statuses, replies, error, qp, block, layout, counts, x, u_pi, forced):
-    """:func:`filter.kernels.decide` (its arguments packed: :attr:`SafetyFilter.kernel_arguments
-    <filter.safety_filter.SafetyFilter.kernel_arguments>`) and, in the same compiled call, the reply
-    (:func:`~filter.sidecar.wire.write_reply`, solve time 0, bound to ``message``, the request or state
-    it answers: :func:`~filter.sidecar.wire.write_binding`) into ``replies[k]`` when the kernel decided
-    inside S with no solver failure (``statuses``: the ASCII statuses of ``NOT_RUN`` and ``SOLVED``, k
-    the record's code; ``replies``: a buffer of each one's size; certified); otherwise ``k`` =
-    ``_NO_REPLY``, and the caller completes the decision and encodes it. Returns ``(why, k)``: two
-    integers, because an array returned to Python costs microseconds between messages."""
-    M, z_goal, G, W, E, limits, rate, params, memory, y, work, record = unpack(block, layout)
-    why = decide(
-        qp, M, z_goal, G, W, E, limits, rate, params, memory, counts, y, work, x, u_pi, forced, record
-    )
-    code = int(record[R_CODE])
-    if why < 0 or code >= len(statuses):
-        return why, _NO_REPLY
-    m = (record.shape[0] - RECORD_SIZE) // 2
-    write_reply(replies[code], record, m, statuses[code], 0.0, error, FLAG_CERTIFIED)
-    write_binding(replies[code], message)
-    return why, code
-
-
-def _warm_up(f: SafetyFilter, statuses: tuple[bytes, ...], replies: tuple[bytearray, ...]) -> tuple:
-    """Compile (or load) the relay's kernels for ``f``'s argument types, on copies of its arrays: the
-    decisions at the goal leave ``f`` untouched (``replies``, the core's reply buffers, are scratch that
-    every reply overwrites). Returns ``(relay_step, decide_reply)``: the entry points of
-    :func:`_relay_step` and :func:`_decide_reply` for those types (:func:`_entry`), or the dispatchers
-    themselves when ``f``'s decision is not the compiled one."""
-    x, u = f.design.x_goal.astype(float), f.design.u_goal.astype(float)
-    state = wire.encode_state(1, 0, x)
-    _read_state(state, x.size, np.zeros(2, np.uint64), 0, 1, x.copy())
-    kernel = f.kernel_arguments
-    if kernel is None:
-        return _relay_step, _decide_reply
-    copies = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in kernel)
-    seq = np.zeros(2, np.uint64)
-    return (
-        _entry(_relay_step, state, seq, 0, 1, statuses, replies, *copies, x, u, -1, 0),
-        _entry(_decide_reply, state, statuses, replies, 0, *copies, x, u, -1),
-    )
-
-
-def _entry(kernel, *args) -> Callable:
-    """``kernel`` called on ``args`` (compiled or loaded for their types), and its compiled entry point for
-    those types: called directly, it skips the dispatcher's resolution of the argument types (about 4 µs
-    for the relay step's 14 arguments between messages a millisecond apart); it takes only those types."""
-    kernel(*args)
-    return kernel.overloads[tuple(kernel.typeof_pyval(a) for a in args)].entry_point

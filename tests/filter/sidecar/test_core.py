@@ -301,13 +301,13 @@ def test_requesters_are_bounded(cfg, clock):
 _CODEC_SIGNATURES = """
 import sys
 from filter import SafetyFilter, load_config
-from filter.sidecar import core as sidecar_core, wire
+from filter.sidecar import steps, wire
 from filter.sidecar.config import service_config
 from filter.sidecar.core import SidecarCore
 from filter.sidecar.wire import encode_command, encode_request, encode_state
 from time import monotonic_ns as now
 def signatures():
-    kernels = (wire.read_vectors, wire.write_reply, sidecar_core._decide_reply)
+    kernels = (wire.read_vectors, wire.write_reply, steps.decide_reply)
     return {k.__name__: len(k.signatures) for k in kernels}
 cfg = load_config(sys.argv[1])
 core = SidecarCore(SafetyFilter(cfg), service_config(cfg))
@@ -331,5 +331,5 @@ def test_no_codec_kernel_compiles_at_a_message(config):
         [sys.executable, "-c", _CODEC_SIGNATURES, str(config)], capture_output=True, text=True, timeout=300
     )
     assert out.returncode == 0, out.stderr
-    expected = "{'read_vectors': 1, 'write_reply': 1, '_decide_reply': 1}"
+    expected = "{'read_vectors': 1, 'write_reply': 1, 'decide_reply': 1}"
     assert out.stdout.split("\n")[:2] == [expected] * 2
