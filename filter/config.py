@@ -457,8 +457,10 @@ class FilterConfig(_Strict):
                     f"state_rows.{i} ({r.name}): row has {len(r.row)} entries but {n} states are declared"
                 )
         rows = self.state_constraints()
-        for i, (name, row, upper) in enumerate(rows):
-            where = f"state_rows.{i}" if i < len(self.state_rows) else f"model.{name.split()[0]}"
+        places = [f"state_rows.{i}" for i in range(len(self.state_rows))] + [
+            f"model.{block}" for block, bounds in self._point_bounds_by_block().items() for _ in bounds
+        ]
+        for where, (name, row, upper) in zip(places, rows, strict=True):
             at_goal = float(row @ np.array(self.x_goal, float))
             if not at_goal < upper:
                 raise ValueError(

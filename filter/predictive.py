@@ -223,7 +223,6 @@ class PredictiveFilter:
             )
             for strict, floor in ((True, _STRICT), (False, _BACKUP))
         }
-        self._finite_box = finite
         self._first: dict[bool, tuple[np.ndarray, np.ndarray]] | None = None  # release(): x̃_1's box
         self._kick: np.ndarray | None = None
         self.plan = np.zeros((T, m))
@@ -308,9 +307,8 @@ class PredictiveFilter:
         if kick is None or not np.any(kick):
             self._first = self._kick = None
             return
-        kick = np.where(self._finite_box, np.asarray(kick, float), 0.0)
-        xlo, xhi = self._limits[True][:2]
-        self._kick = kick = np.where(np.abs(kick) > xhi - xlo, 0.0, kick)
+        xlo, xhi = self._limits[True][:2]  # an unbounded channel's box: ±_INF, wider than any kick
+        self._kick = kick = np.where(np.abs(kick) > xhi - xlo, 0.0, np.asarray(kick, float))
         self._first = {
             strict: (lim[0] - np.minimum(kick, 0.0), lim[1] - np.maximum(kick, 0.0))
             for strict, lim in self._limits.items()
