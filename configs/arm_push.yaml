@@ -48,24 +48,28 @@ model:
   # The predictive filter also keeps each plan's first state in the box should the estimate be gone within the
   # period (PredictiveFilter.release: the end of a push), see the rate limits below.
   observer: 1.0
-  # The table (model.table, filter/dynamics.py): the tool point (link 7's flange reaches 0.8 cm below it, PyBullet
-  # AABB) kept above the surface (z = 0 in the URDF's base frame) by its exact height at every predicted state;
-  # S by the tool's height linearized at q*, with the margin that bounds its error over S (computed: 5.5 cm, the
-  # level 48.9 -> 11.6), and plans end in S_T (V <= 48.9) with the LQR continuation above the table until S.
-  # Links 5 and 6 are not listed: over 5 unfiltered expert pushes their AABBs stay >= 6.3 cm above the table
-  # (the flange's >= 2.1 cm, the tool point's height >= 2.5 cm). With the row linearized at q* alone (the old
-  # table block) the push was infeasible: filtered expert success 10/10 -> 0/10. With this one (python -m
-  # sim.pushbench --policy push_expert --episodes 10): filtered 10/10, certified 100 %, changed 0.5 % (as
-  # without a table), CPU per step p50/p99 377/676 us then (229/460 without); the table-seeking dive of
-  # tests/filter/test_state_rows.py puts a link below the table on 294 of 600 steps without it, 0 with it.
+  # The table (model.table, filter/dynamics.py): the four corners of the flange end of link 7's collision box
+  # (PyBullet's local AABB of the link, fitted to 1e-7 m from getAABB at 40 configurations and rounded outward
+  # to 0.1 mm), kept above the surface (z = 0 in the URDF's base frame) by their exact heights at every
+  # predicted state. Wherever link 7 points down their lowest is the bottom of the AABB by which the env flags
+  # link_below_table, 0-0.2 mm below it (tests/sim/envs/test_arm_push_filter.py). S by their heights
+  # linearized at q*, with the margin that bounds the error over S (the level 48.9 -> 10.2), and plans end in
+  # S_T (V <= 48.9) with the LQR continuation above the table until S. The tool point alone (0.8 cm clearance,
+  # before) let a tilted flange reach below it: a dive of the lowest corner, filtered, put link 7 below the
+  # table on 197 of 600 PyBullet steps with it, 0 with the corners (tests/filter/test_state_rows.py). Links 5
+  # and 6 are not listed: over the expert's pushes their AABBs stay >= 3.7 cm above the table under the
+  # bench's 50 N push unfiltered (>= 5.6 cm filtered, >= 6.4 cm nominal).
   table:
     height: 0.0
     margin: 0.0
     points:
-      - {name: tool, frame: lbr_iiwa_link_7, offset: [0.0, 0.0, 0.045], clearance: 0.008}
+      - {name: flange_a, frame: lbr_iiwa_link_7, offset: [0.0551, 0.0550, 0.0481]}
+      - {name: flange_b, frame: lbr_iiwa_link_7, offset: [-0.0551, 0.0550, 0.0481]}
+      - {name: flange_c, frame: lbr_iiwa_link_7, offset: [-0.0551, -0.0547, 0.0481]}
+      - {name: flange_d, frame: lbr_iiwa_link_7, offset: [0.0551, -0.0547, 0.0481]}
   # The workspace box (model.workspace): the env's WORKSPACE (sim/envs/arm_push.py, base frame) on the tool point,
   # 1 cm inside it, by its exact coordinates like the table's height (z from below: the table above). S keeps
-  # the level 11.6 (the box's rows, with their computed margins, do not bind). Under the bench's 50 N push on
+  # the table's level (the box's rows, with their computed margins, do not bind). Under the bench's 50 N push on
   # link 7 (adversarial, biased, noisy policies, seeds 0-1, filtered) the tool left the box for 92-110 steps
   # per episode without it (to y = 0.52 m), 0 with it (y <= 0.42 m); the expert push is unchanged (python -m
   # sim.pushbench --policy push_expert --episodes 10: filtered 10/10, certified 100 %, changed 0.5 %; CPU per

@@ -345,46 +345,12 @@ class Table:
     def heights(self, q: np.ndarray) -> np.ndarray:
         """Every bound's value ``s p_a`` at the joint angles ``q`` (rad), m (:func:`bound_values`)."""
         q = np.ascontiguousarray(q, float)
-        pos = np.empty((len(self.kinematics[5]), 3))
-        point_positions(self.kinematics, q, np.zeros_like(q), pos)
+        nj = len(self.kinematics[0])
+        R, t = np.empty((nj, 3, 3)), np.empty((nj, 3))
+        forward_kinematics(self.kinematics, q, np.zeros_like(q), R, t)
         out = np.empty(len(self.floor))
-        bound_values(self.kinematics, pos, out)
+        bound_values(self.kinematics, R, t, out)
         return out
-
-
-@njit(cache=True, inline="always")
-def point_positions(kin, q_goal, x, pos):
-    """Every point's position in the base frame (m) at the joint angles ``q_goal + x[:nv]`` (rad; ``x`` may
-    be longer: a state) into ``pos`` (points, 3): each carried from its joint's frame toward the root, 18
-    multiplications per joint (the values need no frames, :func:`forward_kinematics`)."""
-    parent, rot, trans, axis, qidx, joint, local = kin[0], kin[1], kin[2], kin[3], kin[4], kin[5], kin[6]
-    for i in range(joint.shape[0]):
-        v0, v1, v2 = local[i, 0], local[i, 1], local[i, 2]
-        j = joint[i]
-        while j >= 0:
-            k = qidx[j]
-            th = q_goal[k] + x[k]
-            c, s = math.cos(th), math.sin(th)
-            a0, a1, a2 = axis[j, 0], axis[j, 1], axis[j, 2]
-            d = (a0 * v0 + a1 * v1 + a2 * v2) * (1.0 - c)
-            w0 = v0 * c + (a1 * v2 - a2 * v1) * s + a0 * d
-            w1 = v1 * c + (a2 * v0 - a0 * v2) * s + a1 * d
-            w2 = v2 * c + (a0 * v1 - a1 * v0) * s + a2 * d
-            R, t = rot[j], trans[j]
-            v0 = R[0, 0] * w0 + R[0, 1] * w1 + R[0, 2] * w2 + t[0]
-            v1 = R[1, 0] * w0 + R[1, 1] * w1 + R[1, 2] * w2 + t[1]
-            v2 = R[2, 0] * w0 + R[2, 1] * w1 + R[2, 2] * w2 + t[2]
-            j = parent[j]
-        pos[i, 0], pos[i, 1], pos[i, 2] = v0, v1, v2
-
-
-@njit(cache=True, inline="always")
-def bound_values(kin, pos, out):
-    """Every bound's value ``s p_a`` (m; the height for a table's) from the points' positions ``pos``
-    (:func:`point_positions`), written into ``out`` (bounds,)."""
-    point, coord, sign = kin[7], kin[8], kin[9]
-    for b in range(out.shape[0]):
-        out[b] = sign[b] * pos[point[b], coord[b]]
 
 
 @njit(cache=True, inline="always")
@@ -428,6 +394,15 @@ def _coordinate(kin, R, t, b, i):
     """Coordinate ``i`` (base frame, m) of bound ``b``'s point, from the joint frames ``R``, ``t``."""
     j, v = kin[5][kin[7][b]], kin[6][kin[7][b]]
     return R[j, i, 0] * v[0] + R[j, i, 1] * v[1] + R[j, i, 2] * v[2] + t[j, i]
+
+
+@njit(cache=True, inline="always")
+def bound_values(kin, R, t, out):
+    """Every bound's value ``s p_a`` (m; the height for a table's) from the joint frames ``R``, ``t``
+    (:func:`forward_kinematics`), written into ``out`` (bounds,)."""
+    coord, sign = kin[8], kin[9]
+    for b in range(out.shape[0]):
+        out[b] = sign[b] * _coordinate(kin, R, t, b, coord[b])
 
 
 @njit(cache=True, inline="always")

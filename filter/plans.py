@@ -10,16 +10,24 @@ mean the same on every machine.
 **A table's rows** (``table``: :mod:`filter.dynamics`; None: none) are the last rows of ``H``, one per point,
 and are evaluated exactly, not by their row: point i's value is ``1 − (z_i(q* + x̃_q) − floor_i) / room_i``
 (its true height by :func:`filter.dynamics.bound_values`, normalized like its row, whose room at the goal is
-``room_i``; each point's position is computed once per state for all of its bounds), tested against ``h`` as a
+``room_i``; one forward kinematics per state serves every bound), tested against ``h`` as a
 row's value ``H_r x̃`` is. With a table the terminal test is ``x̃_T ∈ S_T`` (the level ``c`` passed, at which
 the LQR law is admissible) *and* the unsaturated LQR continuation ``x̃_{T+1} = (A − BK) x̃_T, …`` keeps every
 point above its floor until it reaches the inner level ``c_in`` (whose set lies inside the exact constraint,
 :mod:`filter.design`): the terminal set is the set of states from which LQR keeps the table (a finitely
 determined output-admissible set: E. G. Gilbert, K. T. Tan, "Linear systems with state and control
 constraints: the theory and application of maximal output admissible sets", IEEE TAC 36, 1991), invariant
-under LQR like S. ``table = (kinematics, q*, floor, room, A − BK, c_in)``. A workspace box's bounds are such
-rows too (``model.workspace``): point i's value is then its bounded coordinate ``s p_a``
+under LQR like S. ``table = (kinematics, q*, floor, room, A − BK, c_in, κ / room)``. A workspace box's
+bounds are such rows too (``model.workspace``): point i's value is then its bounded coordinate ``s p_a``
 (:class:`filter.dynamics.Table`) in place of its height.
+
+**Proved states.** A forward kinematics per predicted state is most of a verification's cost, and most
+states need none. The second derivatives of ``s p_a`` are bounded everywhere (``κ_i``,
+:attr:`filter.dynamics.Table.curvature`), so from the last state evaluated exactly, x̃', with its slack
+``σ'_i`` and gradient ``g'_i`` (one forward kinematics gives both), a slack is at least
+``σ'_i + g'_i (x̃_q − x̃'_q) − κ_i |x̃_q − x̃'_q|² / room_i`` (Taylor). A state whose every slack is proved at
+least the one that could still change the outcome (the worst slack so far, or 0 for the summed excess) is
+skipped; results are those of evaluating every state, bit for bit.
 """
 
 from __future__ import annotations
@@ -29,8 +37,12 @@ import math
 import numpy as np
 from numba import njit
 
-from .dynamics import bound_gradients, bound_values, forward_kinematics, point_positions
+from .dynamics import bound_gradients, bound_values, forward_kinematics
 from .osqp_api import INFINITY as _INF  # a state limit at ±_INF is none
+
+_PROVED = 1e-9
+"""How far above the slack needed a proved one must be (normalized units, far above the rounding of a
+forward kinematics): the exact value could change nothing there."""
 
 __all__ = [
     "blend_first",
@@ -104,11 +116,12 @@ def _linear_rows(H, table):
 @njit(cache=True)
 def _scratch(table):
     """Room for a table's exact values at one state: the joint frames ``(R, t)``, the bounds' values and
-    their gradients, the points' positions (empty without a table)."""
+    their gradients, the slacks at the last state evaluated exactly and its angles (empty without a table)."""
     if table is None:
-        return np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty((0, 0)), np.empty((0, 3))
-    nj, nb, nv, npts = table[0][1].shape[0], table[2].shape[0], table[1].shape[0], table[0][5].shape[0]
-    return np.empty((nj, 3, 3)), np.empty((nj, 3)), np.empty(nb), np.empty((nb, nv)), np.empty((npts, 3))
+        return np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty((0, 0)), np.empty(0), np.empty(0)
+    nj, nb, nv = table[0][1].shape[0], table[2].shape[0], table[1].shape[0]
+    return (np.empty((nj, 3, 3)), np.empty((nj, 3)), np.empty(nb), np.empty((nb, nv)), np.empty(nb),
+            np.empty(nv))  # fmt: skip
 
 
 @njit(cache=True, inline="always")
@@ -121,11 +134,46 @@ def _normalize(table, values):
 
 @njit(cache=True, inline="always")
 def _table_values(table, x, scratch):
-    """The exact value of every table point at the state ``x`` (module docstring) into ``scratch[2]``: each
-    point's position once."""
-    point_positions(table[0], table[1], x, scratch[4])
-    bound_values(table[0], scratch[4], scratch[2])
+    """The exact value of every table point at the state ``x`` (module docstring) into ``scratch[2]``: one
+    forward kinematics for all of them."""
+    forward_kinematics(table[0], table[1], x, scratch[0], scratch[1])
+    bound_values(table[0], scratch[0], scratch[1], scratch[2])
     _normalize(table, scratch[2])
+
+
+@njit(cache=True, inline="always")
+def _table_slacks(table, h, nlin, x, scratch, needed, anchored):
+    """The table's slacks ``h − value`` at the state ``x`` into ``scratch[2]``, exactly or not at all: False
+    (nothing computed) when the slacks and their gradients at the last exactly evaluated state (the anchor:
+    ``scratch[4]``, ``scratch[3]`` normalized, at the angles ``scratch[5]``; ``anchored``: there is one)
+    prove every slack at ``x`` at least ``needed`` (module docstring), else True after evaluating them
+    exactly and making ``x`` the anchor."""
+    room, kappa, slack, grad, q = table[3], table[6], scratch[4], scratch[3], scratch[5]
+    if anchored:
+        step = 0.0
+        for j in range(q.shape[0]):
+            step += (x[j] - q[j]) ** 2
+        proved = True
+        for i in range(slack.shape[0]):
+            bound = slack[i] - kappa[i] * step
+            for j in range(q.shape[0]):
+                bound += grad[i, j] * (x[j] - q[j])
+            if not (bound >= needed):  # also NaN: evaluated exactly
+                proved = False
+                break
+        if proved:
+            return False
+    forward_kinematics(table[0], table[1], x, scratch[0], scratch[1])
+    bound_gradients(table[0], scratch[0], scratch[1], scratch[2], grad)
+    _normalize(table, scratch[2])
+    for i in range(slack.shape[0]):
+        scratch[2][i] = h[nlin + i] - scratch[2][i]
+        slack[i] = scratch[2][i]
+        for j in range(q.shape[0]):
+            grad[i, j] /= room[i]
+    for j in range(q.shape[0]):
+        q[j] = x[j]
+    return True
 
 
 @njit(cache=True, inline="always")
@@ -138,12 +186,13 @@ def _table_gradients(table, x, scratch):
 
 
 @njit(cache=True)
-def _row_slacks(H, h, table, xs):
-    """``(worst, excess)``: the smallest slack ``h_r − value_r(x)`` and the summed excess ``max(0, −slack)``
-    over the rows and the (finite) states ``xs[1:]``, a linear row's value ``H_r x``, a table point's its
-    exact value (module docstring). The linear rows and the table are separate passes over the states: one
-    loop holding both compiles to slower code for each."""
-    worst, excess = math.inf, 0.0
+def _row_slacks(H, h, table, xs, worst=math.inf):
+    """``(worst, excess)``: the smallest slack ``h_r − value_r(x)`` (and ``worst`` passed, the caller's
+    margin so far) and the summed excess ``max(0, −slack)`` over the rows and the (finite) states ``xs[1:]``,
+    a linear row's value ``H_r x``, a table point's its exact value (module docstring; a state whose table
+    slacks are proved at least ``max(worst, 0)`` changes neither and is not evaluated). The linear rows and
+    the table are separate passes over the states: one loop holding both compiles to slower code for each."""
+    excess = 0.0
     nlin = H.shape[0]
     if table is not None:
         nlin = _linear_rows(H, table)
@@ -157,13 +206,14 @@ def _row_slacks(H, h, table, xs):
             excess += max(-s, 0.0)
     if table is not None:
         scratch = _scratch(table)
-        values = scratch[2]
+        slacks, anchored = scratch[2], False
         for k in range(1, xs.shape[0]):
-            _table_values(table, xs[k], scratch)
-            for i in range(values.shape[0]):
-                s = h[nlin + i] - values[i]
-                worst = min(worst, s)
-                excess += max(-s, 0.0)
+            if not _table_slacks(table, h, nlin, xs[k], scratch, max(worst, 0.0) + _PROVED, anchored):
+                continue
+            anchored = True
+            for i in range(slacks.shape[0]):
+                worst = min(worst, slacks[i])
+                excess += max(-slacks[i], 0.0)
     return worst, excess
 
 
@@ -212,7 +262,7 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
                     ok = False
                 margin = min(margin, s / half)
     if H is not None:
-        s, _ = _row_slacks(H, h, table, xs)
+        s, _ = _row_slacks(H, h, table, xs, margin)
         if not (s >= 0.0):
             ok = False
         margin = min(margin, s)
@@ -237,15 +287,18 @@ def _continuation(P, H, h, table, x_T, margin):
     nlin = _linear_rows(H, table)
     scratch = _scratch(table)
     x, y = x_T.copy(), np.empty(x_T.shape[0])
+    anchored = False
     for _ in range(1_000_000):  # V shrinks by 1 − σ per step: the inner level is reached
         if not (_quad(P, x) > c_in):
             return True, margin
         for i in range(x.shape[0]):
             y[i] = _dot(A_cl[i], x)
         x, y = y, x
-        _table_values(table, x, scratch)
+        if not _table_slacks(table, h, nlin, x, scratch, max(margin, 0.0) + _PROVED, anchored):
+            continue
+        anchored = True
         for i in range(H.shape[0] - nlin):
-            s = h[nlin + i] - scratch[2][i]
+            s = scratch[2][i]
             margin = min(margin, s)
             if not (s >= 0.0):
                 return False, margin

@@ -205,12 +205,14 @@ class PredictiveFilter:
                 "lower the tightening or the barrier margin"
             )
         self._half = half
-        tab = d.table
-        self._table = None if tab is None else (
-            tab.kinematics, np.array(d.x_goal[: len(tab.kinematics[4])]), tab.floor.copy(),
-            np.ascontiguousarray(room[len(room) - len(tab.floor) :]), self.A - self.B @ self.K,
-            float(d.level.c),
-        )  # fmt: skip
+        tab, self._table = d.table, None
+        if tab is not None:
+            room_table = np.ascontiguousarray(room[len(room) - len(tab.floor) :])
+            self._table = (
+                tab.kinematics, np.array(d.x_goal[: len(tab.kinematics[4])]), tab.floor.copy(), room_table,
+                self.A - self.B @ self.K, float(d.level.c),
+                tab.curvature / room_table,
+            )  # fmt: skip
         self._G, self._b = np.zeros((T + 1, len(room), n)), np.zeros((T + 1, len(room)))
         # the limits as verified: (state box, state rows, level) for new plans and for backups (module
         # constants)

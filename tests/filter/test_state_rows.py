@@ -21,11 +21,10 @@ from filter.dynamics import (
     bound_values,
     forward_kinematics,
     load_arm,
-    point_positions,
 )
 from filter.invariance import COMMANDS, box_sample, command
 from filter.planning import CondensedLP
-from filter.plans import line_search, verify
+from filter.plans import line_search, lqr_rollout, verify, violation
 from tests.conftest import CONFIGS
 
 POINT = CONFIGS / "point3d.yaml"
@@ -148,14 +147,12 @@ def test_the_level_is_lowered_by_a_binding_row_only(tmp_path):
 
 
 def _compiled(kin, q_goal, x):
-    """Every bound's value by the compiled point positions, and again with its gradient by the compiled
-    joint frames."""
-    pos, values = np.empty((len(kin[5]), 3)), np.empty(len(kin[7]))
-    point_positions(kin, q_goal, x, pos)
-    bound_values(kin, pos, values)
+    """Every bound's value by the compiled joint frames, and again with its gradient."""
     R, t = np.empty((len(kin[0]), 3, 3)), np.empty((len(kin[0]), 3))
-    again, grad = np.empty_like(values), np.empty((len(values), len(q_goal)))
     forward_kinematics(kin, q_goal, x, R, t)
+    values = np.empty(len(kin[7]))
+    bound_values(kin, R, t, values)
+    again, grad = np.empty_like(values), np.empty((len(values), len(q_goal)))
     bound_gradients(kin, R, t, again, grad)
     return values, again, grad
 
@@ -215,7 +212,7 @@ def test_plans_are_verified_by_the_exact_heights_not_the_row_at_the_goal(tmp_pat
     ((_, row, upper),) = cfg.state_constraints()  # the height linearized at q*, no margin for S
     p, d = SafetyFilter(cfg).predictive, Design.from_config(cfg)
     kin, q0, floor, room = p._table[:4]
-    table = (kin, q0, floor, room, np.zeros((14, 14)), 1.0)
+    table = (kin, q0, floor, room, np.zeros((14, 14)), 1.0, p._table[6])
     _, dz = d.dynamics.point_height(q0, TOOL["frame"], np.array(TOOL["offset"]))
     free = np.full(14, 1e30)
 
@@ -403,10 +400,11 @@ def test_the_qp_takes_rows_per_state_as_value_updates(tmp_path):
     assert compared == 5 and differ > 0
 
 
-def _dive(d: Design, x: np.ndarray, threshold: float) -> np.ndarray:
-    """The table-seeking command: the LQR torque plus 0.99 τ along the W⁻¹-steepest descent of the tool's
-    height (within the deviation threshold τ, so the filter weighs it), N·m."""
-    _, dz = d.dynamics.point_height(x[:7], TOOL["frame"], np.array(TOOL["offset"]))
+def _dive(d: Design, x: np.ndarray, threshold: float, points: tuple[dict, ...] = (TOOL,)) -> np.ndarray:
+    """The table-seeking command: the LQR torque plus 0.99 τ along the W⁻¹-steepest descent of the height of
+    the lowest of ``points`` (the tool; within the deviation threshold τ, so the filter weighs it), N·m."""
+    heights = [d.dynamics.point_height(x[:7], p["frame"], np.array(p["offset"])) for p in points]
+    _, dz = min(heights, key=lambda height: height[0])
     W_inv = np.linalg.inv(d.W)
     return d.lqr(x) - 0.99 * threshold * (W_inv @ dz) / np.sqrt(dz @ W_inv @ dz)
 
@@ -450,14 +448,25 @@ def test_no_adversarial_command_makes_the_model_cross_a_row(tmp_path, config):
 
 
 # ------------------------------------------------------------------------------------------------
-def test_the_table_row_keeps_the_simulated_arm_above_the_table(tmp_path):
-    """PyBullet ArmPush-v0, filter on: the table-seeking :func:`_dive` puts a link below the table without the
-    table and not with it (configs/arm_push.yaml's)."""
-    gymnasium = pytest.importorskip("gymnasium")
+def test_the_table_points_keep_the_simulated_arm_above_the_table(tmp_path):
+    """PyBullet ArmPush-v0, filter on, 600 steps of a table-seeking :func:`_dive`: without a table the tool's
+    dive puts a link below the table; with the tool point alone as the table's point (0.8 cm clearance) the
+    dive of the lowest flange corner does (the tilted flange reaches below the tool); with
+    configs/arm_push.yaml's points, link 7's flange corners, neither dive does."""
+    import gymnasium
+
     import sim  # noqa: F401  (registers the environments)
 
-    lowest = {}
-    for label, path in (("without", _arm_push(tmp_path, None)), ("with", ARM_PUSH)):
+    corners = tuple(yaml.safe_load(ARM_PUSH.read_text())["model"]["table"]["points"])
+    tool_only = _arm_push(tmp_path, {"height": 0.0, "margin": 0.0, "points": [TOOL]})
+    cases = {
+        "no table, tool dive": (_arm_push(tmp_path, None), (TOOL,)),
+        "tool point, corner dive": (tool_only, corners),
+        "corners, tool dive": (ARM_PUSH, (TOOL,)),
+        "corners, corner dive": (ARM_PUSH, corners),
+    }
+    below = {}
+    for label, (path, target) in cases.items():
         f = SafetyFilter.from_config(path)
         d, tau = f.design, f.config.fallback.threshold
         env = gymnasium.make(
@@ -465,15 +474,15 @@ def test_the_table_row_keeps_the_simulated_arm_above_the_table(tmp_path):
         )
         try:
             obs, _ = env.reset(seed=0)
-            below = 0
+            below[label] = 0
             for _ in range(600):
                 x = obs[:14]
-                obs, _, _, _, info = env.step(f.filter(x, _dive(d, x, tau)).command)
-                below += info["violations"]["link_below_table"]
+                obs, _, _, _, info = env.step(f.filter(x, _dive(d, x, tau, target)).command)
+                below[label] += info["violations"]["link_below_table"]
         finally:
             env.close()
-        lowest[label] = below
-    assert lowest["without"] > 0 and lowest["with"] == 0
+    assert below["no table, tool dive"] > 0 and below["tool point, corner dive"] > 0, below
+    assert below["corners, tool dive"] == 0 and below["corners, corner dive"] == 0, below
 
 
 # ------------------------------------------------------------------------------------------------
@@ -504,29 +513,30 @@ def test_a_bad_workspace_is_refused_with_its_field(tmp_path, workspace, fragment
 
 
 def test_the_workspace_bounds_are_the_tool_coordinates_exact_and_bounded(tmp_path):
-    """configs/arm_push.yaml's bounds (the table's z, then the box's x ≥, x ≤, y ≥, y ≤, z ≤): the compiled
+    """configs/arm_push.yaml's bounds (the table's z of link 7's four flange corners, then the tool's box x ≥,
+    x ≤, y ≥, y ≤, z ≤): the compiled
     value ``s p_a`` and gradient are Pinocchio's (its gradient against finite differences), the gradient
     bound ℓ and the curvature bound hold on sampled configurations (for x and y the vertical root joint
     counts), and the rows at q* are the coordinates linearized there."""
     cfg = load_config(ARM_PUSH)
     bounds = cfg.point_bounds()
     assert [(a, s) for _, _, _, a, s, _ in bounds] == [
-        (2, 1.0),
+        *[(2, 1.0)] * 4,
         (0, 1.0),
         (0, -1.0),
         (1, 1.0),
         (1, -1.0),
         (2, -1.0),
     ]
-    assert [f for *_, f in bounds] == pytest.approx([0.008, 0.26, -0.84, -0.44, -0.44, -0.59], abs=1e-12)
+    assert [f for *_, f in bounds] == pytest.approx([0.0] * 4 + [0.26, -0.84, -0.44, -0.44, -0.59], abs=1e-12)
     d = Design.from_config(cfg)
     tab, arm, q0 = d.table, d.dynamics, d.x_goal[:7]
     rows = cfg.state_constraints()
     assert [name for name, _, _ in rows] == [b[0] for b in bounds]
     rng = np.random.default_rng(5)
-    off = np.array(TOOL["offset"])
-    assert len(tab.kinematics[5]) == 1  # one point: its position serves all of its bounds
-    for i, (_, frame, _, a, s, _) in enumerate(bounds):
+    assert len(tab.kinematics[5]) == 5  # the corners and the tool: the tool's position serves its 5 bounds
+    for i, (_, frame, offset, a, s, _) in enumerate(bounds):
+        off = np.array(offset)
         p0, dp0 = arm.point_coordinate(q0, frame, off, a)
         fd = [
             (arm.point_coordinate(q0 + h, frame, off, a)[0] - arm.point_coordinate(q0 - h, frame, off, a)[0])
@@ -548,17 +558,17 @@ def test_the_workspace_bounds_are_the_tool_coordinates_exact_and_bounded(tmp_pat
             dq = (q - q0) * rng.uniform(0.0, 0.3)
             exact = arm.point_coordinate(q0 + dq, frame, off, a)[0]
             assert abs(exact - p0 - dp0 @ dq) <= tab.curvature[i] * (dq @ dq) + 1e-12
-    assert tab.curvature[1] > tab.curvature[0]  # x: the vertical root joint moves it
+    assert tab.curvature[4] > tab.curvature[0]  # x: the vertical root joint moves it
     # the box's rows leave S as the table alone does (the table binds)
-    assert d.level.binding == "state row table tool"
+    assert d.level.binding.startswith("state row table flange_")
     assert d.level.c == pytest.approx(Design.load(_arm_push(tmp_path, cfg.model.table.model_dump())).level.c)
 
 
 def test_a_plan_leaving_the_workspace_is_refused_on_the_model(tmp_path):
     """:func:`verify` on a model that holds its state (A = I, B = 0, a continuation to x*): with
     configs/arm_push.yaml's workspace a configuration verifies iff the tool's exact coordinates (Pinocchio's)
-    are inside the box (1 cm in) and above the table; with the table alone, configurations with the tool
-    outside the box verify."""
+    are inside the box (1 cm in) and the table's points (link 7's flange corners) above the table; with the
+    table alone, configurations with the tool outside the box verify."""
     table_only = _arm_push(tmp_path, yaml.safe_load(ARM_PUSH.read_text())["model"]["table"])
     paths = {"box": ARM_PUSH, "table": table_only}
     engines = {label: SafetyFilter(load_config(path)).predictive for label, path in paths.items()}
@@ -567,14 +577,17 @@ def test_a_plan_leaving_the_workspace_is_refused_on_the_model(tmp_path):
 
     def verified(p, q: np.ndarray) -> bool:
         kin, _, floor, room = p._table[:4]
-        table = (kin, q0, floor, room, np.zeros((14, 14)), 1.0)
+        table = (kin, q0, floor, room, np.zeros((14, 14)), 1.0, p._table[6])
         x, plan, xs = np.r_[q - q0, np.zeros(7)], np.zeros((5, 7)), np.zeros((6, 14))
         return verify(np.eye(14), np.zeros((14, 7)), np.eye(14), 1e9, p.ulo, p.uhi, -free, free, x, plan, xs,
                       p.H, p.h, table)[0]  # fmt: skip
 
+    corners = yaml.safe_load(ARM_PUSH.read_text())["model"]["table"]["points"]
+
     def inside(q: np.ndarray) -> bool:
         x, y, z = (arm.point_coordinate(q, TOOL["frame"], np.array(TOOL["offset"]), a)[0] for a in range(3))
-        return 0.26 <= x <= 0.84 and -0.44 <= y <= 0.44 and 0.008 <= z <= 0.59
+        low = min(arm.point_height(q, c["frame"], np.array(c["offset"]))[0] for c in corners)
+        return 0.26 <= x <= 0.84 and -0.44 <= y <= 0.44 and z <= 0.59 and low >= 0.0
 
     rng = np.random.default_rng(3)
     outside = accepted = 0
@@ -584,3 +597,54 @@ def test_a_plan_leaving_the_workspace_is_refused_on_the_model(tmp_path):
         outside += not inside(q)
         accepted += verified(engines["table"], q) and not inside(q)
     assert outside >= 50 and accepted >= 20
+
+
+def test_proved_states_leave_verification_and_violation_bit_for_bit():
+    """:func:`verify` and :func:`violation` skip the states whose table slacks the reach bound proves
+    (filter/plans.py, proved states): on noisy saturated-LQR plans from states around S_T
+    (configs/arm_push.yaml, the table's and the workspace's bounds) the outcome, the margin and the excess
+    are those of evaluating every state (a curvature bound too large to prove a moved state)."""
+    p = SafetyFilter.from_config(ARM_PUSH).predictive
+    every = (*p._table[:6], np.full_like(p._table[6], 1e300))  # proves no moved state
+    xlo, xhi, h, c = p._limits[True]
+    L = np.linalg.cholesky(np.linalg.inv(p.P))
+    rng = np.random.default_rng(4)
+    plan, xs = np.zeros_like(p.plan), np.zeros_like(p._xs)
+    outcomes = []
+    for _ in range(150):
+        u = rng.normal(size=14)
+        x0 = rng.uniform(0.2, 3.0) * np.sqrt(p.c) * L @ (u / np.linalg.norm(u))
+        lqr_rollout(p.A, p.B, p.K, p.ulo, p.uhi, x0, plan, xs)
+        plan = np.clip(
+            plan + rng.normal(size=plan.shape) * rng.choice([0.0, 0.01, 0.1]) * p.uhi, p.ulo, p.uhi
+        )
+        results = [
+            verify(p.A, p.B, p.P, c, p.ulo, p.uhi, xlo, xhi, x0, plan, xs, p.H, h, table)
+            for table in (p._table, every)
+        ]
+        assert results[0] == results[1]
+        excess = [
+            violation(p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, xs, plan, p.H, p.h, t) for t in (p._table, every)
+        ]
+        assert excess[0] == excess[1]
+        outcomes.append(results[0][0])
+    assert 20 <= sum(outcomes) <= 130, sum(outcomes)
+
+
+def test_the_curvature_bound_holds_about_any_configuration():
+    """The Taylor bound behind the proved states: ``|v(q) − v(q') − ∇v(q')·(q − q')| ≤ κ |q − q'|²`` for each
+    of configs/arm_push.yaml's bounds ``v = s p_a`` about configurations anywhere, not only about q*; the
+    second-order term is needed (the first-order error reaches a fair part of it)."""
+    d = Design.from_config(load_config(ARM_PUSH))
+    tab, q0 = d.table, np.array(d.x_goal[:7])
+    rng = np.random.default_rng(6)
+    worst = np.zeros(len(tab.floor))
+    for _ in range(400):
+        anchor = rng.uniform(-2.5, 2.5, 7)
+        dq = rng.normal(size=7) * rng.uniform(0.0, 0.5)
+        v0, _, g0 = _compiled(tab.kinematics, q0, np.r_[anchor - q0, np.zeros(7)])
+        v1, _, _ = _compiled(tab.kinematics, q0, np.r_[anchor + dq - q0, np.zeros(7)])
+        error = np.abs(v1 - v0 - g0 @ dq)
+        assert np.all(error <= tab.curvature * (dq @ dq) + 1e-12)
+        worst = np.maximum(worst, error / (dq @ dq))
+    assert np.all(worst >= 0.1 * tab.curvature)
