@@ -73,8 +73,11 @@ tracked from the measured state with the LQR feedback on the deviation from its 
 (stable) instead of ``A``. The tracked sequence is just another plan, verified exactly as any other.
 Measured (``bench-step`` loop, 10 cart-pole starts × 300 steps): plans from scratch 21 → 2.
 
-**Verify first, then an exact line search.** Each step the candidate is (ũ_π, tail of the backup).
-If it verifies it is applied bit for bit (no QP). With ``lqr_tail`` a second candidate follows ũ_π by
+**Verify first, then an exact line search.** Each step the candidate is (ũ_π, tail of the backup),
+verified before the backup itself. If it verifies it is applied bit for bit (no QP), and it is the next
+backup: the current one needs no verification of its own (one rollout per step instead of two). Else the
+backup is verified (tracked or replaced as below; a candidate on an unchanged backup is not verified twice).
+With ``lqr_tail`` a second candidate follows ũ_π by
 saturated LQR from the predicted next state (one more rollout): when the backup's tail, planned from
 an earlier state, no longer fits, a command that LQR can still bring back into S passes too. Else the
 first input moves on the segment ``ũ_0(α) = b_0 + α (ũ_π − b_0)`` with the tail fixed; every predicted
@@ -240,6 +243,7 @@ class PredictiveFilter:
         self._xs2 = np.zeros((T + 1, n))
         self._s = np.zeros((T + 1, n))
         self._cand = np.zeros((T, m))
+        self._tried = np.zeros((T, m))  # step()'s first candidate
         self._lqr_plan = np.zeros((T, m))
         self._xs_lqr = np.zeros((T + 1, n))
         self._qp_tightening, self._shrink, self._relin = qp_tightening, terminal_shrink, relinearizations
@@ -409,6 +413,19 @@ class PredictiveFilter:
         (None: apply the backup — deviation, hysteresis, external reasons). ``target``: the input the
         planning QP should approach when there is no ``du_pi`` (default: saturated LQR).
         Returns the outcome; :attr:`u` is the input to apply, then the plan is shifted."""
+        tried = self._tried
+        if du_pi is not None and self.has_plan:  # the candidate on the backup's tail first (module docstring)
+            tried[:] = self.plan
+            tried[0] = du_pi
+            ok, margin = self.verify(e, tried, self._xs2)
+            if ok:
+                self._since += 1  # as find_plan counts its steps
+                self.plan, self._tried = tried, self.plan
+                self._xs, self._xs2 = self._xs2, self._xs
+                self._plan_margin = margin
+                return self._apply(self.PASS)
+        else:
+            tried[0, 0] = math.nan  # no candidate was tried this step
         goal = du_pi if du_pi is not None else (target if target is not None else self._lqr_first(e))
         if not self.find_plan(e, goal):
             return self._recover(e)
@@ -417,7 +434,9 @@ class PredictiveFilter:
         cand = self._cand
         cand[:] = self.plan
         cand[0] = du_pi
-        ok, margin = self.verify(e, cand, self._xs2)
+        ok = False
+        if not np.array_equal(cand, tried):  # the same candidate from the same state failed above
+            ok, margin = self.verify(e, cand, self._xs2)
         if not ok and self._lqr_tail:
             x1 = self.A @ e + self.B @ du_pi
             lqr_rollout(self.A, self.B, self.K, self.ulo, self.uhi, x1, cand[1:], self._xs2[1:])
