@@ -37,7 +37,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .dynamics import bound_gradients, bound_values, forward_kinematics
+from .dynamics import bound_gradients, forward_kinematics
 from .osqp_api import INFINITY as _INF  # a state limit at ±_INF is none
 
 _PROVED = 1e-9
@@ -133,11 +133,11 @@ def _normalize(table, values):
 
 
 @njit(cache=True, inline="always")
-def _table_values(table, x, scratch):
-    """The exact value of every table point at the state ``x`` (module docstring) into ``scratch[2]``: one
-    forward kinematics for all of them."""
+def _table_gradients(table, x, scratch):
+    """Every table point's exact value (module docstring) into ``scratch[2]`` and its ``∂z_i/∂q`` (m/rad) into
+    ``scratch[3]``: one forward kinematics."""
     forward_kinematics(table[0], table[1], x, scratch[0], scratch[1])
-    bound_values(table[0], scratch[0], scratch[1], scratch[2])
+    bound_gradients(table[0], scratch[0], scratch[1], scratch[2], scratch[3])
     _normalize(table, scratch[2])
 
 
@@ -163,9 +163,7 @@ def _table_slacks(table, h, nlin, x, scratch, needed, anchored):
                 break
         if proved:
             return False
-    forward_kinematics(table[0], table[1], x, scratch[0], scratch[1])
-    bound_gradients(table[0], scratch[0], scratch[1], scratch[2], grad)
-    _normalize(table, scratch[2])
+    _table_gradients(table, x, scratch)
     for i in range(slack.shape[0]):
         scratch[2][i] = h[nlin + i] - scratch[2][i]
         slack[i] = scratch[2][i]
@@ -174,15 +172,6 @@ def _table_slacks(table, h, nlin, x, scratch, needed, anchored):
     for j in range(q.shape[0]):
         q[j] = x[j]
     return True
-
-
-@njit(cache=True, inline="always")
-def _table_gradients(table, x, scratch):
-    """:func:`_table_values`, and each point's ``∂z_i/∂q`` (m/rad) into ``scratch[3]``: one forward
-    kinematics."""
-    forward_kinematics(table[0], table[1], x, scratch[0], scratch[1])
-    bound_gradients(table[0], scratch[0], scratch[1], scratch[2], scratch[3])
-    _normalize(table, scratch[2])
 
 
 @njit(cache=True)
