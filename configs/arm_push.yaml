@@ -127,6 +127,11 @@ barrier:
   horizon: 25
   hold: 16
   predictive_inside: true         # it decides inside S too: the push leaves S (V/c up to ~13) and comes back
+  # plans keep every state 0.1 % of its half-range inside its limits (2.1e-3 rad on the shoulder and elbow
+  # joints, ~1e-3 rad/s, 0.2 mm on the table): room for the model's one-period error on the plant. With 0 a
+  # filtered Diffusion push braked joint 4 onto its URDF limit and PyBullet ended 8.3e-6 rad beyond it (the
+  # from-empty bench at dfcb956: 2 of 12 filtered Diffusion episodes, joint_position for one step)
+  tightening: 0.001
 fallback:
   threshold: 3.0                  # ||tau_pi - tau_lqr||_W (weight above): e.g. 30 % of one joint's torque limit
   hysteresis: 10                  # steps (about 42 ms)
