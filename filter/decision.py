@@ -61,7 +61,8 @@ class Decision:
     whole decision's wall time in µs. ``certified``: the applied command carries a verified
     certificate (inside S the one-step condition, outside S a plan verified on the model,
     :mod:`filter.predictive`); ``horizon`` the predictive filter's N (0: none) and ``plan_margin``
-    the worst normalized predicted margin of the certifying plan (nan without one). Treat it as
+    the worst normalized predicted margin of the certifying plan (a table's by a proved lower bound where
+    it was not evaluated, :mod:`filter.plans`; nan without one). Treat it as
     read-only (not frozen only for speed).
     """
 

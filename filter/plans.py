@@ -25,9 +25,9 @@ bounds are such rows too (``model.workspace``): point i's value is then its boun
 states need none. The second derivatives of ``s p_a`` are bounded everywhere (``κ_i``,
 :attr:`filter.dynamics.Table.curvature`), so from the last state evaluated exactly, x̃', with its slack
 ``σ'_i`` and gradient ``g'_i`` (one forward kinematics gives both), a slack is at least
-``σ'_i + g'_i (x̃_q − x̃'_q) − κ_i |x̃_q − x̃'_q|² / room_i`` (Taylor). A state whose every slack is proved at
-least the one that could still change the outcome (the worst slack so far, or 0 for the summed excess) is
-skipped; results are those of evaluating every state, bit for bit.
+``σ'_i + g'_i (x̃_q − x̃'_q) − κ_i |x̃_q − x̃'_q|² / room_i`` (Taylor). A state whose every slack that bound
+proves positive is not evaluated: the outcome and the summed excess are those of evaluating every state, bit
+for bit, and the margin takes the bounds there, a lower bound of the exact worst slack.
 """
 
 from __future__ import annotations
@@ -41,8 +41,7 @@ from .dynamics import bound_gradients, forward_kinematics
 from .osqp_api import INFINITY as _INF  # a state limit at ±_INF is none
 
 _PROVED = 1e-9
-"""How far above the slack needed a proved one must be (normalized units, far above the rounding of a
-forward kinematics): the exact value could change nothing there."""
+"""The least slack a proof must give (normalized units, far above the rounding of a forward kinematics)."""
 
 __all__ = [
     "blend_first",
@@ -142,13 +141,12 @@ def _table_gradients(table, x, scratch):
 
 
 @njit(cache=True, inline="always")
-def _table_slacks(table, h, nlin, x, scratch, needed, anchored):
-    """The table's slacks ``h − value`` at the state ``x`` into ``scratch[2]``, exactly or not at all: False
-    (nothing computed) when the slacks and their gradients at the last exactly evaluated state (the anchor:
-    ``scratch[4]``, ``scratch[3]`` normalized, at the angles ``scratch[5]``; ``anchored``: there is one)
-    prove every slack at ``x`` at least ``needed`` (module docstring), else True after evaluating them
-    exactly and making ``x`` the anchor."""
-    room, kappa, slack, grad, q = table[3], table[6], scratch[4], scratch[3], scratch[5]
+def _table_slacks(table, h, nlin, x, scratch, anchored):
+    """The table's slacks ``h − value`` at the state ``x`` into ``scratch[2]``: lower bounds of them, each
+    at least ``_PROVED``, when the slacks and their gradients at the last exactly evaluated state (the
+    anchor: ``scratch[4]``, ``scratch[3]`` normalized, at the angles ``scratch[5]``; ``anchored``: there is
+    one) prove them (module docstring; returns False), else the exact slacks, ``x`` then the anchor (True)."""
+    room, kappa, slack, grad, q, out = table[3], table[6], scratch[4], scratch[3], scratch[5], scratch[2]
     if anchored:
         step = 0.0
         for j in range(q.shape[0]):
@@ -158,15 +156,16 @@ def _table_slacks(table, h, nlin, x, scratch, needed, anchored):
             bound = slack[i] - kappa[i] * step
             for j in range(q.shape[0]):
                 bound += grad[i, j] * (x[j] - q[j])
-            if not (bound >= needed):  # also NaN: evaluated exactly
+            out[i] = bound
+            if not (bound >= _PROVED):  # also NaN: evaluated exactly
                 proved = False
                 break
         if proved:
             return False
     _table_gradients(table, x, scratch)
     for i in range(slack.shape[0]):
-        scratch[2][i] = h[nlin + i] - scratch[2][i]
-        slack[i] = scratch[2][i]
+        out[i] = h[nlin + i] - out[i]
+        slack[i] = out[i]
         for j in range(q.shape[0]):
             grad[i, j] /= room[i]
     for j in range(q.shape[0]):
@@ -175,13 +174,13 @@ def _table_slacks(table, h, nlin, x, scratch, needed, anchored):
 
 
 @njit(cache=True)
-def _row_slacks(H, h, table, xs, worst=math.inf):
-    """``(worst, excess)``: the smallest slack ``h_r − value_r(x)`` (and ``worst`` passed, the caller's
-    margin so far) and the summed excess ``max(0, −slack)`` over the rows and the (finite) states ``xs[1:]``,
-    a linear row's value ``H_r x``, a table point's its exact value (module docstring; a state whose table
-    slacks are proved at least ``max(worst, 0)`` changes neither and is not evaluated). The linear rows and
-    the table are separate passes over the states: one loop holding both compiles to slower code for each."""
-    excess = 0.0
+def _row_slacks(H, h, table, xs):
+    """``(worst, excess)``: the smallest slack ``h_r − value_r(x)`` and the summed excess ``max(0, −slack)``
+    over the rows and the (finite) states ``xs[1:]``, a linear row's value ``H_r x``, a table point's its
+    exact value (module docstring; at a proved state its lower bound, so that ``worst`` is a lower bound and
+    the excess exact). The linear rows and the table are separate passes over the states: one loop holding
+    both compiles to slower code for each."""
+    worst, excess = math.inf, 0.0
     nlin = H.shape[0]
     if table is not None:
         nlin = _linear_rows(H, table)
@@ -197,9 +196,7 @@ def _row_slacks(H, h, table, xs, worst=math.inf):
         scratch = _scratch(table)
         slacks, anchored = scratch[2], False
         for k in range(1, xs.shape[0]):
-            if not _table_slacks(table, h, nlin, xs[k], scratch, max(worst, 0.0) + _PROVED, anchored):
-                continue
-            anchored = True
+            anchored = _table_slacks(table, h, nlin, xs[k], scratch, anchored) or anchored
             for i in range(slacks.shape[0]):
                 worst = min(worst, slacks[i])
                 excess += max(-slacks[i], 0.0)
@@ -215,8 +212,9 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
     ``first`` = ``(lo, hi)``, the state box of ``x̃_1`` in place of ``xlo``, ``xhi`` (a narrower one,
     :meth:`filter.predictive.PredictiveFilter.release`; None: the same). Returns ``(ok, margin)``: ``margin``
     is the worst normalized slack — inputs relative to their half-range, states to their tightened half-width
-    (unbounded channels skipped), rows in their normalized units, the terminal test as ``(c − V) / c`` — and
-    ``ok`` is True iff every test holds (then ``margin ≥ 0``). Non-finite data never verify."""
+    (unbounded channels skipped), rows in their normalized units, the terminal test as ``(c − V) / c``; a
+    table's at proved states by its lower bound (module docstring) — and ``ok`` is True iff every test holds
+    (then ``margin ≥ 0``). Non-finite data never verify."""
     T, m = plan.shape
     n = x0.shape[0]
     margin = math.inf
@@ -251,7 +249,7 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
                     ok = False
                 margin = min(margin, s / half)
     if H is not None:
-        s, _ = _row_slacks(H, h, table, xs, margin)
+        s, _ = _row_slacks(H, h, table, xs)
         if not (s >= 0.0):
             ok = False
         margin = min(margin, s)
@@ -283,9 +281,7 @@ def _continuation(P, H, h, table, x_T, margin):
         for i in range(x.shape[0]):
             y[i] = _dot(A_cl[i], x)
         x, y = y, x
-        if not _table_slacks(table, h, nlin, x, scratch, max(margin, 0.0) + _PROVED, anchored):
-            continue
-        anchored = True
+        anchored = _table_slacks(table, h, nlin, x, scratch, anchored) or anchored
         for i in range(H.shape[0] - nlin):
             s = scratch[2][i]
             margin = min(margin, s)

@@ -600,10 +600,11 @@ def test_a_plan_leaving_the_workspace_is_refused_on_the_model(tmp_path):
 
 
 def test_proved_states_leave_verification_and_violation_bit_for_bit():
-    """:func:`verify` and :func:`violation` skip the states whose table slacks the reach bound proves
-    (filter/plans.py, proved states): on noisy saturated-LQR plans from states around S_T
-    (configs/arm_push.yaml, the table's and the workspace's bounds) the outcome, the margin and the excess
-    are those of evaluating every state (a curvature bound too large to prove a moved state)."""
+    """:func:`verify` and :func:`violation` skip the states whose table slacks the Taylor bound proves
+    positive (filter/plans.py, proved states): on noisy saturated-LQR plans from states around S_T
+    (configs/arm_push.yaml, the table's and the workspace's bounds) the outcome and the excess are those of
+    evaluating every state (a curvature bound too large to prove a moved state), and the margin is a lower
+    bound of the exact one."""
     p = SafetyFilter.from_config(ARM_PUSH).predictive
     every = (*p._table[:6], np.full_like(p._table[6], 1e300))  # proves no moved state
     xlo, xhi, h, c = p._limits[True]
@@ -622,7 +623,7 @@ def test_proved_states_leave_verification_and_violation_bit_for_bit():
             verify(p.A, p.B, p.P, c, p.ulo, p.uhi, xlo, xhi, x0, plan, xs, p.H, h, table)
             for table in (p._table, every)
         ]
-        assert results[0] == results[1]
+        assert results[0][0] == results[1][0] and results[0][1] <= results[1][1]  # the margin: a lower bound
         excess = [
             violation(p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, xs, plan, p.H, p.h, t) for t in (p._table, every)
         ]
