@@ -214,7 +214,8 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
     is the worst normalized slack — inputs relative to their half-range, states to their tightened half-width
     (unbounded channels skipped), rows in their normalized units, the terminal test as ``(c − V) / c``; a
     table's at proved states by its lower bound (module docstring) — and ``ok`` is True iff every test holds
-    (then ``margin ≥ 0``). Non-finite data never verify."""
+    (then ``margin ≥ 0``). The state rows are tested only if the box and the terminal test hold (a failed
+    plan's margin is then theirs, < 0). Non-finite data never verify."""
     T, m = plan.shape
     n = x0.shape[0]
     margin = math.inf
@@ -248,16 +249,16 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
                 if s < 0.0:
                     ok = False
                 margin = min(margin, s / half)
-    if H is not None:
-        s, _ = _row_slacks(H, h, table, xs)
-        if not (s >= 0.0):
-            ok = False
-        margin = min(margin, s)
     V = _quad(P, xs[T])
     s = (c - V) / c
     if not (s >= 0.0):
         ok = False
     margin = min(margin, s)
+    if H is not None and ok:  # the rows (a table's are the costly part) only for a plan that can still pass
+        s, _ = _row_slacks(H, h, table, xs)
+        if not (s >= 0.0):
+            ok = False
+        margin = min(margin, s)
     if table is not None:
         if ok:
             ok, margin = _continuation(P, H, h, table, xs[T], margin)

@@ -623,7 +623,8 @@ def test_proved_states_leave_verification_and_violation_bit_for_bit():
             verify(p.A, p.B, p.P, c, p.ulo, p.uhi, xlo, xhi, x0, plan, xs, p.H, h, table)
             for table in (p._table, every)
         ]
-        assert results[0][0] == results[1][0] and results[0][1] <= results[1][1]  # the margin: a lower bound
+        assert results[0][0] == results[1][0]
+        assert results[0][1] <= results[1][1] if results[0][0] else results[0][1] < 0.0  # a lower bound
         excess = [
             violation(p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, xs, plan, p.H, p.h, t) for t in (p._table, every)
         ]
