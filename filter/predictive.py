@@ -413,19 +413,15 @@ class PredictiveFilter:
         (None: apply the backup — deviation, hysteresis, external reasons). ``target``: the input the
         planning QP should approach when there is no ``du_pi`` (default: saturated LQR).
         Returns the outcome; :attr:`u` is the input to apply, then the plan is shifted."""
-        tried = self._tried
-        if du_pi is not None and self.has_plan:  # the candidate on the backup's tail first (module docstring)
-            tried[:] = self.plan
-            tried[0] = du_pi
-            ok, margin = self.verify(e, tried, self._xs2)
+        tried = du_pi is not None and self.has_plan
+        if tried:  # the candidate on the backup's tail first (module docstring)
+            self._tried[:] = self.plan
+            self._tried[0] = du_pi
+            ok, margin = self.verify(e, self._tried, self._xs2)
             if ok:
                 self._since += 1  # as find_plan counts its steps
-                self.plan, self._tried = tried, self.plan
-                self._xs, self._xs2 = self._xs2, self._xs
-                self._plan_margin = margin
+                self._tried = self._adopt(self._tried, margin)
                 return self._apply(self.PASS)
-        else:
-            tried[0, 0] = math.nan  # no candidate was tried this step
         goal = du_pi if du_pi is not None else (target if target is not None else self._lqr_first(e))
         if not self.find_plan(e, goal):
             return self._recover(e)
@@ -435,16 +431,14 @@ class PredictiveFilter:
         cand[:] = self.plan
         cand[0] = du_pi
         ok = False
-        if not np.array_equal(cand, tried):  # the same candidate from the same state failed above
+        if not (tried and np.array_equal(cand, self._tried)):  # the same candidate failed above
             ok, margin = self.verify(e, cand, self._xs2)
         if not ok and self._lqr_tail:
             x1 = self.A @ e + self.B @ du_pi
             lqr_rollout(self.A, self.B, self.K, self.ulo, self.uhi, x1, cand[1:], self._xs2[1:])
             ok, margin = self.verify(e, cand, self._xs2)
         if ok:
-            self.plan, self._cand = cand, self.plan
-            self._xs, self._xs2 = self._xs2, self._xs
-            self._plan_margin = margin
+            self._cand = self._adopt(cand, margin)
             return self._apply(self.PASS)
         xlo, xhi, h, c = self._limits[True]
         first = None if self._first is None else self._first[True]
@@ -456,9 +450,7 @@ class PredictiveFilter:
             blend_first(self.plan, du_pi, alpha, cand)
             ok, margin = self.verify(e, cand, self._xs2)
             if ok:
-                self.plan, self._cand = cand, self.plan
-                self._xs, self._xs2 = self._xs2, self._xs
-                self._plan_margin = margin
+                self._cand = self._adopt(cand, margin)
                 self.alpha = alpha
                 return self._apply(self.PROJECT)
             alpha = alpha * (1.0 - 1e-12) if alpha > 0.999999 else alpha - max(alpha * 1e-9, 1e-15)
@@ -469,6 +461,14 @@ class PredictiveFilter:
     # ------------------------------------------------------------------------------------------
     def _lqr_first(self, e: np.ndarray) -> np.ndarray:
         return np.clip(-self.K @ e, self.ulo, self.uhi)
+
+    def _adopt(self, plan: np.ndarray, margin: float) -> np.ndarray:
+        """Make the verified ``plan`` (its rollout in ``_xs2``, its margin ``margin``) the plan; returns the
+        buffer of the plan it replaces, for reuse."""
+        replaced, self.plan = self.plan, plan
+        self._xs, self._xs2 = self._xs2, self._xs
+        self._plan_margin = margin
+        return replaced
 
     def _apply(self, outcome: int) -> int:
         """Apply the verified plan's first input and shift it into the next backup."""
