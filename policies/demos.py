@@ -17,12 +17,14 @@ through Gymnasium (``gymnasium.make("sim:…")``), never by importing ``sim``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib
 import json
 import logging
 import shutil
 import warnings
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -158,7 +160,8 @@ def collect_demos(
         with warnings.catch_warnings():
             # datasets stores a (1,)-shaped feature as a scalar through float(array): deprecated in numpy
             warnings.filterwarnings("ignore", "Conversion of an array with ndim > 0", DeprecationWarning)
-            _record(ds, env, expert, spec, progress, actor)
+            with _without_image_embedding(ds):
+                _record(ds, env, expert, spec, progress, actor)
             ds.finalize()
     finally:
         enable_progress_bar()
@@ -167,6 +170,28 @@ def collect_demos(
     spec_file.write_text(json.dumps(record, indent=2))
     log.info("recorded %d episodes, %d frames in %s", ds.meta.total_episodes, ds.meta.total_frames, root)
     return LeRobotDataset(repo_id, root=root)  # reloaded from disk: the writer's frames are not readable
+
+
+@contextlib.contextmanager
+def _without_image_embedding(ds: LeRobotDataset) -> Iterator[None]:
+    """While recording ``ds``, skip LeRobot's per-frame image embedding if it has no image features.
+
+    LeRobot 0.4.4's ``save_episode`` maps ``embed_table_storage`` over every frame (``batched=False``),
+    images or not: ~1 ms per frame, half the recording of a push demo (3.7 → 1.8 s CPU per 2400-frame
+    episode, the saved frames unchanged). With no image or video feature there is nothing to embed, so
+    ``embed_images`` is the identity here; the library's own function is restored on exit.
+    """
+    import lerobot.datasets.lerobot_dataset as lds
+
+    if any(f["dtype"] in ("image", "video") for f in ds.meta.features.values()):
+        yield
+        return
+    embed = lds.embed_images
+    lds.embed_images = lambda dataset: dataset
+    try:
+        yield
+    finally:
+        lds.embed_images = embed
 
 
 def _record(

@@ -77,3 +77,36 @@ def test_demos_of_an_older_expert_law_are_recorded_afresh(tmp_path):
     collect_demos(spec, tmp_path, progress=False)  # an older law's demos: recorded again
     assert info.stat().st_mtime_ns != mtime
     assert json.loads(spec_file.read_text())["expert_version"] == PushExpert.version
+
+
+def test_recording_skips_lerobots_image_embedding_only_without_images(tmp_path, monkeypatch):
+    import contextlib
+    from types import SimpleNamespace
+
+    import lerobot.datasets.lerobot_dataset as lds
+
+    import policies.demos as demos
+
+    embed = lds.embed_images
+    spec = DemoSpec(sim="arm_push", episodes=2, steps=40, sigma=PLANTS["arm_push"].sigma, seed=5)
+    fast = collect_demos(spec, tmp_path / "fast", progress=False)
+    assert lds.embed_images is embed  # restored
+    with monkeypatch.context() as m:  # LeRobot's own path: every frame through embed_images
+        m.setattr(demos, "_without_image_embedding", lambda ds: contextlib.nullcontext())
+        calls = []
+        m.setattr(lds, "embed_images", lambda ds: calls.append(len(ds)) or embed(ds))
+        slow = collect_demos(spec, tmp_path / "slow", progress=False)
+    assert calls == [40, 40]
+    a, b = (d.hf_dataset.with_format("numpy")[:] for d in (fast, slow))
+    assert a.keys() == b.keys()
+    for key in a:
+        np.testing.assert_array_equal(np.stack(a[key]), np.stack(b[key]), err_msg=key)
+    assert fast.meta.total_frames == slow.meta.total_frames == 80
+
+    # A dataset with an image feature keeps the library's embedding.
+    with_images = SimpleNamespace(meta=SimpleNamespace(features={"observation.image": {"dtype": "image"}}))
+    with demos._without_image_embedding(with_images):
+        assert lds.embed_images is embed
+    with demos._without_image_embedding(fast):
+        assert lds.embed_images is not embed
+    assert lds.embed_images is embed
