@@ -27,7 +27,9 @@ states need none. The second derivatives of ``s p_a`` are bounded everywhere (``
 ``σ'_i`` and gradient ``g'_i`` (one forward kinematics gives both), a slack is at least
 ``σ'_i + g'_i (x̃_q − x̃'_q) − κ_i |x̃_q − x̃'_q|² / room_i`` (Taylor). A state whose every slack that bound
 proves positive is not evaluated: the outcome and the summed excess are those of evaluating every state, bit
-for bit, and the margin takes the bounds there, a lower bound of the exact worst slack.
+for bit, and the margin takes the bounds there, a lower bound of the exact worst slack. The line search skips
+the same way each backup state whose linearized rows the bound shows to leave its step as it is (the
+gradient's change bounded by the same second derivatives): its step is that of linearizing every state.
 """
 
 from __future__ import annotations
@@ -115,12 +117,14 @@ def _linear_rows(H, table):
 @njit(cache=True)
 def _scratch(table):
     """Room for a table's exact values at one state: the joint frames ``(R, t)``, the bounds' values and
-    their gradients, the slacks at the last state evaluated exactly and its angles (empty without a table)."""
+    their gradients, the slacks at the last state evaluated exactly, its angles and its normalized gradients
+    transposed (angles × bounds: the Taylor bound runs over the bounds at once; empty without a table)."""
     if table is None:
-        return np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty((0, 0)), np.empty(0), np.empty(0)
+        return (np.empty((0, 3, 3)), np.empty((0, 3)), np.empty(0), np.empty((0, 0)), np.empty(0),
+                np.empty(0), np.empty((0, 0)))  # fmt: skip
     nj, nb, nv = table[0][1].shape[0], table[2].shape[0], table[1].shape[0]
     return (np.empty((nj, 3, 3)), np.empty((nj, 3)), np.empty(nb), np.empty((nb, nv)), np.empty(nb),
-            np.empty(nv))  # fmt: skip
+            np.empty(nv), np.empty((nv, nb)))  # fmt: skip
 
 
 @njit(cache=True, inline="always")
@@ -141,36 +145,56 @@ def _table_gradients(table, x, scratch):
 
 
 @njit(cache=True, inline="always")
-def _table_slacks(table, h, nlin, x, scratch, anchored):
-    """The table's slacks ``h − value`` at the state ``x`` into ``scratch[2]``: lower bounds of them, each
-    at least ``_PROVED``, when the slacks and their gradients at the last exactly evaluated state (the
-    anchor: ``scratch[4]``, ``scratch[3]`` normalized, at the angles ``scratch[5]``; ``anchored``: there is
-    one) prove them (module docstring; returns False), else the exact slacks, ``x`` then the anchor (True)."""
-    room, kappa, slack, grad, q, out = table[3], table[6], scratch[4], scratch[3], scratch[5], scratch[2]
-    if anchored:
-        step = 0.0
-        for j in range(q.shape[0]):
-            step += (x[j] - q[j]) ** 2
-        proved = True
+def _bounds(table, x, s, alpha, scratch):
+    """Whether the Taylor bounds from the anchor (the last exactly evaluated state x̃': its slacks
+    ``scratch[4]``, normalized gradients ``g'`` ``scratch[6]``, angles ``scratch[5]``; module docstring) prove
+    ``σ_i(x̃) − α s_i ≥ _PROVED`` for every bound at the state ``x``, the bounds into ``scratch[2]``: ``σ_i``
+    the slack, ``s_i = −g_i(x̃) s_q`` (``s_q`` the angles of ``s``) the rate of the bound's value along ``s``
+    (:func:`_table_alpha`), whose change from ``−g'_i s_q`` the same second derivatives bound,
+    ``|(g_i(x̃) − g'_i) s_q| ≤ 2 κ_i |x̃_q − x̃'_q| |s_q|``; α = 0: the slacks (:func:`_proved`). Each bound's
+    sum is formed in the order of its angles, the bounds side by side (independent sums, which the compiler
+    runs in vector lanes)."""
+    kappa, out, slack, q, gradT = table[6], scratch[2], scratch[4], scratch[5], scratch[6]
+    step, norm = 0.0, 0.0
+    for j in range(q.shape[0]):
+        step += (x[j] - q[j]) ** 2
+        norm += s[j] ** 2
+    spread = 2.0 * alpha * math.sqrt(step * norm)
+    for i in range(slack.shape[0]):
+        out[i] = slack[i] - kappa[i] * (step + spread)
+    for j in range(q.shape[0]):
+        dq = x[j] - q[j] + alpha * s[j]
         for i in range(slack.shape[0]):
-            bound = slack[i] - kappa[i] * step
-            for j in range(q.shape[0]):
-                bound += grad[i, j] * (x[j] - q[j])
-            out[i] = bound
-            if not (bound >= _PROVED):  # also NaN: evaluated exactly
-                proved = False
-                break
-        if proved:
-            return False
+            out[i] += gradT[j, i] * dq
+    proved = True
+    for i in range(slack.shape[0]):
+        if not (out[i] >= _PROVED):  # also NaN: evaluated exactly
+            proved = False
+    return proved
+
+
+@njit(cache=True, inline="always")
+def _proved(table, x, scratch):
+    """Whether the Taylor bounds from the anchor prove every table slack at the state ``x`` at least
+    ``_PROVED`` (:func:`_bounds` with α = 0: the slacks' bounds, into ``scratch[2]``)."""
+    return _bounds(table, x, x, 0.0, scratch)
+
+
+@njit(cache=True, inline="always")
+def _anchor(table, h, nlin, x, scratch):
+    """The table's exact slacks ``h − value`` at the state ``x`` into ``scratch[2]``, and ``x`` the anchor of
+    :func:`_proved` (its slacks, normalized gradients and angles). Callers test first and evaluate only if
+    not proved, two calls: one function that did both (returning whether it evaluated) compiled to ~6× the
+    time per proved state (numba 0.68: 150 vs 25 µs for the table pass of a 385-state plan)."""
+    room, out, grad, slack, q, gradT = table[3], scratch[2], scratch[3], scratch[4], scratch[5], scratch[6]
     _table_gradients(table, x, scratch)
     for i in range(slack.shape[0]):
         out[i] = h[nlin + i] - out[i]
         slack[i] = out[i]
         for j in range(q.shape[0]):
-            grad[i, j] /= room[i]
+            gradT[j, i] = grad[i, j] / room[i]
     for j in range(q.shape[0]):
         q[j] = x[j]
-    return True
 
 
 @njit(cache=True)
@@ -196,7 +220,9 @@ def _row_slacks(H, h, table, xs):
         scratch = _scratch(table)
         slacks, anchored = scratch[2], False
         for k in range(1, xs.shape[0]):
-            anchored = _table_slacks(table, h, nlin, xs[k], scratch, anchored) or anchored
+            if not (anchored and _proved(table, xs[k], scratch)):
+                _anchor(table, h, nlin, xs[k], scratch)
+                anchored = True
             for i in range(slacks.shape[0]):
                 worst = min(worst, slacks[i])
                 excess += max(-slacks[i], 0.0)
@@ -282,7 +308,9 @@ def _continuation(P, H, h, table, x_T, margin):
         for i in range(x.shape[0]):
             y[i] = _dot(A_cl[i], x)
         x, y = y, x
-        anchored = _table_slacks(table, h, nlin, x, scratch, anchored) or anchored
+        if not (anchored and _proved(table, x, scratch)):
+            _anchor(table, h, nlin, x, scratch)
+            anchored = True
         for i in range(H.shape[0] - nlin):
             s = scratch[2][i]
             margin = min(margin, s)
@@ -363,11 +391,11 @@ def line_search(
     """The largest α ∈ [0, 1] for which ``(b_0 + α(ũ_π − b_0), backup tail)`` passes every test of
     :func:`verify` (with the normalized state rows ``H``, ``h``; None: none; ``first`` as there), in closed
     form (module docstring of :mod:`filter.predictive`); a ``table``'s rows by their linearization at each
-    state of the backup (the caller verifies the candidate exactly). ``xs_b``: the verified rollout of
-    ``backup``."""
+    state of the backup (:func:`_table_alpha`; the caller verifies the candidate exactly). ``xs_b``: the
+    verified rollout of ``backup``."""
     T, m = backup.shape
     n = xs_b.shape[1]
-    scratch = _scratch(table)
+    model = _model(A, B)
     alpha = 1.0
     d = np.empty(m)
     for j in range(m):
@@ -376,19 +404,17 @@ def line_search(
             alpha = min(alpha, (uhi[j] - backup[0, j]) / d[j])
         elif d[j] < 0.0:
             alpha = min(alpha, (ulo[j] - backup[0, j]) / d[j])
-    # s_1 = B d, s_{k+1} = A s_k
-    for i in range(n):
-        acc = 0.0
-        for j in range(m):
-            acc += B[i, j] * d[j]
-        s_buf[1, i] = acc
+    # s_1 = B d, s_{k+1} = A s_k (by the model's nonzero entries: the same values, a zero's sign aside)
+    _step(model, np.zeros(n), d, s_buf[1])
+    nlin = 0
+    if H is not None:
+        nlin = H.shape[0]
+        if table is not None:
+            nlin = _linear_rows(H, table)
+    zero = np.zeros(m)
     for k in range(1, T + 1):
         if k > 1:
-            for i in range(n):
-                acc = 0.0
-                for j in range(n):
-                    acc += A[i, j] * s_buf[k - 1, j]
-                s_buf[k, i] = acc
+            _step(model, s_buf[k - 1], zero, s_buf[k])
         lo, hi = xlo, xhi
         if first is not None:
             if k == 1:
@@ -401,19 +427,10 @@ def line_search(
                 elif s < 0.0:
                     alpha = min(alpha, (lo[i] - xs_b[k, i]) / s)
         if H is not None:
-            nlin = H.shape[0]
-            if table is not None:
-                nlin = _linear_rows(H, table)
             for r in range(nlin):
                 s = _dot(H[r], s_buf[k])
                 if s > 0.0:
                     alpha = min(alpha, (h[r] - _dot(H[r], xs_b[k])) / s)
-            if table is not None:
-                _table_gradients(table, xs_b[k], scratch)
-                for i in range(H.shape[0] - nlin):
-                    s = -_dot(s_buf[k], scratch[3][i]) / table[3][i]  # over the nv angles
-                    if s > 0.0:
-                        alpha = min(alpha, (h[nlin + i] - scratch[2][i]) / s)
     sT = s_buf[T]
     a = _quad(P, sT)
     b = 0.0
@@ -427,7 +444,35 @@ def line_search(
         den = b + math.sqrt(max(b * b + a * max(slack, 0.0), 0.0))
         if den > 0.0:
             alpha = min(alpha, max(slack, 0.0) / den)
+    if table is not None:
+        alpha = _table_alpha(table, h, nlin, xs_b, s_buf, alpha)
     return max(alpha, 0.0)
+
+
+@njit(cache=True)
+def _table_alpha(table, h, nlin, xs_b, s_buf, alpha):
+    """:func:`line_search`'s ``alpha`` lowered by the table's rows linearized at each state of the backup:
+    ``α ≤ σ_i / s_i`` for ``s_i = ∂value_i/∂q · s_q > 0`` (``σ_i`` the slack, ``s_q`` the angles of
+    ``s_buf[k]``). A state is evaluated only if the Taylor bounds from the anchor (:func:`_bounds`) cannot
+    prove ``σ_i − α s_i ≥ _PROVED`` for every bound, with ``s_i`` at most ``−g'_i s_q + 2 κ_i |x̃_q − x̃'_q|
+    |s_q|`` (the gradient's change over the step, by the same bound on the second derivatives): a row it skips
+    would leave α as it is, so α is that of evaluating every state, bit for bit. Once α ≤ 0 the line search's
+    answer is 0 (the backup) and the pass stops."""
+    room, scratch = table[3], _scratch(table)
+    out, grad = scratch[2], scratch[3]
+    anchored = False
+    for k in range(1, xs_b.shape[0]):
+        if not (alpha > 0.0):
+            break
+        if anchored and _bounds(table, xs_b[k], s_buf[k], alpha, scratch):
+            continue
+        _anchor(table, h, nlin, xs_b[k], scratch)
+        anchored = True
+        for i in range(out.shape[0]):
+            s = -_dot(s_buf[k], grad[i]) / room[i]  # over the nv angles
+            if s > 0.0:
+                alpha = min(alpha, out[i] / s)
+    return alpha
 
 
 @njit(cache=True)
