@@ -88,15 +88,21 @@ def _step(model, x, u, out):
 
 
 @njit(cache=True)
-def _quad(P, e):
-    """``eᵀPe`` for the already formed deviation ``e``."""
-    n = e.shape[0]
+def _form(P):
+    """The quadratic form of ``P`` by its nonzero entries, for :func:`_quad` (a :func:`_model` with no
+    inputs)."""
+    return _model(P, np.zeros((P.shape[0], 0)))
+
+
+@njit(cache=True)
+def _quad(form, e, row):
+    """``eᵀPe`` for the already formed deviation ``e``, ``P`` as its :func:`_form` (``row`` (n,): room for
+    ``P e``): each row's sum and the total in the order of ``P``'s entries, the zero ones left out (the same
+    sums for finite ``e``; a zero's sign aside)."""
+    _step(form, e, row[:0], row)
     acc = 0.0
-    for i in range(n):
-        row = 0.0
-        for j in range(n):
-            row += P[i, j] * e[j]
-        acc += e[i] * row
+    for i in range(e.shape[0]):
+        acc += e[i] * row[i]
     return acc
 
 
@@ -275,7 +281,8 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
                 if s < 0.0:
                     ok = False
                 margin = min(margin, s / half)
-    V = _quad(P, xs[T])
+    form, row = _form(P), np.empty(n)
+    V = _quad(form, xs[T], row)
     s = (c - V) / c
     if not (s >= 0.0):
         ok = False
@@ -287,26 +294,27 @@ def verify(A, B, P, c, ulo, uhi, xlo, xhi, x0, plan, xs, H=None, h=None, table=N
         margin = min(margin, s)
     if table is not None:
         if ok:
-            ok, margin = _continuation(P, H, h, table, xs[T], margin)
+            ok, margin = _continuation(form, H, h, table, xs[T], margin)
     if not ok:
         margin = min(margin, -0.0)
     return ok, margin
 
 
 @njit(cache=True)
-def _continuation(P, H, h, table, x_T, margin):
+def _continuation(form, H, h, table, x_T, margin):
     """The table along the LQR continuation from ``x_T`` (in S_T) until it is inside the inner level
-    (module docstring): ``(ok, margin)`` with the continuation's worst table slack in ``margin``."""
-    A_cl, c_in = table[4], table[5]
+    (module docstring; ``form``: P's :func:`_form`): ``(ok, margin)`` with the continuation's worst table
+    slack in ``margin``. ``A − BK`` by its nonzero entries (:func:`_form`: the same states, a zero's sign
+    aside; 28 of 196 entries on the arm)."""
+    closed, c_in = _form(table[4]), table[5]
     nlin = _linear_rows(H, table)
     scratch = _scratch(table)
-    x, y = x_T.copy(), np.empty(x_T.shape[0])
+    x, y, row = x_T.copy(), np.empty(x_T.shape[0]), np.empty(x_T.shape[0])
     anchored = False
     for _ in range(1_000_000):  # V shrinks by 1 − σ per step: the inner level is reached
-        if not (_quad(P, x) > c_in):
+        if not (_quad(form, x, row) > c_in):
             return True, margin
-        for i in range(x.shape[0]):
-            y[i] = _dot(A_cl[i], x)
+        _step(closed, x, row[:0], y)
         x, y = y, x
         if not (anchored and _proved(table, x, scratch)):
             _anchor(table, h, nlin, x, scratch)
@@ -336,7 +344,7 @@ def violation(P, c, ulo, uhi, xlo, xhi, xs, plan, H=None, h=None, table=None):
                 total += (max(v - xhi[i], 0.0) + max(xlo[i] - v, 0.0)) / half
     if H is not None:
         total += _row_slacks(H, h, table, xs)[1]
-    V = _quad(P, xs[T])
+    V = _quad(_form(P), xs[T], np.empty(n))
     total += max(V - c, 0.0) / c
     return total
 
@@ -431,15 +439,15 @@ def line_search(
                 s = _dot(H[r], s_buf[k])
                 if s > 0.0:
                     alpha = min(alpha, (h[r] - _dot(H[r], xs_b[k])) / s)
-    sT = s_buf[T]
-    a = _quad(P, sT)
+    sT, form, Pe = s_buf[T], _form(P), np.empty(n)
+    a = _quad(form, sT, Pe)
     b = 0.0
     for i in range(n):
         row = 0.0
         for j in range(n):
             row += P[i, j] * xs_b[T, j]
         b += sT[i] * row
-    slack = c - _quad(P, xs_b[T])  # ≥ 0: the backup is verified
+    slack = c - _quad(form, xs_b[T], Pe)  # ≥ 0: the backup is verified
     if a > 0.0:
         den = b + math.sqrt(max(b * b + a * max(slack, 0.0), 0.0))
         if den > 0.0:
