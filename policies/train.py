@@ -54,6 +54,7 @@ __all__ = [
     "aggregate",
     "dagger_spec",
     "default_settings",
+    "demo_spec",
     "ensure_trained",
     "is_trained",
     "main",
@@ -76,6 +77,19 @@ def checkpoint_dir(sim: str, policy: str, root: str | Path | None = None) -> Pat
     return Path(root or ARTIFACTS) / f"{sim}-{policy}"
 
 
+def demo_spec(sim: str, settings: TrainSettings) -> DemoSpec:
+    """The demonstrations ``settings`` train on for ``sim`` (``sigma`` ``None``: the plant's DART noise)."""
+    sigma = PLANTS[sim].sigma if settings.sigma is None else settings.sigma
+    return DemoSpec(
+        sim=sim,
+        episodes=settings.episodes,
+        steps=settings.episode_steps,
+        sigma=sigma,
+        seed=settings.seed,
+        correlation=settings.noise_correlation,
+    )
+
+
 def train(
     sim: str,
     policy: str,
@@ -96,21 +110,13 @@ def train(
     if policy not in POLICY_KINDS:
         raise ValueError(f"unknown policy {policy!r}; choose from {POLICY_KINDS}")
     s = replace(settings or default_settings(sim, policy), **overrides)
-    sigma = PLANTS[sim].sigma if s.sigma is None else s.sigma
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "training.json").unlink(missing_ok=True)  # written last: a checkpoint is finished only then
     torch.manual_seed(s.seed)
 
     t0, c0 = time.perf_counter(), time.process_time()
-    spec = DemoSpec(
-        sim=sim,
-        episodes=s.episodes,
-        steps=s.episode_steps,
-        sigma=sigma,
-        seed=s.seed,
-        correlation=s.noise_correlation,
-    )
+    spec = demo_spec(sim, s)
     ds = collect_demos(spec, Path(dataset) if dataset else out / "dataset", env=env, progress=progress)
     frames = load_frames(ds)
     t_demos, c_demos = time.perf_counter() - t0, time.process_time() - c0

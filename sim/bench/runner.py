@@ -4,9 +4,10 @@ progress bar, appending each finished episode to the record and rebuilding the r
 The runner keeps at most one task per worker in flight and picks the next one from a :class:`Schedule`:
 
 - learned policies without a current checkpoint are trained first, one thread each
-  (``policies.train.ensure_trained``); a plant's kinds one after another in :data:`TRAINING_ORDER`
-  (they share one demo dataset, collected by the first), the plant whose first kind comes earliest first:
-  the push task's Diffusion is the longest training, the critical path of a run from an empty cache;
+  (``policies.train.ensure_trained``): a plant's demonstrations first, then its kinds side by side, in
+  :data:`TRAINING_ORDER` where workers are short (the kinds with the first kind's demo settings share its
+  dataset, any other records its own), the plant whose first kind comes earliest first: the push task's
+  demonstrations and Diffusion are the critical path of a run from an empty cache;
 - an episode of a learned policy waits for its checkpoint and goes first once it is trained; every other
   episode (and the extras) fills the other workers meanwhile, in the matrix's order;
 - the blend lab's episodes (:mod:`sim.bench.blend`) are tasks like the matrix's, recorded in
@@ -54,8 +55,11 @@ __all__ = ["TRAINING_ORDER", "Schedule", "Task", "blend_task", "pid_task", "run"
 log = logging.getLogger(__name__)
 
 TRAINING_ORDER = ("diffusion", "act", "mlp")
-"""Learned kinds, longest training first (push task, one thread: Diffusion ~375 s, ACT ~107 s; the MLPs
-seconds)."""
+"""Learned kinds, longest training first (push task, one thread: Diffusion ~800 s, ACT with its DAgger
+rounds ~680 s; the MLPs seconds)."""
+
+DEMOS = "demos"
+"""The item of a plant's demonstrations in the schedule, ``(sim, DEMOS)``: its training tasks wait for it."""
 
 TRAIN, LEARNED_EPISODE, OTHER = 0, 1, 2
 """Ranks of :class:`Schedule` (lowest first): training, episodes of a learned policy, everything else."""
@@ -99,8 +103,10 @@ class Schedule:
             self.add(task, rank)
 
     def drop(self, checkpoint: Checkpoint) -> list[Task]:
-        """``checkpoint`` will not exist: remove and return the tasks waiting for it."""
-        return [task for _, task in self._waiting.pop(checkpoint, [])]
+        """``checkpoint`` will not exist: remove and return the tasks waiting for it, and (for a waiting
+        training) those waiting for theirs."""
+        dropped = [task for _, task in self._waiting.pop(checkpoint, [])]
+        return dropped + [t for task in dropped if task.kind == "train" for t in self.drop(task.item)]
 
     def pop(self) -> Task | None:
         """The next ready task, or ``None`` if none is ready."""
@@ -111,17 +117,28 @@ class Schedule:
         return sum(len(v) for v in self._waiting.values())
 
 
-def _train(sim: str, kind: str, root: str) -> str:
-    """Ensure the checkpoint of ``kind`` for ``sim`` (demos in ``root/<sim>-demos``, shared by its
-    kinds), torch on one thread; returns its folder."""
+def _demos(sim: str, kind: str, root: str) -> str:
+    """Record (or reuse) the demonstrations of ``kind``'s default settings for ``sim`` in
+    ``root/<sim>-demos``, the dataset its kinds share; returns its folder."""
+    from policies.demos import collect_demos
+    from policies.train import checkpoint_dir, default_settings, demo_spec
+
+    folder = checkpoint_dir(sim, DEMOS, root)
+    collect_demos(demo_spec(sim, default_settings(sim, kind)), folder, progress=False)
+    return str(folder)
+
+
+def _train(sim: str, kind: str, root: str, shared: bool) -> str:
+    """Ensure the checkpoint of ``kind`` for ``sim``, on the shared demonstrations (``shared``:
+    ``root/<sim>-demos``, recorded by :func:`_demos`) or on its own (in its checkpoint folder), torch on one
+    thread; returns its folder."""
     import torch
 
     from policies.train import checkpoint_dir, ensure_trained
 
     torch.set_num_threads(1)
-    return str(
-        ensure_trained(sim, kind, root=root, dataset=checkpoint_dir(sim, "demos", root), progress=False)
-    )
+    dataset = checkpoint_dir(sim, DEMOS, root) if shared else None
+    return str(ensure_trained(sim, kind, root=root, dataset=dataset, progress=False))
 
 
 def pid_task(path: str) -> None:
@@ -149,7 +166,8 @@ def _plan_training(
 ) -> tuple[dict[str, list[str]], set[Checkpoint]]:
     """The kinds to train per plant (the ``needed`` checkpoints without a current one in ``root``) in
     :data:`TRAINING_ORDER`, the plant whose first kind comes earliest first; with ``train=False`` none,
-    and those missing checkpoints are returned instead (their episodes are skipped)."""
+    and those missing checkpoints are returned instead (their episodes are skipped). The first kind's
+    demo settings are the plant's shared demonstrations (:func:`_demos`)."""
     from policies.train import checkpoint_dir, is_trained
 
     missing = {ck for ck in needed if not is_trained(checkpoint_dir(*ck, root))}
@@ -243,7 +261,7 @@ def run(
     trained there first, or with ``train=False`` their episodes are skipped. ``extras`` also runs the
     PID comparison, the Q/R lab and the blend lab. ``jobs`` worker processes (default: the cores).
     """
-    from policies.train import ARTIFACTS, checkpoint_dir
+    from policies.train import ARTIFACTS, checkpoint_dir, default_settings, demo_spec
 
     cfg, run_dir = _open(cfg, out, resume)
     root = Path(artifacts or ARTIFACTS)
@@ -260,8 +278,12 @@ def run(
 
     schedule = Schedule()
     pending = {(s, k) for s, kinds in chains.items() for k in kinds}
-    for s, kinds in chains.items():
-        schedule.add(Task("train", (s, kinds[0]), _train, (s, kinds[0], str(root))), TRAIN)
+    for s, kinds in chains.items():  # the demonstrations, then every kind at once
+        schedule.add(Task(DEMOS, (s, DEMOS), _demos, (s, kinds[0], str(root))), TRAIN)
+        first = demo_spec(s, default_settings(s, kinds[0]))
+        for k in kinds:
+            shared = demo_spec(s, default_settings(s, k)) == first
+            schedule.add(Task("train", (s, k), _train, (s, k, str(root), shared)), TRAIN, after=(s, DEMOS))
     for name, fn in (("pid", pid_task), ("sweep", sweep_task)) if extras else ():
         if not (run_dir / f"{name}.json").exists():
             schedule.add(Task(name, None, fn, (str(run_dir / f"{name}.json"),)), OTHER)
@@ -310,24 +332,21 @@ def run(
                         bar.update()
                         if result["error"]:
                             bar.write(f"evaluation error in {result['key']}: {result['error']}")
-                    elif task.kind == "train":
+                    elif task.kind in (DEMOS, "train"):
                         sim, kind = task.item
                         if fut.exception() is None:
-                            bar.write(f"trained {sim}-{kind}: {fut.result()}")
+                            bar.write(
+                                f"{'recorded' if kind == DEMOS else 'trained'} {sim}-{kind}: {fut.result()}"
+                            )
                             schedule.release(task.item)
                         else:
-                            log.error("training %s-%s failed: %s", sim, kind, fut.exception())
-                            dropped = schedule.drop(task.item)
+                            log.error("%s-%s failed: %s", sim, kind, fut.exception())
+                            dropped = [t for t in schedule.drop(task.item) if t.kind in ("episode", "blend")]
                             skipped += [t.item.key for t in dropped if t.kind == "episode"]
                             for t in dropped:
                                 if t.kind == "blend":
                                     lab.add(None)
                             bar.total -= len(dropped)
-                        later = chains[sim][chains[sim].index(kind) + 1 :]
-                        if later:
-                            schedule.add(
-                                Task("train", (sim, later[0]), _train, (sim, later[0], str(root))), TRAIN
-                            )
                     elif fut.exception() is not None:
                         log.error("%s failed: %s", task.kind, fut.exception())
                     else:

@@ -1,5 +1,6 @@
-"""The runner's schedule: training first, episodes of a learned policy once their checkpoint is trained,
-the rest in the order added; the training plan orders the chains longest first."""
+"""The runner's schedule: training first (a plant's demonstrations, then its kinds side by side), episodes
+of a learned policy once their checkpoint is trained, the rest in the order added; the training plan orders
+the plants' kinds longest first."""
 
 from __future__ import annotations
 
@@ -40,6 +41,28 @@ def test_a_task_waits_for_its_checkpoint_then_goes_first_or_is_dropped():
     assert s.pop().item == "act-1"  # ahead of lqr-2, added before it was ready
     assert [t.item for t in s.drop(("arm_push", "diffusion"))] == ["dp-1"]
     assert _drain(s) == ["lqr-2"] and s.waiting() == 0
+
+
+def test_a_plants_trainings_wait_for_its_demos_and_fall_with_them():
+    s = Schedule()
+    demos = ("arm_push", "demos")
+    s.add(Task("demos", demos, print, ()), TRAIN)
+    for kind in ("diffusion", "act"):
+        s.add(Task("train", ("arm_push", kind), print, ()), TRAIN, after=demos)
+        s.add(_task(f"{kind}-1"), LEARNED_EPISODE, after=("arm_push", kind))
+    s.add(_task("lqr-1"), OTHER)
+    assert s.pop().item == demos and s.waiting() == 4
+    s.release(demos)  # both trainings ready at once, in the order added, ahead of everything else
+    assert [s.pop().item, s.pop().item] == [("arm_push", "diffusion"), ("arm_push", "act")]
+    s.release(("arm_push", "act"))
+    assert _drain(s) == ["act-1", "lqr-1"]
+
+    s = Schedule()  # demonstrations that failed: their trainings and those trainings' episodes go too
+    s.add(Task("train", ("arm_push", "act"), print, ()), TRAIN, after=demos)
+    s.add(_task("act-1"), LEARNED_EPISODE, after=("arm_push", "act"))
+    s.add(_task("lqr-1"), OTHER)
+    assert [t.item for t in s.drop(demos)] == [("arm_push", "act"), "act-1"]
+    assert s.waiting() == 0 and _drain(s) == ["lqr-1"]
 
 
 def test_training_plan_puts_the_longest_chain_first_and_skips_without_training(tmp_path):
