@@ -119,7 +119,20 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     ("arm", "diffusion"): {"episodes": 20, "episode_steps": 480},
     ("arm", "mlp"): {"episodes": 20, "episode_steps": 480, "steps": 4000, "batch_size": 256},
     # The push: whole 10 s episodes (approach, push, return, settle), the same fast wrist as the arm.
-    ("arm_push", "act"): {**_PUSH_LEARNING, "steps": 12000, "n_action_steps": 1, "chunk_size": 1},
+    # ACT (chunk 1): behaviour cloning alone (12 000 steps) pushed 20/20 on one machine and 14/20 (seeds
+    # 0-19: 10/20) when the same recipe was trained on another; every failure a push that succeeded, then a
+    # joint-rate and joint-limit violation on the way home (the fast wrist, in states the demos never
+    # visit). DAgger teaches those states: 8000 steps and 2 rounds of 8 rollouts 19/20 (seeds 0-19:
+    # 20/20), 273 s on one thread; 12 000 steps and 3 rounds of 10 rollouts 20/20 (20/20) in 676 s.
+    ("arm_push", "act"): {
+        **_PUSH_LEARNING,
+        "steps": 8000,
+        "n_action_steps": 1,
+        "chunk_size": 1,
+        "dagger_rounds": 2,
+        "dagger_episodes": 8,
+        "dagger_steps": 2000,
+    },
     # Diffusion: each label past the current one depends on DART noise not yet drawn, so a long horizon
     # is mostly irreducible loss (horizon 8, n_action_steps 4: 0/20, loss ~0.3 with either target);
     # horizon 4 (t−1 … t+2), re-planned every 2 periods, the denoiser predicting the clean sample: 5/20,

@@ -95,7 +95,7 @@ def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
         sigma=SPEC.sigma,
         noise_correlation=SPEC.correlation,
         seed=SPEC.seed,
-        dagger_episodes=1,  # Diffusion's default DAgger rounds, shrunk (ACT has none)
+        dagger_episodes=1,  # the default DAgger rounds, shrunk
         dagger_steps=3,
         progress=False,
     )
