@@ -117,15 +117,21 @@ class Schedule:
         return sum(len(v) for v in self._waiting.values())
 
 
-def _demos(sim: str, kind: str, root: str) -> str:
+def _demos(sim: str, kind: str, root: str) -> dict[str, Any]:
     """Record (or reuse) the demonstrations of ``kind``'s default settings for ``sim`` in
-    ``root/<sim>-demos``, the dataset its kinds share; returns its folder."""
+    ``root/<sim>-demos``, the dataset its kinds share; returns its folder and the wall and CPU time it took
+    (s), which the run keeps in ``demos.json``."""
     from policies.demos import collect_demos
     from policies.train import checkpoint_dir, default_settings, demo_spec
 
     folder = checkpoint_dir(sim, DEMOS, root)
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
     collect_demos(demo_spec(sim, default_settings(sim, kind)), folder, progress=False)
-    return str(folder)
+    return {
+        "folder": str(folder),
+        "wall_s": time.perf_counter() - t_wall,
+        "cpu_s": time.process_time() - t_cpu,
+    }
 
 
 def _train(sim: str, kind: str, root: str, shared: bool) -> str:
@@ -335,9 +341,13 @@ def run(
                     elif task.kind in (DEMOS, "train"):
                         sim, kind = task.item
                         if fut.exception() is None:
-                            bar.write(
-                                f"{'recorded' if kind == DEMOS else 'trained'} {sim}-{kind}: {fut.result()}"
-                            )
+                            if kind == DEMOS:
+                                demos = run_dir / "demos.json"
+                                got = json.loads(demos.read_text()) if demos.exists() else {}
+                                write_json(demos, got | {sim: fut.result()})
+                                bar.write(f"recorded {sim}-demos: {fut.result()['folder']}")
+                            else:
+                                bar.write(f"trained {sim}-{kind}: {fut.result()}")
                             schedule.release(task.item)
                         else:
                             log.error("%s-%s failed: %s", sim, kind, fut.exception())

@@ -1,11 +1,12 @@
 """The summary of a benchmark run (``summary.json``): everything the report shows, as numbers.
 
 :func:`summarize` reads a run folder (``run.json``, ``episodes.jsonl``, ``traces/*.parquet``, and
-``pid.json`` / ``sweep.json`` when present) and returns, from whatever is there: configuration and
-its hash, seeds and initial states, software versions, units, filter parameters, metric and
-failure-label definitions (with ε and the latency budget), the per-episode metrics and failure
-labels, aggregates per sim × policy × filter and per perturbation, the paired off/on comparison,
-the sidecar agreement, the findings, the PID comparison and the lab.
+``pid.json`` / ``sweep.json`` / ``blend.json`` / ``demos.json`` when present) and returns, from
+whatever is there: configuration and its hash, seeds and initial states, software versions, units,
+filter parameters, metric and failure-label definitions (with ε and the latency budget), the
+per-episode metrics and failure labels, aggregates per sim × policy × filter and per perturbation, the
+paired off/on comparison, the sidecar agreement, the findings, the PID comparison, the labs and the
+demonstrations the run recorded.
 """
 
 from __future__ import annotations
@@ -253,7 +254,7 @@ def summarize(
 
     extras = {
         name: json.loads((run_dir / f"{name}.json").read_text())
-        for name in ("pid", "sweep", "blend")
+        for name in ("pid", "sweep", "blend", "demos")
         if (run_dir / f"{name}.json").exists()
     }
     summary: dict[str, Any] = {

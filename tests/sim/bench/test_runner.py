@@ -131,6 +131,9 @@ def test_a_missing_checkpoint_is_trained_in_the_pool_while_the_other_episodes_ru
     assert all(finished[r["key"]] > trained for r in learned)
     assert any(t < trained for k, t in finished.items() if "/mlp/" not in k)  # run meanwhile
     assert summary["policies"]["cartpole-mlp"]["train_seconds"] > 0
+    demos = summary["demos"]["cartpole"]  # the shared demonstrations, recorded by a task of their own
+    assert demos["folder"] == str(root / "cartpole-demos") and demos["wall_s"] > 0 and demos["cpu_s"] > 0
+    assert json.loads((run_dir / "demos.json").read_text()) == summary["demos"]
 
 
 @pytest.mark.slow
