@@ -478,7 +478,7 @@ class SafetyFilter:
         raw_next = d.barrier(d.step(x, u_pi)) if valid else _NAN
         correction = float(np.linalg.norm(u - u_pi)) if valid else _NAN
         iterations = p.qp_iterations if outcome == p.RECOVERY else 0
-        nxt = raw_next if u is u_pi else d.barrier(d.step(x, u))  # a pass: the command's own (the same)
+        nxt = raw_next if outcome == p.PASS else d.barrier(d.step(x, u))  # a pass applies u_pi itself
         record_decision(
             mem, self._counts, self.record, mode, why, NOT_RUN, iterations,
             u, u_lqr, float(h), float(nxt), float(raw_next), correction,

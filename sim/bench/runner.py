@@ -55,8 +55,8 @@ __all__ = ["TRAINING_ORDER", "Schedule", "Task", "blend_task", "pid_task", "run"
 log = logging.getLogger(__name__)
 
 TRAINING_ORDER = ("diffusion", "act", "mlp")
-"""Learned kinds, longest training first (push task, one thread: Diffusion ~800 s, ACT with its DAgger
-rounds ~680 s; the MLPs seconds)."""
+"""Learned kinds, longest training first (push task, one thread: Diffusion ~850 s, ACT with its DAgger
+rounds ~275 s; the MLPs seconds)."""
 
 DEMOS = "demos"
 """The item of a plant's demonstrations in the schedule, ``(sim, DEMOS)``: its training tasks wait for it."""
