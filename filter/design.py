@@ -58,6 +58,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.linalg import block_diag
+from threadpoolctl import threadpool_limits
 
 from .barrier import Level, admissible_level
 from .config import FilterConfig, RigidBodyModel, load_config
@@ -163,8 +164,15 @@ class Design:
     terminal_level: float = math.nan
 
     @classmethod
+    @threadpool_limits.wrap(limits=1, user_api="blas")
     def from_config(cls, cfg: FilterConfig) -> Design:
         """Design the LQR barrier filter of ``cfg``.
+
+        The design runs on one BLAS thread, so that it is the same to the last bit whatever the machine's
+        thread count and wherever it runs (a sidecar, a bench worker, a notebook): a multithreaded BLAS
+        splits the Riccati solution's products differently and rounds differently (measured on the arm:
+        ``K`` 1.0e-10, ``P`` 7.2e-10 apart between 1 and 2 OpenBLAS threads), which a closed loop with an
+        actuation delay amplified to 3e-5 N·m between the in-process filter and the sidecar.
 
         Parameters
         ----------

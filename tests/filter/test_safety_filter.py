@@ -1,5 +1,6 @@
 """The filter core on real OSQP: invariance, minimality, fallbacks and their reasons."""
 
+import os
 import subprocess
 import sys
 
@@ -497,3 +498,35 @@ def test_fallback_respects_the_rate_limit_wherever_the_barrier_allows():
             previous = dec.command[0]
             x = d.step(x, dec.command)
     assert limited > 0
+
+
+_DESIGN_BITS = """
+import hashlib, sys
+import numpy as np
+from filter import SafetyFilter
+from filter.bench import _closed_loop
+f = SafetyFilter.from_config(sys.argv[1])
+d = f.design
+h = hashlib.sha256()
+for a in (d.A_d, d.B_d, d.K, d.P, d.level.c, d.terminal_level):
+    h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+trace = _closed_loop(f, 200, np.random.default_rng(0))
+h.update(np.ascontiguousarray(trace.outputs, dtype=float).tobytes())
+print(h.hexdigest())
+"""
+
+
+@pytest.mark.parametrize("config", ["arm.yaml", "arm_push.yaml"])
+def test_design_and_decisions_do_not_depend_on_the_blas_thread_count(config):
+    """The same bits with one BLAS thread and with two (a sidecar and a bench worker may run with
+    either): with OpenBLAS's two threads the arm's ``K`` came out 1e-10 apart, and an episode with an
+    actuation delay drifted 3e-5 N·m apart between the in-process filter and the sidecar. The runs are
+    on the same machine, so the comparison is exact."""
+    digests = set()
+    for threads in ("1", "2"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads}
+        command = [sys.executable, "-c", _DESIGN_BITS, str(CONFIGS / config)]
+        out = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
+        assert out.returncode == 0, out.stderr
+        digests.add(out.stdout.split()[-1])
+    assert len(digests) == 1
