@@ -359,19 +359,19 @@ class PredictiveFilter:
         self._since += 1
         if self.has_plan:
             ok, margin = self.verify(e, self.plan, self._xs2, strict=False)
-            if not ok:  # the measured state left the backup's tube: track it with the LQR feedback
-                track(self.A, self.B, self.K, self.ulo, self.uhi, e, self.plan, self._xs,
-                      self._cand, self._xs2)  # fmt: skip
-                ok, margin = self.verify(e, self._cand, self._xs2)
-                if ok:
-                    self.plan, self._cand = self._cand, self.plan
-                else:  # nor tracked: recovery follows it while it does no worse than saturated LQR
-                    self._recovery_plan = self.plan.copy()
-                    self._rec_nominal[:] = self._xs
             if ok:
-                self._xs, self._xs2 = self._xs2, self._xs
-                self._plan_margin = margin
+                self._adopt(self.plan, margin)  # the same plan, its rollout from e
                 return True
+            # the measured state left the backup's tube: track it with the LQR feedback
+            track(self.A, self.B, self.K, self.ulo, self.uhi, e, self.plan, self._xs,
+                  self._cand, self._xs2)  # fmt: skip
+            ok, margin = self.verify(e, self._cand, self._xs2)
+            if ok:
+                self._cand = self._adopt(self._cand, margin)
+                return True
+            # nor tracked: recovery follows it while it does no worse than saturated LQR
+            self._recovery_plan = self.plan.copy()
+            self._rec_nominal[:] = self._xs
         ok, _ = self.lqr_plan(e)
         if ok:
             self.plan[:] = self._lqr_plan
@@ -403,9 +403,7 @@ class PredictiveFilter:
         plan = np.clip(plan, self.ulo, self.uhi)
         ok, margin = self.verify(e, plan, self._xs2)
         if ok:
-            self.plan[:] = plan
-            self._xs, self._xs2 = self._xs2, self._xs
-            self._plan_margin = margin
+            self._adopt(plan, margin)
         return ok
 
     def step(self, e: np.ndarray, du_pi: np.ndarray | None, target: np.ndarray | None = None) -> int:
