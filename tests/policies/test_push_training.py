@@ -226,8 +226,8 @@ def test_diffusion_labels_beyond_the_samplers_reach_are_clipped_to_it(demos):
     trainer = lerobot_trainer("diffusion", demos, frames, s)
     idx = torch.arange(16)
     torch.manual_seed(1)
-    near = float(trainer.loss(idx))
+    near = float(trainer.loss(idx).detach())
     trainer.set_frames({**frames, "action": frames["action"] + 1e4})
     torch.manual_seed(1)
-    far = float(trainer.loss(idx))
+    far = float(trainer.loss(idx).detach())
     assert near < far < (s.sample_clip + 3.0) ** 2  # unclipped: ~(1e4 / std)² ≥ 1e6
