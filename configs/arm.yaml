@@ -47,6 +47,7 @@ barrier:
   robustness: 0.005               # delta: h(x+) >= (1 - gamma) h(x) + delta c, a band for one-step model error
   horizon: 25                     # predictive filter (safety-filter coverage): 25 planned inputs ...
   hold: 4                        # ... each after the first held 4 periods: the plan spans 0.40 s; certifies 100 % of +-0.3 rad / +-1 rad/s around q* (S: 0 %)
+  qp_every_period: false          # the planning QP constrains each held input's last state only (see arm_push.yaml)
 fallback:
   threshold: 3.0                  # ||u_pi - u_lqr||_R: e.g. 30 % of one joint's torque limit
   hysteresis: 10                  # steps (about 42 ms)

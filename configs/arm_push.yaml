@@ -126,6 +126,12 @@ barrier:
   # LQR's rollout verifies from 50 % / 70 % / 100 % of the states with hold 4 / 8 / 16.
   horizon: 25
   hold: 16
+  # the planning QP constrains each held input's last state only (25 of 385 per plan; every plan is verified on
+  # all 385): a block's velocities are linear in time on the arm's double integrator, so its ends bound them.
+  # 8x cheaper QP solves at the same verified fraction (the expert under latency, seed 0: p50 293 -> 35 ms,
+  # 42/46 vs 41/43 plans verified; the arm's own QP 2.2x: 403 -> 180 ms); the tight cart-pole keeps every
+  # period, as its softened QP plans steer its recovery (unsafe steps 166 -> 178 over 5 pushed episodes)
+  qp_every_period: false
   predictive_inside: true         # it decides inside S too: the push leaves S (V/c up to ~13) and comes back
   # plans keep every state 0.1 % of its half-range inside its limits (2.1e-3 rad on the shoulder and elbow
   # joints, ~1e-3 rad/s, 0.2 mm on the table): room for the model's one-period error on the plant. With 0 a

@@ -292,6 +292,13 @@ class BarrierConfig(_Strict):
         lt=0.5,
         description="predictive plans keep each state this fraction of its half-range inside its limits",
     )
+    qp_every_period: bool = Field(
+        default=True,
+        description=(
+            "the planning QP constrains every control-period state of a plan (false: only the last state "
+            "of each held input, 1/hold of the rows; every plan is verified on every state either way)"
+        ),
+    )
     predictive_inside: bool = Field(
         default=False,
         description=(

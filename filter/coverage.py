@@ -43,7 +43,8 @@ class Coverage:
     def __init__(self, cfg: FilterConfig, horizon: int, hold: int):
         self.design = d = Design.from_config(cfg)
         self.horizon, self.hold = horizon, hold
-        self.engine = PredictiveFilter(d, horizon, hold, cfg.barrier.tightening)
+        b = cfg.barrier
+        self.engine = PredictiveFilter(d, horizon, hold, b.tightening, qp_every_period=b.qp_every_period)
         e = self.engine
         self._lp = CondensedLP(
             e.A, e.B, e.P, e.c, e.ulo, e.uhi, e.xlo, e.xhi, horizon, hold, rows=(e.H, e.h)

@@ -194,6 +194,9 @@ class PlanningQP:
         The terminal set's level as a fraction of c.
     settings : dict
         OSQP settings.
+    every_period : bool
+        The state constraints at every control period (True) or only at the ends of the blocks (the last
+        state of each held input: 1/hold of the rows).
     linearize : callable, optional
         ``linearize(xs) -> (G, b)``: the normalized rows at each state of a rollout ``xs`` ((T + 1) × n;
         shapes (T + 1, r, n), (T + 1, r), :func:`filter.plans.linearize_rows`), set before each solve at the
@@ -202,7 +205,8 @@ class PlanningQP:
     """
 
     def __init__(self, A, B, P, c, W, ulo, uhi, xlo, xhi, half, rows, horizon: int, hold: int, *,
-                 tightening: float, shrink: float, settings: dict, linearize=None):  # fmt: skip
+                 tightening: float, shrink: float, settings: dict, every_period: bool = True,
+                 linearize=None):  # fmt: skip
         self.A, self.B, self.P, self.c, self.W = A, B, P, c, W
         self.ulo, self.uhi, self.xlo, self.xhi, self._half = ulo, uhi, xlo, xhi, half
         self._H, self._h = rows
@@ -212,6 +216,7 @@ class PlanningQP:
         self.finite = np.flatnonzero(np.abs(xhi) < 1e29)
         self._tightening, self._shrink, self._settings = tightening, shrink, settings
         self._linearize = linearize
+        self._every_period = every_period
         self.iterations, self.status = 0, "not_run"
         self.setup()
 
@@ -265,8 +270,11 @@ class PlanningQP:
         xhi_q = self.xhi - tight * self._half
         xlo_q = self.xlo + tight * self._half
         self._r_first = r  # x̃_1's box rows, upper then lower (its block is one period)
-        for b, L in enumerate(self.blocks):
-            for j in range(1, L + 1):
+        # the constrained states: each block's periods j = 1 … L after its start, or its last one
+        within = [np.arange(1, L + 1) if self._every_period else np.array([L]) for L in self.blocks]
+        starts = np.cumsum([0, *self.blocks[:-1]])
+        for b, js in enumerate(within):
+            for j in js:
                 Mx = powers[j][F] / self._half[F, None]
                 Mu = gammas[j][F] / self._half[F, None]
                 for sign in (1.0, -1.0):
@@ -323,10 +331,11 @@ class PlanningQP:
                 ]
             )
             self._row_bounds = np.array([np.arange(r0, r0 + nr) for _, r0 in entries])
-            j = np.concatenate([np.arange(1, L + 1) for L in self.blocks])
+            j = np.concatenate(within)
+            self._constrained = np.concatenate([s0 + js for s0, js in zip(starts, within, strict=True)])
             self._row_maps = np.concatenate(
                 [np.array(powers)[j], np.array(gammas)[j]], axis=2
-            )  # (T, n, n + m)
+            )  # (constrained states, n, n + m)
         self._Ax = Acon.data.copy()
         # cost
         Pc = sp.lil_matrix((nz, nz))
@@ -398,8 +407,9 @@ class PlanningQP:
         for _ in range(relinearizations):
             if self._linearize is not None:
                 G, b = self._linearize(xs)
-                self._Ax[self._row_entries] = np.einsum("kri,kij->krj", G[1:], self._row_maps)
-                self._u[self._row_bounds] = b[1:] - self._tightening
+                k = self._constrained
+                self._Ax[self._row_entries] = np.einsum("kri,kij->krj", G[k], self._row_maps)
+                self._u[self._row_bounds] = b[k] - self._tightening
             xT = xs[-1]
             V = float(xT @ self.P @ xT)
             if not (V > 0.0 and math.isfinite(V)):

@@ -94,7 +94,8 @@ a sparse OSQP problem set up once (fixed sparsity; per step only ``q``, ``l``, `
 row's values change), over the N free inputs, the block-start states and ℓ1 slacks:
 
     min ‖ũ_0 − ũ_π‖²_W + w_r Σ_{i≥1} ‖ũ_i‖²_W + w_x Σ_b ‖x̃_b‖²_{P/c} + ρ₁ (Σ σ)
-    s.t. x̃_0 = x̃, block dynamics, ũ_i ∈ U, every control-period state of block b within
+    s.t. x̃_0 = x̃, block dynamics, ũ_i ∈ U, every control-period state of block b (with
+         ``qp_every_period`` false its last one only) within
          X ⊖ (τ + τ_qp) up to the slack σ_{b,i} (per block and channel), σ ≥ 0, and the tangent
          half-space of S_{c'} (c' < c) at the radial (P-metric) projection of the predicted terminal
          state, up to its slack, and an inner polytope of S_{c'} (the cube |(Lᵀx̃_N)_i| ≤ √(c'/n),
@@ -165,6 +166,7 @@ class PredictiveFilter:
         relinearizations: int = 2,
         replan_period: int = 10,
         lqr_tail: bool = False,
+        qp_every_period: bool = True,
         settings: dict | None = None,
     ):
         if horizon < 1 or hold < 1:
@@ -272,6 +274,7 @@ class PredictiveFilter:
             self.A, self.B, self.P, self.c, self.W, self.ulo, self.uhi, self.xlo, self.xhi, half,
             (self.H, self.h), horizon, hold, tightening=qp_tightening, shrink=terminal_shrink,
             settings=self._settings, linearize=None if tab is None else self._rows_along,
+            every_period=qp_every_period,
         )  # fmt: skip
         self._warm_up()
 

@@ -185,7 +185,14 @@ class SafetyFilter:
         b = config.barrier
         self.horizon = b.horizon
         self.predictive = (
-            PredictiveFilter(d, b.horizon, b.hold, b.tightening, lqr_tail=b.predictive_inside)
+            PredictiveFilter(
+                d,
+                b.horizon,
+                b.hold,
+                b.tightening,
+                lqr_tail=b.predictive_inside,
+                qp_every_period=b.qp_every_period,
+            )
             if b.horizon > 0
             else None
         )

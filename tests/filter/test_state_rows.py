@@ -400,6 +400,30 @@ def test_the_qp_takes_rows_per_state_as_value_updates(tmp_path):
     assert compared == 5 and differ > 0
 
 
+def test_the_block_end_qp_constrains_the_last_state_of_each_held_input(tmp_path):
+    """``barrier.qp_every_period: false`` builds the planning QP with the box and the rows at each block's
+    last state only ((T − N) × (2 · box channels + rows) fewer constraints), and its plans, verified on every
+    state, still certify: from states where saturated LQR's rollout fails, it plans as often as the QP that
+    constrains every period (measured: 11 and 7 of the 191 such of 300 draws, hold 4)."""
+    (tmp_path / "ends").mkdir()
+    full = SafetyFilter(load_config(_point(tmp_path, hold=4))).predictive
+    ends = SafetyFilter(load_config(_point(tmp_path / "ends", hold=4, qp_every_period=False))).predictive
+    assert len(full._qp._l) - len(ends._qp._l) == (full.T - full.N) * (2 * len(full.finite) + len(full.h))
+    d = Design.load(_point(tmp_path, hold=4))
+    rng = np.random.default_rng(3)
+    planned = {"full": 0, "ends": 0}
+    for _ in range(300):
+        e = box_sample(d, rng, [0.25, 0.25, 0.25, 0.6, 0.6, 0.6]) - d.x_goal
+        if full.lqr_plan(e)[0]:
+            continue
+        for name, p in (("full", full), ("ends", ends)):
+            p.reset()
+            if p._plan_qp(e, np.zeros(3)):
+                planned[name] += 1
+                assert p.verify(e, p.plan)[0] and np.all(p._xs[1:] @ p.H.T <= p.h)
+    assert planned["ends"] >= max(planned["full"], 5)
+
+
 def _dive(d: Design, x: np.ndarray, threshold: float, points: tuple[dict, ...] = (TOOL,)) -> np.ndarray:
     """The table-seeking command: the LQR torque plus 0.99 τ along the W⁻¹-steepest descent of the height of
     the lowest of ``points`` (the tool; within the deviation threshold τ, so the filter weighs it), N·m."""
