@@ -115,7 +115,7 @@ toward S), else the last plan — the backup that failed (a push drove the plant
 recovery plan — tracked from the measured state (:func:`track`). Its first input is applied only if
 its predicted total violation (:func:`violation`) is no larger than that of the saturated-LQR
 rollout; else saturated LQR. Once any rollout verifies — LQR's, the tracked recovery plan's, a new
-plan's — it becomes the backup plan. Planning from scratch costs milliseconds (the LP and the QP), so
+plan's — it becomes the backup plan. Planning from scratch costs milliseconds (the QP and the LP), so
 it runs at most once every ``replan_period`` steps, whether it succeeded or not; in between, a step
 without a verified backup is a recovery step (microseconds), so that neither a state beyond the
 actuators' authority nor a model whose backups keep failing on the plant costs a solve every period.
@@ -249,7 +249,7 @@ class PredictiveFilter:
         self._lqr_plan = np.zeros((T, m))
         self._xs_lqr = np.zeros((T + 1, n))
         self._qp_tightening, self._shrink, self._relin = qp_tightening, terminal_shrink, relinearizations
-        # planning from scratch (the LP, then the QP: milliseconds) runs at most once every replan_period
+        # planning from scratch (the QP, then the LP: milliseconds) runs at most once every replan_period
         # steps, so a decision's cost stays bounded on average also where the model's backups keep failing
         # on the plant: in between, recovery shifts its last plan and checks LQR's rollout (µs). _since
         # counts the steps since the last one (not the failed steps: a plan from scratch at an episode's
@@ -358,7 +358,7 @@ class PredictiveFilter:
 
     def find_plan(self, e: np.ndarray, du_target: np.ndarray) -> bool:
         """Make sure a verified backup from ``e`` exists (the backup, else LQR's rollout, else the
-        planning QP); on success :attr:`plan`, ``_xs`` hold it and its rollout."""
+        planning QP, else the LP); on success :attr:`plan`, ``_xs`` hold it and its rollout."""
         self._since += 1
         if self.has_plan:
             ok, margin = self.verify(e, self.plan, self._xs2, strict=False)
@@ -385,7 +385,7 @@ class PredictiveFilter:
         if self._since < self._replan_period:
             self._qp_ok = False
             return False
-        ok = self._plan_lp(e, du_target) or self._plan_qp(e, du_target)
+        ok = self._plan_qp(e, du_target) or self._plan_lp(e, du_target)
         self.has_plan = ok
         self._since = 0  # at most one plan from scratch per replan_period steps
         return ok

@@ -213,11 +213,11 @@ def test_planning_from_scratch_waits_for_steps_not_for_failures():
     f = make(CONFIGS / "cartpole_tight.yaml")
     p, rng = f.predictive, np.random.default_rng(6)
     calls = []
-    plan_lp = p._plan_lp
-    p._plan_lp = lambda e, u: calls.append(1) or plan_lp(e, u)
+    plan_qp = p._plan_qp  # the first planner from scratch (then the LP)
+    p._plan_qp = lambda e, u: calls.append(1) or plan_qp(e, u)
 
     def needs_planning() -> np.ndarray:
-        while True:  # certified, but neither S nor saturated LQR's rollout: the LP plans
+        while True:  # certified, but neither S nor saturated LQR's rollout: the planners plan
             e = box_sample(f.design, rng) - f.design.x_goal
             p.reset()
             calls.clear()
