@@ -179,10 +179,10 @@ def _plan_training(
     missing = {ck for ck in needed if not is_trained(checkpoint_dir(*ck, root))}
     if not train:
         return {}, missing
-    chains: dict[str, list[str]] = defaultdict(list)
+    kinds: dict[str, list[str]] = defaultdict(list)
     for sim, kind in sorted(missing, key=lambda ck: (TRAINING_ORDER.index(ck[1]), ck[0])):
-        chains[sim].append(kind)
-    return dict(chains), set()
+        kinds[sim].append(kind)
+    return dict(kinds), set()
 
 
 def _checkpoint(e: EpisodeSpec) -> Checkpoint | None:
@@ -276,15 +276,17 @@ def run(
     todo = [e for e in cfg.episodes() if e.key not in done]
     lab = _Lab(cfg, run_dir, root) if extras else None
     needed = {ck for e in todo + (lab.todo if lab else []) if (ck := _checkpoint(e))}
-    chains, missing = _plan_training(needed, root, train)
+    training, missing = _plan_training(needed, root, train)
     for ck in sorted(missing):
         log.warning("no checkpoint %s: skipping its episodes (--no-train)", checkpoint_dir(*ck, root))
     skipped = [e.key for e in todo if _checkpoint(e) in missing]
-    log.info("%s: %d episodes done, %d to run, training %s", run_dir, len(done), len(todo), chains or "none")
+    log.info(
+        "%s: %d episodes done, %d to run, training %s", run_dir, len(done), len(todo), training or "none"
+    )
 
     schedule = Schedule()
-    pending = {(s, k) for s, kinds in chains.items() for k in kinds}
-    for s, kinds in chains.items():  # the demonstrations, then every kind at once
+    pending = {(s, k) for s, kinds in training.items() for k in kinds}
+    for s, kinds in training.items():  # the demonstrations, then every kind at once
         schedule.add(Task(DEMOS, (s, DEMOS), _demos, (s, kinds[0], str(root))), TRAIN)
         first = demo_spec(s, default_settings(s, kinds[0]))
         for k in kinds:
