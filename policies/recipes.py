@@ -152,8 +152,9 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # failure at the push's end or after (the tool dipping onto the table, joint limits on the way home).
     # Expert v3 (pushing at 2.5 cm, a lifted tool counting 1.5 cm as done): 14/20, five of the six
     # failures lift with the cube 2.0-2.9 cm from the target, one exceeds a joint rate on the way home.
-    # Expert v4, this recipe: 17/20 (seeds 0-19: 15/20, four failures 2.1-2.7 cm short). At about the same
-    # cost, 4 rounds of 8 rollouts and 1500 steps 16/20 (17/20); rollout frames drawn 2x 17/20 (13/20).
+    # Expert v4, this recipe: 17/20 (seeds 0-19: 15/20, four failures 2.1-2.7 cm short; seeds 2000-2019 and
+    # 3000-3019: 15/20 each, nine of ten failures 2.1-2.6 cm short: 62/80 in all). At about the same cost,
+    # 4 rounds of 8 rollouts and 1500 steps 16/20 (17/20); rollout frames drawn 2x 17/20 (13/20).
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
