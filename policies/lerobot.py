@@ -6,7 +6,8 @@
   the pipeline with :func:`append_safety_filter` / :func:`with_observation` and call it on
   ``(action, raw_observation)``.
 - :class:`LeRobotPolicy`: a pretrained policy plus its processors behind the :class:`~policies.base.Policy`
-  protocol, ``post(policy.select_action(pre(obs)))``.
+  protocol, ``post(policy.select_action(pre(obs)))``; the network runs as a traced graph
+  (:mod:`policies.traced`: the same actions at about half the CPU time).
 - :class:`SafePolicy`: the same with the filter step appended; ``select_action`` filters every executed
   action (including those popped from an ACT chunk queue) against the *current* state.
 
@@ -40,6 +41,7 @@ from filter import Decision, SafetyFilter
 
 from . import push_features  # noqa: F401  (registers the push task's processor steps)
 from .base import resolve_config
+from .traced import standing_in, traced_networks
 
 __all__ = [
     "STEP_NAME",
@@ -182,6 +184,7 @@ class LeRobotPolicy:
         self.preprocessor = preprocessor
         self.postprocessor = with_observation(postprocessor)
         self.name = name or policy.config.type
+        self.networks = traced_networks(policy)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, name: str | None = None) -> LeRobotPolicy:
@@ -214,7 +217,8 @@ class LeRobotPolicy:
         if OBS_ENV_STATE in self.policy.config.input_features and OBS_ENV_STATE not in observation:
             observation[OBS_ENV_STATE] = torch.as_tensor(observation[OBS_STATE]).clone()
         with torch.inference_mode():
-            action = self.policy.select_action(self.preprocessor(observation))
+            with standing_in(self.networks):
+                action = self.policy.select_action(self.preprocessor(observation))
             return self.postprocessor((action, raw))
 
 
