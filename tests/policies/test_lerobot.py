@@ -204,3 +204,12 @@ def test_processor_step_saves_reloads_and_filters(act_dir, safety_filter, tmp_pa
     assert sp.step is step and sum(isinstance(s, LQRSafetyFilterStep) for s in sp.postprocessor.steps) == 1
     with pytest.raises(ValueError, match="already has"):
         SafePolicy(policy, pre2, post2, safety_filter=CONFIG)
+
+
+def test_policybench_replays_a_trained_act_traced_and_eager_to_the_same_actions(act_dir, capsys):
+    from sim import policybench
+
+    argv = ["--sim", "cartpole", "--policy", "act", "--checkpoint", str(act_dir), "--steps", "40"]
+    assert policybench.main([*argv, "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "max |action difference| 0," in out and "graph used: True" in out, out
