@@ -171,7 +171,11 @@ def load_pretrained(
 
 
 class LeRobotPolicy:
-    """A LeRobot policy with its processors behind the :class:`~policies.base.Policy` protocol."""
+    """A LeRobot policy with its processors behind the :class:`~policies.base.Policy` protocol.
+
+    ``networks`` holds the stand-ins that run the policy's network as a traced graph inside each
+    ``select_action`` call (:func:`policies.traced.traced_networks`); an empty list runs the eager
+    network (``python -m sim.policybench`` compares the two)."""
 
     def __init__(
         self,
