@@ -16,6 +16,7 @@ fight the learned or scripted trajectory), the lowest such threshold on a tie (t
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import multiprocessing
 import os
 from collections.abc import Sequence
@@ -44,6 +45,7 @@ __all__ = [
     "plot_blend",
     "result",
     "specs",
+    "twin",
 ]
 
 SIM = "arm_push"
@@ -76,6 +78,14 @@ def specs(
         for t in thresholds
         for seed in seeds
     ]
+
+
+def twin(spec: EpisodeSpec, threshold: float) -> EpisodeSpec:
+    """The same episode without its override when the lab's threshold is the config's own
+    (``threshold``): a benchmark matrix holding it records it once for both; else ``spec`` itself."""
+    if dict(spec.overrides) == {"fallback.threshold": float(threshold)}:
+        return dataclasses.replace(spec, overrides=())
+    return spec
 
 
 def result(episodes: Sequence[EpisodeSpec], records: Sequence[dict[str, Any]]) -> dict[str, Any]:

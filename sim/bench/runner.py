@@ -10,8 +10,9 @@ The runner keeps at most one task per worker in flight and picks the next one fr
   demonstrations and Diffusion are the critical path of a run from an empty cache;
 - an episode of a learned policy waits for its checkpoint and goes first once it is trained; every other
   episode (and the extras) fills the other workers meanwhile, in the matrix's order;
-- the blend lab's episodes (:mod:`sim.bench.blend`) are tasks like the matrix's, recorded in
-  ``blend/episodes.jsonl``; ``blend.json`` is written when the last one is in.
+- the blend lab's episodes (:mod:`sim.bench.blend`) are tasks like the matrix's, with the run's initial
+  spreads, recorded in ``blend/episodes.jsonl``; those at the config's own threshold that the matrix also
+  runs are run once and recorded for both; ``blend.json`` is written when the last one is in.
 
 Re-running the same configuration resumes the newest unfinished run folder (episodes already recorded
 are skipped, nothing is duplicated); workers exit when the parent dies (:mod:`sim.bench.worker`).
@@ -217,9 +218,15 @@ def _open(cfg: RunConfig, out: Path | None, resume: Path | None) -> tuple[RunCon
 
 class _Lab:
     """The blend lab inside a run: its episodes (the expert, the matrix's learned push policies and any
-    other cached one, the stress policy), those recorded in ``blend/``, and ``blend.json`` once all are in."""
+    other cached one, the stress policy), those recorded in ``blend/``, and ``blend.json`` once all are in.
+
+    A lab episode at the config's own threshold that the matrix also runs (:func:`sim.bench.blend.twin`:
+    the same spec, run with the run's initial spreads) is not run twice: ``twins`` maps the matrix
+    episode's key to it, and :meth:`matrix_record` records the matrix's result for the lab as well."""
 
     def __init__(self, cfg: RunConfig, run_dir: Path, root: Path) -> None:
+        from sim.bench.filters import raw_config
+
         self.dir, self.path = run_dir / "blend", run_dir / "blend.json"
         learned = [k for k in blend.NOMINAL[1:] if k in cfg.policies.get(blend.SIM, ())]
         cached = [k for k in blend.cached_policies(root) if k in blend.NOMINAL[1:] and k not in learned]
@@ -230,8 +237,23 @@ class _Lab:
         keys = {e.key for e in self.episodes}
         self.records = [r for k, r in load_episodes(self.dir).items() if k in keys]
         done = {r["key"] for r in self.records}
-        self.todo = [e for e in self.episodes if e.key not in done]
-        self.left = len(self.todo)
+        own = raw_config(blend.SIM, {})["fallback"]["threshold"]
+        matrix = {e.key: e for e in cfg.episodes()}
+        twins = ((blend.twin(e, own), e) for e in self.episodes if e.key not in done)
+        self.twins = {t.key: e for t, e in twins if matrix.get(t.key) == t}  # the same length too
+        self.todo = [e for e in self.episodes if e.key not in done and e not in self.twins.values()]
+        self.left = len(self.episodes) - len(done)
+
+    def matrix_record(self, record: dict[str, Any] | None, key: str) -> None:
+        """The matrix episode ``key`` finished (``record``) or was dropped (``None``): if it is a lab
+        episode's twin, that episode is in too (the record re-keyed, its trace the matrix's)."""
+        e = self.twins.pop(key, None)
+        if e is None:
+            return
+        if record is not None:
+            trace = os.path.relpath(Path(self.dir).parent / record["trace"], self.dir)
+            record = record | {"key": e.key, "overrides": dict(e.overrides), "trace": trace}
+        self.add(record)
 
     def add(self, record: dict[str, Any] | None) -> None:
         """One of its episodes finished (``record``) or was dropped (``None``); the last one writes
@@ -275,6 +297,9 @@ def run(
     done = load_episodes(run_dir)
     todo = [e for e in cfg.episodes() if e.key not in done]
     lab = _Lab(cfg, run_dir, root) if extras else None
+    for key in list(lab.twins) if lab else ():
+        if key in done:  # a resumed run: the matrix recorded it before the lab's copy was written
+            lab.matrix_record(done[key], key)
     needed = {ck for e in todo + (lab.todo if lab else []) if (ck := _checkpoint(e))}
     training, missing = _plan_training(needed, root, train)
     for ck in sorted(missing):
@@ -296,12 +321,14 @@ def run(
         if not (run_dir / f"{name}.json").exists():
             schedule.add(Task(name, None, fn, (str(run_dir / f"{name}.json"),)), OTHER)
     runs = [("episode", e, run_dir, cfg) for e in todo]
-    runs += [("blend", e, lab.dir, None) for e in lab.todo] if lab else []
+    runs += [("blend", e, lab.dir, cfg) for e in lab.todo] if lab else []
     for kind, e, folder, run_cfg in runs:
         ck = _checkpoint(e)
         if ck in missing:
             if kind == "blend":
                 lab.add(None)
+            elif lab:
+                lab.matrix_record(None, e.key)
             continue
         task = Task(
             kind, e, run_episode, (e, str(folder), str(checkpoint_dir(*ck, root)) if ck else None, run_cfg)
@@ -320,7 +347,7 @@ def run(
         initargs=(os.getpid(),),
     ) as pool:
         running: dict[cf.Future, Task] = {}
-        total = len(todo) - len(skipped) + (lab.left if lab else 0)
+        total = len(todo) - len(skipped) + (lab.left - len(lab.twins) if lab else 0)  # the lab's own tasks
         bar = tqdm(total=total, desc="episodes", unit="ep", disable=not progress, smoothing=0.05)
         try:
             while True:
@@ -335,6 +362,8 @@ def run(
                         result = fut.result()
                         if task.kind == "episode":
                             append_record(run_dir / "episodes.jsonl", result)
+                            if lab:
+                                lab.matrix_record(result, result["key"])
                         else:
                             lab.add(result)
                         bar.update()
@@ -358,6 +387,8 @@ def run(
                             for t in dropped:
                                 if t.kind == "blend":
                                     lab.add(None)
+                                elif lab:
+                                    lab.matrix_record(None, t.item.key)
                             bar.total -= len(dropped)
                     elif fut.exception() is not None:
                         log.error("%s failed: %s", task.kind, fut.exception())

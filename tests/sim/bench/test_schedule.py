@@ -4,8 +4,10 @@ the plants' kinds longest first."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
+from sim.bench import blend
 from sim.bench.matrix import RunConfig
 from sim.bench.runner import LEARNED_EPISODE, OTHER, TRAIN, Schedule, Task, _Lab, _plan_training
 
@@ -94,7 +96,12 @@ def test_the_blend_lab_runs_the_matrix_push_policies_and_writes_its_result_when_
     cfg = RunConfig().restrict(sims=["arm_push"], policies=["push_expert", "act"])
     lab = _Lab(cfg, tmp_path, tmp_path / "artifacts")
     assert list(dict.fromkeys(e.policy for e in lab.episodes)) == ["push_expert", "act", "biased"]
-    assert lab.left == len(lab.todo) == len(lab.episodes)
+    # at the config's own threshold (3.0) the matrix's push_expert and act episodes are the lab's: run once
+    own = [e for e in lab.episodes if dict(e.overrides)["fallback.threshold"] == 3.0]
+    twins = [e for e in own if e.policy != "biased"]
+    assert sorted(e.key for e in lab.twins.values()) == sorted(e.key for e in twins) and len(twins) == 4
+    assert all(key in {e.key for e in cfg.episodes()} and "=" not in key for key in lab.twins)
+    assert lab.left == len(lab.episodes) and len(lab.todo) == len(lab.episodes) - len(twins)
     metrics = {
         "success": 1.0,
         "unsafe_steps": 0,
@@ -107,8 +114,24 @@ def test_the_blend_lab_runs_the_matrix_push_policies_and_writes_its_result_when_
             lab.add(None)
         else:
             lab.add({"key": e.key, "policy": e.policy, "error": None, "trace": "none", **metrics})
+    for key, e in list(lab.twins.items()):
+        if e.policy == "act":
+            lab.matrix_record(None, key)
+        else:
+            record = {"key": key, "policy": e.policy, "error": None, "trace": "traces/x.parquet", **metrics}
+            lab.matrix_record(record, key)
+    copies = [r for r in lab.records if r["trace"] == "../traces/x.parquet"]
+    assert sorted(r["key"] for r in copies) == sorted(e.key for e in twins if e.policy == "push_expert")
     result = json.loads((tmp_path / "blend.json").read_text())
     assert {r["policy"] for r in result["rows"]} == {"push_expert", "biased"}
     assert all(r["episodes"] == 2 for r in result["rows"]) and result["chosen"]["threshold"] == 0.5
     resumed = _Lab(cfg, tmp_path, tmp_path / "artifacts")
     assert resumed.episodes == [] and resumed.left == 0  # written: nothing to run again
+
+
+def test_a_lab_episode_is_a_twin_only_of_the_same_matrix_episode(tmp_path):
+    longer = RunConfig().restrict(sims=["arm_push"], policies=["push_expert"])
+    longer = dataclasses.replace(longer, steps={**longer.steps, "arm_push": 4800})
+    assert _Lab(longer, tmp_path, tmp_path / "artifacts").twins == {}  # other lengths: both run
+    spec = blend.specs(["push_expert"], thresholds=(3.0, 5.0), seeds=(0,))
+    assert [blend.twin(e, 3.0).overrides for e in spec] == [(), (("fallback.threshold", 5.0),)]
