@@ -20,10 +20,11 @@ import time
 import numpy as np
 import torch
 
-from policies import LEARNED, make_policy
+from policies import make_policy
 from policies.demos import make_env
 from policies.lerobot import LeRobotPolicy
 from policies.plants import PLANTS
+from policies.rollout import run_episode
 
 __all__ = ["main", "replay"]
 
@@ -47,8 +48,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=None, help="periods of the episode (default: its own)")
     parser.add_argument("--checkpoint", default=None, help="a checkpoint directory (default: the cached one)")
     args = parser.parse_args(argv)
-    if args.policy not in LEARNED:
-        parser.error(f"{args.policy} is not a learned policy")
     torch.set_num_threads(1)
     plant = PLANTS[args.sim]
     policy = make_policy(args.policy, plant.config, path=args.checkpoint)
@@ -56,14 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{args.policy} on {args.sim} is not a LeRobot policy")
     env = make_env(args.sim, **plant.eval_env)
     try:
-        obs, _ = env.reset(seed=0)
-        policy.reset(seed=0)
-        observations = []
-        for _ in range(args.steps or plant.max_episode_steps):
-            observations.append(np.asarray(obs, dtype=float))
-            obs, _, terminated, truncated, _ = env.step(policy.act(obs))
-            if terminated or truncated:
-                break
+        observations = run_episode(env, policy, args.steps or plant.max_episode_steps, seed=0).states[:-1]
     finally:
         env.close()
     traced = policy.networks
@@ -72,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(args.rounds):
         for name, networks in (("eager", []), ("traced", traced)):
             policy.networks = networks
-            actions[name], times = replay(policy, np.asarray(observations), seed=0)
+            actions[name], times = replay(policy, observations, seed=0)
             cpu[name].append(times)
     policy.networks = traced
     mean = {k: float(np.mean([t.mean() for t in v])) for k, v in cpu.items()}

@@ -224,7 +224,8 @@ class _Lab:
     the same spec, run with the run's initial spreads) is not run twice: ``twins`` maps the matrix
     episode's key to it, and :meth:`matrix_record` records the matrix's result for the lab as well."""
 
-    def __init__(self, cfg: RunConfig, run_dir: Path, root: Path) -> None:
+    def __init__(self, cfg: RunConfig, run_dir: Path, root: Path, matrix_done: dict[str, Any]) -> None:
+        """``matrix_done``: the matrix's records so far (a resumed run's twins may be among them)."""
         from sim.bench.filters import raw_config
 
         self.dir, self.path = run_dir / "blend", run_dir / "blend.json"
@@ -243,6 +244,8 @@ class _Lab:
         self.twins = {t.key: e for t, e in twins if matrix.get(t.key) == t}  # the same length too
         self.todo = [e for e in self.episodes if e.key not in done and e not in self.twins.values()]
         self.left = len(self.episodes) - len(done)
+        for key in [k for k in self.twins if k in matrix_done]:  # resumed: in the matrix, not yet in the lab
+            self.matrix_record(matrix_done[key], key)
 
     def matrix_record(self, record: dict[str, Any] | None, key: str) -> None:
         """The matrix episode ``key`` finished (``record``) or was dropped (``None``): if it is a lab
@@ -296,10 +299,7 @@ def run(
     repair(run_dir)
     done = load_episodes(run_dir)
     todo = [e for e in cfg.episodes() if e.key not in done]
-    lab = _Lab(cfg, run_dir, root) if extras else None
-    for key in list(lab.twins) if lab else ():
-        if key in done:  # a resumed run: the matrix recorded it before the lab's copy was written
-            lab.matrix_record(done[key], key)
+    lab = _Lab(cfg, run_dir, root, done) if extras else None
     needed = {ck for e in todo + (lab.todo if lab else []) if (ck := _checkpoint(e))}
     training, missing = _plan_training(needed, root, train)
     for ck in sorted(missing):

@@ -94,7 +94,7 @@ def test_training_plan_puts_the_longest_chain_first_and_skips_without_training(t
 
 def test_the_blend_lab_runs_the_matrix_push_policies_and_writes_its_result_when_all_are_in(tmp_path):
     cfg = RunConfig().restrict(sims=["arm_push"], policies=["push_expert", "act"])
-    lab = _Lab(cfg, tmp_path, tmp_path / "artifacts")
+    lab = _Lab(cfg, tmp_path, tmp_path / "artifacts", {})
     assert list(dict.fromkeys(e.policy for e in lab.episodes)) == ["push_expert", "act", "biased"]
     # at the config's own threshold (3.0) the matrix's push_expert and act episodes are the lab's: run once
     own = [e for e in lab.episodes if dict(e.overrides)["fallback.threshold"] == 3.0]
@@ -125,13 +125,20 @@ def test_the_blend_lab_runs_the_matrix_push_policies_and_writes_its_result_when_
     result = json.loads((tmp_path / "blend.json").read_text())
     assert {r["policy"] for r in result["rows"]} == {"push_expert", "biased"}
     assert all(r["episodes"] == 2 for r in result["rows"]) and result["chosen"]["threshold"] == 0.5
-    resumed = _Lab(cfg, tmp_path, tmp_path / "artifacts")
+    resumed = _Lab(cfg, tmp_path, tmp_path / "artifacts", {})
     assert resumed.episodes == [] and resumed.left == 0  # written: nothing to run again
 
 
 def test_a_lab_episode_is_a_twin_only_of_the_same_matrix_episode(tmp_path):
     longer = RunConfig().restrict(sims=["arm_push"], policies=["push_expert"])
     longer = dataclasses.replace(longer, steps={**longer.steps, "arm_push": 4800})
-    assert _Lab(longer, tmp_path, tmp_path / "artifacts").twins == {}  # other lengths: both run
+    assert _Lab(longer, tmp_path, tmp_path / "artifacts", {}).twins == {}  # other lengths: both run
+    cfg = RunConfig().restrict(sims=["arm_push"], policies=["push_expert"])
+    key = "arm_push/push_expert/on/none/0"
+    record = {"key": key, "error": None, "trace": "traces/t.parquet", "success": 1.0}
+    (tmp_path / "run").mkdir()
+    resumed = _Lab(cfg, tmp_path / "run", tmp_path / "artifacts", {key: record})  # the matrix had it
+    assert key not in resumed.twins and [r["key"] for r in resumed.records] == [f"{key}/fallback.threshold=3"]
+    assert resumed.left == len(resumed.episodes) - 1
     spec = blend.specs(["push_expert"], thresholds=(3.0, 5.0), seeds=(0,))
     assert [blend.twin(e, 3.0).overrides for e in spec] == [(), (("fallback.threshold", 5.0),)]
