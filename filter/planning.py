@@ -36,7 +36,12 @@ import scipy.sparse as sp
 
 from .osqp_api import INFINITY
 
-__all__ = ["CondensedLP", "PlanningQP", "move_blocks"]
+__all__ = ["LP_ITERATIONS", "CondensedLP", "PlanningQP", "move_blocks"]
+
+LP_ITERATIONS = 5000
+"""Simplex iterations an LP may take before it counts as failed: the arm's LPs take up to ~700
+(benchmark episodes, 2026-12-24), but a degenerate one ran 26 886 iterations, 14.4 s, to report
+infeasibility; the limit keeps a decision's cost bounded and, unlike a time limit, machine-independent."""
 
 _INF = INFINITY
 
@@ -126,7 +131,8 @@ class CondensedLP:
         rows=None,
         kick: np.ndarray | None = None,
     ) -> np.ndarray | None:
-        """The LP's plan from ``x0`` as a (T, m) control-period array, or None if it is infeasible.
+        """The LP's plan from ``x0`` as a (T, m) control-period array, or None if it is infeasible (or takes
+        more than :data:`LP_ITERATIONS` iterations).
 
         Parameters
         ----------
@@ -163,8 +169,9 @@ class CondensedLP:
         room = (g - tightening - np.einsum("sri,sij,j->sr", G, self._Phi, x0)).ravel()
         b = np.concatenate([hi, r - pt, -lo, r + pt, room, target, -target])
         cost = np.concatenate([np.zeros(self.N * m), np.ones(m)])
-        res = linprog(cost, A_ub=self._A_ub, b_ub=b, bounds=self._bounds, method="highs")
-        if res.status != 0:
+        limit = {"maxiter": LP_ITERATIONS}
+        res = linprog(cost, A_ub=self._A_ub, b_ub=b, bounds=self._bounds, method="highs", options=limit)
+        if res.status != 0:  # infeasible, or LP_ITERATIONS reached
             return None
         v = res.x[: self.N * m].reshape(self.N, m)
         return np.repeat(v, self.blocks, axis=0)

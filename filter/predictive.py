@@ -119,6 +119,11 @@ plan's — it becomes the backup plan. Planning from scratch costs milliseconds 
 it runs at most once every ``replan_period`` steps, whether it succeeded or not; in between, a step
 without a verified backup is a recovery step (microseconds), so that neither a state beyond the
 actuators' authority nor a model whose backups keep failing on the plant costs a solve every period.
+Each plan from scratch that fails doubles the wait, up to ``max_replan_period`` steps; a verified plan
+(by any route) brings it back to ``replan_period``. Where plans keep failing (a state far beyond the
+actuators' authority: on the arm with the filter off, 0 of 58 plans from scratch verified in one episode,
+183 ms each) planning then costs a few solves per second instead of 24, and a recovery from a state where
+planning succeeds is delayed at most one wait.
 Measured on the tight cart-pole pushed during a plan (the push lasts 24 periods): saturated LQR as the
 recovery drove the cart to its speed limit; the tracked plan keeps to the plan.
 """
@@ -165,6 +170,7 @@ class PredictiveFilter:
         terminal_shrink: float = 0.9,
         relinearizations: int = 2,
         replan_period: int = 10,
+        max_replan_period: int = 80,
         lqr_tail: bool = False,
         qp_every_period: bool = True,
         settings: dict | None = None,
@@ -253,8 +259,14 @@ class PredictiveFilter:
         # steps, so a decision's cost stays bounded on average also where the model's backups keep failing
         # on the plant: in between, recovery shifts its last plan and checks LQR's rollout (µs). _since
         # counts the steps since the last one (not the failed steps: a plan from scratch at an episode's
-        # start must not delay the next one, after a push hundreds of steps later)
-        self._replan_period = self._since = replan_period
+        # start must not delay the next one, after a push hundreds of steps later); each failed one doubles
+        # the wait, _wait, up to max_replan_period (module docstring)
+        if not 1 <= replan_period <= max_replan_period:
+            raise ValueError(
+                f"need 1 ≤ replan_period ({replan_period}) ≤ max_replan_period ({max_replan_period})"
+            )
+        self._replan_period = self._since = self._wait = replan_period
+        self._max_wait = max_replan_period
         self._lqr_tail = lqr_tail
         # recovery's plan and its nominal rollout (as after a shift: plan[k]'s nominal state is [k + 1])
         self._recovery_plan: np.ndarray | None = None
@@ -300,7 +312,7 @@ class PredictiveFilter:
         leaves (the plan buffers' contents) is overwritten before it is read."""
         self.has_plan = self._qp_ok = False
         self._first = self._kick = None
-        self._since = self._replan_period
+        self._since = self._wait = self._replan_period
         self._recovery_plan = None
         self.margin = self.alpha = math.nan
         self.qp_iterations, self.qp_status = 0, "not_run"
@@ -381,13 +393,15 @@ class PredictiveFilter:
             self._xs[:] = self._xs_lqr
             self._plan_margin = self._last_margin
             self.has_plan = True
+            self._wait = self._replan_period
             return True
-        if self._since < self._replan_period:
+        if self._since < self._wait:
             self._qp_ok = False
             return False
         ok = self._plan_qp(e, du_target) or self._plan_lp(e, du_target)
         self.has_plan = ok
-        self._since = 0  # at most one plan from scratch per replan_period steps
+        self._since = 0  # at most one plan from scratch per wait, which a failure doubles
+        self._wait = self._replan_period if ok else min(2 * self._wait, self._max_wait)
         return ok
 
     def _plan_lp(self, e: np.ndarray, du_target: np.ndarray) -> bool:
@@ -501,6 +515,7 @@ class PredictiveFilter:
         if ok:
             self.plan[:], self._xs[:] = rec, self._xs_rec
             self._plan_margin, self.has_plan, self._recovery_plan = margin, True, None
+            self._wait = self._replan_period
             return self._apply(self.BACKUP)
         v_rec = self._violation(self._xs_rec, rec)
         if v_rec <= v_lqr:

@@ -234,6 +234,37 @@ def test_planning_from_scratch_waits_for_steps_not_for_failures():
     assert not p.find_plan(e, np.zeros(1)) and len(calls) == 2
 
 
+
+def test_failed_plans_from_scratch_double_the_wait_and_a_verified_plan_resets_it():
+    """From a state no planner can save, a plan from scratch runs at once after a reset, then after waits
+    of 20, 40, 80, 80 … steps (replan_period 10 doubled per failure, up to max_replan_period 80); once a
+    plan verifies, the next plan from scratch may run replan_period steps later again."""
+    f = make(CONFIGS / "cartpole_tight.yaml")
+    p = f.predictive
+    hopeless = np.array([0.0, 50.0, 0.0, 0.0])  # the cart at 50 m/s: far beyond the box
+    calls: list[int] = []
+    plan_qp = p._plan_qp
+    p._plan_qp = lambda e, u: calls.append(step) or plan_qp(e, u)
+    p.reset()
+    for step in range(400):
+        assert not p.find_plan(hopeless, np.zeros(1))
+    assert calls[0] == 0  # at once after a reset
+    assert np.diff(calls).tolist() == [20, 40, 80, 80, 80, 80]
+    rng = np.random.default_rng(6)
+    while True:  # a certified state that needs the planners: the wait is back to replan_period
+        e = box_sample(f.design, rng) - f.design.x_goal
+        if not p.lqr_plan(e)[0]:
+            p._since = 10**6
+            if p.find_plan(e, np.zeros(1)):
+                break
+    p.has_plan = False
+    calls.clear()
+    for step in range(25):
+        p.find_plan(hopeless, np.zeros(1))
+    assert calls == [9]  # the 10th step after the verified plan
+    with pytest.raises(ValueError, match="replan_period"):
+        type(p)(f.design, 25, replan_period=20, max_replan_period=10)
+
 def test_recovery_follows_the_failed_backup_tracked_while_it_does_no_worse_than_lqr():
     """Off a backup that neither verifies nor can be tracked into a verified plan (a push), with no plan
     from scratch allowed yet, recovery applies the backup tracked by the LQR feedback when its predicted
@@ -294,7 +325,7 @@ def test_a_reset_filter_decides_as_a_new_one_bit_for_bit(monkeypatch):
     Without the QP solver's reset the same decisions differ: the comparison sees the solver's state."""
     used, stale = make(CONFIGS / "cartpole_tight.yaml"), make(CONFIGS / "cartpole_tight.yaml")
     for f in (used, stale):
-        disturbed_episode(f, seed=34)
+        disturbed_episode(f, seed=41)
     modes, reasons = used.counters["mode"], used.counters["reason"]
     assert modes.get("pass", 0) + modes.get("project", 0) > 0
     assert reasons.get("deviation", 0) > 0 and reasons.get("recovery", 0) > 0  # the backup, recovery
