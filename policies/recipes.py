@@ -155,6 +155,10 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # Expert v4, this recipe: 17/20 (seeds 0-19: 15/20, four failures 2.1-2.7 cm short; seeds 2000-2019 and
     # 3000-3019: 15/20 each, nine of ten failures 2.1-2.6 cm short: 62/80 in all). At about the same cost,
     # 4 rounds of 8 rollouts and 1500 steps 16/20 (17/20); rollout frames drawn 2x 17/20 (13/20).
+    # Cheaper recipes lose pushes (seeds 1000-1019, 2000-2019, 0-19, 3000-3019): 3000 steps and 3 rounds
+    # of 8 rollouts with 1500 steps each trained in 496 s on one thread (this recipe ~830 s) and pushed
+    # 15/14/13/10, 52/80, seven of its 28 failures on joint limits or rates (1-36 unsafe steps); 4000 steps
+    # and 3 rounds of 10 with 1500 steps, 578 s: 11/20 and 13/20.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
