@@ -38,10 +38,11 @@ from .osqp_api import INFINITY
 
 __all__ = ["LP_ITERATIONS", "CondensedLP", "PlanningQP", "move_blocks"]
 
-LP_ITERATIONS = 5000
-"""Simplex iterations an LP may take before it counts as failed: the arm's LPs take up to ~700
-(benchmark episodes, 2026-12-24), but a degenerate one ran 26 886 iterations, 14.4 s, to report
-infeasibility; the limit keeps a decision's cost bounded and, unlike a time limit, machine-independent."""
+LP_ITERATIONS = 2000
+"""Simplex iterations an LP may take before it counts as failed: the arm's and the push task's LPs took at
+most 719 (169 LPs in 76 benchmark episodes, 2026-12-24), except one degenerate LP: 26 886 iterations,
+14.4 s, to report infeasibility; the limit bounds a decision's cost (~0.5 ms per iteration on the arm) and,
+unlike a time limit, decides the same on every machine."""
 
 _INF = INFINITY
 
