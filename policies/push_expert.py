@@ -118,11 +118,17 @@ class ArmModel:
             pin.Frame("tool", parent.parentJoint, self.model.getFrameId(TOOL_LINK), placement, pin.OP_FRAME)
         )
         self.data = self.model.createData()
+        self._lower = np.tril_indices(self.model.nv, -1)
+
+    def _symmetric(self, upper: np.ndarray) -> np.ndarray:
+        """The symmetric matrix of which Pinocchio filled the upper triangle."""
+        full = upper.copy()
+        full[self._lower] = full.T[self._lower]
+        return full
 
     def mass_matrix(self, q: ArrayLike) -> np.ndarray:
         """Joint-space mass matrix M(q), kg·m² (symmetric 7 × 7)."""
-        upper = pin.crba(self.model, self.data, np.asarray(q, float))
-        return np.triu(upper) + np.triu(upper, 1).T
+        return self._symmetric(pin.crba(self.model, self.data, np.asarray(q, float)))
 
     def gravity(self, q: ArrayLike) -> np.ndarray:
         """Gravity torque g(q), N·m: the torque that holds the arm still at q."""
@@ -143,7 +149,7 @@ class ArmModel:
         q, qd = np.asarray(q, float), np.asarray(qd, float)
         pin.computeAllTerms(self.model, self.data, q, qd)
         pin.updateFramePlacements(self.model, self.data)
-        M = np.triu(self.data.M) + np.triu(self.data.M, 1).T
+        M = self._symmetric(self.data.M)
         J = pin.getFrameJacobian(self.model, self.data, self.tool, pin.LOCAL_WORLD_ALIGNED)
         frame = self.data.oMf[self.tool]
         return M, self.data.nle.copy(), J.copy(), frame.translation.copy(), frame.rotation.copy()
@@ -298,7 +304,7 @@ class PushExpert:
         if home < 1.0:
             twist = J @ qd
             w_des = _clip_norm(self.kp_rot * pin.log3(self.rotation_goal @ rotation.T), 1.0)
-            a_task = np.r_[self.kd * (v_des - twist[:3]), self.kd_rot * (w_des - twist[3:])]
+            a_task = np.concatenate((self.kd * (v_des - twist[:3]), self.kd_rot * (w_des - twist[3:])))
             Minv = np.linalg.inv(M)
             lam = np.linalg.inv(J @ Minv @ J.T)
             J_bar = Minv @ J.T @ lam  # dynamically consistent pseudo-inverse
@@ -312,9 +318,9 @@ class PushExpert:
         [0, 1], for this observation; sets ``phase``."""
         cube, target = obs[OBS_CUBE_POSITION][:2], obs[OBS_TARGET]
         to_target = target - cube
-        distance = float(np.linalg.norm(to_target))
+        distance = _norm(to_target)
         height = float(tool[2])
-        lift = np.r_[0.0, 0.0, self._climb(self.safe_height - height)]
+        lift = np.array([0.0, 0.0, self._climb(self.safe_height - height)])
         # Done: lift, then home near the safe height. A rising tool raises the threshold (a lift that
         # started completes even if the cube settles between the thresholds).
         high = _ramp(height, self.push_height + 0.005, self.push_height + 0.03)
@@ -346,18 +352,16 @@ class PushExpert:
         # Fly to the pre-push point (descending near it); horizontally only when clear of the cube's top
         # or inside the push corridor.
         pre = cube + offset * n - (self.contact_distance + self.standoff) * d
-        r = float(np.linalg.norm(pre - tool[:2]))
+        r = _norm(pre - tool[:2])
         fly_height = self.push_height + (self.safe_height - self.push_height) * _ramp(
             r, 0.2 * self.descend_radius, self.descend_radius
         )
         cube_top = float(obs[OBS_CUBE_POSITION][2]) * 2.0
         clear = max(corridor, _ramp(height, cube_top + 0.005, self.clear_height))
-        fly = np.r_[
-            clear * _clip_norm(self.kp * (pre - tool[:2]), self.travel_speed),
-            self._climb(fly_height - height),
-        ]
+        horizontal = clear * _clip_norm(self.kp * (pre - tool[:2]), self.travel_speed)
+        fly = np.append(horizontal, self._climb(fly_height - height))
         speed = self.push_speed * min(1.0, distance / self.slow_distance)
-        push = np.r_[speed * d + self.kp * (offset - lateral) * n, self.kp * (self.push_height - height)]
+        push = np.append(speed * d + self.kp * (offset - lateral) * n, self.kp * (self.push_height - height))
         v = (1.0 - push_weight) * fly + push_weight * push
         if push_weight > 0.5:
             self.phase = Phase.PUSH
@@ -374,6 +378,11 @@ class PushExpert:
         return float(np.clip(self.kp * dz, -self.travel_speed, self.travel_speed))
 
 
+def _norm(v: np.ndarray) -> float:
+    """The Euclidean norm of a vector, as ``np.linalg.norm`` computes it (√(v·v)), without its overhead."""
+    return math.sqrt(v.dot(v))
+
+
 def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    norm = float(np.linalg.norm(v))
+    norm = _norm(v)
     return v if norm <= limit else v * (limit / norm)

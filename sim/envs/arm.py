@@ -110,7 +110,7 @@ class ArmEnv(SafetyEnv):
 
     @property
     def x_goal(self) -> np.ndarray:
-        return np.r_[self.q_goal, np.zeros(7)]
+        return np.concatenate((self.q_goal, np.zeros(7)))
 
     def _pack(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         return np.concatenate([q, qd])

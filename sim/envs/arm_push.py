@@ -276,7 +276,7 @@ class ArmPushEnv(ArmEnv):
         return {
             **super()._extra_info(),
             "cube_distance": self._cube_distance(),
-            "target": np.r_[self._target, 0.0] + self._base,
+            "target": np.append(self._target, 0.0) + self._base,
         }
 
     def _info(
