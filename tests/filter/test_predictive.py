@@ -234,7 +234,6 @@ def test_planning_from_scratch_waits_for_steps_not_for_failures():
     assert not p.find_plan(e, np.zeros(1)) and len(calls) == 2
 
 
-
 def test_failed_plans_from_scratch_double_the_wait_and_a_verified_plan_resets_it():
     """From a state no planner can save, a plan from scratch runs at once after a reset, then after waits
     of 20, 40, 80, 80 … steps (replan_period 10 doubled per failure, up to max_replan_period 80); once a
@@ -242,11 +241,12 @@ def test_failed_plans_from_scratch_double_the_wait_and_a_verified_plan_resets_it
     f = make(CONFIGS / "cartpole_tight.yaml")
     p = f.predictive
     hopeless = np.array([0.0, 50.0, 0.0, 0.0])  # the cart at 50 m/s: far beyond the box
-    calls: list[int] = []
+    calls: list[int] = []  # the steps at which a plan from scratch ran
+    step = [0]
     plan_qp = p._plan_qp
-    p._plan_qp = lambda e, u: calls.append(step) or plan_qp(e, u)
+    p._plan_qp = lambda e, u: calls.append(step[0]) or plan_qp(e, u)
     p.reset()
-    for step in range(400):
+    for step[0] in range(400):
         assert not p.find_plan(hopeless, np.zeros(1))
     assert calls[0] == 0  # at once after a reset
     assert np.diff(calls).tolist() == [20, 40, 80, 80, 80, 80]
@@ -259,11 +259,12 @@ def test_failed_plans_from_scratch_double_the_wait_and_a_verified_plan_resets_it
                 break
     p.has_plan = False
     calls.clear()
-    for step in range(25):
+    for step[0] in range(25):
         p.find_plan(hopeless, np.zeros(1))
     assert calls == [9]  # the 10th step after the verified plan
     with pytest.raises(ValueError, match="replan_period"):
         type(p)(f.design, 25, replan_period=20, max_replan_period=10)
+
 
 def test_recovery_follows_the_failed_backup_tracked_while_it_does_no_worse_than_lqr():
     """Off a backup that neither verifies nor can be tracked into a verified plan (a push), with no plan

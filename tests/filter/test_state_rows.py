@@ -364,6 +364,22 @@ def test_the_planners_plans_keep_the_rows(tmp_path):
     assert planned >= 5
 
 
+def test_an_lp_past_its_iteration_limit_is_no_plan(tmp_path, monkeypatch):
+    """The LP gives up after ``LP_ITERATIONS`` simplex iterations (a degenerate one ran 26 886, 14.4 s):
+    the plans it finds need a few iterations, and with the limit at one it returns none of them."""
+    import filter.planning
+
+    f = SafetyFilter(load_config(_point(tmp_path)))
+    p, d = f.predictive, f.design
+    lp = CondensedLP(p.A, p.B, p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, p.N, p.hold, rows=(p.H, p.h))
+    rng = np.random.default_rng(3)
+    starts = [box_sample(d, rng, [0.25, 0.25, 0.25, 0.6, 0.6, 0.6]) - d.x_goal for _ in range(40)]
+    planned = [e for e in starts if lp.solve(e, np.zeros(3)) is not None]
+    assert len(planned) >= 5
+    monkeypatch.setattr(filter.planning, "LP_ITERATIONS", 1)
+    assert all(lp.solve(e, np.zeros(3)) is None for e in planned)
+
+
 def test_the_qp_takes_rows_per_state_as_value_updates(tmp_path):
     """The planning QP with ``linearize`` (every row entry in the pattern, values set per solve) solves the
     same problem as the QP built with the rows: given the rows tightened by 0.05 at every state, its plans
