@@ -122,8 +122,10 @@ actuators' authority nor a model whose backups keep failing on the plant costs a
 Each plan from scratch that fails doubles the wait, up to ``max_replan_period`` steps; a verified plan
 (by any route) brings it back to ``replan_period``. Where plans keep failing (a state far beyond the
 actuators' authority: on the arm with the filter off, 0 of 58 plans from scratch verified in one episode,
-183 ms each) planning then costs a few solves per second instead of 24, and a recovery from a state where
-planning succeeds is delayed at most one wait.
+183 ms each) planning then costs half as many solves, and a recovery from a state where planning succeeds
+is delayed at most one wait. Longer waits cost safety: on the tight cart-pole pushed for 24 periods (its 14
+filtered `push` episodes of the benchmark) the filtered episodes had 171 unsafe steps with no back-off, 163
+with at most 20 steps, 261 with 40 and 262 with 80.
 Measured on the tight cart-pole pushed during a plan (the push lasts 24 periods): saturated LQR as the
 recovery drove the cart to its speed limit; the tracked plan keeps to the plan.
 """
@@ -170,7 +172,7 @@ class PredictiveFilter:
         terminal_shrink: float = 0.9,
         relinearizations: int = 2,
         replan_period: int = 10,
-        max_replan_period: int = 80,
+        max_replan_period: int = 20,
         lqr_tail: bool = False,
         qp_every_period: bool = True,
         settings: dict | None = None,

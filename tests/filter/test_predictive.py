@@ -236,10 +236,10 @@ def test_planning_from_scratch_waits_for_steps_not_for_failures():
 
 def test_failed_plans_from_scratch_double_the_wait_and_a_verified_plan_resets_it():
     """From a state no planner can save, a plan from scratch runs at once after a reset, then after waits
-    of 20, 40, 80, 80 … steps (replan_period 10 doubled per failure, up to max_replan_period 80); once a
+    of 10, 20, 40, 40 … steps (replan_period 5 doubled per failure, up to max_replan_period 40); once a
     plan verifies, the next plan from scratch may run replan_period steps later again."""
     f = make(CONFIGS / "cartpole_tight.yaml")
-    p = f.predictive
+    p = type(f.predictive)(f.design, 25, 1, replan_period=5, max_replan_period=40)
     hopeless = np.array([0.0, 50.0, 0.0, 0.0])  # the cart at 50 m/s: far beyond the box
     calls: list[int] = []  # the steps at which a plan from scratch ran
     step = [0]
@@ -249,7 +249,7 @@ def test_failed_plans_from_scratch_double_the_wait_and_a_verified_plan_resets_it
     for step[0] in range(400):
         assert not p.find_plan(hopeless, np.zeros(1))
     assert calls[0] == 0  # at once after a reset
-    assert np.diff(calls).tolist() == [20, 40, 80, 80, 80, 80]
+    assert np.diff(calls).tolist() == [10, 20, 40, 40, 40, 40, 40, 40, 40, 40, 40]
     rng = np.random.default_rng(6)
     while True:  # a certified state that needs the planners: the wait is back to replan_period
         e = box_sample(f.design, rng) - f.design.x_goal
@@ -261,7 +261,7 @@ def test_failed_plans_from_scratch_double_the_wait_and_a_verified_plan_resets_it
     calls.clear()
     for step[0] in range(25):
         p.find_plan(hopeless, np.zeros(1))
-    assert calls == [9]  # the 10th step after the verified plan
+    assert calls == [4, 14]  # the 5th step after the verified plan, then 10 steps later
     with pytest.raises(ValueError, match="replan_period"):
         type(p)(f.design, 25, replan_period=20, max_replan_period=10)
 
