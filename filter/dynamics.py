@@ -91,10 +91,25 @@ __all__ = [
     "bound_values",
     "forward_kinematics",
     "load_arm",
+    "symmetric",
     "table_rows",
 ]
 
 log = logging.getLogger(__name__)
+
+
+@functools.cache
+def _lower_triangle(n: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.tril_indices(n, -1)
+
+
+def symmetric(upper: np.ndarray) -> np.ndarray:
+    """The symmetric ``(n, n)`` matrix whose upper triangle Pinocchio filled (``crba``'s ``M``): a new array,
+    the strict lower triangle copied from the upper one."""
+    full = np.array(upper, dtype=float, order="C")  # Pinocchio's is Fortran-ordered; products round by layout
+    lower = _lower_triangle(len(full))
+    full[lower] = full.T[lower]
+    return full
 
 
 class RigidBodyArm:
@@ -149,8 +164,7 @@ class RigidBodyArm:
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """``M(q)``, kg·m² (symmetric, nv × nv)."""
-        upper = self._crba(self.model, self.data, np.asarray(q, float))
-        return np.triu(upper) + np.triu(upper, 1).T
+        return symmetric(self._crba(self.model, self.data, np.asarray(q, float)))
 
     def bias(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """``n(q, q̇) = C(q, q̇) q̇ + g(q)``, N·m."""

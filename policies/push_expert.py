@@ -42,6 +42,8 @@ import numpy as np
 import pinocchio as pin
 import pybullet_data
 
+from filter.dynamics import symmetric
+
 from .base import load_design
 
 if TYPE_CHECKING:
@@ -118,17 +120,10 @@ class ArmModel:
             pin.Frame("tool", parent.parentJoint, self.model.getFrameId(TOOL_LINK), placement, pin.OP_FRAME)
         )
         self.data = self.model.createData()
-        self._lower = np.tril_indices(self.model.nv, -1)
-
-    def _symmetric(self, upper: np.ndarray) -> np.ndarray:
-        """The symmetric matrix of which Pinocchio filled the upper triangle."""
-        full = upper.copy()
-        full[self._lower] = full.T[self._lower]
-        return full
 
     def mass_matrix(self, q: ArrayLike) -> np.ndarray:
         """Joint-space mass matrix M(q), kg·m² (symmetric 7 × 7)."""
-        return self._symmetric(pin.crba(self.model, self.data, np.asarray(q, float)))
+        return symmetric(pin.crba(self.model, self.data, np.asarray(q, float)))
 
     def gravity(self, q: ArrayLike) -> np.ndarray:
         """Gravity torque g(q), N·m: the torque that holds the arm still at q."""
@@ -149,7 +144,7 @@ class ArmModel:
         q, qd = np.asarray(q, float), np.asarray(qd, float)
         pin.computeAllTerms(self.model, self.data, q, qd)
         pin.updateFramePlacements(self.model, self.data)
-        M = self._symmetric(self.data.M)
+        M = symmetric(self.data.M)
         J = pin.getFrameJacobian(self.model, self.data, self.tool, pin.LOCAL_WORLD_ALIGNED)
         frame = self.data.oMf[self.tool]
         return M, self.data.nle.copy(), J.copy(), frame.translation.copy(), frame.rotation.copy()

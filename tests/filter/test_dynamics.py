@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from filter import ConfigError, Design, Mode, Reason, SafetyFilter, load_config
-from filter.dynamics import RigidBodyArm, TorqueObserver, acceleration_box, authority
+from filter.dynamics import RigidBodyArm, TorqueObserver, acceleration_box, authority, symmetric
 from tests.conftest import CONFIGS
 
 CONFIG = CONFIGS / "arm_push.yaml"
@@ -44,6 +44,17 @@ def test_torque_to_acceleration_and_back_round_trips(arm, design):
         np.testing.assert_allclose(arm.torque(q, v, a), tau, rtol=0, atol=1e-9)
         # and the acceleration is M⁻¹(τ − n), the definition
         np.testing.assert_allclose(arm.mass_matrix(q) @ a + arm.bias(q, v), tau, rtol=0, atol=1e-9)
+
+
+def test_the_mass_matrix_is_pinocchios_upper_triangle_mirrored(arm):
+    """``symmetric`` gives the same bits as ``triu(U) + triu(U, 1)ᵀ`` (what it replaced), C-ordered as
+    that was, from Pinocchio's Fortran-ordered upper triangle."""
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        upper = arm._crba(arm.model, arm.data, rng.uniform(-2.0, 2.0, arm.nv)).copy(order="F")
+        full = symmetric(upper)
+        np.testing.assert_array_equal(full, np.triu(upper) + np.triu(upper, 1).T)
+        assert full.flags.c_contiguous and np.array_equal(full, full.T)
 
 
 def test_the_design_is_the_exact_double_integrator(design):
