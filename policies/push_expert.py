@@ -42,7 +42,7 @@ import numpy as np
 import pinocchio as pin
 import pybullet_data
 
-from filter.dynamics import symmetric
+from filter.dynamics import RigidBodyArm, symmetric
 
 from .base import load_design
 
@@ -107,27 +107,20 @@ TOOL_OFFSET = 0.045
 """The tool point: the centre of link 7's flange face, this far along link 7's z axis (m)."""
 
 
-class ArmModel:
-    """The iiwa's rigid-body model from the URDF (Pinocchio), in the robot base frame, with a ``tool``
-    frame at :data:`TOOL_OFFSET` on link 7. Joint order q1…q7; SI units.
+class ArmModel(RigidBodyArm):
+    """The iiwa's rigid-body model (:class:`filter.dynamics.RigidBodyArm` of the URDF, robot base frame)
+    with a ``tool`` frame at :data:`TOOL_OFFSET` on link 7, and what operational-space control needs of
+    it. Joint order q1…q7; SI units.
     """
 
     def __init__(self, urdf: str | Path = URDF) -> None:
-        self.model = pin.buildModelFromUrdf(str(urdf))
+        super().__init__(urdf)
         parent = self.model.frames[self.model.getFrameId(TOOL_LINK)]
         placement = parent.placement * pin.SE3(np.eye(3), np.array([0.0, 0.0, TOOL_OFFSET]))
         self.tool = self.model.addFrame(
             pin.Frame("tool", parent.parentJoint, self.model.getFrameId(TOOL_LINK), placement, pin.OP_FRAME)
         )
         self.data = self.model.createData()
-
-    def mass_matrix(self, q: ArrayLike) -> np.ndarray:
-        """Joint-space mass matrix M(q), kg·m² (symmetric 7 × 7)."""
-        return symmetric(pin.crba(self.model, self.data, np.asarray(q, float)))
-
-    def gravity(self, q: ArrayLike) -> np.ndarray:
-        """Gravity torque g(q), N·m: the torque that holds the arm still at q."""
-        return pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, float)).copy()
 
     def tool_pose(self, q: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """The tool point (m) and link 7's rotation matrix, base frame."""
@@ -148,18 +141,6 @@ class ArmModel:
         J = pin.getFrameJacobian(self.model, self.data, self.tool, pin.LOCAL_WORLD_ALIGNED)
         frame = self.data.oMf[self.tool]
         return M, self.data.nle.copy(), J.copy(), frame.translation.copy(), frame.rotation.copy()
-
-    def linearization(self, q: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-        """Continuous linear model at rest at q under gravity compensation, state ``[q − q*, q̇]``
-        (rad, rad/s), input ``τ − g(q*)`` (N·m): ``A = [[0, I], [−M⁻¹ ∂g/∂q, 0]]``, ``B = [[0], [M⁻¹]]``
-        (the Coriolis terms are quadratic in q̇ and vanish at rest)."""
-        q = np.asarray(q, float)
-        n = self.model.nv
-        dg = pin.computeGeneralizedGravityDerivatives(self.model, self.data, q)
-        Minv = np.linalg.inv(self.mass_matrix(q))
-        A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ dg, np.zeros((n, n))]])
-        B = np.vstack([np.zeros((n, n)), Minv])
-        return A, B
 
 
 class Phase(enum.StrEnum):
