@@ -60,6 +60,7 @@ __all__ = [
     "main",
     "probe",
     "settings_record",
+    "task_feature_names",
     "train",
 ]
 
@@ -147,6 +148,7 @@ def train(
         "settings": settings_record(sim, s),
         "defaults": settings_record(sim, s) == settings_record(sim, default_settings(sim, policy)),
         "expert_version": expert_version(sim),
+        "task_features": task_feature_names(s),
         "dataset": str(ds.root),
         "frames": len(frames["state"]),
         "parameters": n_params,
@@ -208,12 +210,25 @@ def _recorded_settings(info: dict[str, Any]) -> dict[str, Any]:
     return {**json.loads(json.dumps(asdict(TrainSettings()))), **info["settings"]}
 
 
+def task_feature_names(settings: TrainSettings) -> list[str] | None:
+    """The task features a model trained with ``settings`` reads (:data:`policies.push_features.
+    TASK_FEATURE_NAMES`), ``None`` without them: ``training.json`` records them, so a checkpoint of an
+    older feature set is not reused."""
+    if not settings.task_features:
+        return None
+    from .push_features import TASK_FEATURE_NAMES
+
+    return list(TASK_FEATURE_NAMES)
+
+
 def _trained_as(info: dict[str, Any], settings: TrainSettings) -> bool:
     """Whether the checkpoint of ``training.json`` ``info`` was trained with ``settings`` on the demos of
-    today's expert (:func:`policies.demos.expert_version`; none recorded reads as ``None``)."""
+    today's expert (:func:`policies.demos.expert_version`) and reads today's task features
+    (:func:`task_feature_names`); either not recorded reads as ``None``."""
     sim = info["sim"]
     same_settings = _recorded_settings(info) == settings_record(sim, settings)
-    return same_settings and info.get("expert_version") == expert_version(sim)
+    same_features = info.get("task_features") == task_feature_names(settings)
+    return same_settings and same_features and info.get("expert_version") == expert_version(sim)
 
 
 def is_trained(directory: str | Path) -> bool:

@@ -23,6 +23,7 @@ from policies.train import (
     main,
     probe,
     settings_record,
+    task_feature_names,
     train,
 )
 from policies.trainers import optimize
@@ -176,20 +177,28 @@ def test_optimize_draws_frames_in_proportion_to_their_weights():
     assert np.mean(torch.cat(drawn).numpy() < 10) == pytest.approx(1 / 3, abs=0.04)
 
 
-def test_a_checkpoint_of_an_older_expert_law_is_stale(tmp_path):
-    """The push expert's law has a version: a default checkpoint trained on an older law's demos (or
-    recorded before checkpoints stored it) is retrained, one of today's is current."""
-    out = tmp_path / "arm_push-mlp"
+@pytest.mark.parametrize("policy", ["mlp", "act"])
+def test_a_checkpoint_of_an_older_expert_law_or_feature_set_is_stale(tmp_path, policy):
+    """The push expert's law has a version and the LeRobot policies' task features a list of names: a
+    default checkpoint trained on an older law's demos or another feature set (or recorded before
+    checkpoints stored them) is retrained, one of today's is current."""
+    out = tmp_path / f"arm_push-{policy}"
     out.mkdir()
+    settings = default_settings("arm_push", policy)
     info = {
         "sim": "arm_push",
-        "policy": "mlp",
+        "policy": policy,
         "defaults": True,
-        "settings": settings_record("arm_push", default_settings("arm_push", "mlp")),
+        "settings": settings_record("arm_push", settings),
         "expert_version": PushExpert.version,
+        "task_features": task_feature_names(settings),
     }
+    assert (info["task_features"] is None) == (policy == "mlp")
     (out / "training.json").write_text(json.dumps(info))
     assert is_trained(out)
-    for stale in ({**info, "expert_version": PushExpert.version - 1}, {k: info[k] for k in list(info)[:4]}):
-        (out / "training.json").write_text(json.dumps(stale))
+    stale = [{**info, "expert_version": PushExpert.version - 1}, {k: info[k] for k in list(info)[:4]}]
+    if policy == "act":
+        stale.append({**info, "task_features": info["task_features"][:-1]})
+    for record in stale:
+        (out / "training.json").write_text(json.dumps(record))
         assert not is_trained(out)
