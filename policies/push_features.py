@@ -45,6 +45,7 @@ from .push_expert import (
 )
 
 __all__ = [
+    "DISTANCE_SCALE",
     "GRAVITY_STEP",
     "FEATURES_STEP",
     "TASK_FEATURE_NAMES",
@@ -65,6 +66,7 @@ TASK_FEATURE_NAMES = (
     "target_minus_cube_x",
     "target_minus_cube_y",
     "cube_to_target",
+    "log_cube_to_target",
     "push_direction_x",
     "push_direction_y",
     "tool_along_push",
@@ -72,11 +74,18 @@ TASK_FEATURE_NAMES = (
     "cube_face_turn",
 )
 """The task features, in order: the tool point relative to the cube centre (x, y) and its height above
-the table, the target relative to the cube (x, y) and its distance, the unit push direction d (cube →
+the table, the target relative to the cube (x, y), its distance and that distance on a log scale
+(:data:`DISTANCE_SCALE`), the unit push direction d (cube →
 target), the tool's offset from the cube along d and to its left, and the angle from the cube's pushed
 face normal to d (wrapped to [−π/4, π/4), as the expert's steering uses it)."""
-TASK_FEATURE_UNITS = ("m",) * 6 + ("1",) * 2 + ("m",) * 2 + ("rad",)
+TASK_FEATURE_UNITS = ("m",) * 6 + ("1",) * 3 + ("m",) * 2 + ("rad",)
 """Units of :data:`TASK_FEATURE_NAMES`."""
+DISTANCE_SCALE = 0.005
+"""m: ``log_cube_to_target = log(1 + cube_to_target / DISTANCE_SCALE)``, linear below this scale and
+logarithmic above, so the expert's decisions near the target (the push done at 0.5-1.7 cm) are resolved
+as finely as those far from it. Over the push demonstrations, mean-std normalized, 0.5 and 2.4 cm are
+0.18 std apart on ``cube_to_target`` and 1.2 std on this feature; without it the Diffusion policy lifted
+early, 1-2 cm short of the expert's push."""
 
 
 def task_features(observation: torch.Tensor) -> torch.Tensor:
@@ -104,7 +113,10 @@ def task_features(observation: torch.Tensor) -> torch.Tensor:
     lateral = (rel * n).sum(-1, keepdim=True)
     heading = torch.atan2(d[..., 1], d[..., 0]) - observation[..., OBS_CUBE_YAW]
     turn = torch.remainder(heading + math.pi / 4, math.pi / 2) - math.pi / 4
-    return torch.cat([rel, tool[..., 2:3], to_target, distance, d, along, lateral, turn[..., None]], dim=-1)
+    log_distance = torch.log((distance + DISTANCE_SCALE) / DISTANCE_SCALE)
+    return torch.cat(
+        [rel, tool[..., 2:3], to_target, distance, log_distance, d, along, lateral, turn[..., None]], dim=-1
+    )
 
 
 @ProcessorStepRegistry.register(FEATURES_STEP)

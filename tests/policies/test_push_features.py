@@ -25,6 +25,7 @@ from policies.push_expert import (
     PushExpert,
 )
 from policies.push_features import (
+    DISTANCE_SCALE,
     TASK_FEATURE_NAMES,
     TASK_FEATURE_UNITS,
     GravityCompensationStep,
@@ -58,12 +59,14 @@ def test_task_features_are_the_push_line_geometry():
         "target_minus_cube_x": 0.0,
         "target_minus_cube_y": 0.2,
         "cube_to_target": 0.2,
+        "log_cube_to_target": math.log(1 + 0.2 / DISTANCE_SCALE),
         "push_direction_x": 0.0,
         "push_direction_y": 1.0,
         "tool_along_push": -0.1,
         "tool_left_of_push": -0.01,
         "cube_face_turn": math.pi / 2 - 0.1 - math.pi / 2,  # heading π/2 minus yaw, wrapped by 90°
     }
+    assert set(expected) == set(TASK_FEATURE_NAMES)
     for name, value in expected.items():
         assert f[name] == pytest.approx(value, abs=1e-12), name
 
