@@ -99,7 +99,7 @@ def task_features(observation: torch.Tensor) -> torch.Tensor:
     Returns
     -------
     torch.Tensor
-        ``(..., 11)`` features, same dtype and device (m, unit vector, rad as listed in
+        ``(..., 12)`` features, same dtype and device (m, unit vector, rad as listed in
         :data:`TASK_FEATURE_UNITS`).
     """
     tool = observation[..., OBS_TOOL_POSITION]
