@@ -124,14 +124,16 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # joint-rate and joint-limit violation on the way home (the fast wrist, in states the demos never
     # visit). DAgger teaches those states: 8000 steps and 2 rounds of 8 rollouts 19/20 (seeds 0-19:
     # 20/20), 273 s on one thread; 12 000 steps and 3 rounds of 10 rollouts 20/20 (20/20) in 676 s.
+    # With the log-scale cube distance (12 task features), seeds 1000/2000/0/3000-3019: that recipe 80/80
+    # (260 s of CPU), this one (6000 steps, 2 rounds of 8 rollouts and 1500 steps) 80/80 in 237 s.
     ("arm_push", "act"): {
         **_PUSH_LEARNING,
-        "steps": 8000,
+        "steps": 6000,
         "n_action_steps": 1,
         "chunk_size": 1,
         "dagger_rounds": 2,
         "dagger_episodes": 8,
-        "dagger_steps": 2000,
+        "dagger_steps": 1500,
     },
     # Diffusion: each label past the current one depends on DART noise not yet drawn, so a long horizon
     # is mostly irreducible loss (horizon 8, n_action_steps 4: 0/20, loss ~0.3 with either target);
@@ -158,7 +160,11 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # Cheaper recipes lose pushes (seeds 1000-1019, 2000-2019, 0-19, 3000-3019): 3000 steps and 3 rounds
     # of 8 rollouts with 1500 steps each trained in 496 s on one thread (this recipe ~830 s) and pushed
     # 15/14/13/10, 52/80, seven of its 28 failures on joint limits or rates (1-36 unsafe steps); 4000 steps
-    # and 3 rounds of 10 with 1500 steps, 578 s: 11/20 and 13/20.
+    # and 3 rounds of 10 with 1500 steps, 578 s: 11/20 and 13/20. All of the above saw 11 task features;
+    # the cube's distance on a log scale (log_cube_to_target, 12 features) resolves where the push is
+    # done: this recipe 70/80 (16/18/17/19; final distances 0.6-2.3 cm, seven of the ten failures a
+    # joint-rate excess on the way home, mostly joint 7), 848 s of CPU; with 2 DAgger rounds 67/80
+    # (18/17/16/16), five of its failures pushes that never reached the target.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
