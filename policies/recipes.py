@@ -164,7 +164,8 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # the cube's distance on a log scale (log_cube_to_target, 12 features) resolves where the push is
     # done: this recipe 70/80 (16/18/17/19; final distances 0.6-2.3 cm, seven of the ten failures a
     # joint-rate excess on the way home, mostly joint 7), 848 s of CPU; with 2 DAgger rounds 67/80
-    # (18/17/16/16), five of its failures pushes that never reached the target.
+    # (18/17/16/16), five of its failures pushes that never reached the target; 4000 steps 65/80; DAgger
+    # rounds of 1500 steps 64/80.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
