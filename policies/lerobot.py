@@ -39,8 +39,8 @@ from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
 from filter import Decision, SafetyFilter
 
-from . import push_features  # noqa: F401  (registers the push task's processor steps)
 from .base import resolve_config
+from .push_features import TASK_FEATURE_NAMES, PushTaskFeaturesStep  # (registers the push task's steps)
 from .traced import standing_in, traced_networks
 
 __all__ = [
@@ -157,16 +157,32 @@ def append_safety_filter(
 def load_pretrained(
     directory: str | Path,
 ) -> tuple[PreTrainedPolicy, PolicyProcessorPipeline, PolicyProcessorPipeline]:
-    """Policy (eval mode, CPU) and its pre/post processors saved in ``directory``."""
+    """Policy (eval mode, CPU) and its pre/post processors saved in ``directory``.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``directory`` holds no LeRobot policy.
+    ValueError
+        If the policy reads the push task features but not as many as :func:`policies.push_features.
+        task_features` computes (a checkpoint of another feature set: retrain it).
+    """
     d = Path(directory)
     if not (d / "config.json").is_file():
         raise FileNotFoundError(f"no LeRobot policy in {d} (config.json missing)")
     cfg = PreTrainedConfig.from_pretrained(d)
     cfg.device = "cpu"
-    policy = get_policy_class(cfg.type).from_pretrained(d, config=cfg)
     pre, post = make_pre_post_processors(
         cfg, pretrained_path=str(d), preprocessor_overrides={"device_processor": {"device": "cpu"}}
     )
+    if any(isinstance(step, PushTaskFeaturesStep) for step in pre.steps):
+        read = tuple(cfg.input_features[OBS_ENV_STATE].shape)
+        if read != (len(TASK_FEATURE_NAMES),):
+            raise ValueError(
+                f"the policy in {d} reads task features of shape {read}, this version computes "
+                f"{len(TASK_FEATURE_NAMES)} ({', '.join(TASK_FEATURE_NAMES)}): retrain it with safety-train"
+            )
+    policy = get_policy_class(cfg.type).from_pretrained(d, config=cfg)
     return policy.eval(), pre, with_observation(post)
 
 

@@ -17,7 +17,12 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from policies import load_policy, make_policy
 from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames, make_env
 from policies.push_expert import OBS_NAMES, OBS_SIZE, OBS_UNITS, ArmModel, PushExpert
-from policies.push_features import GravityCompensationStep, PushTaskFeaturesStep, task_features
+from policies.push_features import (
+    TASK_FEATURE_NAMES,
+    GravityCompensationStep,
+    PushTaskFeaturesStep,
+    task_features,
+)
 from policies.rollout import evaluate
 from policies.train import default_settings, probe, train
 from policies.trainers import lerobot_trainer
@@ -142,6 +147,13 @@ def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
         assert u.shape == (7,) and u.dtype == np.float64 and np.all(np.isfinite(u))
         obs, *_ = env.step(u)
     env.close()
+
+    # A checkpoint of another feature set (here: one feature fewer) is refused with a clear error.
+    config = json.loads((out / "config.json").read_text())
+    config["input_features"]["observation.environment_state"]["shape"] = [len(TASK_FEATURE_NAMES) - 1]
+    (out / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="task features of shape .* retrain"):
+        load_policy(out)
 
 
 @pytest.mark.slow
