@@ -75,9 +75,9 @@ TASK_FEATURE_NAMES = (
 )
 """The task features, in order: the tool point relative to the cube centre (x, y) and its height above
 the table, the target relative to the cube (x, y), its distance and that distance on a log scale
-(:data:`DISTANCE_SCALE`), the unit push direction d (cube →
-target), the tool's offset from the cube along d and to its left, and the angle from the cube's pushed
-face normal to d (wrapped to [−π/4, π/4), as the expert's steering uses it)."""
+(:data:`DISTANCE_SCALE`), the unit push direction d (cube → target), the tool's offset from the cube
+along d and to its left, and the angle from the cube's pushed face normal to d (wrapped to [−π/4, π/4),
+as the expert's steering uses it)."""
 TASK_FEATURE_UNITS = ("m",) * 6 + ("1",) * 3 + ("m",) * 2 + ("rad",)
 """Units of :data:`TASK_FEATURE_NAMES`."""
 DISTANCE_SCALE = 0.005
