@@ -162,8 +162,9 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # 15/14/13/10, 52/80, seven of its 28 failures on joint limits or rates (1-36 unsafe steps); 4000 steps
     # and 3 rounds of 10 with 1500 steps, 578 s: 11/20 and 13/20. All of the above saw 11 task features;
     # the cube's distance on a log scale (log_cube_to_target, 12 features) resolves where the push is
-    # done: this recipe 70/80 (16/18/17/19; final distances 0.6-2.3 cm, seven of the ten failures a
-    # joint-rate excess on the way home, mostly joint 7), 848 s of CPU; with 2 DAgger rounds 67/80
+    # done: this recipe 70/80 (16/18/17/19; the cube 0.6-2.3 cm from the target in 79 of 80; failures:
+    # 4 joint-rate excesses on the way home, mostly joint 7, 2 in the approach, 2 one-step link contacts
+    # with the table after the push, 2 pushes 2.1-2.3 cm short), 848 s of CPU; with 2 DAgger rounds 67/80
     # (18/17/16/16), five of its failures pushes that never reached the target; 4000 steps 65/80; DAgger
     # rounds of 1500 steps 64/80.
     ("arm_push", "diffusion"): {
