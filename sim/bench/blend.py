@@ -49,8 +49,11 @@ __all__ = [
 ]
 
 SIM = "arm_push"
-THRESHOLDS = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 1e6)
-"""``fallback.threshold`` grid (‖u_π − u_lqr‖_R); 1e6 stands for ∞."""
+THRESHOLDS = (0.5, 1.0, 1.5, 2.0, 3.0, 1e6)
+"""``fallback.threshold`` grid (‖u_π − u_lqr‖_R); 1e6 stands for ∞. Dense where the curves bend: in the
+run of d9d69e6 (2026-12-24) every policy fell back on every step at 0.5, all but Diffusion (half of its
+steps) at 1, and 2, 3, 5, 10 and ∞ gave every policy the same outcomes; so 3 (the config's own, whose
+episodes the matrix runs anyway) and ∞ stand for that flat stretch."""
 NOMINAL = ("push_expert", "diffusion", "act")
 STRESS = "biased"
 METRIC_KEYS = ("success", "unsafe_steps", "intervention_rate", "certified_rate", "violation")
