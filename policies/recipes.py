@@ -166,7 +166,10 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # 4 joint-rate excesses on the way home, mostly joint 7, 2 in the approach, 2 one-step link contacts
     # with the table after the push, 2 pushes 2.1-2.3 cm short), 848 s of CPU; with 2 DAgger rounds 67/80
     # (18/17/16/16), five of its failures pushes that never reached the target; 4000 steps 65/80; DAgger
-    # rounds of 1500 steps 64/80.
+    # rounds of 1500 steps 64/80. A smaller batch buys little: an optimizer step takes ~53 ms at 256,
+    # ~48 ms at 192 and ~39 ms at 128 (convolution, GroupNorm and Mish kernels on (batch, 64, 2) tensors,
+    # plus a fixed ~25 ms); batch 128 trained in 563 s of CPU and pushed 17/16/15/16 (64/80), batch 64
+    # 9/20 and 2/20 on the first two sets.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
