@@ -110,8 +110,9 @@ def lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Trai
         inputs[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (len(TASK_FEATURE_NAMES),))
         env = task_features(torch.as_tensor(frames["state"])).numpy()
         stats[OBS_ENV_STATE] = _stats(env)
+    labels = targets(frames)
     if s.gravity_residual:
-        stats[ACTION] = _stats(targets(frames))
+        stats[ACTION] = _stats(labels)
     # Diffusion's sampler clips its actions to ±sample_clip std: labels beyond are clipped to that range.
     mean, std = (np.asarray(stats[ACTION][k], dtype=np.float64) for k in ("mean", "std"))
     reach = s.sample_clip * std if policy_kind == "diffusion" else np.inf
@@ -125,11 +126,9 @@ def lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Trai
     obs_offsets, act_offsets = cfg.observation_delta_indices, cfg.action_delta_indices
     data: dict[str, Any] = {}
 
-    def set_frames(frames: dict[str, np.ndarray]) -> None:
+    def load(frames: dict[str, np.ndarray], labels: np.ndarray) -> None:
         data["states"] = torch.as_tensor(frames["state"], dtype=torch.float32)
-        data["actions"] = torch.as_tensor(
-            np.clip(targets(frames), mean - reach, mean + reach), dtype=torch.float32
-        )
+        data["actions"] = torch.as_tensor(np.clip(labels, mean - reach, mean + reach), dtype=torch.float32)
         data["windows"] = _Windows(frames["episode"])
 
     def loss_fn(idx: torch.Tensor) -> torch.Tensor:
@@ -145,8 +144,10 @@ def lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Trai
         pre.save_pretrained(out)
         post.save_pretrained(out)
 
-    set_frames(frames)
-    return Trainer(model, loss_fn, save_fn, lambda: LeRobotPolicy(model, pre, post), set_frames)
+    load(frames, labels)
+    return Trainer(
+        model, loss_fn, save_fn, lambda: LeRobotPolicy(model, pre, post), lambda f: load(f, targets(f))
+    )
 
 
 def mlp_trainer(frames: dict[str, np.ndarray]) -> Trainer:
