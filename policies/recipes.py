@@ -170,9 +170,11 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # ~48 ms at 192 and ~39 ms at 128 (convolution, GroupNorm and Mish kernels on (batch, 64, 2) tensors,
     # plus a fixed ~25 ms); batch 128 trained in 563 s of CPU and pushed 17/16/15/16 (64/80), batch 64
     # 9/20 and 2/20 on the first two sets; 4000 steps and DAgger rounds of 1500 at lr 2e-3 48/80. Fewer
-    # rollouts hold: 6 per round (18 instead of 30) pushed 18/17/19/17 (71/80), its rollouts 89 s of wall
-    # time against 152 s for 10 per round in the run beside it (not yet the default: its bench is to be
-    # run).
+    # rollouts hold, this recipe: 6 per round (18 instead of 30) pushed 18/17/19/17 (71/80), its rollouts
+    # 89 s of wall time against 152 s for 10 per round in the run beside it. The outcome depends on the
+    # rounding of the training: this recipe with the U-Net's convolutions computed as an unfold and one
+    # matrix product (the same operation, 46 → 37 ms per optimizer step, 567 s of CPU in all) pushed
+    # 10/11/9/10 (40/80).
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
@@ -185,7 +187,7 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
         "inference_steps": 3,
         "lr_schedule": "cosine",
         "dagger_rounds": 3,
-        "dagger_episodes": 10,
+        "dagger_episodes": 6,
         "dagger_steps": 2000,
     },
     ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
