@@ -162,7 +162,8 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # 15/14/13/10, 52/80, seven of its 28 failures on joint limits or rates (1-36 unsafe steps); 4000 steps
     # and 3 rounds of 10 with 1500 steps, 578 s: 11/20 and 13/20. All of the above saw 11 task features;
     # the cube's distance on a log scale (log_cube_to_target, 12 features) resolves where the push is
-    # done: this recipe 70/80 (16/18/17/19; the cube 0.6-2.3 cm from the target in 79 of 80; failures:
+    # done: this recipe with 10 rollouts per round 70/80 (16/18/17/19; the cube 0.6-2.3 cm from the target
+    # in 79 of 80; failures:
     # 4 joint-rate excesses on the way home, mostly joint 7, 2 in the approach, 2 one-step link contacts
     # with the table after the push, 2 pushes 2.1-2.3 cm short), 848 s of CPU; with 2 DAgger rounds 67/80
     # (18/17/16/16), five of its failures pushes that never reached the target; 4000 steps 65/80; DAgger
@@ -171,10 +172,11 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # plus a fixed ~25 ms); batch 128 trained in 563 s of CPU and pushed 17/16/15/16 (64/80), batch 64
     # 9/20 and 2/20 on the first two sets; 4000 steps and DAgger rounds of 1500 at lr 2e-3 48/80. Fewer
     # rollouts hold, this recipe: 6 per round (18 instead of 30) pushed 18/17/19/17 (71/80), its rollouts
-    # 89 s of wall time against 152 s for 10 per round in the run beside it. The outcome depends on the
-    # rounding of the training: this recipe with the U-Net's convolutions computed as an unfold and one
-    # matrix product (the same operation, 46 → 37 ms per optimizer step, 567 s of CPU in all) pushed
-    # 10/11/9/10 (40/80).
+    # 89 s of wall time against 152 s for 10 per round in the run beside it. One training is one draw,
+    # and draws of one recipe differ widely: this recipe with the U-Net's convolutions computed as an
+    # unfold and one matrix product (the same operation in another rounding order, 46 → 37 ms per
+    # optimizer step, 567 s of CPU in all) pushed 10/11/9/10 (40/80) against 71/80; so none of the
+    # single-draw comparisons above is conclusive by itself.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
