@@ -69,6 +69,9 @@ class TrainSettings:
         DAgger: how often a rollout frame is drawn relative to a demo frame (1: uniform).
     lr_schedule
         ``"constant"``, or ``"cosine"``: decay to 0 after a linear warm-up (2 % of the steps).
+    ema_decay
+        The weights kept are an exponential moving average of the optimizer's iterates with this decay
+        per step (``None``: the last iterate); each DAgger round starts from the average.
     task_features
         Push task (LeRobot): ``observation.environment_state`` is the task-relative features of
         :mod:`policies.push_features`.
@@ -97,6 +100,7 @@ class TrainSettings:
     dagger_steps: int = 2000
     rollout_weight: float = 1.0
     lr_schedule: str = "constant"
+    ema_decay: float | None = None
     task_features: bool = False
     gravity_residual: bool = False
 
@@ -173,10 +177,13 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # 9/20 and 2/20 on the first two sets; 4000 steps and DAgger rounds of 1500 at lr 2e-3 48/80. Fewer
     # rollouts hold, this recipe: 6 per round (18 instead of 30) pushed 18/17/19/17 (71/80), its rollouts
     # 89 s of wall time against 152 s for 10 per round in the run beside it. One training is one draw,
-    # and draws of one recipe differ widely: this recipe with the U-Net's convolutions computed as an
+    # and draws of one recipe differ widely: that recipe with the U-Net's convolutions computed as an
     # unfold and one matrix product (the same operation in another rounding order, 46 → 37 ms per
-    # optimizer step, 567 s of CPU in all) pushed 10/11/9/10 (40/80) against 71/80; so none of the
-    # single-draw comparisons above is conclusive by itself.
+    # optimizer step: policies.convolution) pushed 10/11/9/10 (40/80) against 71/80; so none of the
+    # single-draw comparisons above is conclusive by itself. The draws are the last iterates of a noisy
+    # optimization; this recipe keeps the exponential moving average of the weights instead (decay 0.999
+    # per step, a time constant of 1000 steps; Chi et al., "Diffusion Policy", RSS 2023, train with one
+    # too): with the matrix-product convolutions 19/19/19/17 (74/80).
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
@@ -191,6 +198,7 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
         "dagger_rounds": 3,
         "dagger_episodes": 6,
         "dagger_steps": 2000,
+        "ema_decay": 0.999,
     },
     ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
 }

@@ -291,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         "--chunk-size", type=int, help="actions predicted per plan (ACT chunk size, Diffusion horizon)"
     )
     p.add_argument("--lr-schedule", choices=("constant", "cosine"))
+    p.add_argument("--ema-decay", type=float, help="keep an EMA of the weights with this decay per step")
     p.add_argument("--prediction-type", choices=("epsilon", "sample"), help="Diffusion: denoiser target")
     p.add_argument("--inference-steps", type=int, help="Diffusion: DDIM denoising steps per plan")
     p.add_argument("--obs-steps", type=int, help="Diffusion: observations per plan (n_obs_steps)")
@@ -325,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
         "n_action_steps",
         "chunk_size",
         "lr_schedule",
+        "ema_decay",
         "dagger_rounds",
         "dagger_episodes",
         "dagger_steps",

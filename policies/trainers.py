@@ -20,6 +20,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .base import Policy
+from .convolution import matmul_convolutions
 from .recipes import TrainSettings, lerobot_config
 
 __all__ = ["STD_FLOOR", "Trainer", "lerobot_trainer", "mlp_trainer", "optimize"]
@@ -201,22 +202,31 @@ def optimize(
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=s.lr, fused=True)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_factor(s.lr_schedule, steps))
     p = None if weights is None else torch.as_tensor(weights, dtype=torch.float64)
+    ema = None
+    if s.ema_decay is not None:
+        avg = torch.optim.swa_utils.get_ema_multi_avg_fn(s.ema_decay)
+        ema = torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=avg, use_buffers=True)
     model.train()
     losses: list[tuple[int, float]] = []
     bar = tqdm(range(first, first + steps), desc=desc, unit="step", disable=not progress)
-    for step in bar:
-        if p is None:
-            idx = torch.randint(0, n_frames, (s.batch_size,), generator=gen)
-        else:
-            idx = torch.multinomial(p, s.batch_size, replacement=True, generator=gen)
-        loss = loss_fn(idx)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        value = float(loss.detach())
-        losses.append((step, value))
-        if step % 50 == 0 or step == first + steps - 1:
-            bar.set_postfix(loss=f"{value:.4f}")
+    with matmul_convolutions(model):
+        for step in bar:
+            if p is None:
+                idx = torch.randint(0, n_frames, (s.batch_size,), generator=gen)
+            else:
+                idx = torch.multinomial(p, s.batch_size, replacement=True, generator=gen)
+            loss = loss_fn(idx)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            if ema is not None:
+                ema.update_parameters(model)
+            value = float(loss.detach())
+            losses.append((step, value))
+            if step % 50 == 0 or step == first + steps - 1:
+                bar.set_postfix(loss=f"{value:.4f}")
+    if ema is not None:
+        model.load_state_dict(ema.module.state_dict())
     model.eval()
     return losses

@@ -177,6 +177,28 @@ def test_optimize_draws_frames_in_proportion_to_their_weights():
     assert np.mean(torch.cat(drawn).numpy() < 10) == pytest.approx(1 / 3, abs=0.04)
 
 
+def test_optimize_keeps_the_moving_average_of_the_weights():
+    def trained(decay: float | None, steps: int = 200) -> torch.Tensor:
+        torch.manual_seed(0)
+        model = torch.nn.Linear(2, 1)
+        target = torch.tensor([[1.0, -2.0]])
+        s = replace(default_settings("cartpole", "mlp"), batch_size=8, lr=0.1, ema_decay=decay)
+        x = torch.randn(64, 2)
+
+        def loss_fn(idx: torch.Tensor) -> torch.Tensor:
+            return (model(x[idx]) - x[idx] @ target.T).pow(2).mean()
+
+        optimize(model, loss_fn, 64, s, steps=steps, desc="ema", progress=False)
+        return model.weight.detach()
+
+    last = trained(None)
+    assert torch.allclose(last, torch.tensor([[1.0, -2.0]]), atol=1e-2)  # it learns
+    assert torch.equal(trained(0.0), last)  # decay 0: the average is the last iterate
+    assert torch.equal(trained(1.0), trained(None, steps=1))  # decay 1: it stays at the first iterate
+    averaged = trained(0.9)
+    assert not torch.equal(averaged, last) and torch.allclose(averaged, last, atol=5e-2)
+
+
 @pytest.mark.parametrize("policy", ["mlp", "act"])
 def test_a_checkpoint_of_an_older_expert_law_or_feature_set_is_stale(tmp_path, policy):
     """The push expert's law has a version and the LeRobot policies' task features a list of names: a
