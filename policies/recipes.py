@@ -183,7 +183,8 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # single-draw comparisons above is conclusive by itself. The draws are the last iterates of a noisy
     # optimization; this recipe keeps the exponential moving average of the weights instead (decay 0.999
     # per step, a time constant of 1000 steps; Chi et al., "Diffusion Policy", RSS 2023, train with one
-    # too): with the matrix-product convolutions 19/19/19/17 (74/80).
+    # too): with the matrix-product convolutions 19/19/19/17 (74/80); all of it on seed 1 (its own demos,
+    # initial weights and batches) 12/16/12/12 (52/80), so the average does not make the draws alike.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
