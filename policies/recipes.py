@@ -70,8 +70,8 @@ class TrainSettings:
     lr_schedule
         ``"constant"``, or ``"cosine"``: decay to 0 after a linear warm-up (2 % of the steps).
     ema_decay
-        The weights kept are an exponential moving average of the optimizer's iterates with this decay
-        per step (``None``: the last iterate); each DAgger round starts from the average.
+        The weights kept are the exponential moving average of the optimizer's iterates, from the first,
+        with this decay per step (``None``: the last iterate); each DAgger round starts from the average.
     task_features
         Push task (LeRobot): ``observation.environment_state`` is the task-relative features of
         :mod:`policies.push_features`.

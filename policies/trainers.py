@@ -197,7 +197,9 @@ def optimize(
     schedule); returns the loss log ``[(step, loss)]`` numbered from ``first``.
 
     Frames are drawn uniformly, or with ``weights`` (``(n_frames,)``, non-negative, relative) in
-    proportion to their weight, with replacement."""
+    proportion to their weight, with replacement. With ``s.ema_decay`` the model ends with the
+    exponential moving average of its iterates (from the first; the loss log is the iterates'). The
+    model's 1-D convolutions run as matrix products meanwhile (:mod:`policies.convolution`)."""
     gen = torch.Generator().manual_seed(s.seed + first - 1)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=s.lr, fused=True)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_factor(s.lr_schedule, steps))
