@@ -4,11 +4,12 @@ The push Diffusion's U-Net convolves sequences of two frames (``(batch, 64, 2)``
 convolution (oneDNN) spends most of such a call on its set-up, not on arithmetic. Unfolding the padded
 input into its windows and multiplying by the kernel is the same operation, one matrix product. On the
 push Diffusion's optimizer step (batch 256, one thread): 46.2 → 36.9 ms back to back in one process with
-the other core idle, the loss equal to float32's precision; 57 → 50 ms in ``make bench``, the other core
-busy (two runs). The sums are formed in another order, so a model trained this way is another draw of
-the recipe, not the same checkpoint. Inference gains nothing measurable (the traced network, one
-observation: 15.0 s against 15.0 s for three push episodes), so :func:`matmul_convolutions` stands in
-during optimization only: a saved checkpoint holds LeRobot's own modules.
+the other core idle, the loss equal to float32's precision; about 57 → 50 ms between two ``make bench``
+runs, the other core busy (training CPU minus the rollouts' wall time, per step). The sums are formed in
+another order, so a model trained this way is another draw of the recipe, not the same checkpoint.
+Inference gains nothing measurable (the traced network, one observation: 15.0 s against 15.0 s for three
+push episodes), so :func:`matmul_convolutions` stands in during optimization only: a saved checkpoint
+holds LeRobot's own modules.
 """
 
 from __future__ import annotations
