@@ -14,12 +14,15 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .base import LQRPolicy, Policy
 from .checkpoint import load_policy
 from .experts import EXPERTS, make_expert
 from .stress import STRESS_POLICIES
+
+if TYPE_CHECKING:
+    from filter import Design
 
 __all__ = ["LEARNED", "POLICY_NAMES", "LQRPolicy", "Policy", "load_policy", "make_policy"]
 
@@ -29,8 +32,9 @@ LEARNED = ("act", "diffusion", "mlp")
 POLICY_NAMES = ("lqr", "push_expert", *LEARNED, *STRESS_POLICIES)
 
 
-def make_policy(name: str, config_path: str | Path, **kw: Any) -> Policy:
-    """Build a policy by benchmark name for the plant of ``config_path``.
+def make_policy(name: str, config_path: str | Path | Design, **kw: Any) -> Policy:
+    """Build a policy by benchmark name for the plant of ``config_path`` (or of its design, already
+    loaded).
 
     - ``lqr``: no options (``seed`` is accepted and unused, as for learned policies: they take their
       seed at ``reset(seed=...)``).

@@ -8,9 +8,12 @@ neither needs the package ``policies`` itself (whose ``make_policy`` also reache
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .base import LQRPolicy, Policy
+
+if TYPE_CHECKING:
+    from filter import Design
 
 __all__ = ["EXPERTS", "make_expert"]
 
@@ -18,9 +21,9 @@ EXPERTS = ("lqr", "push_expert")
 """The expert names :func:`make_expert` accepts."""
 
 
-def make_expert(name: str, config_path: str | Path, **kw: Any) -> Policy:
-    """The expert ``name`` for the plant of ``config_path``; ``seed`` is accepted and unused (both are
-    deterministic), other options go to the class (:class:`~policies.base.LQRPolicy`,
+def make_expert(name: str, config_path: str | Path | Design, **kw: Any) -> Policy:
+    """The expert ``name`` for the plant of ``config_path`` (or of its design); ``seed`` is accepted and
+    unused (both are deterministic), other options go to the class (:class:`~policies.base.LQRPolicy`,
     :class:`~policies.push_expert.PushExpert`)."""
     kw.pop("seed", None)
     if name == "lqr":

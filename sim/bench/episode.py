@@ -40,7 +40,7 @@ from filter.sidecar.process import SidecarProcess
 from policies import LEARNED, STRESS_POLICIES, Policy, make_policy
 from policies.plants import PLANTS
 from sim import env_class
-from sim.bench.filters import build_filter, overrides, write_config
+from sim.bench.filters import episode_filter, overrides, write_config
 from sim.bench.matrix import EpisodeSpec, RunConfig, config_file, initial_state
 from sim.bench.metrics import episode_metrics
 from sim.bench.pid import PIDPolicy
@@ -62,17 +62,16 @@ def _design(sim: str) -> Design:
 
 
 def _policy(spec: EpisodeSpec, design: Design, checkpoint: str | None) -> Policy:
-    config = config_file(spec.sim)
     if spec.policy == "pid":
         return PIDPolicy(dt=design.dt)
     if spec.policy in LEARNED:
         key = (spec.sim, spec.policy)
         if key not in _POLICY_CACHE:
-            _POLICY_CACHE[key] = make_policy(spec.policy, config, path=checkpoint)
+            _POLICY_CACHE[key] = make_policy(spec.policy, design, path=checkpoint)
         return _POLICY_CACHE[key]
-    if spec.policy in STRESS_POLICIES:
-        return make_policy(spec.policy, config, seed=spec.seed)
-    return make_policy(spec.policy, config)
+    if spec.policy in STRESS_POLICIES:  # the scripted ones on the plant's design, not loaded again
+        return make_policy(spec.policy, design, seed=spec.seed)
+    return make_policy(spec.policy, design)
 
 
 def trace_columns(design: Design, violations: Sequence[str]) -> list[str]:
@@ -115,7 +114,7 @@ def run_episode(
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     plant = PLANTS[spec.sim]
     config = config_file(spec.sim)
-    safety_filter, raw = build_filter(spec)
+    safety_filter, raw = episode_filter(spec)
     design = _design(spec.sim)  # the plant's own design: the trace's states, h of the true state, S
     x0 = initial_state(spec.sim, spec.seed, design, cfg)
     n = design.n_plant

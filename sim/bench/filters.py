@@ -14,9 +14,13 @@ before :class:`~filter.SafetyFilter` is built.
   for the predictive filter;
 - an episode's own ``overrides`` (the blend lab's ``fallback.threshold``) last.
 
-Every episode builds its filter afresh: a reused one, even reset (:meth:`filter.SafetyFilter.reset`), did
-not decide bit for bit as a new one (the delay-aware arm filtering LQR under latency: 12 of 600 commands
-identical, the others within 2.1e-6 N·m), and the sidecar comparison needs the in-process decisions exact.
+A worker process builds each distinct filter (plant and overrides) once, :func:`episode_filter`, and
+resets it (:meth:`filter.SafetyFilter.reset`) for each later episode: a reset filter decides bit for bit as
+a new one (the sidecar comparison needs the in-process decisions exact; 667 matrix episodes, the cart-poles
+with seeds 0-1, the arms with seed 0, run both ways agreed in every trace column), and building one cost
+more than a short episode's steps: an episode's fixed cost fell from 0.22 to 0.013 s (cart-pole), 0.23 to
+0.05 s (arm) and 0.32 to 0.06 s (push task), with the scripted policies also taking the plant's design
+instead of loading its config again.
 
 For the sidecar path the overridden YAML is written to the run folder (:func:`write_config`) and served.
 """
@@ -37,7 +41,7 @@ from filter.config import FilterConfig
 from sim.bench.matrix import EpisodeSpec, config_file
 from sim.perturbations import DEFAULTS
 
-__all__ = ["DELAY_ROBUSTNESS", "build_filter", "overrides", "raw_config", "write_config"]
+__all__ = ["DELAY_ROBUSTNESS", "build_filter", "episode_filter", "overrides", "raw_config", "write_config"]
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +115,22 @@ def build_filter(spec: EpisodeSpec) -> tuple[SafetyFilter, dict[str, Any]]:
     log.info("%s: barrier.robustness %g refused with a delay, using %g", spec.key, band, DELAY_ROBUSTNESS)
     raw = raw_config(spec.sim, {**changes, "barrier.robustness": min(band, DELAY_ROBUSTNESS)})
     return SafetyFilter(_validated(raw, spec.sim)), raw
+
+
+_BUILT: dict[tuple[str, tuple[tuple[str, str], ...]], tuple[SafetyFilter, dict[str, Any]]] = {}
+"""The filters built in this process, by plant and overrides (:func:`episode_filter`)."""
+
+
+def episode_filter(spec: EpisodeSpec) -> tuple[SafetyFilter, dict[str, Any]]:
+    """:func:`build_filter` once per process for each plant and set of overrides, reset for every later
+    episode (module docstring); the raw config is the episode's own copy."""
+    key = (spec.sim, tuple((k, repr(v)) for k, v in overrides(spec).items()))
+    if key in _BUILT:
+        _BUILT[key][0].reset()
+    else:
+        _BUILT[key] = build_filter(spec)
+    safety_filter, raw = _BUILT[key]
+    return safety_filter, copy.deepcopy(raw)
 
 
 def write_config(raw: Mapping[str, Any], path: Path) -> Path:

@@ -1,6 +1,6 @@
 """The benchmark's new pieces through the real episode runner: the tight-box cart-pole from a certified
 box start, the delay-aware filter under latency (in process and as the YAML a sidecar serves), a push
-episode with the expert, the end of a push, and the blend lab on a 2-point grid."""
+episode with the expert, the end of a push, the blend lab on a 2-point grid, and a reused filter."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import yaml
 from filter import SafetyFilter
 from sim.bench.blend import STRESS, blend, choose, plot_blend
 from sim.bench.episode import run_episode
-from sim.bench.filters import DELAY_ROBUSTNESS, build_filter, write_config
+from sim.bench.filters import DELAY_ROBUSTNESS, build_filter, episode_filter, write_config
 from sim.bench.matrix import EpisodeSpec, RunConfig, certified_start, config_file, initial_state
 from sim.bench.record import read_trace, write_json
 from sim.bench.text import extras_text
@@ -95,3 +95,22 @@ def test_the_end_of_a_push_does_not_take_a_joint_past_its_rate_limit(tmp_path):
     assert on["error"] is None and on["violations"]["joint_velocity"] == 0
     off = run_episode(dataclasses.replace(spec, filter="off"), tmp_path)
     assert off["violations"]["joint_velocity"] > 0
+
+
+def test_a_worker_reuses_its_filters_and_decides_as_with_new_ones(tmp_path):
+    """The episode runner builds a filter once per plant and overrides and resets it for the next episode
+    (:func:`sim.bench.filters.episode_filter`): planning far outside S (the delay-aware arm, unfiltered
+    noisy policy), then another plant's filter, then the first episode again on the reset filter, which
+    decides bit for bit as the new one did (the same process, so the same rounding)."""
+    far = EpisodeSpec("arm", "noisy", "off", "latency", 1, 60)
+    other = EpisodeSpec("cartpole_tight", "lqr", "on", "push", 0, 60)
+    first, _, again = (
+        read_trace(tmp_path / str(i) / run_episode(s, tmp_path / str(i))["trace"])
+        for i, s in enumerate((far, other, far))
+    )
+    f, _ = episode_filter(far)
+    assert f is episode_filter(far)[0] and f is not episode_filter(other)[0]  # built once, per overrides
+    timing = {"wall_ns", "solve_time_us", "latency_us"}
+    assert (first["solver_iterations"] > 0).any()  # the planning QP ran
+    for name in first.keys() - timing:
+        np.testing.assert_array_equal(first[name], again[name], err_msg=name)
