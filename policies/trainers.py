@@ -9,6 +9,7 @@ these tiny models.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections.abc import Callable
@@ -192,14 +193,16 @@ def optimize(
     progress: bool,
     first: int = 1,
     weights: np.ndarray | None = None,
+    matmul: bool = True,
 ) -> list[tuple[int, float]]:
     """``steps`` AdamW steps on random mini-batches of frame indices (a fresh optimizer and learning-rate
     schedule); returns the loss log ``[(step, loss)]`` numbered from ``first``.
 
     Frames are drawn uniformly, or with ``weights`` (``(n_frames,)``, non-negative, relative) in
     proportion to their weight, with replacement. With ``s.ema_decay`` the model ends with the
-    exponential moving average of its iterates (from the first; the loss log is the iterates'). The
-    model's 1-D convolutions run as matrix products meanwhile (:mod:`policies.convolution`)."""
+    exponential moving average of its iterates (from the first; the loss log is the iterates'). With
+    ``matmul`` the model's 1-D convolutions run as matrix products meanwhile (:mod:`policies.convolution`;
+    False: PyTorch's own, the baseline of ``python -m sim.trainbench``)."""
     gen = torch.Generator().manual_seed(s.seed + first - 1)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=s.lr, fused=True)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_factor(s.lr_schedule, steps))
@@ -211,7 +214,7 @@ def optimize(
     model.train()
     losses: list[tuple[int, float]] = []
     bar = tqdm(range(first, first + steps), desc=desc, unit="step", disable=not progress)
-    with matmul_convolutions(model):
+    with matmul_convolutions(model) if matmul else contextlib.nullcontext():
         for step in bar:
             if p is None:
                 idx = torch.randint(0, n_frames, (s.batch_size,), generator=gen)

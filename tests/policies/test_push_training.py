@@ -243,3 +243,16 @@ def test_diffusion_labels_beyond_the_samplers_reach_are_clipped_to_it(demos):
     torch.manual_seed(1)
     far = float(trainer.loss(idx).detach())
     assert near < far < (s.sample_clip + 3.0) ** 2  # unclipped: ~(1e4 / std)² ≥ 1e6
+
+
+def test_trainbench_times_both_convolutions_on_the_same_batches(demos, capsys):
+    """``python -m sim.trainbench``: the recipe's optimizer steps with PyTorch's Conv1d and with the matrix
+    product, from the same weights on the same mini-batches (the losses differ by rounding only)."""
+    from sim import trainbench
+
+    cpu, loss = trainbench.step_times("arm_push", "diffusion", demos, steps=5, rounds=1)
+    assert set(cpu) == set(loss) == {"conv1d", "matmul"} and all(t[0] > 0.0 for t in cpu.values())
+    assert loss["conv1d"] == pytest.approx(loss["matmul"], rel=1e-3)
+    assert trainbench.main(["--demos", str(demos.root), "--steps", "2", "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "conv1d " in out and "matmul " in out and "Conv1d / matmul" in out
