@@ -185,7 +185,8 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # per step, a time constant of 1000 steps; Chi et al., "Diffusion Policy", RSS 2023, train with one
     # too): with the matrix-product convolutions 19/19/19/17 (74/80); all of it on seed 1 (its own demos,
     # initial weights and batches) 12/16/12/12 (52/80), seed 2 13/12/16/15 (56/80), seed 3 16/18/14/18
-    # (66/80): the average does not make the draws alike, and over draws the recipe pushes ~78 %.
+    # (66/80): the average does not make the draws alike, and over draws the recipe pushes ~78 %. Batch 128
+    # with the average trains in 372 s of CPU instead of 591 s and pushed 50/80 (seed 0) and 59/80 (seed 1).
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
