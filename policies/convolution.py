@@ -6,8 +6,8 @@ input into its windows and multiplying by the kernel is the same operation, one 
 push Diffusion's optimizer step (batch 256, one thread): 50.0 → 41.0 ms, 1.22×, back to back in one process
 on the same weights, mini-batches and noise, the last loss equal to 6 digits (``python -m sim.trainbench
 --steps 100 --rounds 3``); about 57 → 50 ms between two ``make bench`` runs, the other core busy (training
-CPU minus the rollouts' wall time, per step). The sums are formed in
-another order, so a model trained this way is another draw of the recipe, not the same checkpoint.
+CPU minus the rollouts' wall time, per step). The sums are formed in another order, so a model trained
+this way is another draw of the recipe, not the same checkpoint.
 Inference gains nothing measurable (the traced network, one observation: 15.0 s against 15.0 s for three
 push episodes), so :func:`matmul_convolutions` stands in during optimization only: a saved checkpoint
 holds LeRobot's own modules.

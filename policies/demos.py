@@ -49,6 +49,7 @@ __all__ = [
     "load_frames",
     "make_env",
     "observation_layout",
+    "repo_id",
 ]
 
 log = logging.getLogger(__name__)
@@ -104,6 +105,11 @@ def _features(sim: str, design) -> dict[str, dict]:
     }
 
 
+def repo_id(sim: str) -> str:
+    """The LeRobot repo id of ``sim``'s demonstrations (a local label: nothing is pushed or pulled)."""
+    return f"local/{sim}_expert"
+
+
 @functools.cache
 def expert_version(sim: str) -> int | None:
     """The version of the law of ``sim``'s demonstrator (its ``version`` attribute, ``None`` if it has
@@ -135,7 +141,7 @@ def collect_demos(
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)
-    repo_id = f"local/{spec.sim}_expert"
+    name = repo_id(spec.sim)
     spec_file = root / SPEC_NAME
     plant = PLANTS[spec.sim]
     record = {**asdict(spec), "expert": plant.expert, "expert_options": plant.expert_options}
@@ -145,7 +151,7 @@ def collect_demos(
         record["actor"] = actor.name
     elif spec_file.is_file() and json.loads(spec_file.read_text()) == json.loads(json.dumps(record)):
         log.info("reusing demos in %s", root)
-        return LeRobotDataset(repo_id, root=root)
+        return LeRobotDataset(name, root=root)
     if root.exists():
         shutil.rmtree(root)
     expert = make_expert(plant.expert, plant.config, **plant.expert_options)
@@ -153,7 +159,7 @@ def collect_demos(
     own_env = env is None
     env = make_env(spec.sim, **plant.demo_env) if own_env else env
     ds = LeRobotDataset.create(
-        repo_id=repo_id, fps=round(1.0 / d.dt), features=_features(spec.sim, d), root=root, use_videos=False
+        repo_id=name, fps=round(1.0 / d.dt), features=_features(spec.sim, d), root=root, use_videos=False
     )
     disable_progress_bar()  # the datasets library draws a bar per saved episode
     try:
@@ -169,7 +175,7 @@ def collect_demos(
             env.close()
     spec_file.write_text(json.dumps(record, indent=2))
     log.info("recorded %d episodes, %d frames in %s", ds.meta.total_episodes, ds.meta.total_frames, root)
-    return LeRobotDataset(repo_id, root=root)  # reloaded from disk: the writer's frames are not readable
+    return LeRobotDataset(name, root=root)  # reloaded from disk: the writer's frames are not readable
 
 
 @contextlib.contextmanager

@@ -6,8 +6,8 @@ builds the recipe's trainer (:func:`policies.recipes.default_settings`,
 :func:`policies.trainers.lerobot_trainer`) on the demonstrations in ``DIR`` (default: the cached
 ``artifacts/policies/<sim>-demos`` that ``make bench`` records, else ``--episodes`` demonstrations
 recorded into a temporary folder), then runs ``--steps`` optimizer steps
-(:func:`policies.trainers.optimize`: the same mini-batches and noise, from the same initial weights) with each
-variant in turn, ``--rounds`` times. It prints the thread CPU time per optimizer step of each variant
+(:func:`policies.trainers.optimize`: the same mini-batches and noise, from the same initial weights) with
+each variant in turn, ``--rounds`` times. It prints the thread CPU time per optimizer step of each variant
 (mean, min and max over the rounds), the ratio Conv1d / matmul, and each variant's last loss (the two
 differ by rounding only). One torch thread.
 """
@@ -26,10 +26,11 @@ import numpy as np
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from policies.demos import collect_demos, load_frames
+from policies.demos import collect_demos, load_frames, repo_id
 from policies.recipes import default_settings
 from policies.train import checkpoint_dir, demo_spec
 from policies.trainers import lerobot_trainer, optimize
+from sim.bench.runner import DEMOS
 
 __all__ = ["main", "step_times"]
 
@@ -75,10 +76,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(1)
     spec = demo_spec(args.sim, default_settings(args.sim, args.policy))
-    cached = args.demos or checkpoint_dir(args.sim, "demos")
+    cached = args.demos or checkpoint_dir(args.sim, DEMOS)
     with tempfile.TemporaryDirectory() as tmp:
         if (cached / "meta" / "info.json").is_file():  # read as it is (collect_demos would replace it)
-            ds, source = LeRobotDataset(f"local/{args.sim}_expert", root=cached), str(cached)
+            ds, source = LeRobotDataset(repo_id(args.sim), root=cached), str(cached)
         else:
             if args.demos is not None:
                 parser.error(f"{args.demos} holds no LeRobot dataset")
