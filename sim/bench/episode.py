@@ -109,12 +109,12 @@ def run_episode(
     spec: EpisodeSpec, run_dir: str | Path, checkpoint: str | None = None, cfg: RunConfig | None = None
 ) -> dict[str, Any]:
     """Run one episode, write its trace to ``run_dir/traces`` (atomically) and return its record: the
-    spec, the initial state, the error (if it raised), wall and CPU time (s) and
-    :func:`~sim.bench.metrics.episode_metrics`. ``cfg`` is the run's matrix (its initial spreads)."""
+    spec, the initial state, the error (if anything raised, the filter's build included: the run goes on),
+    wall and CPU time (s) and :func:`~sim.bench.metrics.episode_metrics`. ``cfg`` is the run's matrix (its
+    initial spreads)."""
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     plant = PLANTS[spec.sim]
     config = config_file(spec.sim)
-    safety_filter, raw = episode_filter(spec)
     design = _design(spec.sim)  # the plant's own design: the trace's states, h of the true state, S
     x0 = initial_state(spec.sim, spec.seed, design, cfg)
     n = design.n_plant
@@ -128,6 +128,7 @@ def run_episode(
         max_episode_steps=spec.steps,
     )
     try:
+        safety_filter, raw = episode_filter(spec)  # an override the design refuses: this episode's error
         policy = _policy(spec, design, checkpoint)
         policy.reset(seed=spec.seed)
         served = spec.filter == "sidecar"

@@ -1,6 +1,7 @@
 """The benchmark's new pieces through the real episode runner: the tight-box cart-pole from a certified
 box start, the delay-aware filter under latency (in process and as the YAML a sidecar serves), a push
-episode with the expert, the end of a push, the blend lab on a 2-point grid, and a reused filter."""
+episode with the expert, the end of a push, the blend lab on a 2-point grid, a reused filter, and a filter
+that cannot be built."""
 
 from __future__ import annotations
 
@@ -114,3 +115,13 @@ def test_a_worker_reuses_its_filters_and_decides_as_with_new_ones(tmp_path):
     assert (first["solver_iterations"] > 0).any()  # the planning QP ran
     for name in first.keys() - timing:
         np.testing.assert_array_equal(first[name], again[name], err_msg=name)
+
+
+def test_a_filter_that_cannot_be_built_is_that_episodes_error_and_the_next_one_runs(tmp_path):
+    refused = EpisodeSpec("cartpole", "lqr", "on", "none", 0, 20, (("barrier.tightening", 0.99),))
+    rec = run_episode(refused, tmp_path)
+    assert "barrier.tightening" in rec["error"] and rec["steps"] == 0
+    assert rec["failure_labels"] == ["evaluation"] and rec["success"] is False
+    assert (tmp_path / rec["trace"]).is_file()  # an empty trace, written as for any episode
+    plain = run_episode(dataclasses.replace(refused, overrides=()), tmp_path)
+    assert plain["error"] is None and plain["steps"] == 20
