@@ -58,7 +58,10 @@ model:
   # before) let a tilted flange reach below it: a dive of the lowest corner, filtered, put link 7 below the
   # table on 197 of 600 PyBullet steps with it, 0 with the corners (tests/filter/test_state_rows.py). Links 5
   # and 6 are not listed: over the expert's pushes their AABBs stay >= 3.7 cm above the table under the
-  # bench's 50 N push unfiltered (>= 5.6 cm filtered, >= 6.4 cm nominal).
+  # bench's 50 N push unfiltered (>= 5.6 cm filtered, >= 6.4 cm nominal); over all 218 push-task episodes of
+  # a make bench run (7c39cc8: every policy, filter off / on / sidecar / one-step, every perturbation, and
+  # the blend lab) link 6 >= 3.15 cm (ACT unfiltered under the push), >= 3.57 cm filtered, link 5 >= 4.07 cm,
+  # while link 7 came within 3.2 mm (python -m sim.clearance RUN_DIR). Measured on the plant, not proved.
   table:
     height: 0.0
     margin: 0.0
