@@ -275,6 +275,11 @@ class PredictiveFilter:
         self._rec_nominal = np.zeros((T + 1, n))
         self._rec = np.zeros((T, m))
         self._xs_rec = np.zeros((T + 1, n))
+        # max_iter 400 instead of 1000 cut the planning time of 5 arm filter-off stress episodes 42 → 25 s
+        # (the LP then verified most plans: 81 either way) but raised the unsafe steps of 4 filtered tight
+        # cart-pole episodes under push from 41/50/14/0 to 71/58/38/64: ADMM's late convergence recovers
+        # those states. adaptive_rho_interval 10: 54 of those 144 QPs verified (42) but 80 plans in all (81),
+        # and those 4 episodes' unsafe steps went to 41/29/0/45: no setting tried was better on both.
         self._settings = dict(
             eps_abs=1e-3, eps_rel=1e-3, rho=0.1, max_iter=1000, polishing=False, verbose=False,
             adaptive_rho_interval=25, warm_starting=True, check_termination=10,

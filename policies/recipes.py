@@ -187,6 +187,10 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # initial weights and batches) 12/16/12/12 (52/80), seed 2 13/12/16/15 (56/80), seed 3 16/18/14/18
     # (66/80): the average does not make the draws alike, and over draws the recipe pushes ~78 %. Batch 128
     # with the average trains in 372 s of CPU instead of 591 s and pushed 50/80 (seed 0) and 59/80 (seed 1).
+    # Nor does the sampler help, on seeds 1000-1019 (LeRobot's sampling: seed 0 19/20, seed 1 12/20, seed 2
+    # 13/20, each draw's failures mostly joint-rate excesses): DDIM from a zero initial sample
+    # (select_action's noise) 11/20 on seed 0, the mean of 4 samples per plan 9/20 and 13/20 on seeds 1 and
+    # 2, a plan every period (n_action_steps 1 at run time) 9/19 and 11/18 there.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
