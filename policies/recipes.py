@@ -190,7 +190,12 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # Nor does the sampler help, on seeds 1000-1019 (LeRobot's sampling: seed 0 19/20, seed 1 12/20, seed 2
     # 13/20, each draw's failures mostly joint-rate excesses): DDIM from a zero initial sample
     # (select_action's noise) 11/20 on seed 0, the mean of 4 samples per plan 9/20 and 13/20 on seeds 1 and
-    # 2, a plan every period (n_action_steps 1 at run time) 9/19 and 11/18 there.
+    # 2, a plan every period (n_action_steps 1 at run time) 9/19 and 11/18 there; 6 DDIM steps at run time
+    # (the same weights) 18/20 on seed 0, and on seeds 1 and 2 14/20 and 16/20, with seeds 2000-2019 14/20
+    # and 14/20 (3 steps: 16/20 and 12/20): 76 of those 100 against 72, for 1.6x the U-Net calls.
+    # Where the draws fail: 11 of the 15 failures of seeds 1 and 2 over seeds 1000-1019 (3 steps) exceed a
+    # joint rate, first at 7.5-9.9 s of the 10 s, after the push (the return and settling; joint 7 in 6),
+    # 3 end with no unsafe step but the cube not within 2 cm, 1 puts a link below the table.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
