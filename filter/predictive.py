@@ -279,7 +279,10 @@ class PredictiveFilter:
         # (the LP then verified most plans: 81 either way) but raised the unsafe steps of 4 filtered tight
         # cart-pole episodes under push from 41/50/14/0 to 71/58/38/64: ADMM's late convergence recovers
         # those states. adaptive_rho_interval 10: 54 of those 144 QPs verified (42) but 80 plans in all (81),
-        # and those 4 episodes' unsafe steps went to 41/29/0/45: no setting tried was better on both.
+        # and those 4 episodes' unsafe steps went to 41/29/0/45. rho 0.01: those 5 arm episodes' planning
+        # 42 → 34 s; over the whole make bench matrix (947 episodes against 7c39cc8's run) the push expert
+        # under latency certified on 96.5 % of steps (95.2 %), but 10 violating filtered episodes (9): the
+        # tight cart-pole under push, one fewer and two more. No setting tried was better on both.
         self._settings = dict(
             eps_abs=1e-3, eps_rel=1e-3, rho=0.1, max_iter=1000, polishing=False, verbose=False,
             adaptive_rho_interval=25, warm_starting=True, check_termination=10,
