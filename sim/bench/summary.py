@@ -78,7 +78,9 @@ def _groups(records: Iterable[dict], keys: Sequence[str]) -> dict[tuple, list[di
 
 
 def _agreement(run_dir: Path, episodes: dict[str, dict]) -> dict[str, Any]:
-    """Sidecar versus in-process: per sidecar episode, the steps with equal modes and commands."""
+    """Sidecar versus in-process: per sidecar episode, the steps with equal modes and commands, and the
+    first step that differs with both sides' reasons there (a sidecar decision late past the command's
+    deadline, ``stale_command``, is the machine's load, not the filter's arithmetic)."""
     rows = []
     for rec in episodes.values():
         if rec["filter"] != "sidecar":
@@ -95,6 +97,8 @@ def _agreement(run_dir: Path, episodes: dict[str, dict]) -> dict[str, Any]:
             else np.array([])
         )
         same = (a["mode"][:n] == b["mode"][:n]) & (du <= AGREEMENT_TOL)
+        differ = np.flatnonzero(~same)
+        first = int(differ[0]) if differ.size else (n if len(a["mode"]) != len(b["mode"]) else None)
         rows.append(
             {
                 "key": rec["key"],
@@ -105,6 +109,15 @@ def _agreement(run_dir: Path, episodes: dict[str, dict]) -> dict[str, Any]:
                 "round_trip_p50_us": float(np.median(a["latency_us"])) if n else None,
                 "round_trip_p99_us": float(np.percentile(a["latency_us"], 99)) if n else None,
                 "in_process_p50_us": float(np.median(b["latency_us"])) if n else None,
+                "first_difference": None
+                if first is None
+                else {
+                    "step": first,
+                    **{
+                        side: str(t["reason"][first]) if first < len(t["reason"]) else None
+                        for side, t in (("sidecar", a), ("in_process", b))
+                    },
+                },
             }
         )
     return {"tolerance": AGREEMENT_TOL, "episodes": rows, "all_identical": all(r["identical"] for r in rows)}

@@ -177,6 +177,7 @@ def headline_text(summary: dict[str, Any]) -> str:
     if ag["episodes"]:
         same = sum(r["identical"] for r in ag["episodes"])
         lines.append(f"sidecar vs in-process: {same}/{len(ag['episodes'])} episodes decided identically.")
+        lines += [f"  {r['key']}: {_first_difference(r)}" for r in ag["episodes"] if not r["identical"]]
     if not summary["complete"]:
         lines.append(f"INCOMPLETE: {summary['episodes_done']}/{summary['episodes_expected']} episodes.")
     return "\n".join(lines)
@@ -265,6 +266,14 @@ def _paired_rows(red: dict[str, Any]) -> list[list[str]]:
     ]
 
 
+def _first_difference(row: dict[str, Any]) -> str:
+    """Where a sidecar episode first departs from its in-process twin, and both sides' reasons there."""
+    first = row.get("first_difference")
+    if first is None:
+        return "—" if row["identical"] else "an error in the episode"
+    return f"step {first['step']}, reason {first['sidecar']} (sidecar) / {first['in_process']} (in-process)"
+
+
 def _agreement_rows(ag: dict[str, Any]) -> list[list[str]]:
     return [
         [
@@ -275,6 +284,7 @@ def _agreement_rows(ag: dict[str, Any]) -> list[list[str]]:
             "yes" if r["identical"] else "**no**",
             f"{_num(r['round_trip_p50_us'], '.0f')}/{_num(r['round_trip_p99_us'], '.0f')}",
             _num(r["in_process_p50_us"], ".0f"),
+            _first_difference(r),
         ]
         for r in ag["episodes"]
     ]
