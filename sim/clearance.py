@@ -22,22 +22,25 @@ import pybullet as p
 from tqdm.auto import tqdm
 
 from sim.bench.record import read_trace
-from sim.envs.arm_push import BASE_POSITION, ArmPushEnv
+from sim.envs.arm_push import ArmPushEnv
 
 __all__ = ["lowest_heights", "main", "run_clearance"]
 
+JOINTS = [f"x_q{i}" for i in range(1, 8)]
+"""The trace columns of the joint angles (rad)."""
+
 
 def lowest_heights(env: ArmPushEnv, q: np.ndarray, links: Sequence[int]) -> np.ndarray:
-    """The lowest point of each link's bounding box above the table top, m, ``(len(q), len(links))``,
-    with the env's arm at the joint angles ``q`` (``(k, 7)``, rad; rates zero). ``links`` are PyBullet's
-    link indices (link j hangs on joint j + 1: link 6 is ``lbr_iiwa_link_7``)."""
+    """:meth:`~sim.envs.arm_push.ArmPushEnv.link_heights` (m) with the env's arm at each of the joint
+    angles ``q`` (``(k, 7)``, rad; rates zero), ``(len(q), len(links))``. ``links`` are PyBullet's link
+    indices (link j hangs on joint j + 1: link 6 is ``lbr_iiwa_link_7``)."""
     cid, body = env.client_id, env.body
     out = np.empty((len(q), len(links)))
     for row, angles in enumerate(np.asarray(q, dtype=float)):
         for joint, angle in zip(env.joints, angles, strict=True):
             p.resetJointState(body, joint, float(angle), 0.0, physicsClientId=cid)
-        out[row] = [p.getAABB(body, link, physicsClientId=cid)[0][2] for link in links]
-    return out - BASE_POSITION[2]
+        out[row] = env.link_heights(links)
+    return out
 
 
 def run_clearance(
@@ -52,8 +55,8 @@ def run_clearance(
     out: dict[tuple[str, str], tuple[np.ndarray, list[str]]] = {}
     try:
         for path in tqdm(traces, desc="clearance", unit="trace", disable=not progress):
-            trace = read_trace(path)
-            q = np.column_stack([trace[f"x_q{i}"] for i in range(1, 8)])
+            trace = read_trace(path, JOINTS)
+            q = np.column_stack([trace[name] for name in JOINTS])
             if not len(q):
                 continue
             _, policy, flt, *_ = path.name.split("__")

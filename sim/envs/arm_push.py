@@ -258,16 +258,23 @@ class ArmPushEnv(ArmEnv):
     def _violations(self, x: np.ndarray) -> dict[str, bool]:
         violations = super()._violations(x)
         contacts = p.getContactPoints(bodyA=self.body, bodyB=self.table, physicsClientId=self._cid)
-        table_z = self._base[2]
-        lowest = min(p.getAABB(self.body, link, physicsClientId=self._cid)[0][2] for link in self.joints)
+        below = bool(self.link_heights().min() < 0.0)  # before _tool_pose (its forward kinematics)
         tool = self._tool_pose()[0] - self._base
         return {
             **violations,
             "joint_torque": bool(np.any(np.abs(self._command) > self.torque_limits)),
-            "link_below_table": bool(lowest < table_z),
+            "link_below_table": below,
             "table_contact": sum(c[9] for c in contacts if c[3] >= 0) > self.contact_force_limit,
             "workspace": bool(np.any((tool < self.workspace[:, 0]) | (tool > self.workspace[:, 1]))),
         }
+
+    def link_heights(self, links: Sequence[int] | None = None) -> np.ndarray:
+        """The lowest point of each arm link's bounding box above the table top at the current state, m
+        (PyBullet's link indices: link j hangs on joint j + 1; default every moving link). Below 0 is
+        ``link_below_table``."""
+        links = self.joints if links is None else links
+        bottoms = [p.getAABB(self.body, link, physicsClientId=self._cid)[0][2] for link in links]
+        return np.array(bottoms) - self._base[2]
 
     def _reward(self, x: np.ndarray, u: np.ndarray) -> float:
         return -self._cube_distance()
