@@ -212,7 +212,12 @@ class PushExpert:
         1.12 cm).
     slow_distance
         Within this distance of the target (m) the push slows down, stops steering and tolerates up to
-        twice ``lateral_tolerance``.
+        twice ``lateral_tolerance``. Measured on seeds 1000-1039 (nominal): 27 of 40 episodes enter the push
+        more than once. In the two traced (1000, 1008) the cube has turned 43° and 34° and slides along its
+        face normal, beside the target; the tool leaves the corridor 1.4-1.5 cm short, and the expert
+        lifts, flies back and pushes again, to 0.7 cm. Four times ``lateral_tolerance`` at the target
+        pushes once in 36 of 40 (40/40 successes) but leaves the cube where it passes the target,
+        0.7-1.2 cm away (mean 1.0 cm; the same with ``done_distance`` 3 mm).
     steer_gain, max_offset
         Steering: the contact point is offset sideways from the cube centre by ``steer_gain`` (m/rad) times
         the angle from the pushed face's normal to the line to the target, at most ``max_offset`` (m).

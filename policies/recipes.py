@@ -196,6 +196,15 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # Where the draws fail: 11 of the 15 failures of seeds 1 and 2 over seeds 1000-1019 (3 steps) exceed a
     # joint rate, first at 7.5-9.9 s of the 10 s, after the push (the return and settling; joint 7 in 6),
     # 3 end with no unsafe step but the cube not within 2 cm, 1 puts a link below the table.
+    # Nor does the output in acceleration coordinates help (expert v4): the model's action the joint
+    # accelerations M(q)^-1 (tau - n(q, qd)), the postprocessor's inverse dynamics (RNEA) giving
+    # tau = M(q) a + n(q, qd) at the observed state (the coordinates in which the arm is a double
+    # integrator; final loss 0.14-0.15 against 0.22-0.25) pushed 14/20, 16/20 and 5/20 on seeds 0, 1 and 2
+    # (seeds 2000-2019: 16/20 and 16/20 on seeds 0 and 1; against 19/20 and 16/20), seed 2's draw
+    # exceeding joint rates in 14 of its 15 failures (seed 1's draw, episode 1008, hovered above the cube
+    # after the expert's lift-and-push-again, PushExpert's slow_distance). Nor demos of an expert that
+    # pushes once (four times the lateral tolerance at the target; gravity residual again): 14/20 and
+    # 17/20 on seeds 0 and 1, 6 of the 9 failures 2.0-3.1 cm short, 2 a link on the table, 1 no push.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
