@@ -205,6 +205,9 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # after the expert's lift-and-push-again, PushExpert's slow_distance). Nor demos of an expert that
     # pushes once (four times the lateral tolerance at the target; gravity residual again): 14/20 and
     # 17/20 on seeds 0 and 1, 6 of the 9 failures 2.0-3.1 cm short, 2 a link on the table, 1 no push.
+    # Nor more demos: 120 episodes instead of 80 pushed 12/20 and 8/20 on seeds 1 and 2 (317 k frames,
+    # 622-631 s of CPU), every failure of seed 1 a joint-rate excess, 9 of seed 2's 12 a link on the table:
+    # each draw fails in its own way.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
