@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import logging
+import random
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
-from .client import SafetyFilterClient
+from .client import SafetyFilterClient, SidecarUnavailable
 from .config import TlsFiles
 
 __all__ = ["SidecarProcess", "free_port", "spawn", "stop_process"]
@@ -16,11 +18,30 @@ __all__ = ["SidecarProcess", "free_port", "spawn", "stop_process"]
 log = logging.getLogger(__name__)
 
 
+EPHEMERAL_RANGE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+
+
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that was free a moment ago, outside the kernel's ephemeral range.
+
+    A client that connects to a port of that range before its server listens can be given that very
+    port as its own source port and connect to itself (TCP self-connect); from outside the range the
+    kernel never picks it. Without ``/proc`` the range is taken as Linux's default, 32768-60999."""
+    try:
+        low, high = map(int, EPHEMERAL_RANGE.read_text().split())
+    except (OSError, ValueError):
+        low, high = 32768, 60999
+    candidates = range(20000, low) if low > 21000 else range(high + 1, 65536)
+    rng = random.SystemRandom()
+    for _ in range(200):
+        port = rng.choice(candidates)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free TCP port on 127.0.0.1 in {candidates.start}-{candidates.stop - 1}")
 
 
 def spawn(*args: str | Path, module: str = "filter.sidecar.service") -> subprocess.Popen:
@@ -60,13 +81,30 @@ class SidecarProcess:
         try:
             self.client = SafetyFilterClient(config, self.endpoint, tls=tls, timeout=timeout)
             try:
-                self.client.wait(wait)
+                self._wait(wait)
             except BaseException:
                 self.client.close()
                 raise
         except BaseException:
             stop_process(self.process)
             raise
+
+    def _wait(self, wait: float) -> None:
+        """Until the sidecar answers (SidecarUnavailable after ``wait`` s), or at once if it exits first."""
+        end = time.monotonic() + wait
+        while True:
+            try:
+                self.client.wait(min(1.0, max(0.05, end - time.monotonic())))
+                return
+            except SidecarUnavailable:
+                code = self.process.poll()
+                if code is not None:
+                    raise SidecarUnavailable(
+                        f"the sidecar (pid {self.process.pid}) exited with code {code} before it answered "
+                        f"on {self.endpoint}; its error is on stderr"
+                    ) from None
+                if time.monotonic() >= end:
+                    raise
 
     def close(self) -> int:
         self.client.close()
