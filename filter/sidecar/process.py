@@ -26,12 +26,17 @@ def free_port() -> int:
 
     A client that connects to a port of that range before its server listens can be given that very
     port as its own source port and connect to itself (TCP self-connect); from outside the range the
-    kernel never picks it. Without ``/proc`` the range is taken as Linux's default, 32768-60999."""
+    kernel never picks it. Without ``/proc`` the range is taken as Linux's default, 32768-60999; where it
+    leaves fewer than 1000 ports outside, the kernel chooses."""
     try:
         low, high = map(int, EPHEMERAL_RANGE.read_text().split())
     except (OSError, ValueError):
         low, high = 32768, 60999
     candidates = range(20000, low) if low > 21000 else range(high + 1, 65536)
+    if len(candidates) < 1000:  # the ephemeral range covers nearly every port: take the kernel's choice
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
     rng = random.SystemRandom()
     for _ in range(200):
         port = rng.choice(candidates)
