@@ -156,10 +156,14 @@ class _Link:
         return self._sizes
 
     # control plane ---------------------------------------------------------------------------
-    def wait(self, timeout: float = 10.0) -> None:
-        """Block until the sidecar's liveliness token is visible; SidecarUnavailable after ``timeout`` s."""
+    def wait(self, timeout: float = 10.0, gone: Callable[[], str | None] | None = None) -> None:
+        """Block until the sidecar's liveliness token is visible; SidecarUnavailable after ``timeout`` s, or
+        at once with the message ``gone()`` returns once it returns one (e.g. the sidecar's process ended)."""
 
         def visible() -> bool:
+            reason = gone() if gone is not None else None
+            if reason is not None:
+                raise SidecarUnavailable(reason)
             replies = self.session.liveliness().get(self.keys.sidecar_token, timeout=min(1.0, timeout))
             return any(r.ok is not None for r in replies)
 

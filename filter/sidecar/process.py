@@ -7,13 +7,12 @@ import random
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-from .client import SafetyFilterClient, SidecarUnavailable
+from .client import SafetyFilterClient
 from .config import TlsFiles
 
-__all__ = ["SidecarProcess", "free_port", "spawn", "stop_process"]
+__all__ = ["SidecarProcess", "ephemeral_range", "free_port", "spawn", "stop_process"]
 
 log = logging.getLogger(__name__)
 
@@ -21,17 +20,23 @@ log = logging.getLogger(__name__)
 EPHEMERAL_RANGE = Path("/proc/sys/net/ipv4/ip_local_port_range")
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago, outside the kernel's ephemeral range.
-
-    A client that connects to a port of that range before its server listens can be given that very
-    port as its own source port and connect to itself (TCP self-connect); from outside the range the
-    kernel never picks it. Without ``/proc`` the range is taken as Linux's default, 32768-60999; where it
-    leaves fewer than 1000 ports outside, the kernel chooses."""
+def ephemeral_range() -> tuple[int, int]:
+    """The kernel's ephemeral port range, the ports it picks a connection's source port from (first,
+    last); without ``/proc``, Linux's default 32768-60999."""
     try:
         low, high = map(int, EPHEMERAL_RANGE.read_text().split())
     except (OSError, ValueError):
-        low, high = 32768, 60999
+        return 32768, 60999
+    return low, high
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago, outside the kernel's :func:`ephemeral_range`.
+
+    A client that connects to a port of that range before its server listens can be given that very
+    port as its own source port and connect to itself (TCP self-connect); from outside the range the
+    kernel never picks it. Where the range leaves fewer than 1000 ports outside, the kernel chooses."""
+    low, high = ephemeral_range()
     candidates = range(20000, low) if low > 21000 else range(high + 1, 65536)
     if len(candidates) < 1000:  # the ephemeral range covers nearly every port: take the kernel's choice
         with socket.socket() as s:
@@ -86,7 +91,7 @@ class SidecarProcess:
         try:
             self.client = SafetyFilterClient(config, self.endpoint, tls=tls, timeout=timeout)
             try:
-                self._wait(wait)
+                self.client.wait(wait, gone=self._exited)
             except BaseException:
                 self.client.close()
                 raise
@@ -94,22 +99,15 @@ class SidecarProcess:
             stop_process(self.process)
             raise
 
-    def _wait(self, wait: float) -> None:
-        """Until the sidecar answers (SidecarUnavailable after ``wait`` s), or at once if it exits first."""
-        end = time.monotonic() + wait
-        while True:
-            try:
-                self.client.wait(min(1.0, max(0.05, end - time.monotonic())))
-                return
-            except SidecarUnavailable:
-                code = self.process.poll()
-                if code is not None:
-                    raise SidecarUnavailable(
-                        f"the sidecar (pid {self.process.pid}) exited with code {code} before it answered "
-                        f"on {self.endpoint}; its error is on stderr"
-                    ) from None
-                if time.monotonic() >= end:
-                    raise
+    def _exited(self) -> str | None:
+        """Why the sidecar will never answer: its process has exited (``None`` while it runs)."""
+        code = self.process.poll()
+        if code is None:
+            return None
+        return (
+            f"the sidecar (pid {self.process.pid}) exited with code {code} before it answered "
+            f"on {self.endpoint}; its error is on stderr"
+        )
 
     def close(self) -> int:
         self.client.close()

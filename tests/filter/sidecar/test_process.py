@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import socket
+from pathlib import Path
 
 import pytest
 
 from filter.sidecar.client import SidecarUnavailable
-from filter.sidecar.process import EPHEMERAL_RANGE, SidecarProcess, free_port
+from filter.sidecar.process import SidecarProcess, ephemeral_range, free_port
 from tests.conftest import CARTPOLE
 
 
 def test_free_ports_are_bindable_and_never_ephemeral():
-    low, high = map(int, EPHEMERAL_RANGE.read_text().split())
+    low, high = ephemeral_range()
+    assert f"{low}\t{high}" == Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().strip()
     ports = {free_port() for _ in range(50)}
     assert all(not low <= p <= high and 1024 <= p <= 65535 for p in ports)
     with socket.socket() as s:
