@@ -1,5 +1,5 @@
 """LeRobot processor steps that make the push task learnable: task-relative observations in, a torque
-residual over gravity compensation out.
+residual over a base controller out.
 
 - :class:`PushTaskFeaturesStep`, registered as ``"push_task_features"``: a preprocessor step (placed
   before the normalizer) that computes ``observation.environment_state`` from the raw push observation
@@ -7,15 +7,16 @@ residual over gravity compensation out.
   depend on, :data:`TASK_FEATURE_NAMES` (units :data:`TASK_FEATURE_UNITS`), in the frame of the push line
   cube → target. ``observation.state`` stays the raw observation.
 - :class:`GravityCompensationStep`, registered as ``"gravity_compensation"``: a postprocessor step
-  (placed after the unnormalizer) that adds the arm's gravity torque ``g(q)`` (Pinocchio,
-  :class:`policies.push_expert.ArmModel`) at the *current* joint angles to the model's output, so the
-  model's ``action`` channels are ``τ − g(q)`` in N·m and the pipeline outputs absolute joint torques in
-  N·m. Like the safety filter step it needs the raw observation: call the postprocessor on
-  ``(action, observation)`` (:func:`policies.lerobot.with_observation`).
+  (placed after the unnormalizer) that adds the base controller ``g(q) − d M(q) q̇`` (Pinocchio,
+  :class:`policies.push_expert.ArmModel`: gravity compensation and, with a joint damping ``d`` > 0, a
+  brake on every joint) at the *current* joint angles and rates to the model's output, so the model's
+  ``action`` channels are the residual ``τ − g(q) + d M(q) q̇`` in N·m and the pipeline outputs absolute
+  joint torques in N·m. Like the safety filter step it needs the raw observation: call the postprocessor
+  on ``(action, observation)`` (:func:`policies.lerobot.with_observation`).
 
-Both steps are stateless and serialize to their registry name only; importing this module (which
-:mod:`policies.lerobot` does) registers them, so ``make_pre_post_processors(cfg, pretrained_path=...)``
-restores them.
+Both steps are stateless and serialize to their registry name and settings (the damping, when not 0);
+importing this module (which :mod:`policies.lerobot` does) registers them, so
+``make_pre_post_processors(cfg, pretrained_path=...)`` restores them.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from .push_expert import (
     OBS_CUBE_POSITION,
     OBS_CUBE_YAW,
     OBS_Q,
+    OBS_QD,
     OBS_TARGET,
     OBS_TOOL_POSITION,
     ArmModel,
@@ -52,7 +54,7 @@ __all__ = [
     "TASK_FEATURE_UNITS",
     "GravityCompensationStep",
     "PushTaskFeaturesStep",
-    "gravity_torques",
+    "base_torques",
     "task_features",
 ]
 
@@ -141,19 +143,36 @@ class PushTaskFeaturesStep(ObservationProcessorStep):
         return {**features, PipelineFeatureType.OBSERVATION: obs}
 
 
-def gravity_torques(arm: ArmModel, observations: np.ndarray) -> np.ndarray:
-    """``g(q)`` (N·m, ``(N, 7)`` float64) at the joint angles of ``(N, 27)`` push observations."""
+def base_torques(arm: ArmModel, observations: np.ndarray, damping: float = 0.0) -> np.ndarray:
+    """The base controller ``g(q) − damping · M(q) q̇`` (N·m, ``(N, 7)`` float64) at the joint angles and
+    rates of ``(N, 27)`` push observations; ``damping`` in 1/s (0: gravity compensation alone)."""
     obs = np.asarray(observations, dtype=np.float64).reshape(-1, observations.shape[-1])
-    return np.array([arm.gravity(x[OBS_Q]) for x in obs])
+    return np.array([_base(arm, x, damping) for x in obs])
+
+
+def _base(arm: ArmModel, observation: np.ndarray, damping: float) -> np.ndarray:
+    tau = arm.gravity(observation[OBS_Q])
+    if damping:
+        tau -= damping * (arm.mass_matrix(observation[OBS_Q]) @ observation[OBS_QD])
+    return tau
 
 
 @ProcessorStepRegistry.register(GRAVITY_STEP)
 @dataclass
 class GravityCompensationStep(PolicyActionProcessorStep):
-    """Adds ``g(q)`` (N·m) at the observed joint angles to a ``(7,)`` / ``(1, 7)`` / ``(1, k, 7)`` torque
-    residual (N·m); the transition's observation must hold the raw ``observation.state`` of one step."""
+    """Adds the base controller ``g(q) − damping · M(q) q̇`` (N·m) at the observed joint angles and rates
+    to a ``(7,)`` / ``(1, 7)`` / ``(1, k, 7)`` torque residual (N·m); the transition's observation must
+    hold the raw ``observation.state`` of one step.
+
+    Attributes
+    ----------
+    damping
+        The base controller's joint damping, 1/s: it decelerates every joint as ``q̈ = −damping · q̇``
+        would (0: gravity compensation alone, as checkpoints saved before the field read).
+    """
 
     arm: ArmModel = field(default_factory=ArmModel, repr=False, compare=False)
+    damping: float = 0.0
 
     def action(self, action: torch.Tensor) -> torch.Tensor:
         observation = self.transition.get(TransitionKey.OBSERVATION)
@@ -163,16 +182,16 @@ class GravityCompensationStep(PolicyActionProcessorStep):
                 "postprocessor on (action, observation) after `with_observation(pipeline)`"
             )
         state = torch.as_tensor(observation[OBS_STATE]).detach().cpu().double().reshape(-1)
-        if state.numel() < OBS_Q.stop or action.shape[0] != 1 and action.ndim > 1:
+        if state.numel() < OBS_QD.stop or action.shape[0] != 1 and action.ndim > 1:
             raise ValueError(
                 f"gravity compensation takes one observation and one action per call, got observation "
                 f"{tuple(state.shape)} and action {tuple(action.shape)}"
             )
-        g = torch.as_tensor(self.arm.gravity(state[OBS_Q].numpy()), dtype=torch.float64)
-        return (action.double() + g).to(dtype=action.dtype, device=action.device)
+        base = torch.as_tensor(_base(self.arm, state.numpy(), self.damping), dtype=torch.float64)
+        return (action.double() + base).to(dtype=action.dtype, device=action.device)
 
     def get_config(self) -> dict[str, Any]:
-        return {}
+        return {"damping": self.damping} if self.damping else {}
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]

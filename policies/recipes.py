@@ -78,6 +78,9 @@ class TrainSettings:
     gravity_residual
         Push task (LeRobot): the model's action is the torque residual τ − g(q), N·m (g(q) added back by
         the postprocessor at run time).
+    joint_damping
+        With ``gravity_residual``: the residual is over the base controller ``g(q) − joint_damping · M(q) q̇``
+        instead (1/s; :class:`policies.push_features.GravityCompensationStep`).
     """
 
     episodes: int = 20
@@ -103,6 +106,7 @@ class TrainSettings:
     ema_decay: float | None = None
     task_features: bool = False
     gravity_residual: bool = False
+    joint_damping: float = 0.0
 
 
 #: Push demos: whole episodes, white DART noise at the plant's σ. (Correlated noise, ρ = 0.95 at 0.3 σ,
@@ -208,6 +212,21 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # Nor more demos: 120 episodes instead of 80 pushed 12/20 and 8/20 on seeds 1 and 2 (317 k frames,
     # 622-631 s of CPU), every failure of seed 1 a joint-rate excess, 9 of seed 2's 12 a link on the table:
     # each draw fails in its own way.
+    # Where the draws failed alike: seed 1's draw, traced over seeds 1000-1019 (/tmp script: the learner's
+    # torque and the expert's label at the same observation), failed 7 times, each a joint's rate running
+    # away after the push (joints 2, 3, 4, 7, lifting or on the way home) while the learner's torque on it
+    # stayed nearly constant and the expert's label braked harder and harder (joint 2: the learner -35 to
+    # -50 N·m, the label -14 -> +48). Outside the states the demonstrations visit the network's output barely
+    # depends on q̇, and a constant error of 0.008 N·m on the wrist (M_77 = 0.001 kg·m²) is 8 rad/s². So the
+    # model now learns the residual over a base controller that brakes every joint, g(q) − d M(q) q̇ with
+    # d = 10/s (a third of the expert's 30/s joint loop), which the postprocessor adds back at the observed
+    # state (residual policy learning: Silver et al., "Residual Policy Learning", 2018; Johannink et al.,
+    # ICRA 2019): the same expert and demos, and an error that does not depend on q̇ settles at a rate of
+    # error / (d M) instead of running away. The four draws on the four seed sets (1000/2000/0/3000-3019):
+    # seed 0 19/19/20/20 (78/80; 74/80 without), seed 1 18/17/19/15 (69/80; 52/80), seed 2 80/80 (56/80),
+    # seed 3 80/80 (66/80): 307/320, 95.9 % (95 % Clopper-Pearson 93.2-97.8 %; without, 77.5 %), every draw
+    # at 80 % or more; final losses 0.14-0.15 (0.22 without). Of seed 1's 11 failures 9 are one step on a
+    # joint limit (the one traced: joint 4 at its 2.094 rad in a second push), 2 end short.
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
         "steps": 6000,
@@ -223,6 +242,7 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
         "dagger_episodes": 6,
         "dagger_steps": 2000,
         "ema_decay": 0.999,
+        "joint_damping": 10.0,
     },
     ("arm_push", "mlp"): {**_PUSH_DEMOS, "steps": 8000, "batch_size": 256},
 }

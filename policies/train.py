@@ -303,6 +303,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dagger-episodes", type=int, help="learner rollouts per DAgger round")
     p.add_argument("--dagger-steps", type=int, help="optimizer steps after each DAgger round")
     p.add_argument("--rollout-weight", type=float, help="DAgger: draws of a rollout frame per demo frame's")
+    p.add_argument(
+        "--joint-damping",
+        type=float,
+        help="push task: the residual is over g(q) - d M(q) qdot, this joint damping d (1/s)",
+    )
     p.add_argument("--dataset", type=Path, help="demo dataset directory (default OUT/dataset)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads (default 1: on shared cores 2 threads spin)"
@@ -336,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         "sample_clip",
         "unet_dims",
         "rollout_weight",
+        "joint_damping",
     )
     overrides = {k: getattr(a, k) for k in keys if getattr(a, k) is not None}
     if "unet_dims" in overrides:

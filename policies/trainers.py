@@ -80,8 +80,9 @@ def lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Trai
 
     With ``s.task_features`` the preprocessor starts with
     :class:`~policies.push_features.PushTaskFeaturesStep` (``observation.environment_state`` = the task
-    features); with ``s.gravity_residual`` the model learns ``τ − g(q)`` (N·m) and the postprocessor ends
-    with :class:`~policies.push_features.GravityCompensationStep`.
+    features); with ``s.gravity_residual`` the model learns ``τ − g(q) + s.joint_damping · M(q) q̇`` (N·m,
+    the residual over the base controller) and the postprocessor ends with
+    :class:`~policies.push_features.GravityCompensationStep`, which adds the base controller back.
     """
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.datasets.utils import dataset_to_policy_features
@@ -94,7 +95,7 @@ def lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Trai
         TASK_FEATURE_NAMES,
         GravityCompensationStep,
         PushTaskFeaturesStep,
-        gravity_torques,
+        base_torques,
         task_features,
     )
 
@@ -106,7 +107,7 @@ def lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Trai
     def targets(frames: dict[str, np.ndarray]) -> np.ndarray:
         if arm is None:
             return frames["action"]
-        return frames["action"] - gravity_torques(arm, frames["state"])
+        return frames["action"] - base_torques(arm, frames["state"], s.joint_damping)
 
     if s.task_features:
         inputs[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (len(TASK_FEATURE_NAMES),))
@@ -124,7 +125,8 @@ def lerobot_trainer(policy_kind: str, ds, frames: dict[str, np.ndarray], s: Trai
     if s.task_features:
         pre = dataclasses.replace(pre, steps=[PushTaskFeaturesStep(), *pre.steps])
     if s.gravity_residual:
-        post = dataclasses.replace(post, steps=[*post.steps, GravityCompensationStep(arm)])
+        base = GravityCompensationStep(arm, damping=s.joint_damping)
+        post = dataclasses.replace(post, steps=[*post.steps, base])
     obs_offsets, act_offsets = cfg.observation_delta_indices, cfg.action_delta_indices
     data: dict[str, Any] = {}
 

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from lerobot.processor import PolicyProcessorPipeline
+from lerobot.processor import PolicyProcessorPipeline, ProcessorStepRegistry
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
 from policies.demos import PLANTS, DemoSpec, collect_demos, load_frames
@@ -18,6 +18,7 @@ from policies.push_expert import (
     OBS_CUBE_POSITION,
     OBS_CUBE_YAW,
     OBS_Q,
+    OBS_QD,
     OBS_SIZE,
     OBS_TARGET,
     OBS_TOOL_POSITION,
@@ -26,10 +27,12 @@ from policies.push_expert import (
 )
 from policies.push_features import (
     DISTANCE_SCALE,
+    GRAVITY_STEP,
     TASK_FEATURE_NAMES,
     TASK_FEATURE_UNITS,
     GravityCompensationStep,
     PushTaskFeaturesStep,
+    base_torques,
     task_features,
 )
 from policies.train import DAGGER_SEED, aggregate, dagger_spec
@@ -98,6 +101,32 @@ def test_gravity_step_adds_g_of_the_observed_joint_angles():
     np.testing.assert_allclose(tau.double().numpy()[0], residual.double().numpy()[0] + g, atol=1e-4)
     with pytest.raises(ValueError, match="raw observation"):
         post(residual)  # the action alone: no joint angles to compensate for
+
+
+def test_damped_base_controller_decelerates_every_joint_and_is_restored_from_its_config():
+    arm = ArmModel()
+    q = np.array([0.1, 0.9, -0.2, -1.5, 0.3, 0.6, -0.1])
+    qd = np.array([0.5, -0.3, 0.2, 0.4, -1.0, 1.5, -2.0])
+    obs = _observation((0.5, 0, 0.1), (0.5, -0.1, 0.025), 0, (0.5, 0.1), q)
+    obs[OBS_QD] = qd
+    step = GravityCompensationStep(arm, damping=10.0)
+    # The base torque alone (a zero residual) is the arm's inverse dynamics of q̈ = −10 q̇ at zero rate:
+    # g(q) − 10 M(q) q̇, so on the model each joint decelerates at 10/s (with the rate's own bias added).
+    base = base_torques(arm, obs[None], 10.0)[0]
+    np.testing.assert_allclose(base, arm.torque(q, np.zeros(7), -10.0 * qd), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(base_torques(arm, obs[None])[0], arm.gravity(q), rtol=1e-12)
+    restored = ProcessorStepRegistry.get(GRAVITY_STEP)(**step.get_config())
+    before = ProcessorStepRegistry.get(GRAVITY_STEP)(**GravityCompensationStep(arm).get_config())
+    assert restored.damping == 10.0 and before.damping == 0.0  # a checkpoint saved before the field
+    post = PolicyProcessorPipeline(
+        steps=[restored],
+        name="policy_postprocessor",
+        to_transition=action_observation_to_transition,
+        to_output=lambda t: t["action"],
+    )
+    residual = torch.tensor([[1.0, -2.0, 0.5, 0.0, 0.1, -0.1, 0.01]])
+    tau = post((residual, {OBS_STATE: torch.as_tensor(obs)}))
+    np.testing.assert_allclose(tau.double().numpy()[0], residual.double().numpy()[0] + base, atol=1e-4)
 
 
 class _GravityHold:

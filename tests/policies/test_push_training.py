@@ -21,6 +21,7 @@ from policies.push_features import (
     TASK_FEATURE_NAMES,
     GravityCompensationStep,
     PushTaskFeaturesStep,
+    base_torques,
     task_features,
 )
 from policies.rollout import evaluate
@@ -135,7 +136,9 @@ def test_push_policy_trains_saves_reloads_and_acts(kind, demos, tmp_path):
     env_mean = np.asarray(norm.stats["observation.environment_state"]["mean"])
     np.testing.assert_allclose(env_mean, features.mean(0), rtol=1e-4, atol=1e-6)
     arm = ArmModel()
-    residual = frames["action"] - np.array([arm.gravity(x[:7]) for x in frames["state"]])
+    damping = default_settings("arm_push", kind).joint_damping
+    assert policy.postprocessor.steps[-1].damping == damping
+    residual = frames["action"] - base_torques(arm, frames["state"], damping)
     action_mean = np.asarray(norm.stats["action"]["mean"])
     np.testing.assert_allclose(action_mean, residual.mean(0), rtol=1e-4, atol=1e-4)
 
