@@ -108,6 +108,12 @@ class TrainSettings:
     gravity_residual: bool = False
     joint_damping: float = 0.0
 
+    def __post_init__(self) -> None:
+        if not self.joint_damping >= 0.0:
+            raise ValueError(f"joint_damping must be ≥ 0 (1/s), got {self.joint_damping}")
+        if self.joint_damping and not self.gravity_residual:
+            raise ValueError("joint_damping brakes the base controller of gravity_residual: set both")
+
 
 #: Push demos: whole episodes, white DART noise at the plant's σ. (Correlated noise, ρ = 0.95 at 0.3 σ,
 #: drifts the arm sideways as a biased learner does, but the MLP trained on it pushed 3/20 against 11/20.)
@@ -212,7 +218,7 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # Nor more demos: 120 episodes instead of 80 pushed 12/20 and 8/20 on seeds 1 and 2 (317 k frames,
     # 622-631 s of CPU), every failure of seed 1 a joint-rate excess, 9 of seed 2's 12 a link on the table:
     # each draw fails in its own way.
-    # Where the draws failed alike: seed 1's draw, traced over seeds 1000-1019 (/tmp script: the learner's
+    # Where the draws failed alike: seed 1's draw, traced over seeds 1000-1019 (ad hoc: the learner's
     # torque and the expert's label at the same observation), failed 7 times, each a joint's rate running
     # away after the push (joints 2, 3, 4, 7, lifting or on the way home) while the learner's torque on it
     # stayed nearly constant and the expert's label braked harder and harder (joint 2: the learner -35 to

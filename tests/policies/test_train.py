@@ -131,6 +131,13 @@ def test_defaults_and_validation():
         train("pendulum", "act", "/nonexistent")
     with pytest.raises(ValueError, match="unknown policy"):
         train("cartpole", "vqbet", "/nonexistent")
+    push = default_settings("arm_push", "diffusion")
+    assert push.gravity_residual and push.joint_damping == 10.0
+    for damping in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="joint_damping must be ≥ 0"):
+            replace(push, joint_damping=damping)
+    with pytest.raises(ValueError, match="set both"):
+        replace(push, gravity_residual=False)  # a brake with no base controller to brake
 
 
 @pytest.mark.slow
