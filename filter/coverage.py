@@ -29,7 +29,7 @@ import numpy as np
 
 from .config import FilterConfig
 from .design import Design
-from .planning import CondensedLP
+from .planning import PlanningLP
 from .predictive import PredictiveFilter
 
 __all__ = ["Coverage", "box_half_widths", "coverage", "parse_box"]
@@ -46,7 +46,7 @@ class Coverage:
         b = cfg.barrier
         self.engine = PredictiveFilter(d, horizon, hold, b.tightening, qp_every_period=b.qp_every_period)
         e = self.engine
-        self._lp = CondensedLP(
+        self._lp = PlanningLP(
             e.A, e.B, e.P, e.c, e.ulo, e.uhi, e.xlo, e.xhi, horizon, hold, rows=(e.H, e.h)
         )  # fmt: skip
 

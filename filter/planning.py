@@ -2,15 +2,16 @@
 
 When no verified plan exists (a start outside S, a measured state that invalidated the backup) and
 neither saturated LQR's rollout nor the planning QP (:mod:`filter.predictive`) verifies, a plan is
-sought by an LP solved with HiGHS (simplex: exact vertices, no iteration budget to run out of, which
-ADMM on the arm's 25 × 4-block QP often does). It is the rare path — once a plan verifies, the backup
-and the line search carry the certificate from step to step in microseconds — so its cost (ms) is
+sought by an LP solved with HiGHS (an interior-point method with an iteration budget that, unlike ADMM's
+on the arm's 25 × 4-block QP, it does not run out of). It is the rare path — once a plan verifies, the
+backup and the line search carry the certificate from step to step in microseconds — so its cost (ms) is
 paid at a start or after a disturbance, not every period.
 
-**Condensed prediction.** With move blocking (``N`` free inputs ``v_b``, the first applied one
-period, each later one held ``hold`` periods; ``T = 1 + (N − 1) hold``) every control-period state is
-affine in the free inputs, ``x̃_j = Φ_j x̃_0 + Γ_j v`` (``j = 1 … T``), with ``Φ_{j+1} = A Φ_j`` and
-``Γ_{j+1} = A Γ_j + B E_{b(j)}`` (``E_b`` selects block ``b``). The LP is
+**The LP over the block ends.** With move blocking (``N`` free inputs ``v_b``, the first applied one
+period, each later one held ``k_b = hold`` periods; ``T = 1 + (N − 1) hold``) the state at the end of
+block ``b``, ``y_b = x̃_{e_b}`` (``e_b = k_0 + … + k_b``), is a variable of the LP beside the inputs, tied to
+the previous one by the held-input dynamics ``y_b = A^{k_b} y_{b−1} + S_{k_b} v_b`` (``S_i = Σ_{l<i} A^l B``,
+``y_{−1} = x̃_0``), and a state ``i`` periods into block ``b`` is ``A^i y_{b−1} + S_i v_b``. The LP is
 
     min ‖v_0 − ũ_target‖₁   s.t.  v_b ∈ U,  x̃_j ∈ X ⊖ τ (every j, finite channels),
                                  H x̃_j ≤ h − τ (every j, the state rows),
@@ -19,30 +20,40 @@ affine in the free inputs, ``x̃_j = Φ_j x̃_0 + Γ_j v`` (``j = 1 … T``), wi
 the last an inner polytope of S (a cube in the coordinates where S is a ball of radius √c, inside
 ``S_{s c}``). The state rows ``H x̃ ≤ h`` (:mod:`filter.config`) arrive *normalized*: each divided by its
 room at the goal, so that ``h`` is 1 minus the engine's tightening and a row's tightening, like a box
-channel's, is a fraction of that room. With ``every_period=False`` the state constraints are kept only at
-the ends of the blocks (a quarter of the rows with hold 4: measured on the arm, 25 × 4 blocks, 0.10 s
-per LP instead of 0.55 s, and 20 of 20 plans from the ±0.3 rad / ±1 rad/s box still verified on the
-whole grid). A solution is only a candidate: the caller verifies it on the control-period grid. Rows that
-differ from state to state (a table's, linearized along a rollout: :func:`filter.plans.linearize_rows`) are
-passed per solve, ``G_j x̃_j ≤ b_j`` in place of ``H x̃_j ≤ h``.
+channel's, is a fraction of that room. With ``every_period=False`` (the predictive filter's) the state
+constraints are kept only at the ends of the blocks, where the box is the variables' bounds: the LP is
+sparse (each dynamics row has n + m + 1 entries, against the condensed LP's dense rows over all N m
+inputs that this one replaced), and ``x̃_0`` enters only the first block's right-hand side. A solution is
+only a candidate: the caller verifies it on the control-period grid. Rows that differ from state to state
+(a table's, linearized along a rollout: :func:`filter.plans.linearize_rows`) are passed per solve,
+``G_j x̃_j ≤ b_j`` in place of ``H x̃_j ≤ h``.
+
+**Interior point, no crossover.** Only ``v_0`` is in the objective, so the optimal set is a face, not a
+vertex; the interior-point method without crossover returns a point inside that face, away from the limits
+it need not touch, where a simplex vertex puts block-end states on their tightened limits (the states
+inside a block then overshoot them). On 20 starts per plant at ±6 % of the box, tightening 0.01
+(interior point against the condensed LP's dual simplex): the plans verified on the whole grid 20 / 20 / 20
+/ 20 against 20 / 20 / 20 / 7 (cart-pole, tight cart-pole, arm, push task), at 15 / 5 / 38 / 20 ms per LP
+against 17 / 17 / 158 / 56 ms; the same LP by dual simplex verified 20 / 13 / 20 / 0.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import scipy.sparse as sp
 
 from .osqp_api import INFINITY
 
-__all__ = ["LP_ITERATIONS", "CondensedLP", "PlanningQP", "move_blocks"]
+__all__ = ["LP_ITERATIONS", "PlanningLP", "PlanningQP", "move_blocks"]
 
-LP_ITERATIONS = 2000
-"""Simplex iterations an LP may take before it counts as failed: the arm's and the push task's LPs took at
-most 719 (169 LPs in 76 benchmark episodes, 2026-12-24), except one degenerate LP: 26 886 iterations,
-14.4 s, to report infeasibility; the limit bounds a decision's cost (~0.5 ms per iteration on the arm) and,
-unlike a time limit, decides the same on every machine."""
+LP_ITERATIONS = 100
+"""Interior-point iterations an LP may take before it counts as failed: the four plants' LPs took at most
+32 (20 starts each at ±6 % and ±30 % of the box, every period or block ends); the limit bounds a
+decision's cost (~2.5 ms per iteration on the arm) and, unlike a time limit, decides the same on every
+machine."""
 
 _INF = INFINITY
 
@@ -53,8 +64,9 @@ def move_blocks(horizon: int, hold: int) -> list[int]:
     return [1] + [hold] * (horizon - 1)
 
 
-class CondensedLP:
-    """The condensed prediction of one model, horizon and hold, and its planning LP.
+class PlanningLP:
+    """The planning LP of one model, horizon and hold, over the free inputs and the block-end states
+    (module docstring).
 
     Parameters
     ----------
@@ -82,45 +94,67 @@ class CondensedLP:
         n, m = B.shape
         self.n, self.m, self.N = n, m, horizon
         self.blocks = move_blocks(horizon, hold)
-        self.T = T = sum(self.blocks)
-        block_of = np.repeat(np.arange(horizon), self.blocks)
-        Phi, Gam = np.zeros((T, n, n)), np.zeros((T, n, horizon * m))
-        Ph, Gm = np.eye(n), np.zeros((n, horizon * m))
-        for j in range(T):
-            Gm = A @ Gm
-            b = block_of[j]
-            Gm[:, b * m : (b + 1) * m] += B
-            Ph = A @ Ph
-            Phi[j], Gam[j] = Ph, Gm
-        self.finite = F = np.flatnonzero(np.abs(xhi) < 1e29)
-        steps = np.arange(T) if every_period else np.cumsum(self.blocks) - 1
-        Phi, Gam = Phi[steps], Gam[steps]
-        self._Lt = np.linalg.cholesky(P).T
+        self.T = sum(self.blocks)
+        self.finite = np.flatnonzero(np.abs(xhi) < 1e29)
         self.c = float(c)
-        self._Phi_F = Phi[:, F, :].reshape(-1, n)
-        self._Phi_T = self._Lt @ Phi[-1]
+        ends = np.cumsum(self.blocks)  # x̃ at the end of block b: x̃_{ends[b]}
+        # powers A^i and held-input sums S_i = Σ_{k<i} A^k B, i = 0 … hold
+        powers, sums = [np.eye(n)], [np.zeros((n, m))]
+        for _ in range(max(self.blocks)):
+            sums.append(A @ sums[-1] + B)
+            powers.append(A @ powers[-1])
+        nv, ny = horizon * m, horizon * n
+        self._nv, self._ny = nv, ny
+        cols = nv + ny + m  # [v, y, t]: inputs, block-end states, the ℓ1 bound of v_0 − target
+        # y_b − A^{k_b} y_{b−1} − S_{k_b} v_b = 0 (b ≥ 1); y_0 − S_{k_0} v_0 = A^{k_0} x̃_0
+        eq = sp.lil_matrix((ny, cols))
+        for b, k in enumerate(self.blocks):
+            rows_b = slice(b * n, (b + 1) * n)
+            eq[rows_b, nv + b * n : nv + (b + 1) * n] = np.eye(n)
+            eq[rows_b, b * m : (b + 1) * m] = -sums[k]
+            if b:
+                eq[rows_b, nv + (b - 1) * n : nv + b * n] = -powers[k]
+        self._A_eq = eq.tocsc()
+        self._A_first = powers[self.blocks[0]]
+        # every constrained state as (period j, block b, periods i into it): x̃_j = A^i y_{b−1} + S_i v_b
+        # (a block's end, i = k_b, is y_b itself: a bound, not a row); the first block is one period long
+        inner = [
+            (ends[b - 1] + i, b, i) for b in range(1, horizon) for i in range(1, self.blocks[b])
+        ] if every_period else []  # fmt: skip
+        self._inner = inner
+        self._inner_map = [
+            (np.hstack([np.zeros((n, b * m)), sums[i], np.zeros((n, nv - (b + 1) * m))]), powers[i], b)
+            for _, b, i in inner
+        ]
+        self._Lt = np.linalg.cholesky(P).T
         H, h = (np.zeros((0, n)), np.zeros(0)) if rows is None else rows
-        self._steps, self._Phi, self._Gam = steps, Phi, Gam
-        self._rows = (np.broadcast_to(H, (len(steps), *H.shape)), np.broadcast_to(h, (len(steps), len(h))))
-        two_sided = np.vstack([Gam[:, F, :].reshape(-1, horizon * m), self._Lt @ Gam[-1]])
-        one_sided = (H @ Gam).reshape(-1, horizon * m)
-        self._one_sided = slice(2 * two_sided.shape[0], 2 * two_sided.shape[0] + one_sided.shape[0])
-        # [box and cube rows, upper then lower; state rows] over v, then |v_0 − target| ≤ t over (v, t)
-        first = np.zeros((m, horizon * m))
+        self._H, self._h = H, h
+        self._cost = np.concatenate([np.zeros(nv + ny), np.ones(m)])
+        self._xlo, self._xhi = np.asarray(xlo, float), np.asarray(xhi, float)
+        self._fixed = self._fixed_rows(cols)
+        self._ub = list(zip(np.tile(ulo, horizon), np.tile(uhi, horizon), strict=True))
+
+    def _affine(self, G: np.ndarray, j: int) -> sp.csr_matrix:
+        """``G x̃_j`` as a row block over ``[v, y, t]`` for an inner state ``j`` (index into ``_inner``)."""
+        Sv, Ai, b = self._inner_map[j]
+        n, ny, m = self.n, self._ny, self.m
+        y = np.zeros((G.shape[0], ny))
+        y[:, (b - 1) * n : b * n] = G @ Ai
+        return sp.csr_matrix(np.hstack([G @ Sv, y, np.zeros((G.shape[0], m))]))
+
+    def _fixed_rows(self, cols: int) -> sp.csr_matrix:
+        """The rows that never change: the terminal cube (both sides), the ℓ1 bound, and every inner
+        state's finite box channels (both sides)."""
+        n, m, nv, ny = self.n, self.m, self._nv, self._ny
+        cube = sp.lil_matrix((n, cols))
+        cube[:, nv + ny - n : nv + ny] = self._Lt
+        first = sp.lil_matrix((m, cols))
         first[:, :m] = np.eye(m)
-        self._A_ub = np.block(
-            [
-                [two_sided, np.zeros((two_sided.shape[0], m))],
-                [-two_sided, np.zeros((two_sided.shape[0], m))],
-                [one_sided, np.zeros((one_sided.shape[0], m))],
-                [first, -np.eye(m)],
-                [-first, -np.eye(m)],
-            ]
-        )
-        self._xlo, self._xhi = np.tile(xlo[F], len(steps)), np.tile(xhi[F], len(steps))
-        self._half = np.tile(0.5 * (xhi[F] - xlo[F]), len(steps))
-        self._bounds = list(zip(np.tile(ulo, horizon), np.tile(uhi, horizon), strict=True))
-        self._bounds += [(0.0, None)] * m
+        t = sp.hstack([sp.csr_matrix((m, nv + ny)), -sp.identity(m)])
+        E = np.eye(n)[self.finite]
+        box = [self._affine(E, j) for j in range(len(self._inner))]
+        blocks = [cube, -cube, first + t, -first + t, *box, *(-r for r in box)]
+        return sp.vstack(blocks, format="csr")
 
     def solve(
         self,
@@ -152,29 +186,47 @@ class CondensedLP:
             ``x̃_1 + kick`` must lie in the state box too
             (:meth:`filter.predictive.PredictiveFilter.release`).
         """
-        from scipy.optimize import linprog
+        from scipy.optimize import OptimizeWarning, linprog
 
-        m = self.m
-        G, g = self._rows if rows is None else (rows[0][self._steps + 1], rows[1][self._steps + 1])
-        self._A_ub[self._one_sided, : self.N * m] = np.einsum("sri,sik->srk", G, self._Gam).reshape(
-            -1, self.N * m
-        )
-        pf, pt = self._Phi_F @ x0, self._Phi_T @ x0
-        hi = self._xhi - tightening * self._half - pf
-        lo = self._xlo + tightening * self._half - pf
-        if kick is not None:  # the first constrained state is x̃_1 (its block is one period)
-            F = self.finite
-            hi[: len(F)] -= np.maximum(kick[F], 0.0)
-            lo[: len(F)] -= np.minimum(kick[F], 0.0)
-        r = np.full(self.n, np.sqrt(shrink * self.c / self.n))
-        room = (g - tightening - np.einsum("sri,sij,j->sr", G, self._Phi, x0)).ravel()
-        b = np.concatenate([hi, r - pt, -lo, r + pt, room, target, -target])
-        cost = np.concatenate([np.zeros(self.N * m), np.ones(m)])
-        limit = {"maxiter": LP_ITERATIONS}
-        res = linprog(cost, A_ub=self._A_ub, b_ub=b, bounds=self._bounds, method="highs", options=limit)
+        n, m, N, F = self.n, self.m, self.N, self.finite
+        half = 0.5 * (self._xhi[F] - self._xlo[F])
+        lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+        lo[F], hi[F] = self._xlo[F] + tightening * half, self._xhi[F] - tightening * half
+        first_lo, first_hi = lo.copy(), hi.copy()
+        if kick is not None:  # x̃_1 is the first block's end, y_0
+            first_lo[F] -= np.minimum(kick[F], 0.0)
+            first_hi[F] -= np.maximum(kick[F], 0.0)
+        y_bounds = list(zip(first_lo, first_hi, strict=True)) + list(zip(lo, hi, strict=True)) * (N - 1)
+        bounds = self._ub + y_bounds + [(0.0, None)] * m
+        r = np.full(n, np.sqrt(shrink * self.c / n))
+        inner_hi = np.concatenate([hi[F] for _ in self._inner]) if self._inner else np.zeros(0)
+        inner_lo = np.concatenate([lo[F] for _ in self._inner]) if self._inner else np.zeros(0)
+        b_ub = [r, r, target, -target, inner_hi, -inner_lo]
+        A_ub = [self._fixed]
+        G_all = np.broadcast_to(self._H, (self.T + 1, *self._H.shape)) if rows is None else rows[0]
+        g_all = np.broadcast_to(self._h, (self.T + 1, len(self._h))) if rows is None else rows[1]
+        if self._H.shape[0]:
+            ends = np.cumsum(self.blocks)
+            Gy = sp.block_diag([G_all[j] for j in ends], format="csr")
+            pad = sp.csr_matrix((Gy.shape[0], self._nv)), sp.csr_matrix((Gy.shape[0], m))
+            A_ub.append(sp.hstack([pad[0], Gy, pad[1]], format="csr"))
+            b_ub.append((g_all[ends] - tightening).ravel())
+            for j, (period, _, _) in enumerate(self._inner):
+                A_ub.append(self._affine(G_all[period], j))
+                b_ub.append(g_all[period] - tightening)
+        b_eq = np.zeros(self._ny)
+        b_eq[:n] = self._A_first @ x0
+        with warnings.catch_warnings():  # run_crossover is HiGHS's own option, passed on verbatim
+            warnings.simplefilter("ignore", OptimizeWarning)
+            res = linprog(
+                self._cost, A_ub=sp.vstack(A_ub, format="csr"), b_ub=np.concatenate(b_ub), A_eq=self._A_eq,
+                b_eq=b_eq, bounds=bounds, method="highs-ipm",
+                options={"maxiter": LP_ITERATIONS, "run_crossover": "off"},
+            )  # fmt: skip
+        self.iterations = int(res.nit)
         if res.status != 0:  # infeasible, or LP_ITERATIONS reached
             return None
-        v = res.x[: self.N * m].reshape(self.N, m)
+        v = res.x[: self._nv].reshape(N, m)
         return np.repeat(v, self.blocks, axis=0)
 
 

@@ -137,7 +137,7 @@ import math
 import numpy as np
 
 from .osqp_api import INFINITY
-from .planning import CondensedLP, PlanningQP, move_blocks
+from .planning import PlanningLP, PlanningQP, move_blocks
 from .plans import blend_first, line_search, linearize_rows, lqr_rollout, shift, track, verify, violation
 
 __all__ = ["PredictiveFilter"]
@@ -288,7 +288,7 @@ class PredictiveFilter:
             adaptive_rho_interval=25, warm_starting=True, check_termination=10,
         )  # fmt: skip
         self._settings.update(settings or {})
-        self._lp = CondensedLP(
+        self._lp = PlanningLP(
             self.A, self.B, self.P, self.c, self.ulo, self.uhi, self.xlo, self.xhi, horizon, hold,
             every_period=False, rows=(self.H, self.h),
         )  # fmt: skip

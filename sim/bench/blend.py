@@ -42,6 +42,7 @@ __all__ = [
     "blend",
     "cached_policies",
     "choose",
+    "covers",
     "plot_blend",
     "result",
     "specs",
@@ -89,6 +90,19 @@ def twin(spec: EpisodeSpec, threshold: float) -> EpisodeSpec:
     if dict(spec.overrides) == {"fallback.threshold": float(threshold)}:
         return dataclasses.replace(spec, overrides=())
     return spec
+
+
+def covers(record: dict[str, Any], threshold: float, spec: EpisodeSpec) -> bool:
+    """Whether ``record``, a finished episode run at ``threshold`` that is ``spec`` but for the threshold
+    (the same plant, policy, filter, perturbation, seed, length and initial spreads), stands for ``spec``
+    exactly: it never fell back on deviation (no step's ‖u_π − u_lqr‖ exceeded ``threshold``, hence no
+    hysteresis either) and ``spec``'s threshold is no lower, so no step of ``spec`` exceeds its own: the
+    threshold decides nothing in either, every decision and so the whole episode is the same."""
+    return (
+        record["error"] is None
+        and "deviation" not in record["fallback_by_reason"]
+        and dict(spec.overrides)["fallback.threshold"] >= threshold
+    )
 
 
 def result(episodes: Sequence[EpisodeSpec], records: Sequence[dict[str, Any]]) -> dict[str, Any]:

@@ -12,7 +12,9 @@ The runner keeps at most one task per worker in flight and picks the next one fr
   episode (and the extras) fills the other workers meanwhile, in the matrix's order;
 - the blend lab's episodes (:mod:`sim.bench.blend`) are tasks like the matrix's, with the run's initial
   spreads, recorded in ``blend/episodes.jsonl``; those at the config's own threshold that the matrix also
-  runs are run once and recorded for both; ``blend.json`` is written when the last one is in.
+  runs are run once and recorded for both, and each policy's and seed's run in increasing threshold, one
+  after the other, so that one that never fell back on deviation stands for those above it (recorded as its
+  copies, not run: :class:`_Lab`); ``blend.json`` is written when the last one is in.
 
 Re-running the same configuration resumes the newest unfinished run folder (episodes already recorded
 are skipped, nothing is duplicated); workers exit when the parent dies (:mod:`sim.bench.worker`).
@@ -83,38 +85,39 @@ class Task:
 
 class Schedule:
     """Which task goes to the pool next: the ready ones by rank (:data:`TRAIN`, :data:`LEARNED_EPISODE`,
-    :data:`OTHER`), then in the order added; a task added ``after`` a checkpoint waits until the
-    checkpoint is trained (:meth:`release`) or will not be (:meth:`drop`: its training failed)."""
+    :data:`OTHER`), then in the order added; a task added ``after`` an item (a checkpoint, a task's item)
+    waits until the item is done (:meth:`release`: a checkpoint trained, a lab episode finished) or will not
+    be (:meth:`drop`: a training failed)."""
 
     def __init__(self) -> None:
         self._ready: list[tuple[int, int, Task]] = []
-        self._waiting: dict[Checkpoint, list[tuple[int, Task]]] = defaultdict(list)
+        self._waiting: dict[Any, list[tuple[int, Task]]] = defaultdict(list)
         self._order = itertools.count()
 
-    def add(self, task: Task, rank: int, after: Checkpoint | None = None) -> None:
+    def add(self, task: Task, rank: int, after: Any = None) -> None:
         """Queue ``task`` at ``rank``, ready now or once ``after`` is released."""
         if after is None:
             heapq.heappush(self._ready, (rank, next(self._order), task))
         else:
             self._waiting[after].append((rank, task))
 
-    def release(self, checkpoint: Checkpoint) -> None:
-        """``checkpoint`` is trained: the tasks waiting for it are ready."""
-        for rank, task in self._waiting.pop(checkpoint, []):
+    def release(self, item: Any) -> None:
+        """``item`` is done: the tasks waiting for it are ready."""
+        for rank, task in self._waiting.pop(item, []):
             self.add(task, rank)
 
-    def drop(self, checkpoint: Checkpoint) -> list[Task]:
-        """``checkpoint`` will not exist: remove and return the tasks waiting for it, and (for a waiting
-        training) those waiting for theirs."""
-        dropped = [task for _, task in self._waiting.pop(checkpoint, [])]
-        return dropped + [t for task in dropped if task.kind == "train" for t in self.drop(task.item)]
+    def drop(self, item: Any) -> list[Task]:
+        """``item`` will not be done: remove and return the tasks waiting for it, and those waiting for
+        theirs (a waiting training's checkpoint, a lab episode's successor)."""
+        dropped = [task for _, task in self._waiting.pop(item, [])]
+        return dropped + [t for task in dropped for t in self.drop(task.item)]
 
     def pop(self) -> Task | None:
         """The next ready task, or ``None`` if none is ready."""
         return heapq.heappop(self._ready)[2] if self._ready else None
 
     def waiting(self) -> int:
-        """How many tasks wait for a checkpoint."""
+        """How many tasks wait for an item."""
         return sum(len(v) for v in self._waiting.values())
 
 
@@ -222,7 +225,11 @@ class _Lab:
 
     A lab episode at the config's own threshold that the matrix also runs (:func:`sim.bench.blend.twin`:
     the same spec, run with the run's initial spreads) is not run twice: ``twins`` maps the matrix
-    episode's key to it, and :meth:`matrix_record` records the matrix's result for the lab as well."""
+    episode's key to it, and :meth:`matrix_record` records the matrix's result for the lab as well.
+    Nor is one that a finished episode of its policy and seed at a threshold no higher stands for
+    (:func:`sim.bench.blend.covers`: it never fell back on deviation): :meth:`chains` orders each policy's
+    and seed's episodes by threshold, each to run after the one before, and :meth:`resolve` records such
+    an episode as that one's copy instead (``twin_of`` names it; its trace is that episode's)."""
 
     def __init__(self, cfg: RunConfig, run_dir: Path, root: Path, matrix_done: dict[str, Any]) -> None:
         """``matrix_done``: the matrix's records so far (a resumed run's twins may be among them)."""
@@ -238,14 +245,40 @@ class _Lab:
         keys = {e.key for e in self.episodes}
         self.records = [r for k, r in load_episodes(self.dir).items() if k in keys]
         done = {r["key"] for r in self.records}
-        own = raw_config(blend.SIM, {})["fallback"]["threshold"]
+        self.own = raw_config(blend.SIM, {})["fallback"]["threshold"]
         matrix = {e.key: e for e in cfg.episodes()}
-        twins = ((blend.twin(e, own), e) for e in self.episodes if e.key not in done)
+        twins = ((blend.twin(e, self.own), e) for e in self.episodes if e.key not in done)
         self.twins = {t.key: e for t, e in twins if matrix.get(t.key) == t}  # the same length too
         self.todo = [e for e in self.episodes if e.key not in done and e not in self.twins.values()]
         self.left = len(self.episodes) - len(done)
+        # the finished episodes that may stand for others: (policy, seed) -> [(threshold, record, trace)]
+        self._finished: dict[tuple[str, int], list[tuple[float, dict[str, Any], str]]] = defaultdict(list)
+        by_key = {e.key: e for e in self.episodes}
+        for r in self.records:
+            self._keep(by_key[r["key"]], r)
         for key in [k for k in self.twins if k in matrix_done]:  # resumed: in the matrix, not yet in the lab
             self.matrix_record(matrix_done[key], key)
+
+    def chains(self) -> list[list[EpisodeSpec]]:
+        """The episodes to run, per policy and seed, in increasing threshold: each runs after the one before
+        (the runner's schedule), so that a finished one may stand for those after it."""
+        chains: dict[tuple[str, int], list[EpisodeSpec]] = defaultdict(list)
+        for e in self.todo:
+            chains[(e.policy, e.seed)].append(e)
+        return [sorted(c, key=lambda e: dict(e.overrides)["fallback.threshold"]) for c in chains.values()]
+
+    def _keep(self, spec: EpisodeSpec, record: dict[str, Any], trace: str | None = None) -> None:
+        threshold = dict(spec.overrides).get("fallback.threshold", self.own)
+        self._finished[(spec.policy, spec.seed)].append((threshold, record, trace or record["trace"]))
+
+    def resolve(self, spec: EpisodeSpec) -> bool:
+        """If a finished episode stands for ``spec`` (class docstring), record ``spec`` as its copy: True."""
+        for threshold, record, trace in self._finished[(spec.policy, spec.seed)]:
+            if blend.covers(record, threshold, spec):
+                self.add(record | {"key": spec.key, "overrides": dict(spec.overrides), "trace": trace,
+                                   "twin_of": record["key"]})  # fmt: skip
+                return True
+        return False
 
     def matrix_record(self, record: dict[str, Any] | None, key: str) -> None:
         """The matrix episode ``key`` finished (``record``) or was dropped (``None``): if it is a lab
@@ -255,16 +288,19 @@ class _Lab:
             return
         if record is not None:
             trace = os.path.relpath(Path(self.dir).parent / record["trace"], self.dir)
+            self._keep(e, record, trace)
             record = record | {"key": e.key, "overrides": dict(e.overrides), "trace": trace}
         self.add(record)
 
-    def add(self, record: dict[str, Any] | None) -> None:
-        """One of its episodes finished (``record``) or was dropped (``None``); the last one writes
-        ``blend.json``."""
+    def add(self, record: dict[str, Any] | None, spec: EpisodeSpec | None = None) -> None:
+        """One of its episodes finished (``record``; ``spec``: one it ran, which may stand for others) or
+        was dropped (``None``); the last one writes ``blend.json``."""
         if record is not None:
             self.dir.mkdir(exist_ok=True)
             append_record(self.dir / "episodes.jsonl", record)
             self.records.append(record)
+            if spec is not None:
+                self._keep(spec, record)
         self.left -= 1
         self.finish()
 
@@ -320,9 +356,11 @@ def run(
     for name, fn in (("pid", pid_task), ("sweep", sweep_task)) if extras else ():
         if not (run_dir / f"{name}.json").exists():
             schedule.add(Task(name, None, fn, (str(run_dir / f"{name}.json"),)), OTHER)
-    runs = [("episode", e, run_dir, cfg) for e in todo]
-    runs += [("blend", e, lab.dir, cfg) for e in lab.todo] if lab else []
-    for kind, e, folder, run_cfg in runs:
+    runs = [("episode", e, run_dir, cfg, None) for e in todo]
+    for chain in lab.chains() if lab else ():  # each after the one before it (_Lab)
+        befores = [None, *chain[:-1]]
+        runs += [("blend", e, lab.dir, cfg, b) for b, e in zip(befores, chain, strict=True)]
+    for kind, e, folder, run_cfg, before in runs:
         ck = _checkpoint(e)
         if ck in missing:
             if kind == "blend":
@@ -333,7 +371,8 @@ def run(
         task = Task(
             kind, e, run_episode, (e, str(folder), str(checkpoint_dir(*ck, root)) if ck else None, run_cfg)
         )
-        schedule.add(task, LEARNED_EPISODE if ck else OTHER, after=ck if ck in pending else None)
+        after = before if before is not None else ck if ck in pending else None
+        schedule.add(task, LEARNED_EPISODE if ck else OTHER, after=after)
     if lab:
         lab.finish()  # a resumed run whose lab episodes were all recorded
 
@@ -352,6 +391,10 @@ def run(
         try:
             while True:
                 while len(running) < workers and (task := schedule.pop()) is not None:
+                    if task.kind == "blend" and lab.resolve(task.item):  # a finished episode stands for it
+                        schedule.release(task.item)
+                        bar.update()
+                        continue
                     running[pool.submit(task.fn, *task.args)] = task
                 if not running:
                     break
@@ -365,7 +408,8 @@ def run(
                             if lab:
                                 lab.matrix_record(result, result["key"])
                         else:
-                            lab.add(result)
+                            lab.add(result, task.item)
+                            schedule.release(task.item)
                         bar.update()
                         if result["error"]:
                             bar.write(f"evaluation error in {result['key']}: {result['error']}")

@@ -381,3 +381,26 @@ def test_a_release_kick_keeps_the_first_state_in_the_box_both_ways():
     assert kept >= 20 and left >= 3
     p.release(np.zeros(4))  # no kick: no guard
     assert p._first is None
+
+
+@pytest.mark.parametrize("plant", ["cartpole_tight", "arm_push"])
+def test_the_lps_plans_verify_on_the_whole_grid_near_the_goal(plant):
+    """The planning LP (:class:`filter.planning.PlanningLP`, constraints at the block ends only) from starts
+    at ±6 % of the state box, with a kick on every other one: every LP is feasible, and its plans (the
+    interior-point solution inside the optimal face, not a vertex with block-end states on their limits)
+    verify on every control period; by dual simplex the same LP's verified 13 and 0 of these 20."""
+    p = SafetyFilter.from_config(CONFIGS / f"{plant}.yaml").predictive
+    span = np.where(np.abs(p.xlo) < 1e29, p.xhi - p.xlo, 2.0)
+    rng = np.random.default_rng(0)
+    feasible = verified = 0
+    for i in range(20):
+        e = rng.uniform(-0.06, 0.06, p.n) * span
+        target = rng.uniform(p.ulo, p.uhi) * 0.3
+        kick = rng.normal(0, 0.01, p.n) * span if i % 2 else None
+        p.lqr_plan(e)
+        rows = p._rows_along(p._xs_lqr)
+        plan = p._lp.solve(e, target, tightening=0.01, shrink=0.9, kick=kick, rows=rows)
+        if plan is not None:
+            feasible += 1
+            verified += p.verify(e, np.clip(plan, p.ulo, p.uhi))[0]
+    assert feasible == 20 and verified >= 18

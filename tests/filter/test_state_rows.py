@@ -23,7 +23,7 @@ from filter.dynamics import (
     load_arm,
 )
 from filter.invariance import COMMANDS, box_sample, command
-from filter.planning import CondensedLP
+from filter.planning import PlanningLP
 from filter.plans import line_search, lqr_rollout, verify, violation
 from tests.conftest import CONFIGS
 
@@ -344,7 +344,7 @@ def test_the_planners_plans_keep_the_rows(tmp_path):
     cfg = load_config(_point(tmp_path))
     f = SafetyFilter(cfg)
     p, d = f.predictive, f.design
-    lp = CondensedLP(p.A, p.B, p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, p.N, p.hold, rows=(p.H, p.h))
+    lp = PlanningLP(p.A, p.B, p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, p.N, p.hold, rows=(p.H, p.h))
     rng = np.random.default_rng(3)
     planned = 0
     for _ in range(200):
@@ -371,7 +371,7 @@ def test_an_lp_past_its_iteration_limit_is_no_plan(tmp_path, monkeypatch):
 
     f = SafetyFilter(load_config(_point(tmp_path)))
     p, d = f.predictive, f.design
-    lp = CondensedLP(p.A, p.B, p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, p.N, p.hold, rows=(p.H, p.h))
+    lp = PlanningLP(p.A, p.B, p.P, p.c, p.ulo, p.uhi, p.xlo, p.xhi, p.N, p.hold, rows=(p.H, p.h))
     rng = np.random.default_rng(3)
     starts = [box_sample(d, rng, [0.25, 0.25, 0.25, 0.6, 0.6, 0.6]) - d.x_goal for _ in range(40)]
     planned = [e for e in starts if lp.solve(e, np.zeros(3)) is not None]

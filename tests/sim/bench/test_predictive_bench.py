@@ -11,7 +11,7 @@ import numpy as np
 import yaml
 
 from filter import SafetyFilter
-from sim.bench.blend import STRESS, blend, choose, plot_blend
+from sim.bench.blend import STRESS, blend, choose, covers, plot_blend
 from sim.bench.episode import run_episode
 from sim.bench.filters import DELAY_ROBUSTNESS, build_filter, episode_filter, write_config
 from sim.bench.matrix import EpisodeSpec, RunConfig, certified_start, config_file, initial_state
@@ -125,3 +125,24 @@ def test_a_filter_that_cannot_be_built_is_that_episodes_error_and_the_next_one_r
     assert (tmp_path / rec["trace"]).is_file()  # an empty trace, written as for any episode
     plain = run_episode(dataclasses.replace(refused, overrides=()), tmp_path)
     assert plain["error"] is None and plain["steps"] == 20
+
+
+def test_an_episode_that_never_fell_back_on_deviation_stands_for_it_at_higher_thresholds(tmp_path):
+    """The exactness behind the lab's copies (:func:`sim.bench.blend.covers`): the push expert, filtered,
+    at a threshold it never exceeds decides every step as at a higher one (every trace column but the
+    clocks), while at a low threshold it falls back on deviation, which stands for nothing."""
+    runs = {}
+    for t in (0.5, 3.0, 50.0):
+        spec = EpisodeSpec("arm_push", "push_expert", "on", "none", 1, 300, (("fallback.threshold", t),))
+        runs[t] = (spec, run_episode(spec, tmp_path))
+    (_, low), (_, mid), (high_spec, high) = runs[0.5], runs[3.0], runs[50.0]
+    assert "deviation" in low["fallback_by_reason"] and not covers(low, 0.5, high_spec)
+    assert "deviation" not in mid["fallback_by_reason"] and covers(mid, 3.0, high_spec)
+    assert not covers(mid, 3.0, runs[0.5][0])  # a lower threshold: not covered
+    a, b = (read_trace(tmp_path / r["trace"]) for r in (mid, high))
+    clocks = {"wall_ns", "solve_time_us", "latency_us"}
+    assert a.keys() == b.keys()
+    for col in a.keys() - clocks:
+        assert np.array_equal(np.asarray(a[col]), np.asarray(b[col])), col
+    fell_back = read_trace(tmp_path / low["trace"])
+    assert not np.array_equal(np.asarray(a["u_cmd_tau1"]), np.asarray(fell_back["u_cmd_tau1"]))

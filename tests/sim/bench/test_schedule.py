@@ -142,3 +142,53 @@ def test_a_lab_episode_is_a_twin_only_of_the_same_matrix_episode(tmp_path):
     assert resumed.left == len(resumed.episodes) - 1
     spec = blend.specs(["push_expert"], thresholds=(3.0, 5.0), seeds=(0,))
     assert [blend.twin(e, 3.0).overrides for e in spec] == [(), (("fallback.threshold", 5.0),)]
+
+
+def test_the_labs_chains_run_in_increasing_threshold_and_a_clean_episode_stands_for_those_above(tmp_path):
+    cfg = RunConfig().restrict(sims=["arm_push"], policies=["push_expert"])
+    lab = _Lab(cfg, tmp_path, tmp_path / "artifacts", {})
+    chains = lab.chains()
+    assert sorted((c[0].policy, c[0].seed) for c in chains) == [("biased", 0), ("biased", 1)] + [
+        ("push_expert", 0),
+        ("push_expert", 1),
+    ]
+    for chain in chains:  # the config's own threshold (3.0): the matrix's twin, not in a chain, if it runs it
+        ts = [dict(e.overrides)["fallback.threshold"] for e in chain]
+        assert ts == sorted(ts) and len({(e.policy, e.seed) for e in chain}) == 1
+        assert (3.0 in ts) == (chain[0].policy == "biased")  # the matrix here: the expert only
+    expert = next(c for c in chains if c[0].policy == "push_expert" and c[0].seed == 0)
+    by_t = {dict(e.overrides)["fallback.threshold"]: e for e in expert}
+    base = {"error": None, "trace": "traces/a.parquet", "success": 1.0}
+    lab.add({"key": by_t[1.0].key, "fallback_by_reason": {"deviation": 1.0}} | base, by_t[1.0])
+    assert not lab.resolve(by_t[1.5])  # it fell back on deviation at 1.0: 1.5 must run
+    lab.add({"key": by_t[1.5].key, "fallback_by_reason": {}} | base, by_t[1.5])
+    assert not lab.resolve(by_t[1.0]) and lab.resolve(by_t[2.0]) and lab.resolve(by_t[1e6])
+    copies = {r["key"]: r for r in lab.records if "twin_of" in r}
+    assert set(copies) == {by_t[2.0].key, by_t[1e6].key}
+    assert all(r["twin_of"] == by_t[1.5].key and r["trace"] == "traces/a.parquet" for r in copies.values())
+    assert copies[by_t[2.0].key]["overrides"] == {"fallback.threshold": 2.0}
+    other = next(c for c in chains if c[0].policy == "push_expert" and c[0].seed == 1)
+    matrix_key = "arm_push/push_expert/on/none/1"  # the matrix's, at the config's 3.0, never fell back
+    lab.matrix_record({"key": matrix_key, "fallback_by_reason": {}} | base, matrix_key)
+    top = other[-1]
+    assert dict(top.overrides)["fallback.threshold"] == 1e6 and lab.resolve(top)
+    assert not lab.resolve(other[-2])  # 2.0 < 3.0
+    assert next(r for r in lab.records if r["key"] == top.key)["trace"] == "../traces/a.parquet"
+
+
+def test_a_chained_lab_episode_waits_for_the_one_before_and_falls_with_its_checkpoint():
+    s = Schedule()
+    ck = ("arm_push", "act")
+    s.add(Task("train", ck, print, ()), TRAIN)
+    s.add(_task("low"), LEARNED_EPISODE, after=ck)
+    s.add(_task("high"), LEARNED_EPISODE, after="low")
+    s.add(_task("top"), LEARNED_EPISODE, after="high")
+    assert s.pop().item == ck and s.pop() is None and s.waiting() == 3
+    s.release(ck)
+    assert s.pop().item == "low" and s.pop() is None
+    s.release("low")
+    assert s.pop().item == "high"
+    s = Schedule()
+    s.add(_task("low"), LEARNED_EPISODE, after=ck)
+    s.add(_task("high"), LEARNED_EPISODE, after="low")
+    assert [t.item for t in s.drop(ck)] == ["low", "high"] and s.waiting() == 0
