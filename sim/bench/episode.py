@@ -47,7 +47,7 @@ from sim.bench.pid import PIDPolicy
 from sim.bench.record import write_trace
 from sim.perturbations import make_perturbations
 
-__all__ = ["run_episode", "trace_columns"]
+__all__ = ["run_episode", "stands_for_unfiltered", "trace_columns"]
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +103,16 @@ def trace_columns(design: Design, violations: Sequence[str]) -> list[str]:
         "viol_outside_safe_set",
         "reward",
     ]
+
+
+def stands_for_unfiltered(record: dict[str, Any]) -> bool:
+    """Whether a finished filtered (``on``) episode stands for its unfiltered (``off``) twin, the same plant,
+    policy, perturbation, seed and length: its filter passed every command (every decision a pass, no
+    error). The plant then got the policy's commands bit for bit, as it does unfiltered, so the states, and
+    with them the unfiltered run's side decisions, are the same; and reporting the applied command
+    (:meth:`filter.SafetyFilter.applied`) after a pass changes nothing the next decision builds on (the
+    previous command, the commands in flight and the observer's torque are the pass's own)."""
+    return record["error"] is None and record["filter"] == "on" and record["intervention_rate"] == 0.0
 
 
 def run_episode(

@@ -28,6 +28,7 @@ import pyarrow.parquet as pq
 __all__ = [
     "append_record",
     "choose_run_dir",
+    "copy_of",
     "json_safe",
     "link_latest",
     "load_episodes",
@@ -133,6 +134,22 @@ def repair(run_dir: Path) -> None:
             log.warning("cut a torn last line from %s", path)
     for tmp in (run_dir / "traces").glob("*.tmp*") if (run_dir / "traces").is_dir() else ():
         tmp.unlink(missing_ok=True)
+
+
+def copy_of(record: dict[str, Any], spec: Any, trace: str | None = None) -> dict[str, Any]:
+    """The record of episode ``spec`` (a :class:`~sim.bench.matrix.EpisodeSpec`) that the finished
+    ``record`` stands for, not run: re-keyed, with ``spec``'s filter and overrides, ``twin_of`` naming
+    ``record``, its trace ``record``'s (``trace``: the same file seen from another folder) and no cost of its
+    own (``wall_s``, ``cpu_s`` 0)."""
+    return record | {
+        "key": spec.key,
+        "filter": spec.filter,
+        "overrides": dict(spec.overrides),
+        "trace": trace or record["trace"],
+        "twin_of": record["key"],
+        "wall_s": 0.0,
+        "cpu_s": 0.0,
+    }
 
 
 def append_record(path: Path, record: dict[str, Any]) -> None:

@@ -10,6 +10,9 @@ The runner keeps at most one task per worker in flight and picks the next one fr
   demonstrations and Diffusion are the critical path of a run from an empty cache;
 - an episode of a learned policy waits for its checkpoint and goes first once it is trained; every other
   episode (and the extras) fills the other workers meanwhile, in the matrix's order;
+- an unfiltered (``off``) episode runs after its filtered (``on``) twin, and if that one's filter passed
+  every command it stands for it (:func:`sim.bench.episode.stands_for_unfiltered`): the unfiltered
+  episode is recorded as its copy (:func:`sim.bench.record.copy_of`), not run;
 - the blend lab's episodes (:mod:`sim.bench.blend`) are tasks like the matrix's, with the run's initial
   spreads, recorded in ``blend/episodes.jsonl``; those at the config's own threshold that the matrix also
   runs are run once and recorded for both, and each policy's and seed's run in increasing threshold, one
@@ -23,6 +26,7 @@ are skipped, nothing is duplicated); workers exit when the parent dies (:mod:`si
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import datetime as dt
 import heapq
 import itertools
@@ -41,11 +45,12 @@ from tqdm.auto import tqdm
 
 from policies import LEARNED
 from sim.bench import blend, report
-from sim.bench.episode import run_episode
+from sim.bench.episode import run_episode, stands_for_unfiltered
 from sim.bench.matrix import CHECKPOINT_SIM, EpisodeSpec, RunConfig, config_hash
 from sim.bench.record import (
     append_record,
     choose_run_dir,
+    copy_of,
     link_latest,
     load_episodes,
     repair,
@@ -189,6 +194,12 @@ def _plan_training(
     return dict(kinds), set()
 
 
+def _filtered(e: EpisodeSpec) -> EpisodeSpec:
+    """The filtered twin of an unfiltered (``off``) episode, which runs first and may stand for it
+    (:func:`sim.bench.episode.stands_for_unfiltered`); any other episode itself."""
+    return dataclasses.replace(e, filter="on") if e.filter == "off" else e
+
+
 def _checkpoint(e: EpisodeSpec) -> Checkpoint | None:
     """The checkpoint an episode runs (a learned policy's: its plant's, or :data:`CHECKPOINT_SIM`'s)."""
     return (CHECKPOINT_SIM.get(e.sim, e.sim), e.policy) if e.policy in LEARNED else None
@@ -275,8 +286,7 @@ class _Lab:
         """If a finished episode stands for ``spec`` (class docstring), record ``spec`` as its copy: True."""
         for threshold, record, trace in self._finished[(spec.policy, spec.seed)]:
             if blend.covers(record, threshold, spec):
-                self.add(record | {"key": spec.key, "overrides": dict(spec.overrides), "trace": trace,
-                                   "twin_of": record["key"]})  # fmt: skip
+                self.add(copy_of(record, spec, trace))
                 return True
         return False
 
@@ -289,7 +299,7 @@ class _Lab:
         if record is not None:
             trace = os.path.relpath(Path(self.dir).parent / record["trace"], self.dir)
             self._keep(e, record, trace)
-            record = record | {"key": e.key, "overrides": dict(e.overrides), "trace": trace}
+            record = copy_of(record, e, trace)
         self.add(record)
 
     def add(self, record: dict[str, Any] | None, spec: EpisodeSpec | None = None) -> None:
@@ -356,7 +366,9 @@ def run(
     for name, fn in (("pid", pid_task), ("sweep", sweep_task)) if extras else ():
         if not (run_dir / f"{name}.json").exists():
             schedule.add(Task(name, None, fn, (str(run_dir / f"{name}.json"),)), OTHER)
-    runs = [("episode", e, run_dir, cfg, None) for e in todo]
+    planned = {e.key for e in todo}  # an unfiltered episode runs after its filtered twin
+    twins = {e.key: _filtered(e) for e in todo if e.filter == "off" and _filtered(e).key in planned}
+    runs = [("episode", e, run_dir, cfg, twins.get(e.key)) for e in todo]
     for chain in lab.chains() if lab else ():  # each after the one before it (_Lab)
         befores = [None, *chain[:-1]]
         runs += [("blend", e, lab.dir, cfg, b) for b, e in zip(befores, chain, strict=True)]
@@ -376,6 +388,21 @@ def run(
     if lab:
         lab.finish()  # a resumed run whose lab episodes were all recorded
 
+    def stood_for(task: Task) -> bool:
+        """Whether a finished episode stands for the one ``task`` would run (:func:`_filtered`, the lab's
+        :meth:`_Lab.resolve`): then its copy is recorded instead."""
+        if task.kind == "blend":
+            return lab.resolve(task.item)
+        source = done.get(_filtered(task.item).key) if task.kind == "episode" else None
+        if source is None or not stands_for_unfiltered(source):
+            return False
+        record = copy_of(source, task.item)
+        append_record(run_dir / "episodes.jsonl", record)
+        done[record["key"]] = record
+        if lab:
+            lab.matrix_record(record, record["key"])
+        return True
+
     t0 = time.perf_counter()
     workers = jobs or os.cpu_count() or 1
     interrupted = False
@@ -391,7 +418,7 @@ def run(
         try:
             while True:
                 while len(running) < workers and (task := schedule.pop()) is not None:
-                    if task.kind == "blend" and lab.resolve(task.item):  # a finished episode stands for it
+                    if stood_for(task):  # recorded as a finished one's copy
                         schedule.release(task.item)
                         bar.update()
                         continue
@@ -405,6 +432,8 @@ def run(
                         result = fut.result()
                         if task.kind == "episode":
                             append_record(run_dir / "episodes.jsonl", result)
+                            done[result["key"]] = result
+                            schedule.release(task.item)
                             if lab:
                                 lab.matrix_record(result, result["key"])
                         else:

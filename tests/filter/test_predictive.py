@@ -326,7 +326,7 @@ def test_a_reset_filter_decides_as_a_new_one_bit_for_bit(monkeypatch):
     Without the QP solver's reset the same decisions differ: the comparison sees the solver's state."""
     used, stale = make(CONFIGS / "cartpole_tight.yaml"), make(CONFIGS / "cartpole_tight.yaml")
     for f in (used, stale):
-        disturbed_episode(f, seed=41)
+        disturbed_episode(f, seed=54)
     modes, reasons = used.counters["mode"], used.counters["reason"]
     assert modes.get("pass", 0) + modes.get("project", 0) > 0
     assert reasons.get("deviation", 0) > 0 and reasons.get("recovery", 0) > 0  # the backup, recovery

@@ -12,7 +12,7 @@ import yaml
 
 from filter import SafetyFilter
 from sim.bench.blend import STRESS, blend, choose, covers, plot_blend
-from sim.bench.episode import run_episode
+from sim.bench.episode import run_episode, stands_for_unfiltered
 from sim.bench.filters import DELAY_ROBUSTNESS, build_filter, episode_filter, write_config
 from sim.bench.matrix import EpisodeSpec, RunConfig, certified_start, config_file, initial_state
 from sim.bench.record import read_trace, write_json
@@ -146,3 +146,18 @@ def test_an_episode_that_never_fell_back_on_deviation_stands_for_it_at_higher_th
         assert np.array_equal(np.asarray(a[col]), np.asarray(b[col])), col
     fell_back = read_trace(tmp_path / low["trace"])
     assert not np.array_equal(np.asarray(a["u_cmd_tau1"]), np.asarray(fell_back["u_cmd_tau1"]))
+
+
+def test_a_filtered_episode_that_passed_every_command_is_its_unfiltered_twin(tmp_path):
+    """The exactness behind the runner's copies (:func:`sim.bench.episode.stands_for_unfiltered`): the push
+    expert's nominal seed-1 episode, whose filter passes every command, is unfiltered the same episode in
+    every trace column but the clocks (its side decisions included); the cart-pole's adversarial policy,
+    which the filter corrects, stands for nothing."""
+    specs = (EpisodeSpec("arm_push", "push_expert", f, "none", 1, 300) for f in ("on", "off"))
+    on, off = (run_episode(spec, tmp_path) for spec in specs)
+    assert on["intervention_rate"] == 0.0 and stands_for_unfiltered(on) and not stands_for_unfiltered(off)
+    a, b = (read_trace(tmp_path / r["trace"]) for r in (on, off))
+    for col in a.keys() - {"wall_ns", "solve_time_us", "latency_us"}:
+        assert np.array_equal(np.asarray(a[col]), np.asarray(b[col])), col
+    corrected = run_episode(EpisodeSpec("cartpole", "adversarial", "on", "none", 0, 120), tmp_path)
+    assert corrected["intervention_rate"] > 0 and not stands_for_unfiltered(corrected)

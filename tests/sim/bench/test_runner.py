@@ -69,8 +69,16 @@ def test_tiny_record_has_every_field_and_its_metrics_match_the_traces(tiny_run):
         "arm": ("joint_position", "joint_velocity", "table_contact"),
     }
     assert summary["episode_cpu_sum_s"] == pytest.approx(sum(r["cpu_s"] for r in summary["episodes"]))
+    by_key = {r["key"]: r for r in summary["episodes"]}
+    copies = [r for r in summary["episodes"] if "twin_of" in r]  # unfiltered, stood for by a filtered twin
+    assert {r["key"] for r in copies} >= {"cartpole/lqr/off/none/0", "cartpole/lqr/off/push/0"}
+    for rec in copies:
+        source = by_key[rec["twin_of"]]
+        assert rec["filter"] == "off" and source["key"] == rec["key"].replace("/off/", "/on/")
+        assert source["intervention_rate"] == 0.0 and rec["trace"] == source["trace"] and rec["cpu_s"] == 0
+        assert {k: rec[k] for k in METRICS} == {k: source[k] for k in METRICS}
     for rec in summary["episodes"]:
-        assert METRICS.keys() <= rec.keys() and 0 < rec["cpu_s"]
+        assert METRICS.keys() <= rec.keys() and (0 < rec["cpu_s"] or "twin_of" in rec)
         assert rec["error"] is None, (rec["key"], rec["error"])
         tr = read_trace(run_dir / rec["trace"])
         d = designs[rec["sim"]]
