@@ -301,12 +301,18 @@ class PredictiveFilter:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Compile (or load) the kernels now, not at the first control step outside S."""
+        """Compile (or load) the kernels now, not at the first control step outside S: every argument type
+        a decision passes, the first state's box of :meth:`release` both absent and present (a kernel
+        first compiled during a decision took 1.6–2.5 s of it, in a fresh process without numba's cache)."""
         z = np.zeros(self.n)
-        self.lqr_plan(z)
-        xlo, xhi, h, c = self._limits[True]
-        line_search(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi, self._lqr_plan, self._xs_lqr,
-                    np.zeros(self.m), self._s, self.H, h, self._table)  # fmt: skip
+        for kick in (None, np.full(self.n, 1e-12)):
+            self.release(kick)
+            self.lqr_plan(z)
+            xlo, xhi, h, c = self._limits[True]
+            first = None if self._first is None else self._first[True]
+            line_search(self.A, self.B, self.P, c, self.ulo, self.uhi, xlo, xhi, self._lqr_plan, self._xs_lqr,
+                        np.zeros(self.m), self._s, self.H, h, self._table, first)  # fmt: skip
+        self.release(None)
         self._rows_along(self._xs_lqr)
         blend_first(self._lqr_plan, np.zeros(self.m), 0.5, self._cand)
         self._violation(self._xs_lqr, self._lqr_plan)

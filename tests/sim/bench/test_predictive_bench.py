@@ -161,3 +161,39 @@ def test_a_filtered_episode_that_passed_every_command_is_its_unfiltered_twin(tmp
         assert np.array_equal(np.asarray(a[col]), np.asarray(b[col])), col
     corrected = run_episode(EpisodeSpec("cartpole", "adversarial", "on", "none", 0, 120), tmp_path)
     assert corrected["intervention_rate"] > 0 and not stands_for_unfiltered(corrected)
+
+
+_NO_LATE_COMPILES = """
+import sys
+from numba.core.registry import CPUDispatcher
+import filter.condition, filter.dynamics, filter.kernels, filter.plans, filter.projection
+from sim.bench.episode import run_episode
+from sim.bench.filters import episode_filter
+from sim.bench.matrix import EpisodeSpec
+
+modules = (filter.condition, filter.dynamics, filter.kernels, filter.plans, filter.projection)
+kernels = [f for m in modules for f in vars(m).values() if isinstance(f, CPUDispatcher)]
+for sim, steps in (("cartpole_tight", 600), ("arm_push", 1200)):
+    spec = EpisodeSpec(sim, "push_expert" if sim == "arm_push" else "noisy", "on", "push", 0, steps)
+    episode_filter(spec)  # built (and warmed up) as a worker builds it
+    before = {f: len(f.signatures) for f in kernels}
+    record = run_episode(spec, sys.argv[1])
+    assert record["error"] is None and record["fallback_rate"] > 0, record
+    late = [f.py_func.__name__ for f in kernels if len(f.signatures) != before[f]]
+    assert not late, (sim, late)
+print("ok")
+"""
+
+
+def test_no_kernel_is_compiled_during_an_episodes_decisions(tmp_path):
+    """In a fresh process, a filter built as the benchmark's workers build it has every compiled kernel's
+    argument types ready (:meth:`filter.predictive.PredictiveFilter._warm_up`): a pushed episode (plans from
+    scratch, recovery, the push task's release kick) adds no specialization. Compiling one during a decision
+    took 1.6–2.5 s of that decision."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _NO_LATE_COMPILES, str(tmp_path)], capture_output=True, text=True, timeout=600
+    )
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
