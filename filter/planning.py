@@ -244,7 +244,7 @@ class PlanningQP:
     xlo, xhi, half : ndarray, shape (n,)
         The (tightened) state box, ``±1e30`` where unbounded, and each channel's half-width.
     rows : (ndarray, ndarray), shapes (r, n), (r,)
-        The normalized (tightened) state rows ``H x̃ ≤ h`` (module docstring of :class:`CondensedLP`).
+        The normalized (tightened) state rows ``H x̃ ≤ h`` (module docstring of :class:`PlanningLP`).
     horizon, hold : int
         Free inputs N and the periods each later one is held.
     tightening : float
