@@ -97,7 +97,7 @@ class PlanningLP:
         self.T = sum(self.blocks)
         self.finite = np.flatnonzero(np.abs(xhi) < 1e29)
         self.c = float(c)
-        ends = np.cumsum(self.blocks)  # x̃ at the end of block b: x̃_{ends[b]}
+        self._ends = ends = np.cumsum(self.blocks)  # x̃ at the end of block b: x̃_{ends[b]}
         # powers A^i and held-input sums S_i = Σ_{k<i} A^k B, i = 0 … hold
         powers, sums = [np.eye(n)], [np.zeros((n, m))]
         for _ in range(max(self.blocks)):
@@ -199,14 +199,13 @@ class PlanningLP:
         y_bounds = list(zip(first_lo, first_hi, strict=True)) + list(zip(lo, hi, strict=True)) * (N - 1)
         bounds = self._ub + y_bounds + [(0.0, None)] * m
         r = np.full(n, np.sqrt(shrink * self.c / n))
-        inner_hi = np.concatenate([hi[F] for _ in self._inner]) if self._inner else np.zeros(0)
-        inner_lo = np.concatenate([lo[F] for _ in self._inner]) if self._inner else np.zeros(0)
-        b_ub = [r, r, target, -target, inner_hi, -inner_lo]
+        inner = len(self._inner)
+        b_ub = [r, r, target, -target, np.tile(hi[F], inner), -np.tile(lo[F], inner)]
         A_ub = [self._fixed]
         G_all = np.broadcast_to(self._H, (self.T + 1, *self._H.shape)) if rows is None else rows[0]
         g_all = np.broadcast_to(self._h, (self.T + 1, len(self._h))) if rows is None else rows[1]
         if self._H.shape[0]:
-            ends = np.cumsum(self.blocks)
+            ends = self._ends
             Gy = sp.block_diag([G_all[j] for j in ends], format="csr")
             pad = sp.csr_matrix((Gy.shape[0], self._nv)), sp.csr_matrix((Gy.shape[0], m))
             A_ub.append(sp.hstack([pad[0], Gy, pad[1]], format="csr"))
@@ -223,7 +222,6 @@ class PlanningLP:
                 b_eq=b_eq, bounds=bounds, method="highs-ipm",
                 options={"maxiter": LP_ITERATIONS, "run_crossover": "off"},
             )  # fmt: skip
-        self.iterations = int(res.nit)
         if res.status != 0:  # infeasible, or LP_ITERATIONS reached
             return None
         v = res.x[: self._nv].reshape(N, m)

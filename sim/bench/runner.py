@@ -196,8 +196,8 @@ def _plan_training(
 
 def _filtered(e: EpisodeSpec) -> EpisodeSpec:
     """The filtered twin of an unfiltered (``off``) episode, which runs first and may stand for it
-    (:func:`sim.bench.episode.stands_for_unfiltered`); any other episode itself."""
-    return dataclasses.replace(e, filter="on") if e.filter == "off" else e
+    (:func:`sim.bench.episode.stands_for_unfiltered`)."""
+    return dataclasses.replace(e, filter="on")
 
 
 def _checkpoint(e: EpisodeSpec) -> Checkpoint | None:
@@ -367,8 +367,8 @@ def run(
         if not (run_dir / f"{name}.json").exists():
             schedule.add(Task(name, None, fn, (str(run_dir / f"{name}.json"),)), OTHER)
     planned = {e.key for e in todo}  # an unfiltered episode runs after its filtered twin
-    twins = {e.key: _filtered(e) for e in todo if e.filter == "off" and _filtered(e).key in planned}
-    runs = [("episode", e, run_dir, cfg, twins.get(e.key)) for e in todo]
+    first = {e.key: _filtered(e) for e in todo if e.filter == "off" and _filtered(e).key in planned}
+    runs = [("episode", e, run_dir, cfg, first.get(e.key)) for e in todo]
     for chain in lab.chains() if lab else ():  # each after the one before it (_Lab)
         befores = [None, *chain[:-1]]
         runs += [("blend", e, lab.dir, cfg, b) for b, e in zip(befores, chain, strict=True)]
@@ -393,7 +393,9 @@ def run(
         :meth:`_Lab.resolve`): then its copy is recorded instead."""
         if task.kind == "blend":
             return lab.resolve(task.item)
-        source = done.get(_filtered(task.item).key) if task.kind == "episode" else None
+        if task.kind != "episode" or task.item.filter != "off":
+            return False
+        source = done.get(_filtered(task.item).key)
         if source is None or not stands_for_unfiltered(source):
             return False
         record = copy_of(source, task.item)
