@@ -233,9 +233,15 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
     # seed 3 80/80 (66/80): 307/320, 95.9 % (95 % Clopper-Pearson 93.2-97.8 %; without, 77.5 %), every draw
     # at 80 % or more; final losses 0.14-0.15 (0.22 without). Of seed 1's 11 failures 9 are one step on a
     # joint limit (the one traced: joint 4 at its 2.094 rad in a second push), 2 end short.
+    # Fewer optimizer steps hold, this recipe: 4000 of behaviour cloning and DAgger rounds of 1500 (8500 in
+    # all instead of 12 000; the rounds and their rollouts unchanged), each draw on its own demos as above:
+    # seed 0 19/19/20/20 (78/80), seed 1 20/18/17/18 (73/80), seed 2 80/80, seed 3 20/19/20/20 (79/80):
+    # 310/320, 96.9 % (94.3-98.5 %), no failure with an unsafe step but one (a link on the table for a
+    # step), final losses 0.17-0.18, trained in 474-574 s of CPU on one thread with the other core busy
+    # (the 12 000-step recipe: 645-742 s in make bench runs).
     ("arm_push", "diffusion"): {
         **_PUSH_LEARNING,
-        "steps": 6000,
+        "steps": 4000,
         "batch_size": 256,
         "obs_steps": 1,
         "chunk_size": 2,
@@ -246,7 +252,7 @@ _DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
         "lr_schedule": "cosine",
         "dagger_rounds": 3,
         "dagger_episodes": 6,
-        "dagger_steps": 2000,
+        "dagger_steps": 1500,
         "ema_decay": 0.999,
         "joint_damping": 10.0,
     },
