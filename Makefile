@@ -2,19 +2,30 @@
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | sha256sum | cut -c1-16)
+EXTRAS := sim,policies,secure,dev
+STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml requirements.lock | sha256sum | cut -c1-16)
 export HF_HUB_OFFLINE := 1
 
-.PHONY: setup test bench bench-full lint clean
+.PHONY: setup test bench bench-full lint lock clean
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+# uv installs the wheels in parallel and compiles their bytecode on every core (pip: one at a time);
+# requirements.lock pins every version, so each machine gets the same environment.
+$(STAMP): pyproject.toml requirements.lock
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[sim,policies,secure,dev]"
+	$(BIN)/python -m pip install --quiet uv==0.13.15
+	$(BIN)/uv pip install --quiet --python $(BIN)/python --compile-bytecode \
+		--constraint requirements.lock -e ".[$(EXTRAS)]"
 	@rm -f $(VENV)/.installed-*
 	@touch $@
+
+# Re-resolve requirements.lock with pip from pyproject.toml alone, in a throw-away venv.
+lock:
+	rm -rf build/lock && $(PYTHON) -m venv build/lock
+	build/lock/bin/python -m pip install --quiet -e ".[$(EXTRAS)]"
+	{ sed -n '/^#/p' requirements.lock; build/lock/bin/python -m pip freeze --exclude-editable; } > build/requirements.lock
+	mv build/requirements.lock requirements.lock && rm -rf build/lock
 
 test: setup
 	$(BIN)/python -m pytest
