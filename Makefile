@@ -23,6 +23,7 @@ $(STAMP): pyproject.toml requirements.lock
 # Re-resolve requirements.lock with pip from pyproject.toml alone, in a throw-away venv.
 lock:
 	rm -rf build/lock && $(PYTHON) -m venv build/lock
+	build/lock/bin/python -m pip install --quiet --upgrade pip
 	build/lock/bin/python -m pip install --quiet -e ".[$(EXTRAS)]"
 	{ sed -n '/^#/p' requirements.lock; build/lock/bin/python -m pip freeze --exclude-editable; } > build/requirements.lock
 	mv build/requirements.lock requirements.lock && rm -rf build/lock
